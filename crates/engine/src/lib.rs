@@ -1,0 +1,66 @@
+//! # boneset-engine
+//!
+//! Pose-invariant reconstruction of proximal humerus fractures from the curvature of their
+//! fracture lines in scale space (Vlachopoulos et al., Medical Image Analysis 2018), with the
+//! improvements of `shared/design/method-notes.md`.
+//!
+//! The engine is pure: no I/O, no async, no HTTP. [`reconstruct`] takes a validated
+//! [`Case`], [`Params`], a [`ProgressSink`] and a [`CancelToken`] and returns a
+//! [`Reconstruction`] (the result document) or an [`EngineError`].
+//!
+//! Where each section of the paper lives:
+//! - 2.3 fracture line resampling, orientation, sign vector: [`fracture_line`]
+//! - 2.4 scale-space curvature (Eq. 1-3): [`scale_space`]
+//! - 2.5 peaks, matching intervals, pairwise reduction (Eq. 4-5): [`matching`]
+//! - 2.6 merged fracture line: [`merge`]
+//! - 2.7 merge-order search, frem (Eq. 6), warnings: [`search`]
+//! - beyond the paper, the final refinement over all contacts: [`refine`]
+//! - 3.2 fragment filtering and the reference fragment: [`fragments`]
+
+pub mod case;
+pub mod geometry;
+pub mod params;
+pub mod progress;
+pub mod result;
+
+pub use case::{Case, Fragment, FractureLineInput, Mesh, Role};
+pub use params::{Orientation, Params, SearchMode, SignVector};
+pub use progress::{CancelToken, NoProgress, ProgressSink, Stage};
+pub use result::{Excluded, Reconstruction, Solution, Stats, Warning, RESULT_FORMAT};
+
+/// Why a reconstruction could not produce a result.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EngineError {
+    /// The caller cancelled the run.
+    #[error("the reconstruction was cancelled")]
+    Cancelled,
+    /// Fewer than two fragments remain after filtering by area.
+    #[error("{0}")]
+    TooFewFragments(String),
+    /// A fragment's geometry cannot be used (for example a fracture line that collapses).
+    #[error("fragment `{fragment}`: {message}")]
+    BadFragment {
+        /// The fragment id.
+        fragment: String,
+        /// What is wrong and what to do.
+        message: String,
+    },
+    /// The parameters are out of range.
+    #[error("{0}")]
+    BadParameters(String),
+}
+
+/// Reconstruct a fractured bone: the engine's one entry point (used by the CLI, the service
+/// and the evaluation alike).
+///
+/// The result does not depend on the number of Rayon threads, nor on where the fragments lie.
+pub fn reconstruct(
+    case: &Case,
+    params: &Params,
+    progress: &dyn ProgressSink,
+    cancel: &CancelToken,
+) -> Result<Reconstruction, EngineError> {
+    pipeline::run(case, params, progress, cancel)
+}
+
+mod pipeline;
