@@ -1,0 +1,338 @@
+//! Geometry shared by every stage: rigid transforms, Horn's absolute orientation, oriented
+//! bounding boxes, sphere fits, vertex normals and a point index for nearest-neighbour search.
+
+use kiddo::immutable::float::kdtree::ImmutableKdTree;
+use kiddo::SquaredEuclidean;
+use nalgebra::{Isometry3, Matrix3, Matrix4, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+
+/// A rigid transform (rotation then translation).
+pub type Rigid = Isometry3<f64>;
+
+/// A rigid transform as the result document's row-major 4x4 matrix.
+pub fn to_rows(t: &Rigid) -> [[f64; 4]; 4] {
+    let m = t.to_homogeneous();
+    let mut out = [[0.0; 4]; 4];
+    for (r, row) in out.iter_mut().enumerate() {
+        for (c, v) in row.iter_mut().enumerate() {
+            *v = m[(r, c)];
+        }
+    }
+    out
+}
+
+/// A row-major 4x4 matrix as a rigid transform; the rotation part is re-orthonormalised.
+pub fn from_rows(rows: &[[f64; 4]; 4]) -> Rigid {
+    let m = Matrix4::from_fn(|r, c| rows[r][c]);
+    let rot = Matrix3::from_fn(|r, c| m[(r, c)]);
+    let rot = Rotation3::from_matrix(&rot);
+    Isometry3::from_parts(
+        Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+        UnitQuaternion::from_rotation_matrix(&rot),
+    )
+}
+
+/// Rotation angle of a transform, degrees.
+pub fn rotation_deg(t: &Rigid) -> f64 {
+    t.rotation.angle().to_degrees()
+}
+
+/// Horn's closed-form absolute orientation (unit quaternions, 1987): the rigid transform that
+/// maps `src` onto `dst` in the (weighted) least-squares sense. No iterations, always a proper
+/// rotation (det = +1). Returns the identity for fewer than one point.
+pub fn horn(src: &[Point3<f64>], dst: &[Point3<f64>], weights: Option<&[f64]>) -> Rigid {
+    let n = src.len().min(dst.len());
+    if n == 0 {
+        return Rigid::identity();
+    }
+    let w = |i: usize| weights.map_or(1.0, |w| w[i]);
+    let mut wsum = 0.0;
+    let mut cs = Vector3::zeros();
+    let mut cd = Vector3::zeros();
+    for i in 0..n {
+        let wi = w(i);
+        wsum += wi;
+        cs += src[i].coords * wi;
+        cd += dst[i].coords * wi;
+    }
+    if wsum <= 0.0 {
+        return Rigid::identity();
+    }
+    cs /= wsum;
+    cd /= wsum;
+    let mut s = Matrix3::zeros();
+    for i in 0..n {
+        s += (src[i].coords - cs) * (dst[i].coords - cd).transpose() * w(i);
+    }
+    let (sxx, sxy, sxz) = (s[(0, 0)], s[(0, 1)], s[(0, 2)]);
+    let (syx, syy, syz) = (s[(1, 0)], s[(1, 1)], s[(1, 2)]);
+    let (szx, szy, szz) = (s[(2, 0)], s[(2, 1)], s[(2, 2)]);
+    let nmat = Matrix4::new(
+        sxx + syy + szz,
+        syz - szy,
+        szx - sxz,
+        sxy - syx,
+        syz - szy,
+        sxx - syy - szz,
+        sxy + syx,
+        szx + sxz,
+        szx - sxz,
+        sxy + syx,
+        -sxx + syy - szz,
+        syz + szy,
+        sxy - syx,
+        szx + sxz,
+        syz + szy,
+        -sxx - syy + szz,
+    );
+    let eig = nmat.symmetric_eigen();
+    let mut best = 0;
+    for k in 1..4 {
+        if eig.eigenvalues[k] > eig.eigenvalues[best] {
+            best = k;
+        }
+    }
+    let q = eig.eigenvectors.column(best);
+    let quat = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
+    let t = cd - quat * cs;
+    Isometry3::from_parts(Translation3::from(t), quat)
+}
+
+/// Root mean square distance between corresponding points after applying `t` to `src`.
+pub fn rmse(t: &Rigid, src: &[Point3<f64>], dst: &[Point3<f64>]) -> f64 {
+    let n = src.len().min(dst.len());
+    if n == 0 {
+        return 0.0;
+    }
+    let s: f64 = (0..n).map(|i| (t * src[i] - dst[i]).norm_squared()).sum();
+    (s / n as f64).sqrt()
+}
+
+/// An oriented bounding box from the principal axes of a point set.
+#[derive(Debug, Clone)]
+pub struct Obb {
+    /// Box centre.
+    pub center: Point3<f64>,
+    /// Unit axes, longest first.
+    pub axes: [Vector3<f64>; 3],
+    /// Full side lengths along `axes`, longest first.
+    pub sides: [f64; 3],
+}
+
+impl Obb {
+    /// Principal-axes OBB of `points` (an empty set gives a zero box).
+    pub fn of(points: &[Point3<f64>]) -> Obb {
+        let n = points.len().max(1) as f64;
+        let c = points.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
+        let mut cov = Matrix3::zeros();
+        for p in points {
+            let d = p.coords - c;
+            cov += d * d.transpose();
+        }
+        let eig = (cov / n).symmetric_eigen();
+        let mut order = [0usize, 1, 2];
+        order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+        let axes = order.map(|k| eig.eigenvectors.column(k).into_owned());
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for p in points {
+            let d = p.coords - c;
+            for k in 0..3 {
+                let v = d.dot(&axes[k]);
+                lo[k] = lo[k].min(v);
+                hi[k] = hi[k].max(v);
+            }
+        }
+        let sides = [0, 1, 2].map(|k| if points.is_empty() { 0.0 } else { hi[k] - lo[k] });
+        let mid = [0, 1, 2].map(|k| if points.is_empty() { 0.0 } else { (hi[k] + lo[k]) / 2.0 });
+        let center = Point3::from(c + axes[0] * mid[0] + axes[1] * mid[1] + axes[2] * mid[2]);
+        Obb { center, axes, sides }
+    }
+
+    /// The paper's fragment area (section 3.2): product of the two longest sides, mm².
+    pub fn area(&self) -> f64 {
+        self.sides[0] * self.sides[1]
+    }
+
+    /// Elongation: longest side over the second longest.
+    pub fn elongation(&self) -> f64 {
+        self.sides[0] / self.sides[1].max(1e-9)
+    }
+}
+
+/// A least-squares sphere: centre, radius and RMS residual (mm).
+#[derive(Debug, Clone, Copy)]
+pub struct Sphere {
+    /// Centre.
+    pub center: Point3<f64>,
+    /// Radius.
+    pub radius: f64,
+    /// RMS of |p - c| - r.
+    pub rms: f64,
+}
+
+/// Algebraic least-squares sphere fit (|p|² = 2c·p + k). `None` for degenerate input.
+pub fn fit_sphere(points: &[Point3<f64>]) -> Option<Sphere> {
+    if points.len() < 4 {
+        return None;
+    }
+    // Centre the data first: the normal equations are badly conditioned far from the origin.
+    let m = points.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / points.len() as f64;
+    let mut ata = Matrix4::zeros();
+    let mut atb = nalgebra::Vector4::zeros();
+    for p in points {
+        let d = p.coords - m;
+        let row = nalgebra::Vector4::new(2.0 * d.x, 2.0 * d.y, 2.0 * d.z, 1.0);
+        ata += row * row.transpose();
+        atb += row * d.norm_squared();
+    }
+    let x = ata.lu().solve(&atb)?;
+    let c = Vector3::new(x[0], x[1], x[2]);
+    let r2 = x[3] + c.norm_squared();
+    if !(r2.is_finite() && r2 > 0.0) {
+        return None;
+    }
+    let r = r2.sqrt();
+    let rms = (points
+        .iter()
+        .map(|p| ((p.coords - m - c).norm() - r).powi(2))
+        .sum::<f64>()
+        / points.len() as f64)
+        .sqrt();
+    Some(Sphere {
+        center: Point3::from(c + m),
+        radius: r,
+        rms,
+    })
+}
+
+/// Unit normal of triangle `t` (zero for a degenerate triangle) and its area.
+pub fn triangle_normal(vertices: &[Point3<f64>], t: &[u32; 3]) -> (Vector3<f64>, f64) {
+    let [a, b, c] = t.map(|i| vertices[i as usize]);
+    let n = (b - a).cross(&(c - a));
+    let len = n.norm();
+    if len > 0.0 {
+        (n / len, len / 2.0)
+    } else {
+        (Vector3::zeros(), 0.0)
+    }
+}
+
+/// A static nearest-neighbour index over points (a k-d tree from the `kiddo` crate).
+pub struct PointIndex {
+    tree: Option<ImmutableKdTree<f64, u32, 3, 32>>,
+}
+
+impl PointIndex {
+    /// Index `points`; item `i` of a query answer is `points[i]`.
+    pub fn new(points: &[Point3<f64>]) -> Self {
+        if points.is_empty() {
+            return PointIndex { tree: None };
+        }
+        let arr: Vec<[f64; 3]> = points.iter().map(|p| [p.x, p.y, p.z]).collect();
+        PointIndex {
+            tree: Some(ImmutableKdTree::new_from_slice(&arr)),
+        }
+    }
+
+    /// The nearest indexed point: (index, distance). `None` when the index is empty.
+    #[inline]
+    pub fn nearest(&self, p: &Point3<f64>) -> Option<(usize, f64)> {
+        let t = self.tree.as_ref()?;
+        let nn = t.nearest_one::<SquaredEuclidean>(&[p.x, p.y, p.z]);
+        Some((nn.item as usize, nn.distance.sqrt()))
+    }
+
+    /// Indices of all points within `r` of `p`, in no particular order.
+    pub fn within(&self, p: &Point3<f64>, r: f64) -> Vec<usize> {
+        match &self.tree {
+            None => Vec::new(),
+            Some(t) => t
+                .within_unsorted::<SquaredEuclidean>(&[p.x, p.y, p.z], r * r)
+                .into_iter()
+                .map(|n| n.item as usize)
+                .collect(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    pub(crate) fn random_rigid(rng: &mut impl Rng, max_t: f64) -> Rigid {
+        let axis = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5);
+        let angle = rng.random::<f64>() * std::f64::consts::PI;
+        let t = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5) * 2.0 * max_t;
+        Isometry3::from_parts(
+            Translation3::from(t),
+            UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle),
+        )
+    }
+
+    #[test]
+    fn horn_recovers_random_transforms() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for _ in 0..200 {
+            let truth = random_rigid(&mut rng, 200.0);
+            let n = rng.random_range(3..60);
+            let src: Vec<Point3<f64>> = (0..n)
+                .map(|_| Point3::new(rng.random::<f64>() * 50.0, rng.random::<f64>() * 30.0, rng.random::<f64>() * 10.0))
+                .collect();
+            let dst: Vec<Point3<f64>> = src.iter().map(|p| truth * p).collect();
+            let est = horn(&src, &dst, None);
+            let d = est.inverse() * truth;
+            assert!(d.rotation.angle() < 1e-7, "rotation error {}", d.rotation.angle());
+            assert!(d.translation.vector.norm() < 1e-6);
+            assert!(est.rotation.to_rotation_matrix().matrix().determinant() > 0.999);
+            assert!(rmse(&est, &src, &dst) < 1e-6);
+        }
+    }
+
+    #[test]
+    fn horn_never_returns_a_reflection() {
+        // A planar mirrored point set: the best orthogonal fit is a reflection, Horn must not.
+        let src = [Point3::new(0.0, 0.0, 0.0), Point3::new(1.0, 0.0, 0.0), Point3::new(0.0, 1.0, 0.0), Point3::new(1.0, 1.0, 0.0)];
+        let dst: Vec<_> = src.iter().map(|p| Point3::new(-p.x, p.y, p.z)).collect();
+        let est = horn(&src, &dst, None);
+        assert!(est.rotation.to_rotation_matrix().matrix().determinant() > 0.999);
+    }
+
+    #[test]
+    fn sphere_fit_and_obb() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let c = Point3::new(100.0, -40.0, 7.0);
+        let pts: Vec<_> = (0..500)
+            .map(|_| {
+                let v = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>().abs()).normalize();
+                c + v * 23.0
+            })
+            .collect();
+        let s = fit_sphere(&pts).unwrap();
+        assert!((s.radius - 23.0).abs() < 1e-6 && (s.center - c).norm() < 1e-6);
+        let box_pts: Vec<_> = (0..1000)
+            .map(|_| Point3::new(rng.random::<f64>() * 40.0, rng.random::<f64>() * 10.0, rng.random::<f64>() * 2.0))
+            .collect();
+        let obb = Obb::of(&box_pts);
+        assert!((obb.sides[0] - 40.0).abs() < 1.0 && (obb.sides[1] - 10.0).abs() < 1.0);
+        assert!((obb.area() - 400.0).abs() < 30.0);
+    }
+
+    #[test]
+    fn point_index_matches_brute_force() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let pts: Vec<_> = (0..300).map(|_| Point3::new(rng.random::<f64>(), rng.random::<f64>(), rng.random::<f64>()) * 10.0).collect();
+        let idx = PointIndex::new(&pts);
+        for _ in 0..50 {
+            let q = Point3::new(rng.random::<f64>(), rng.random::<f64>(), rng.random::<f64>()) * 10.0;
+            let (i, d) = idx.nearest(&q).unwrap();
+            let best = pts.iter().map(|p| (p - q).norm()).fold(f64::INFINITY, f64::min);
+            assert!((d - best).abs() < 1e-12 && ((pts[i] - q).norm() - best).abs() < 1e-12);
+            let mut w = idx.within(&q, 2.0);
+            w.sort();
+            let brute: Vec<_> = (0..pts.len()).filter(|&k| (pts[k] - q).norm() <= 2.0).collect();
+            assert_eq!(w, brute);
+        }
+    }
+}

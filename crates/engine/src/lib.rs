@@ -18,7 +18,10 @@
 //! - 3.2 fragment filtering and the reference fragment: [`fragments`]
 
 pub mod case;
+pub mod fracture_line;
 pub mod geometry;
+pub mod scale_space;
+pub mod surface;
 pub mod params;
 pub mod progress;
 pub mod result;

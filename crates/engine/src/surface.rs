@@ -1,0 +1,278 @@
+//! The fragment's outer cortex, found from its mesh: outward normals near the fracture line,
+//! the direction "away from the fragment", and surface samples for the interpenetration test
+//! and the head's sphere fit.
+//!
+//! Works for both mesh kinds of the case format: closed cortical shells (outer and inner cortex
+//! joined by the narrow fracture surface) and open outer-surface patches whose boundary is the
+//! fracture. Following method-notes.md, the outer surface of a shell is the largest piece left
+//! after dropping faces near the fracture line and cutting at sharp (> 60°) edges.
+
+use crate::geometry::{triangle_normal, PointIndex};
+use crate::Mesh;
+use nalgebra::{Point3, Vector3};
+use std::collections::HashMap;
+
+/// Faces whose centroid lies closer than this to the fracture line belong to the fracture
+/// surface (or its rim) and are dropped before looking for the outer cortex, mm.
+const RIM_RADIUS: f64 = 2.5;
+/// Dihedral angle above which an edge separates two surface pieces, degrees.
+const SHARP_EDGE_DEG: f64 = 60.0;
+/// Surface samples closer than this to the fragment's own fracture line are "rim" samples,
+/// exempt from the interpenetration test, mm.
+const INTERIOR_MARGIN: f64 = 4.0;
+/// Grid cell for thinning surface samples, mm.
+const SAMPLE_CELL: f64 = 2.0;
+
+/// What the engine knows about a fragment's surface.
+pub struct Surface {
+    /// Centroids of the outer-cortex faces (the largest smooth piece away from the line).
+    pub outer_points: Vec<Point3<f64>>,
+    /// Outward unit normals of those faces.
+    pub outer_normals: Vec<Vector3<f64>>,
+    /// Areas of those faces.
+    pub outer_areas: Vec<f64>,
+    outer_index: PointIndex,
+    /// Centroids and consistently oriented normals of all faces (the paper's sign vector).
+    all_points: Vec<Point3<f64>>,
+    all_normals: Vec<Vector3<f64>>,
+    all_index: PointIndex,
+    /// Thinned outer samples with normals and whether they lie away from the fracture line.
+    pub samples: Vec<SurfaceSample>,
+}
+
+/// One thinned sample of the outer cortex.
+#[derive(Debug, Clone, Copy)]
+pub struct SurfaceSample {
+    /// Position.
+    pub point: Point3<f64>,
+    /// Outward normal.
+    pub normal: Vector3<f64>,
+    /// True when the sample is farther than a few mm from the fragment's fracture lines.
+    pub interior: bool,
+}
+
+impl Surface {
+    /// Analyse `mesh` given the (resampled, any direction) fracture line points.
+    pub fn new(mesh: &Mesh, line_points: &[Point3<f64>]) -> Surface {
+        let nt = mesh.triangles.len();
+        let mut normals = Vec::with_capacity(nt);
+        let mut areas = Vec::with_capacity(nt);
+        let mut centroids = Vec::with_capacity(nt);
+        for t in &mesh.triangles {
+            let (n, a) = triangle_normal(&mesh.vertices, t);
+            normals.push(n);
+            areas.push(a);
+            let [a, b, c] = t.map(|i| mesh.vertices[i as usize].coords);
+            centroids.push(Point3::from((a + b + c) / 3.0));
+        }
+        let adjacency = edge_adjacency(mesh);
+        let flip = consistent_orientation(mesh, &adjacency);
+        for (n, f) in normals.iter_mut().zip(&flip) {
+            if *f {
+                *n = -*n;
+            }
+        }
+
+        let line_index = PointIndex::new(line_points);
+        let near_line: Vec<bool> = centroids
+            .iter()
+            .map(|c| line_index.nearest(c).is_some_and(|(_, d)| d < RIM_RADIUS))
+            .collect();
+        let cos_sharp = SHARP_EDGE_DEG.to_radians().cos();
+        let comp = components(nt, &adjacency, |a, b| {
+            !near_line[a] && !near_line[b] && normals[a].dot(&normals[b]) > cos_sharp
+        });
+        let mut comp_area: HashMap<usize, f64> = HashMap::new();
+        for t in 0..nt {
+            if !near_line[t] {
+                *comp_area.entry(comp[t]).or_default() += areas[t];
+            }
+        }
+        // Largest piece; ties broken by the smallest component id for determinism.
+        let outer = comp_area
+            .iter()
+            .max_by(|a, b| a.1.total_cmp(b.1).then(b.0.cmp(a.0)))
+            .map(|(&c, _)| c);
+        let outer_faces: Vec<usize> = match outer {
+            Some(c) => (0..nt).filter(|&t| !near_line[t] && comp[t] == c).collect(),
+            // Everything is near the line (a tiny fragment): use all faces.
+            None => (0..nt).collect(),
+        };
+
+        // Outward: the outer cortex is convex-ish, so its normals point away from its centroid.
+        let total: f64 = outer_faces.iter().map(|&t| areas[t]).sum::<f64>().max(1e-12);
+        let cen = outer_faces
+            .iter()
+            .fold(Vector3::zeros(), |a, &t| a + centroids[t].coords * areas[t])
+            / total;
+        let convexity: f64 = outer_faces
+            .iter()
+            .map(|&t| areas[t] * normals[t].dot(&(centroids[t].coords - cen)))
+            .sum();
+        if convexity < 0.0 {
+            for n in normals.iter_mut() {
+                *n = -*n;
+            }
+        }
+
+        let outer_points: Vec<_> = outer_faces.iter().map(|&t| centroids[t]).collect();
+        let outer_normals: Vec<_> = outer_faces.iter().map(|&t| normals[t]).collect();
+        let outer_areas: Vec<_> = outer_faces.iter().map(|&t| areas[t]).collect();
+
+        // Thin the outer samples on a grid so the interpenetration test costs the same
+        // whatever the mesh resolution.
+        let mut cells: HashMap<(i64, i64, i64), usize> = HashMap::new();
+        let mut samples = Vec::new();
+        for (k, p) in outer_points.iter().enumerate() {
+            let key = (
+                (p.x / SAMPLE_CELL).floor() as i64,
+                (p.y / SAMPLE_CELL).floor() as i64,
+                (p.z / SAMPLE_CELL).floor() as i64,
+            );
+            if let std::collections::hash_map::Entry::Vacant(e) = cells.entry(key) {
+                e.insert(samples.len());
+                let interior = line_index.nearest(p).is_none_or(|(_, d)| d > INTERIOR_MARGIN);
+                samples.push(SurfaceSample {
+                    point: *p,
+                    normal: outer_normals[k],
+                    interior,
+                });
+            }
+        }
+
+        Surface {
+            outer_index: PointIndex::new(&outer_points),
+            outer_points,
+            outer_normals,
+            outer_areas,
+            all_index: PointIndex::new(&centroids),
+            all_points: centroids,
+            all_normals: normals,
+            samples,
+        }
+    }
+
+    /// Outward normal of the outer cortex near `p` (area-weighted over a few mm).
+    pub fn outer_normal(&self, p: &Point3<f64>) -> Vector3<f64> {
+        let Some((_, d0)) = self.outer_index.nearest(p) else {
+            return Vector3::zeros();
+        };
+        let mut n = Vector3::zeros();
+        for k in self.outer_index.within(p, d0 + 3.0) {
+            n += self.outer_normals[k] * self.outer_areas[k];
+        }
+        n.try_normalize(1e-12).unwrap_or_else(Vector3::zeros)
+    }
+
+    /// Direction from the fragment's nearby outer cortex towards `p` (points away from the
+    /// fragment when `p` is on its rim), not normalised.
+    pub fn away_direction(&self, p: &Point3<f64>) -> Vector3<f64> {
+        let Some((_, d0)) = self.outer_index.nearest(p) else {
+            return Vector3::zeros();
+        };
+        let mut c = Vector3::zeros();
+        let mut w = 0.0;
+        for k in self.outer_index.within(p, d0 + 6.0) {
+            c += self.outer_points[k].coords * self.outer_areas[k];
+            w += self.outer_areas[k];
+        }
+        if w <= 0.0 {
+            return Vector3::zeros();
+        }
+        p.coords - c / w
+    }
+
+    /// The paper's sign vector: the oriented normal of the nearest mesh face.
+    pub fn nearest_face_normal(&self, p: &Point3<f64>) -> Vector3<f64> {
+        match self.all_index.nearest(p) {
+            Some((k, _)) => self.all_normals[k],
+            None => Vector3::zeros(),
+        }
+    }
+
+    /// Number of mesh faces analysed (for diagnostics).
+    pub fn face_count(&self) -> usize {
+        self.all_points.len()
+    }
+}
+
+/// For each triangle, its neighbours across manifold edges (edges shared by exactly two
+/// triangles), with whether the shared edge runs the same way in both (an orientation flip).
+fn edge_adjacency(mesh: &Mesh) -> Vec<Vec<(usize, bool)>> {
+    let mut edges: HashMap<(u32, u32), Vec<(usize, bool)>> = HashMap::new();
+    for (t, tri) in mesh.triangles.iter().enumerate() {
+        for k in 0..3 {
+            let (a, b) = (tri[k], tri[(k + 1) % 3]);
+            if a == b {
+                continue;
+            }
+            let key = (a.min(b), a.max(b));
+            edges.entry(key).or_default().push((t, a < b));
+        }
+    }
+    let mut adj = vec![Vec::new(); mesh.triangles.len()];
+    let mut keys: Vec<_> = edges.into_iter().collect();
+    keys.sort_unstable_by_key(|(k, _)| *k);
+    for (_, users) in keys {
+        if let [(t1, d1), (t2, d2)] = users[..] {
+            if t1 != t2 {
+                // Consistently oriented neighbours traverse the shared edge in opposite directions.
+                let same_dir = d1 == d2;
+                adj[t1].push((t2, same_dir));
+                adj[t2].push((t1, same_dir));
+            }
+        }
+    }
+    adj
+}
+
+/// Per-triangle flip flags that make the winding consistent within each connected piece.
+fn consistent_orientation(mesh: &Mesh, adj: &[Vec<(usize, bool)>]) -> Vec<bool> {
+    let n = mesh.triangles.len();
+    let mut flip = vec![false; n];
+    let mut seen = vec![false; n];
+    let mut stack = Vec::new();
+    for s in 0..n {
+        if seen[s] {
+            continue;
+        }
+        seen[s] = true;
+        stack.push(s);
+        while let Some(t) = stack.pop() {
+            for &(u, same_dir) in &adj[t] {
+                if !seen[u] {
+                    seen[u] = true;
+                    flip[u] = flip[t] ^ same_dir;
+                    stack.push(u);
+                }
+            }
+        }
+    }
+    flip
+}
+
+/// Connected components of triangles over adjacency edges accepted by `joins`.
+fn components(
+    n: usize,
+    adj: &[Vec<(usize, bool)>],
+    joins: impl Fn(usize, usize) -> bool,
+) -> Vec<usize> {
+    let mut comp = vec![usize::MAX; n];
+    let mut stack = Vec::new();
+    for s in 0..n {
+        if comp[s] != usize::MAX {
+            continue;
+        }
+        comp[s] = s;
+        stack.push(s);
+        while let Some(t) = stack.pop() {
+            for &(u, _) in &adj[t] {
+                if comp[u] == usize::MAX && joins(t, u) {
+                    comp[u] = s;
+                    stack.push(u);
+                }
+            }
+        }
+    }
+    comp
+}
