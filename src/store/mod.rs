@@ -1,0 +1,378 @@
+//! The `JobStore` contract: cases and their files, jobs whose status and queue state live in
+//! one row, leases fenced by an attempt number, results, idempotency keys, tenants (every
+//! lookup is filtered by tenant) and webhook deliveries.
+//!
+//! [`sqlite::SqliteStore`] implements it for one process (SQLite in WAL mode plus
+//! content-addressed files). A PostgreSQL implementation goes behind the same trait
+//! (`FOR UPDATE SKIP LOCKED` claims, LISTEN/NOTIFY wake-ups) and must pass the same suite,
+//! `contract::run_all`.
+
+use async_trait::async_trait;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+#[cfg(test)]
+pub(crate) mod contract;
+pub mod sqlite;
+
+/// Why the store failed. Callers map these to `500`/`503`; details are logged, not shown.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The database is locked or its pool exhausted; retrying shortly is expected to work.
+    #[error("store busy")]
+    Busy,
+    /// A database error.
+    #[error("database: {0}")]
+    Db(String),
+    /// A blob file could not be read or written.
+    #[error("blob storage: {0}")]
+    Io(String),
+    /// The stored data is not what this version expects.
+    #[error("corrupt record: {0}")]
+    Corrupt(String),
+}
+
+/// Result of a store operation.
+pub type StoreResult<T> = Result<T, StoreError>;
+
+/// The lifecycle of a job: `queued -> running -> succeeded | failed | canceled`, and
+/// `running -> queued` when a lease expires or a worker hands the job back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum JobStatus {
+    /// Waiting for a worker.
+    Queued,
+    /// Claimed by a worker holding a lease.
+    Running,
+    /// Finished with a result.
+    Succeeded,
+    /// Finished with an error (a problem document).
+    Failed,
+    /// Canceled by the client.
+    Canceled,
+}
+
+impl JobStatus {
+    /// All statuses, in lifecycle order.
+    pub const ALL: [JobStatus; 5] = [
+        JobStatus::Queued,
+        JobStatus::Running,
+        JobStatus::Succeeded,
+        JobStatus::Failed,
+        JobStatus::Canceled,
+    ];
+
+    /// The stable lower-case name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobStatus::Queued => "queued",
+            JobStatus::Running => "running",
+            JobStatus::Succeeded => "succeeded",
+            JobStatus::Failed => "failed",
+            JobStatus::Canceled => "canceled",
+        }
+    }
+
+    /// Parse the stable name.
+    pub fn parse(s: &str) -> Option<JobStatus> {
+        JobStatus::ALL.into_iter().find(|st| st.as_str() == s)
+    }
+
+    /// Whether the job will not change any more.
+    pub fn is_terminal(self) -> bool {
+        matches!(self, JobStatus::Succeeded | JobStatus::Failed | JobStatus::Canceled)
+    }
+}
+
+/// One stored file of a case (a mesh), content-addressed.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CaseFile {
+    /// The part name, i.e. the mesh file name the manifest uses.
+    pub name: String,
+    /// SHA-256 of the bytes (the blob address).
+    pub sha256: String,
+    /// Size in bytes.
+    pub size: u64,
+}
+
+/// A stored case: an uploaded, fully validated manifest and its meshes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CaseRecord {
+    /// The case id.
+    pub id: String,
+    /// The owning tenant.
+    pub tenant: String,
+    /// Upload time, ms since the epoch.
+    pub created_at: i64,
+    /// Fragment ids in manifest order.
+    pub fragments: Vec<String>,
+    /// The manifest's `parameters` object (`{}` when absent).
+    pub parameters: Value,
+    /// The manifest blob.
+    pub manifest: CaseFile,
+    /// The mesh blobs.
+    pub files: Vec<CaseFile>,
+}
+
+/// The bytes of a case, as uploaded.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CaseBytes {
+    /// The manifest (`case.json`).
+    pub manifest: Vec<u8>,
+    /// Mesh bytes by part name.
+    pub files: BTreeMap<String, Vec<u8>>,
+}
+
+/// A completion webhook of a job. The secret is stored so deliveries can be signed, and is
+/// never returned by the API.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WebhookSpec {
+    /// Where to POST the completion notice.
+    pub url: String,
+    /// The HMAC-SHA256 key.
+    pub secret: String,
+}
+
+/// A stored job.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobRecord {
+    /// The job id.
+    pub id: String,
+    /// The owning tenant.
+    pub tenant: String,
+    /// The case it reconstructs.
+    pub case_id: String,
+    /// Where the job is in its lifecycle.
+    pub status: JobStatus,
+    /// 0.0-1.0, as last reported by the worker's heartbeat.
+    pub progress: f64,
+    /// The engine stage of the last progress report.
+    pub stage: Option<String>,
+    /// The job's parameter overrides, as given.
+    pub parameters: Value,
+    /// Claims so far; the current lease's fencing token.
+    pub attempt: i64,
+    /// Whether the client asked a running job to stop.
+    pub cancel_requested: bool,
+    /// ms since the epoch.
+    pub created_at: i64,
+    /// First claim, ms since the epoch.
+    pub started_at: Option<i64>,
+    /// Terminal time, ms since the epoch.
+    pub finished_at: Option<i64>,
+    /// The problem document of a failed job.
+    pub error: Option<Value>,
+    /// The completion webhook, if any.
+    pub webhook: Option<WebhookSpec>,
+}
+
+/// What a client asks for when creating a job.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewJob {
+    /// Job id (chosen by the caller so logs can carry it before the insert).
+    pub id: String,
+    /// The owning tenant.
+    pub tenant: String,
+    /// The case to reconstruct (must belong to `tenant`).
+    pub case_id: String,
+    /// Parameter overrides (already validated).
+    pub parameters: Value,
+    /// Optional completion webhook.
+    pub webhook: Option<WebhookSpec>,
+    /// `Idempotency-Key` and the SHA-256 of the request it came with.
+    pub idempotency: Option<(String, String)>,
+}
+
+/// Bounds checked atomically with the insert.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct QueueLimits {
+    /// Queued jobs across all tenants.
+    pub max_queued: u64,
+    /// Queued jobs of one tenant.
+    pub max_queued_per_tenant: u64,
+}
+
+/// The outcome of [`JobStore::create_job`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum CreateJob {
+    /// A new job was queued.
+    Created(JobRecord),
+    /// The idempotency key was seen with the same request: the original job.
+    Replayed(JobRecord),
+    /// The idempotency key was seen with a different request.
+    KeyReused,
+    /// No such case for this tenant.
+    CaseNotFound,
+    /// The global queue is full.
+    QueueFull,
+    /// The tenant's share of the queue is full.
+    TenantQueueFull,
+}
+
+/// A job claimed by a worker: the job and the fencing token of the lease.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Claim {
+    /// The job as claimed (status `running`).
+    pub job: JobRecord,
+    /// The attempt number; every later write for this run must present it.
+    pub attempt: i64,
+}
+
+/// What a heartbeat learnt.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Heartbeat {
+    /// The lease was renewed; `cancel_requested` tells whether the client asked to stop.
+    Renewed {
+        /// The client asked the job to stop.
+        cancel_requested: bool,
+    },
+    /// The lease is no longer ours (expired and re-claimed, or the job was finished/deleted).
+    Lost,
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    /// The result document (JSON text), written in the same transaction as the status.
+    Succeeded(String),
+    /// The problem document.
+    Failed(Value),
+    /// Stopped on the client's request.
+    Canceled,
+}
+
+/// The outcome of [`JobStore::request_cancel`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum CancelOutcome {
+    /// No such job for this tenant.
+    NotFound,
+    /// The job was queued and is now canceled.
+    Canceled(JobRecord),
+    /// The job is running; the worker has been asked to stop.
+    Requested(JobRecord),
+    /// The job had already finished; nothing changed.
+    AlreadyFinished(JobRecord),
+}
+
+/// The outcome of a delete.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Deleted {
+    /// Deleted, with everything that belonged to it.
+    Yes,
+    /// No such resource for this tenant.
+    NotFound,
+    /// Still in use (a case with unfinished jobs, a job not finished).
+    InUse,
+}
+
+/// A stored result document.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResultRecord {
+    /// The JSON text, served byte for byte.
+    pub body: String,
+    /// SHA-256 of `body` (the strong ETag).
+    pub sha256: String,
+}
+
+/// A pending webhook delivery.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Delivery {
+    /// Delivery id (sent as `Boneset-Delivery`, stable across retries).
+    pub id: String,
+    /// The finished job it reports on (immutable, so every retry sends the same body).
+    pub job: JobRecord,
+    /// Target URL.
+    pub url: String,
+    /// HMAC key.
+    pub secret: String,
+    /// Attempts made so far.
+    pub attempts: i64,
+}
+
+/// Counts for metrics and readiness.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct StoreStats {
+    /// Jobs per status.
+    pub jobs: BTreeMap<&'static str, u64>,
+    /// Stored cases.
+    pub cases: u64,
+    /// Webhook deliveries not yet delivered nor given up.
+    pub pending_webhooks: u64,
+}
+
+/// What [`JobStore::requeue_expired`] did to one job.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Expired {
+    /// The job.
+    pub job_id: String,
+    /// `queued` again, or `failed` when it lost too many leases.
+    pub now: JobStatus,
+}
+
+/// The persistence contract of the service. Every method is one short transaction; every
+/// read a client can trigger is filtered by tenant. Implementations must pass
+/// `contract::run_all`.
+#[async_trait]
+pub trait JobStore: Send + Sync + 'static {
+    /// Cheap round trip for readiness.
+    async fn ping(&self) -> StoreResult<()>;
+
+    /// Store a validated case: blobs first, then the rows in one transaction. On error nothing
+    /// is left behind.
+    async fn put_case(&self, case: CaseRecord, bytes: CaseBytes) -> StoreResult<()>;
+    /// A tenant's case.
+    async fn get_case(&self, tenant: &str, id: &str) -> StoreResult<Option<CaseRecord>>;
+    /// The bytes of a case (for the worker and the glTF export).
+    async fn read_case(&self, case: &CaseRecord) -> StoreResult<CaseBytes>;
+    /// Delete a case and its blobs; refused while it has unfinished jobs. Its finished jobs
+    /// and their results go with it.
+    async fn delete_case(&self, tenant: &str, id: &str) -> StoreResult<Deleted>;
+
+    /// Queue a job, honouring the idempotency key and the queue bounds in one transaction.
+    async fn create_job(&self, job: NewJob, limits: QueueLimits) -> StoreResult<CreateJob>;
+    /// A tenant's job.
+    async fn get_job(&self, tenant: &str, id: &str) -> StoreResult<Option<JobRecord>>;
+    /// Delete a finished job with its result; refused while queued or running.
+    async fn delete_job(&self, tenant: &str, id: &str) -> StoreResult<Deleted>;
+    /// The result of a tenant's succeeded job.
+    async fn get_result(&self, tenant: &str, id: &str) -> StoreResult<Option<ResultRecord>>;
+
+    /// Claim the oldest queued job: status `running`, `attempt + 1`, a lease until now + `lease`.
+    async fn claim(&self, worker: &str, lease: Duration) -> StoreResult<Option<Claim>>;
+    /// Renew the lease and record progress, if `attempt` still holds it.
+    async fn heartbeat(
+        &self,
+        job_id: &str,
+        attempt: i64,
+        progress: f64,
+        stage: Option<&str>,
+        lease: Duration,
+    ) -> StoreResult<Heartbeat>;
+    /// Finish a run, if `attempt` still holds the lease. The status, the result (or error)
+    /// and the webhook delivery are written in one transaction. Returns false when fenced out.
+    async fn finish(&self, job_id: &str, attempt: i64, outcome: Outcome) -> StoreResult<bool>;
+    /// Hand a running job back to the queue (graceful shutdown), if `attempt` holds the lease.
+    async fn release(&self, job_id: &str, attempt: i64) -> StoreResult<bool>;
+    /// Cancel a queued job at once, or ask the worker of a running one to stop.
+    async fn request_cancel(&self, tenant: &str, id: &str) -> StoreResult<CancelOutcome>;
+    /// Re-queue running jobs whose lease expired; a job that lost `max_lost` leases fails.
+    async fn requeue_expired(&self, max_lost: i64) -> StoreResult<Vec<Expired>>;
+
+    /// Delete finished jobs (and their results) finished before `cutoff_ms`, and cases created
+    /// before it that have no job left. Returns (jobs, cases) deleted.
+    async fn purge(&self, cutoff_ms: i64) -> StoreResult<(u64, u64)>;
+    /// Counts per status, cases, pending webhooks.
+    async fn stats(&self) -> StoreResult<StoreStats>;
+
+    /// Webhook deliveries due now, oldest first.
+    async fn due_deliveries(&self, limit: i64) -> StoreResult<Vec<Delivery>>;
+    /// Record a delivery attempt: delivered, or retry at `retry_at_ms`, or give up (`None`).
+    async fn delivery_attempted(
+        &self,
+        id: &str,
+        delivered: bool,
+        retry_at_ms: Option<i64>,
+    ) -> StoreResult<()>;
+}
