@@ -1,1 +1,36 @@
+//! # boneset-io
+//!
+//! Everything between a client's upload and the engine: the case manifest (`case.json`,
+//! `boneset-case/1`), the STL/PLY/OBJ mesh readers, the [`Limits`] that bound a case, and all
+//! input validation, producing a [`boneset_engine::Case`] the engine can trust. Also the
+//! writers used by the synthetic case generator and the tests.
+//!
+//! Entry points: [`build_case`] (uploaded bytes), [`load_case_dir`] (a directory),
+//! [`read_mesh`], [`parse_manifest`], and the writers [`encode_mesh`], [`write_manifest`],
+//! [`write_case_dir`]. Every error is a [`CaseError`] (or a [`MeshError`] from the mesh
+//! readers alone) with a stable code, the fragment, the file and the place, for RFC 9457
+//! problem documents. Nothing here panics on any input.
 
+mod case;
+mod error;
+mod limits;
+mod manifest;
+mod mesh;
+mod result;
+mod write;
+
+pub use case::{
+    build_case, content_case_id, load_case_dir, write_case_dir, LoadedCase, LINE_TOLERANCE_MM,
+};
+pub use error::{CaseError, MeshError, MeshErrorKind, Place};
+pub use limits::{BadLimits, Limits};
+pub use manifest::{
+    check_id, check_mesh_name, parse_manifest, write_manifest, FractureLineSpec, FragmentSpec,
+    Manifest, CASE_FORMAT, CASE_UNITS, MANIFEST_FILE, MAX_NAME_CHARS, MESH_EXTENSIONS,
+    MIN_LINE_POINTS,
+};
+pub use mesh::{
+    detect_format, read_mesh, read_mesh_file, MeshFormat, MAX_COORDINATE_MM, MIN_MESH_AREA_MM2,
+};
+pub use result::{read_result, write_result, ResultError};
+pub use write::{encode_mesh, write_mesh};

@@ -1,0 +1,376 @@
+//! Assembling a validated [`boneset_engine::Case`] from a manifest and its meshes, from memory
+//! (the HTTP upload) or from a case directory (the command line), and writing case directories.
+
+use crate::error::{limit_detail, CaseError, LIMIT_ADVICE_CASE};
+use crate::limits::Limits;
+use crate::manifest::{parse_manifest, write_manifest, Manifest, MANIFEST_FILE};
+use crate::mesh::read_mesh;
+use boneset_engine::{Case, FractureLineInput, Fragment, Mesh};
+use nalgebra::Point3;
+use std::borrow::Cow;
+use std::collections::{BTreeMap, BTreeSet};
+use std::io::Read;
+use std::path::Path;
+
+/// How far (mm) a fracture line point may lie outside its mesh's bounding box. Generous: it
+/// only has to catch lines given in another frame or other units, not annotation noise.
+pub const LINE_TOLERANCE_MM: f64 = 10.0;
+
+/// A case ready for the engine, with what the manifest said.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoadedCase {
+    /// The engine's input.
+    pub case: Case,
+    /// The manifest's `parameters` overrides (an empty object when absent), for
+    /// [`boneset_engine::Params::with_overrides`]; already checked to apply cleanly.
+    pub parameters: serde_json::Value,
+    /// The parsed manifest.
+    pub manifest: Manifest,
+}
+
+/// Build a case from the bytes of `case.json` and its meshes (file name -> bytes), as uploaded.
+///
+/// Besides every manifest and mesh check, it rejects a fragment whose mesh was not supplied
+/// (`missing_mesh`), a supplied mesh no fragment names (`extra_part`), a case over
+/// `max_total_triangles`, and a fracture line lying more than [`LINE_TOLERANCE_MM`] outside its
+/// mesh's bounding box (`line_off_mesh`).
+///
+/// The case id is the manifest's `case_id` when given; otherwise [`content_case_id`] of the
+/// manifest and meshes, so the same upload always gets the same id.
+pub fn build_case(
+    manifest_bytes: &[u8],
+    meshes: &BTreeMap<String, Vec<u8>>,
+    limits: &Limits,
+) -> Result<LoadedCase, CaseError> {
+    let manifest = parse_manifest(manifest_bytes, limits)?;
+    check_parts(&manifest, meshes.keys().map(String::as_str))?;
+    assemble(manifest_bytes, manifest, limits, |name| {
+        // check_parts guarantees presence; keep the lookup total anyway.
+        meshes
+            .get(name)
+            .map(|b| Cow::Borrowed(b.as_slice()))
+            .ok_or_else(|| CaseError::Io {
+                path: name.to_string(),
+                message: "mesh vanished".into(),
+            })
+    })
+}
+
+/// Load a case directory: `case.json` and the mesh files it names (see [`build_case`]).
+///
+/// Unlike an upload, other files in the directory are allowed and ignored. Sizes are checked
+/// against the limits before reading; meshes are read one at a time.
+pub fn load_case_dir(dir: &Path, limits: &Limits) -> Result<LoadedCase, CaseError> {
+    limits.validate()?;
+    let manifest_path = dir.join(MANIFEST_FILE);
+    let manifest_bytes =
+        read_bounded(&manifest_path, limits.max_manifest_bytes).map_err(|e| match e {
+            ReadError::Io(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                CaseError::MissingManifest {
+                    path: manifest_path.display().to_string(),
+                }
+            }
+            ReadError::Io(e) => io_error(&manifest_path, &e),
+            ReadError::TooLarge(len) => CaseError::LimitExceeded {
+                limit: "max_manifest_bytes",
+                max: limits.max_manifest_bytes,
+                detail: limit_detail(
+                    format!("a manifest of {len} bytes"),
+                    "max_manifest_bytes",
+                    limits.max_manifest_bytes,
+                    LIMIT_ADVICE_CASE,
+                ),
+                fragment: None,
+                part: None,
+                place: String::new(),
+            },
+        })?;
+    let manifest = parse_manifest(&manifest_bytes, limits)?;
+    let fragment_of: BTreeMap<String, String> = manifest
+        .fragments
+        .iter()
+        .map(|f| (f.mesh.clone(), f.id.clone()))
+        .collect();
+    assemble(&manifest_bytes, manifest, limits, |name| {
+        let path = dir.join(name);
+        let fragment = fragment_of.get(name).cloned().unwrap_or_default();
+        read_bounded(&path, limits.max_mesh_bytes)
+            .map(Cow::Owned)
+            .map_err(|e| match e {
+                ReadError::Io(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                    CaseError::MissingMesh {
+                        fragment,
+                        mesh: name.to_string(),
+                        where_: format!("does not exist at `{}`", path.display()),
+                        hint: "put the mesh file beside case.json, or correct the name".into(),
+                    }
+                }
+                ReadError::Io(e) => io_error(&path, &e),
+                ReadError::TooLarge(len) => CaseError::LimitExceeded {
+                    limit: "max_mesh_bytes",
+                    max: limits.max_mesh_bytes,
+                    detail: limit_detail(
+                        format!("a file of {len} bytes"),
+                        "max_mesh_bytes",
+                        limits.max_mesh_bytes,
+                        crate::error::LIMIT_ADVICE_MESH,
+                    ),
+                    fragment: Some(fragment),
+                    part: Some(name.to_string()),
+                    place: String::new(),
+                },
+            })
+    })
+}
+
+/// Write a case directory: the meshes (file name -> bytes, e.g. from
+/// [`crate::encode_mesh`]) and then `case.json`, creating `dir` if needed.
+///
+/// The manifest is checked first (as the reader would, without size limits) and must name
+/// exactly the given meshes, so what is written can be loaded back; the meshes' content is
+/// not checked.
+pub fn write_case_dir(
+    dir: &Path,
+    manifest: &Manifest,
+    meshes: &BTreeMap<String, Vec<u8>>,
+) -> Result<(), CaseError> {
+    let bytes = write_manifest(manifest)?;
+    let unbounded = Limits {
+        max_fragments: usize::MAX,
+        max_triangles_per_mesh: (u32::MAX / 3) as usize,
+        max_total_triangles: usize::MAX,
+        max_points_per_line: usize::MAX,
+        max_total_points: usize::MAX,
+        max_mesh_bytes: u64::MAX,
+        max_manifest_bytes: u64::MAX,
+    };
+    let checked = parse_manifest(&bytes, &unbounded)?;
+    check_parts(&checked, meshes.keys().map(String::as_str))?;
+    std::fs::create_dir_all(dir).map_err(|e| io_error(dir, &e))?;
+    for (name, data) in meshes {
+        let path = dir.join(name);
+        std::fs::write(&path, data).map_err(|e| io_error(&path, &e))?;
+    }
+    // Last, so an interrupted write leaves no loadable half-case.
+    let path = dir.join(MANIFEST_FILE);
+    std::fs::write(&path, bytes).map_err(|e| io_error(&path, &e))
+}
+
+/// The case id used when the manifest has no `case_id`: 16 hex digits of the 64-bit FNV-1a
+/// hash of the manifest bytes followed by each fragment's mesh name and bytes (manifest order,
+/// each length-prefixed). Stable across runs and machines, and the same for the command line
+/// and the HTTP upload of one case.
+///
+/// FNV rather than SHA-256 keeps the crate free of extra dependencies; the id identifies a
+/// case, it is not a security boundary (the service keeps its own storage ids).
+pub fn content_case_id<'a>(
+    manifest_bytes: &[u8],
+    meshes: impl IntoIterator<Item = (&'a str, &'a [u8])>,
+) -> String {
+    let mut h = Fnv::new();
+    h.part(manifest_bytes);
+    for (name, bytes) in meshes {
+        h.part(name.as_bytes());
+        h.part(bytes);
+    }
+    format!("{:016x}", h.0)
+}
+
+struct Fnv(u64);
+
+impl Fnv {
+    fn new() -> Self {
+        Fnv(0xcbf2_9ce4_8422_2325)
+    }
+
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.0 ^= u64::from(b);
+            self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+
+    /// Length-prefixed, so (name, bytes) boundaries cannot shift.
+    fn part(&mut self, bytes: &[u8]) {
+        self.write(&(bytes.len() as u64).to_le_bytes());
+        self.write(bytes);
+    }
+}
+
+/// Every fragment's mesh supplied, nothing else supplied.
+fn check_parts<'a>(
+    manifest: &Manifest,
+    supplied: impl Iterator<Item = &'a str> + Clone,
+) -> Result<(), CaseError> {
+    let named: BTreeSet<&str> = manifest.fragments.iter().map(|f| f.mesh.as_str()).collect();
+    let unused: Vec<&str> = supplied.clone().filter(|p| !named.contains(p)).collect();
+    let supplied: BTreeSet<&str> = supplied.collect();
+    for f in &manifest.fragments {
+        if !supplied.contains(f.mesh.as_str()) {
+            let hint = if unused.is_empty() {
+                "upload a part with exactly this name".to_string()
+            } else {
+                format!(
+                    "uploaded parts that no fragment names: {} (names are case-sensitive)",
+                    unused.join(", ")
+                )
+            };
+            return Err(CaseError::MissingMesh {
+                fragment: f.id.clone(),
+                mesh: f.mesh.clone(),
+                where_: "was not uploaded".into(),
+                hint,
+            });
+        }
+    }
+    if let Some(part) = unused.first() {
+        return Err(CaseError::ExtraPart {
+            part: part.to_string(),
+            named: named.into_iter().collect::<Vec<_>>().join(", "),
+        });
+    }
+    Ok(())
+}
+
+fn assemble<'m>(
+    manifest_bytes: &[u8],
+    manifest: Manifest,
+    limits: &Limits,
+    mut mesh_bytes: impl FnMut(&str) -> Result<Cow<'m, [u8]>, CaseError>,
+) -> Result<LoadedCase, CaseError> {
+    let mut hash = Fnv::new();
+    hash.part(manifest_bytes);
+    let mut total_triangles = 0usize;
+    let mut fragments = Vec::with_capacity(manifest.fragments.len());
+    for spec in &manifest.fragments {
+        let bytes = mesh_bytes(&spec.mesh)?;
+        hash.part(spec.mesh.as_bytes());
+        hash.part(&bytes);
+        let mesh =
+            read_mesh(&spec.mesh, &bytes, limits).map_err(|e| CaseError::from_mesh(&spec.id, e))?;
+        drop(bytes);
+        total_triangles += mesh.triangles.len();
+        if total_triangles > limits.max_total_triangles {
+            return Err(CaseError::LimitExceeded {
+                limit: "max_total_triangles",
+                max: limits.max_total_triangles as u64,
+                detail: limit_detail(
+                    format!("{total_triangles} triangles up to this fragment"),
+                    "max_total_triangles",
+                    limits.max_total_triangles as u64,
+                    crate::error::LIMIT_ADVICE_MESH,
+                ),
+                fragment: Some(spec.id.clone()),
+                part: Some(spec.mesh.clone()),
+                place: String::new(),
+            });
+        }
+        let i = fragments.len();
+        check_lines_near_mesh(i, spec, &mesh)?;
+        fragments.push(Fragment {
+            id: spec.id.clone(),
+            role: spec.role,
+            mesh,
+            fracture_lines: spec
+                .fracture_lines
+                .iter()
+                .map(|l| FractureLineInput {
+                    points: l
+                        .points
+                        .iter()
+                        .map(|p| Point3::new(p[0], p[1], p[2]))
+                        .collect(),
+                    closed: l.closed,
+                })
+                .collect(),
+        });
+    }
+    let id = manifest
+        .case_id
+        .clone()
+        .unwrap_or_else(|| format!("{:016x}", hash.0));
+    let parameters = serde_json::Value::Object(manifest.parameters.clone().unwrap_or_default());
+    Ok(LoadedCase {
+        case: Case { id, fragments },
+        parameters,
+        manifest,
+    })
+}
+
+fn check_lines_near_mesh(
+    i: usize,
+    spec: &crate::manifest::FragmentSpec,
+    mesh: &Mesh,
+) -> Result<(), CaseError> {
+    // Bounding box of the vertices the triangles use (stray unused vertices do not count).
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for t in &mesh.triangles {
+        for &v in t {
+            if let Some(p) = mesh.vertices.get(v as usize) {
+                for a in 0..3 {
+                    lo[a] = lo[a].min(p[a]);
+                    hi[a] = hi[a].max(p[a]);
+                }
+            }
+        }
+    }
+    for (j, line) in spec.fracture_lines.iter().enumerate() {
+        for (k, p) in line.points.iter().enumerate() {
+            let d2: f64 = (0..3)
+                .map(|a| {
+                    let d = (lo[a] - p[a]).max(p[a] - hi[a]).max(0.0);
+                    d * d
+                })
+                .sum();
+            let d = d2.sqrt();
+            if !(d <= LINE_TOLERANCE_MM) {
+                return Err(CaseError::LineOffMesh {
+                    path: format!("fragments[{i}].fracture_lines[{j}].points[{k}]"),
+                    fragment: spec.id.clone(),
+                    mesh: spec.mesh.clone(),
+                    point: *p,
+                    distance_mm: d,
+                    tolerance_mm: LINE_TOLERANCE_MM,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+fn io_error(path: &Path, e: &std::io::Error) -> CaseError {
+    CaseError::Io {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
+}
+
+pub(crate) enum ReadError {
+    Io(std::io::Error),
+    TooLarge(u64),
+}
+
+/// Read a regular file of at most `max` bytes, checking the size before reading (and while
+/// reading, in case the file grows).
+pub(crate) fn read_bounded(path: &Path, max: u64) -> Result<Vec<u8>, ReadError> {
+    let file = std::fs::File::open(path).map_err(ReadError::Io)?;
+    let meta = file.metadata().map_err(ReadError::Io)?;
+    if !meta.is_file() {
+        return Err(ReadError::Io(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "not a regular file",
+        )));
+    }
+    if meta.len() > max {
+        return Err(ReadError::TooLarge(meta.len()));
+    }
+    let mut out = Vec::with_capacity(meta.len() as usize);
+    file.take(max.saturating_add(1))
+        .read_to_end(&mut out)
+        .map_err(ReadError::Io)?;
+    if out.len() as u64 > max {
+        return Err(ReadError::TooLarge(out.len() as u64));
+    }
+    Ok(out)
+}

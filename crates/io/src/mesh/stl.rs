@@ -1,0 +1,193 @@
+//! STL, binary and ASCII. STL stores a triangle soup; vertices are merged by exact position.
+
+use super::{check_coord, limit_error, line_text, parse_number, shorten, Lines, Welder};
+use crate::error::{MeshError, MeshErrorKind, Place};
+use crate::limits::Limits;
+use boneset_engine::Mesh;
+
+const AXES: [char; 3] = ['x', 'y', 'z'];
+
+/// The triangle count of a binary STL header, if the file is long enough to have one.
+pub(super) fn binary_count(bytes: &[u8]) -> Option<u32> {
+    let c = bytes.get(80..84)?;
+    Some(u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+}
+
+pub(super) fn read_binary(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, MeshError> {
+    let len = bytes.len() as u64;
+    let Some(n) = binary_count(bytes) else {
+        return Err(MeshError::new(
+            file,
+            Place::Byte(len),
+            MeshErrorKind::Truncated,
+            format!(
+                "a binary STL starts with an 84-byte header, this file has only {len} bytes; \
+                 it is truncated or not an STL file"
+            ),
+        ));
+    };
+    // Size first: a header claiming a billion triangles must not allocate anything.
+    let expected = 84 + 50 * u64::from(n);
+    if expected != len {
+        let (kind, what) = if expected > len {
+            (MeshErrorKind::Truncated, "the file is truncated")
+        } else {
+            (
+                MeshErrorKind::Malformed,
+                "extra bytes follow the triangles (or the count is wrong)",
+            )
+        };
+        return Err(MeshError::new(
+            file,
+            Place::Byte(80),
+            kind,
+            format!(
+                "the binary STL header declares {n} triangles, which take {expected} bytes, but \
+                 the file has {len} bytes: {what}; re-export the mesh (an ASCII STL must start \
+                 with `solid`)"
+            ),
+        ));
+    }
+    if n as usize > limits.max_triangles_per_mesh {
+        return Err(limit_error(
+            file,
+            Place::Byte(80),
+            format!("{n} triangles"),
+            "max_triangles_per_mesh",
+            limits.max_triangles_per_mesh as u64,
+        ));
+    }
+    let mut welder = Welder::with_capacity(n as usize / 2 + 3);
+    let mut triangles = Vec::with_capacity(n as usize);
+    for (t, rec) in bytes[84..].chunks_exact(50).enumerate() {
+        let base = 84 + 50 * t as u64;
+        let mut tri = [0u32; 3];
+        for (k, corner) in tri.iter_mut().enumerate() {
+            let mut p = [0f64; 3];
+            for (a, c) in p.iter_mut().enumerate() {
+                let off = 12 + 12 * k + 4 * a;
+                let v = f32::from_le_bytes([rec[off], rec[off + 1], rec[off + 2], rec[off + 3]]);
+                *c = f64::from(v);
+                check_coord(file, Place::Byte(base + off as u64), *c, || {
+                    format!("coordinate {} of vertex {} of triangle {t}", AXES[a], k + 1)
+                })?;
+            }
+            *corner = welder.index(p);
+        }
+        triangles.push(tri);
+    }
+    Ok(Mesh {
+        vertices: welder.vertices,
+        triangles,
+    })
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum State {
+    Outside,
+    InSolid,
+    InFacet,
+    InLoop,
+    AfterLoop,
+}
+
+pub(super) fn read_ascii(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, MeshError> {
+    let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes);
+    let mut welder = Welder::with_capacity(1024);
+    let mut triangles: Vec<[u32; 3]> = Vec::new();
+    let mut corners: Vec<u32> = Vec::with_capacity(3);
+    let mut state = State::Outside;
+    let mut last_line = 0;
+    let err = |line: usize, kind: MeshErrorKind, msg: String| {
+        MeshError::new(file, Place::Line(line), kind, msg)
+    };
+    for (ln, raw) in Lines::new(bytes) {
+        last_line = ln;
+        let text = line_text(file, ln, raw)?;
+        let mut toks = text.split_ascii_whitespace();
+        let Some(word) = toks.next() else { continue };
+        let kw = word.to_ascii_lowercase();
+        let expected = match state {
+            State::Outside => "`solid`",
+            State::InSolid => "`facet` or `endsolid`",
+            State::InFacet => "`outer loop`",
+            State::InLoop => "`vertex` or `endloop`",
+            State::AfterLoop => "`endfacet`",
+        };
+        let unexpected = || {
+            err(
+                ln,
+                MeshErrorKind::Malformed,
+                format!(
+                    "expected {expected}, found `{}`; the ASCII STL is damaged",
+                    shorten(word)
+                ),
+            )
+        };
+        state = match (state, kw.as_str()) {
+            (State::Outside, "solid") => State::InSolid,
+            (State::InSolid, "facet") => State::InFacet,
+            (State::InSolid, "endsolid") => State::Outside,
+            (State::InFacet, "outer") => {
+                if !toks.next().is_some_and(|w| w.eq_ignore_ascii_case("loop")) {
+                    return Err(unexpected());
+                }
+                corners.clear();
+                State::InLoop
+            }
+            (State::InLoop, "vertex") => {
+                let mut p = [0f64; 3];
+                for (a, c) in p.iter_mut().enumerate() {
+                    let what = || format!("vertex coordinate {}", AXES[a]);
+                    let tok = toks.next().ok_or_else(|| {
+                        err(
+                            ln,
+                            MeshErrorKind::Malformed,
+                            "a `vertex` line needs 3 numbers".into(),
+                        )
+                    })?;
+                    *c = parse_number(file, ln, tok, &what())?;
+                    check_coord(file, Place::Line(ln), *c, &what)?;
+                }
+                corners.push(welder.index(p));
+                State::InLoop
+            }
+            (State::InLoop, "endloop") => {
+                if corners.len() < 3 {
+                    return Err(err(
+                        ln,
+                        MeshErrorKind::Malformed,
+                        format!("a facet has {} vertices, a triangle needs 3", corners.len()),
+                    ));
+                }
+                // Some exporters write polygons: fan-triangulate them.
+                for i in 1..corners.len() - 1 {
+                    if triangles.len() >= limits.max_triangles_per_mesh {
+                        return Err(limit_error(
+                            file,
+                            Place::Line(ln),
+                            format!("more than {} triangles", limits.max_triangles_per_mesh),
+                            "max_triangles_per_mesh",
+                            limits.max_triangles_per_mesh as u64,
+                        ));
+                    }
+                    triangles.push([corners[0], corners[i], corners[i + 1]]);
+                }
+                State::AfterLoop
+            }
+            (State::AfterLoop, "endfacet") => State::InSolid,
+            _ => return Err(unexpected()),
+        };
+    }
+    if state != State::Outside {
+        return Err(err(
+            last_line.max(1),
+            MeshErrorKind::Truncated,
+            "the file ends inside a `solid` (no `endsolid`): it is truncated".into(),
+        ));
+    }
+    Ok(Mesh {
+        vertices: welder.vertices,
+        triangles,
+    })
+}
