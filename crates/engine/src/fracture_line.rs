@@ -63,7 +63,10 @@ impl FractureLine {
         for i in 0..self.points.len() {
             let t = self.tangent(i);
             let n = self.outer_normal[i];
-            self.sign_vector[i] = t.cross(&n).try_normalize(1e-12).unwrap_or_else(Vector3::zeros);
+            self.sign_vector[i] = t
+                .cross(&n)
+                .try_normalize(1e-12)
+                .unwrap_or_else(Vector3::zeros);
         }
     }
 
@@ -129,7 +132,13 @@ pub fn smooth(points: &[Point3<f64>], closed: bool, sigma: f64) -> Vec<Point3<f6
     };
     let dens: Vec<f64> = (0..n)
         .map(|i| {
-            let prev = if i > 0 { seg(i - 1) } else if closed { seg(n - 1) } else { 0.0 };
+            let prev = if i > 0 {
+                seg(i - 1)
+            } else if closed {
+                seg(n - 1)
+            } else {
+                0.0
+            };
             ((prev + seg(i)) / 2.0).max(1e-6)
         })
         .collect();
@@ -224,7 +233,11 @@ pub fn resample(points: &[Point3<f64>], closed: bool, spacing: f64) -> Vec<Point
             // Closing segment of a loop.
             (dense[dn - 1], dense[0], s[dn - 1], total)
         };
-        let f = if sb > sa { ((target - sa) / (sb - sa)).clamp(0.0, 1.0) } else { 0.0 };
+        let f = if sb > sa {
+            ((target - sa) / (sb - sa)).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         out.push(a + (b - a) * f);
     }
     out
@@ -283,9 +296,8 @@ fn spline_second_derivatives(points: &[Point3<f64>], h: &[f64], closed: bool) ->
     let z = thomas(&sub, &d2, &sup, &u);
     // vᵀ = (1, 0, ..., 0, beta/gamma); the same scalar factor per coordinate.
     let mut out = Vec::with_capacity(n);
-    let fact = (x[0] + x[n - 1] * (beta / gamma)).component_div(
-        &(Vector3::repeat(1.0) + z[0] + z[n - 1] * (beta / gamma)),
-    );
+    let fact = (x[0] + x[n - 1] * (beta / gamma))
+        .component_div(&(Vector3::repeat(1.0) + z[0] + z[n - 1] * (beta / gamma)));
     for i in 0..n {
         out.push(x[i] - z[i].component_mul(&fact));
     }
@@ -349,7 +361,13 @@ pub fn orient(
         for i in 0..n {
             let away = surface.away_direction(&line.points[i]);
             let s = line.tangent(i).dot(&line.outer_normal[i].cross(&away));
-            vote += if s > 0.0 { 1 } else if s < 0.0 { -1 } else { 0 };
+            vote += if s > 0.0 {
+                1
+            } else if s < 0.0 {
+                -1
+            } else {
+                0
+            };
         }
         if vote < 0 {
             line = line.reversed();
@@ -387,17 +405,27 @@ mod tests {
         let pts = circle(37, 20.0, true);
         let out = resample(&pts, true, 1.0);
         let expected = (std::f64::consts::TAU * 20.0).round() as usize;
-        assert!((out.len() as isize - expected as isize).abs() <= 1, "{}", out.len());
+        assert!(
+            (out.len() as isize - expected as isize).abs() <= 1,
+            "{}",
+            out.len()
+        );
         for i in 0..out.len() {
             let d = (out[(i + 1) % out.len()] - out[i]).norm();
             assert!((d - 1.0).abs() < 0.02, "spacing {d} at {i}");
-            assert!((out[i].coords.norm() - 20.0).abs() < 0.01, "radius {}", out[i].coords.norm());
+            assert!(
+                (out[i].coords.norm() - 20.0).abs() < 0.01,
+                "radius {}",
+                out[i].coords.norm()
+            );
         }
     }
 
     #[test]
     fn resampled_open_line_keeps_its_ends() {
-        let pts: Vec<_> = (0..15).map(|i| Point3::new(i as f64 * 2.3, (i as f64 * 0.4).sin() * 3.0, 0.0)).collect();
+        let pts: Vec<_> = (0..15)
+            .map(|i| Point3::new(i as f64 * 2.3, (i as f64 * 0.4).sin() * 3.0, 0.0))
+            .collect();
         let out = resample(&pts, false, 1.0);
         assert!((out[0] - pts[0]).norm() < 1e-9);
         assert!((out[out.len() - 1] - pts[14]).norm() < 1e-6);
@@ -409,11 +437,27 @@ mod tests {
         let noisy: Vec<_> = clean
             .iter()
             .enumerate()
-            .map(|(i, p)| p + Vector3::new(((i * 7919) % 13) as f64 / 13.0 - 0.5, ((i * 104729) % 11) as f64 / 11.0 - 0.5, 0.0) * 0.6)
+            .map(|(i, p)| {
+                p + Vector3::new(
+                    ((i * 7919) % 13) as f64 / 13.0 - 0.5,
+                    ((i * 104729) % 11) as f64 / 11.0 - 0.5,
+                    0.0,
+                ) * 0.6
+            })
             .collect();
         let sm = smooth(&noisy, true, 1.5);
-        let err = |ps: &[Point3<f64>]| ps.iter().map(|p| (p.coords.norm() - 25.0).abs()).sum::<f64>() / ps.len() as f64;
-        assert!(err(&sm) < err(&noisy) * 0.5, "{} vs {}", err(&sm), err(&noisy));
+        let err = |ps: &[Point3<f64>]| {
+            ps.iter()
+                .map(|p| (p.coords.norm() - 25.0).abs())
+                .sum::<f64>()
+                / ps.len() as f64
+        };
+        assert!(
+            err(&sm) < err(&noisy) * 0.5,
+            "{} vs {}",
+            err(&sm),
+            err(&noisy)
+        );
         assert!(err(&sm) < 0.1);
     }
 }

@@ -3,7 +3,9 @@
 
 use kiddo::immutable::float::kdtree::ImmutableKdTree;
 use kiddo::SquaredEuclidean;
-use nalgebra::{Isometry3, Matrix3, Matrix4, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{
+    Isometry3, Matrix3, Matrix4, Point3, Rotation3, Translation3, UnitQuaternion, Vector3,
+};
 
 /// A rigid transform (rotation then translation).
 pub type Rigid = Isometry3<f64>;
@@ -142,10 +144,26 @@ impl Obb {
                 hi[k] = hi[k].max(v);
             }
         }
-        let sides = [0, 1, 2].map(|k| if points.is_empty() { 0.0 } else { hi[k] - lo[k] });
-        let mid = [0, 1, 2].map(|k| if points.is_empty() { 0.0 } else { (hi[k] + lo[k]) / 2.0 });
+        let sides = [0, 1, 2].map(|k| {
+            if points.is_empty() {
+                0.0
+            } else {
+                hi[k] - lo[k]
+            }
+        });
+        let mid = [0, 1, 2].map(|k| {
+            if points.is_empty() {
+                0.0
+            } else {
+                (hi[k] + lo[k]) / 2.0
+            }
+        });
         let center = Point3::from(c + axes[0] * mid[0] + axes[1] * mid[1] + axes[2] * mid[2]);
-        Obb { center, axes, sides }
+        Obb {
+            center,
+            axes,
+            sides,
+        }
     }
 
     /// The paper's fragment area (section 3.2): product of the two longest sides, mm².
@@ -262,9 +280,18 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     pub(crate) fn random_rigid(rng: &mut impl Rng, max_t: f64) -> Rigid {
-        let axis = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5);
+        let axis = Vector3::new(
+            rng.random::<f64>() - 0.5,
+            rng.random::<f64>() - 0.5,
+            rng.random::<f64>() - 0.5,
+        );
         let angle = rng.random::<f64>() * std::f64::consts::PI;
-        let t = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5) * 2.0 * max_t;
+        let t = Vector3::new(
+            rng.random::<f64>() - 0.5,
+            rng.random::<f64>() - 0.5,
+            rng.random::<f64>() - 0.5,
+        ) * 2.0
+            * max_t;
         Isometry3::from_parts(
             Translation3::from(t),
             UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle),
@@ -278,12 +305,22 @@ mod tests {
             let truth = random_rigid(&mut rng, 200.0);
             let n = rng.random_range(3..60);
             let src: Vec<Point3<f64>> = (0..n)
-                .map(|_| Point3::new(rng.random::<f64>() * 50.0, rng.random::<f64>() * 30.0, rng.random::<f64>() * 10.0))
+                .map(|_| {
+                    Point3::new(
+                        rng.random::<f64>() * 50.0,
+                        rng.random::<f64>() * 30.0,
+                        rng.random::<f64>() * 10.0,
+                    )
+                })
                 .collect();
             let dst: Vec<Point3<f64>> = src.iter().map(|p| truth * p).collect();
             let est = horn(&src, &dst, None);
             let d = est.inverse() * truth;
-            assert!(d.rotation.angle() < 1e-7, "rotation error {}", d.rotation.angle());
+            assert!(
+                d.rotation.angle() < 1e-7,
+                "rotation error {}",
+                d.rotation.angle()
+            );
             assert!(d.translation.vector.norm() < 1e-6);
             assert!(est.rotation.to_rotation_matrix().matrix().determinant() > 0.999);
             assert!(rmse(&est, &src, &dst) < 1e-6);
@@ -293,7 +330,12 @@ mod tests {
     #[test]
     fn horn_never_returns_a_reflection() {
         // A planar mirrored point set: the best orthogonal fit is a reflection, Horn must not.
-        let src = [Point3::new(0.0, 0.0, 0.0), Point3::new(1.0, 0.0, 0.0), Point3::new(0.0, 1.0, 0.0), Point3::new(1.0, 1.0, 0.0)];
+        let src = [
+            Point3::new(0.0, 0.0, 0.0),
+            Point3::new(1.0, 0.0, 0.0),
+            Point3::new(0.0, 1.0, 0.0),
+            Point3::new(1.0, 1.0, 0.0),
+        ];
         let dst: Vec<_> = src.iter().map(|p| Point3::new(-p.x, p.y, p.z)).collect();
         let est = horn(&src, &dst, None);
         assert!(est.rotation.to_rotation_matrix().matrix().determinant() > 0.999);
@@ -305,14 +347,25 @@ mod tests {
         let c = Point3::new(100.0, -40.0, 7.0);
         let pts: Vec<_> = (0..500)
             .map(|_| {
-                let v = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>().abs()).normalize();
+                let v = Vector3::new(
+                    rng.random::<f64>() - 0.5,
+                    rng.random::<f64>() - 0.5,
+                    rng.random::<f64>().abs(),
+                )
+                .normalize();
                 c + v * 23.0
             })
             .collect();
         let s = fit_sphere(&pts).unwrap();
         assert!((s.radius - 23.0).abs() < 1e-6 && (s.center - c).norm() < 1e-6);
         let box_pts: Vec<_> = (0..1000)
-            .map(|_| Point3::new(rng.random::<f64>() * 40.0, rng.random::<f64>() * 10.0, rng.random::<f64>() * 2.0))
+            .map(|_| {
+                Point3::new(
+                    rng.random::<f64>() * 40.0,
+                    rng.random::<f64>() * 10.0,
+                    rng.random::<f64>() * 2.0,
+                )
+            })
             .collect();
         let obb = Obb::of(&box_pts);
         assert!((obb.sides[0] - 40.0).abs() < 1.0 && (obb.sides[1] - 10.0).abs() < 1.0);
@@ -322,16 +375,33 @@ mod tests {
     #[test]
     fn point_index_matches_brute_force() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let pts: Vec<_> = (0..300).map(|_| Point3::new(rng.random::<f64>(), rng.random::<f64>(), rng.random::<f64>()) * 10.0).collect();
+        let pts: Vec<_> = (0..300)
+            .map(|_| {
+                Point3::new(
+                    rng.random::<f64>(),
+                    rng.random::<f64>(),
+                    rng.random::<f64>(),
+                ) * 10.0
+            })
+            .collect();
         let idx = PointIndex::new(&pts);
         for _ in 0..50 {
-            let q = Point3::new(rng.random::<f64>(), rng.random::<f64>(), rng.random::<f64>()) * 10.0;
+            let q = Point3::new(
+                rng.random::<f64>(),
+                rng.random::<f64>(),
+                rng.random::<f64>(),
+            ) * 10.0;
             let (i, d) = idx.nearest(&q).unwrap();
-            let best = pts.iter().map(|p| (p - q).norm()).fold(f64::INFINITY, f64::min);
+            let best = pts
+                .iter()
+                .map(|p| (p - q).norm())
+                .fold(f64::INFINITY, f64::min);
             assert!((d - best).abs() < 1e-12 && ((pts[i] - q).norm() - best).abs() < 1e-12);
             let mut w = idx.within(&q, 2.0);
             w.sort();
-            let brute: Vec<_> = (0..pts.len()).filter(|&k| (pts[k] - q).norm() <= 2.0).collect();
+            let brute: Vec<_> = (0..pts.len())
+                .filter(|&k| (pts[k] - q).norm() <= 2.0)
+                .collect();
             assert_eq!(w, brute);
         }
     }

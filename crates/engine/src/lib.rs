@@ -17,16 +17,22 @@
 //! - beyond the paper, the final refinement over all contacts: [`refine`]
 //! - 3.2 fragment filtering and the reference fragment: [`fragments`]
 
+pub mod assembly;
 pub mod case;
 pub mod fracture_line;
+pub mod fragments;
 pub mod geometry;
-pub mod scale_space;
-pub mod surface;
+pub mod matching;
+pub mod merge;
 pub mod params;
 pub mod progress;
+pub mod refine;
 pub mod result;
+pub mod scale_space;
+pub mod search;
+pub mod surface;
 
-pub use case::{Case, Fragment, FractureLineInput, Mesh, Role};
+pub use case::{Case, FractureLineInput, Fragment, Mesh, Role};
 pub use params::{Orientation, Params, SearchMode, SignVector};
 pub use progress::{CancelToken, NoProgress, ProgressSink, Stage};
 pub use result::{Excluded, Reconstruction, Solution, Stats, Warning, RESULT_FORMAT};

@@ -131,7 +131,9 @@ impl Params {
             return Err("parameters must be a JSON object".into());
         };
         let mut base = serde_json::to_value(self).map_err(|e| e.to_string())?;
-        let obj = base.as_object_mut().expect("Params serialises to an object");
+        let obj = base
+            .as_object_mut()
+            .expect("Params serialises to an object");
         for (k, v) in map {
             if !obj.contains_key(k) {
                 return Err(format!(

@@ -125,13 +125,24 @@ impl ScaleSpace {
                     d1 += p * c1[w];
                     d2 += p * c2[w];
                 }
-                *out = signed(curvature_vector(d1, d2), line.sign_vector[i], params.sign_vector);
+                *out = signed(
+                    curvature_vector(d1, d2),
+                    line.sign_vector[i],
+                    params.sign_vector,
+                );
             }
             k.push(ks);
         }
         let peaks = k
             .iter()
-            .map(|ks| find_peaks(ks, line.closed, params.peak_fraction, params.peak_reference_percentile))
+            .map(|ks| {
+                find_peaks(
+                    ks,
+                    line.closed,
+                    params.peak_fraction,
+                    params.peak_reference_percentile,
+                )
+            })
             .collect();
         ScaleSpace {
             scales: params.scales.clone(),
@@ -182,7 +193,11 @@ mod tests {
     use super::*;
     use nalgebra::Point3;
 
-    fn line(points: Vec<Point3<f64>>, closed: bool, v: impl Fn(usize, &Point3<f64>) -> Vector3<f64>) -> FractureLine {
+    fn line(
+        points: Vec<Point3<f64>>,
+        closed: bool,
+        v: impl Fn(usize, &Point3<f64>) -> Vector3<f64>,
+    ) -> FractureLine {
         let n = points.len();
         let sign_vector = points.iter().enumerate().map(|(i, p)| v(i, p)).collect();
         FractureLine {
@@ -217,7 +232,11 @@ mod tests {
                 for &k in ks {
                     let rel = (k * r + 1.0).abs();
                     assert!(rel < 0.06 * dk * dk + 0.005, "r={r} d={d} k={k}");
-                    assert!((k - ks[0]).abs() < 1e-3 / r, "not rotation invariant: {k} vs {}", ks[0]);
+                    assert!(
+                        (k - ks[0]).abs() < 1e-3 / r,
+                        "not rotation invariant: {k} vs {}",
+                        ks[0]
+                    );
                 }
             }
         }
@@ -226,8 +245,8 @@ mod tests {
     #[test]
     fn helix_curvature_matches_the_formula() {
         // Helix (a cos t, a sin t, b t): curvature a / (a² + b²).
-        let (a, b) = (12.0, 4.0);
-        let speed = (a * a + b * b as f64).sqrt();
+        let (a, b): (f64, f64) = (12.0, 4.0);
+        let speed = (a * a + b * b).sqrt();
         let n = 400;
         let pts: Vec<_> = (0..n)
             .map(|i| {
@@ -235,25 +254,41 @@ mod tests {
                 Point3::new(a * t.cos(), a * t.sin(), b * t)
             })
             .collect();
-        let l = line(pts.clone(), false, |_, p| Vector3::new(p.x, p.y, 0.0).normalize());
+        let l = line(pts.clone(), false, |_, p| {
+            Vector3::new(p.x, p.y, 0.0).normalize()
+        });
         let ss = ScaleSpace::new(&l, &Params::default());
         let expected = a / (a * a + b * b);
         for (s, ks) in ss.k.iter().enumerate() {
             let dk = ss.scales[s] as f64 * expected;
             for &k in &ks[30..n - 30] {
                 let rel = (k / expected + 1.0).abs();
-                assert!(rel < 0.06 * dk * dk + 0.005, "d={} k={k} expected {}", ss.scales[s], -expected);
+                assert!(
+                    rel < 0.06 * dk * dk + 0.005,
+                    "d={} k={k} expected {}",
+                    ss.scales[s],
+                    -expected
+                );
             }
             // Near the ends the window shrinks but stays sensible.
             // (a lopsided window, so only roughly: within 20 %).
-            assert!((ks[3] + expected).abs() < 0.2 * expected, "end value {}", ks[3]);
+            assert!(
+                (ks[3] + expected).abs() < 0.2 * expected,
+                "end value {}",
+                ks[3]
+            );
         }
     }
 
     #[test]
     fn opposite_sign_vectors_give_opposite_curvature() {
-        let pts: Vec<_> = (0..100).map(|i| Point3::new(i as f64, (i as f64 / 10.0).sin() * 5.0, 0.0)).collect();
-        let a = ScaleSpace::new(&line(pts.clone(), false, |_, _| Vector3::y()), &Params::default());
+        let pts: Vec<_> = (0..100)
+            .map(|i| Point3::new(i as f64, (i as f64 / 10.0).sin() * 5.0, 0.0))
+            .collect();
+        let a = ScaleSpace::new(
+            &line(pts.clone(), false, |_, _| Vector3::y()),
+            &Params::default(),
+        );
         let b = ScaleSpace::new(&line(pts, false, |_, _| -Vector3::y()), &Params::default());
         for s in 0..a.k.len() {
             for i in 0..100 {

@@ -100,7 +100,11 @@ impl Surface {
         };
 
         // Outward: the outer cortex is convex-ish, so its normals point away from its centroid.
-        let total: f64 = outer_faces.iter().map(|&t| areas[t]).sum::<f64>().max(1e-12);
+        let total: f64 = outer_faces
+            .iter()
+            .map(|&t| areas[t])
+            .sum::<f64>()
+            .max(1e-12);
         let cen = outer_faces
             .iter()
             .fold(Vector3::zeros(), |a, &t| a + centroids[t].coords * areas[t])
@@ -119,25 +123,43 @@ impl Surface {
         let outer_normals: Vec<_> = outer_faces.iter().map(|&t| normals[t]).collect();
         let outer_areas: Vec<_> = outer_faces.iter().map(|&t| areas[t]).collect();
 
-        // Thin the outer samples on a grid so the interpenetration test costs the same
-        // whatever the mesh resolution.
-        let mut cells: HashMap<(i64, i64, i64), usize> = HashMap::new();
-        let mut samples = Vec::new();
-        for (k, p) in outer_points.iter().enumerate() {
-            let key = (
+        // Thin the outer samples to one per SAMPLE_CELL mm, greedily in face order, so the
+        // interpenetration test costs the same whatever the mesh resolution. Only distances
+        // decide (the hash grid just finds neighbours), so the choice does not depend on the
+        // fragment's pose.
+        let mut cells: HashMap<(i64, i64, i64), Vec<usize>> = HashMap::new();
+        let mut samples: Vec<SurfaceSample> = Vec::new();
+        let cell = |p: &Point3<f64>| {
+            (
                 (p.x / SAMPLE_CELL).floor() as i64,
                 (p.y / SAMPLE_CELL).floor() as i64,
                 (p.z / SAMPLE_CELL).floor() as i64,
-            );
-            if let std::collections::hash_map::Entry::Vacant(e) = cells.entry(key) {
-                e.insert(samples.len());
-                let interior = line_index.nearest(p).is_none_or(|(_, d)| d > INTERIOR_MARGIN);
-                samples.push(SurfaceSample {
-                    point: *p,
-                    normal: outer_normals[k],
-                    interior,
-                });
+            )
+        };
+        for (k, p) in outer_points.iter().enumerate() {
+            let (cx, cy, cz) = cell(p);
+            let crowded = (-1..=1).any(|dx| {
+                (-1..=1).any(|dy| {
+                    (-1..=1).any(|dz| {
+                        cells.get(&(cx + dx, cy + dy, cz + dz)).is_some_and(|v| {
+                            v.iter()
+                                .any(|&i| (samples[i].point - p).norm() < SAMPLE_CELL)
+                        })
+                    })
+                })
+            });
+            if crowded {
+                continue;
             }
+            cells.entry((cx, cy, cz)).or_default().push(samples.len());
+            let interior = line_index
+                .nearest(p)
+                .is_none_or(|(_, d)| d > INTERIOR_MARGIN);
+            samples.push(SurfaceSample {
+                point: *p,
+                normal: outer_normals[k],
+                interior,
+            });
         }
 
         Surface {

@@ -1,0 +1,233 @@
+//! Fragments (section 3.2): area filtering by OBB, roles and the reference fragment, and the
+//! per-fragment preparation every later stage reads (resampled, oriented lines, their scale
+//! spaces, the outer cortex).
+
+use crate::fracture_line::{dedup, orient, resample, smooth, FractureLine};
+use crate::geometry::{fit_sphere, Obb, PointIndex};
+use crate::params::Params;
+use crate::result::{Excluded, Warning};
+use crate::scale_space::ScaleSpace;
+use crate::surface::Surface;
+use crate::{Case, EngineError, Fragment, Role};
+use nalgebra::Point3;
+
+/// A fragment ready for matching, in its own (uploaded) coordinates.
+pub struct PreparedFragment {
+    /// Index into the case's fragment list.
+    pub case_index: usize,
+    /// The fragment id.
+    pub id: String,
+    /// Given or inferred role.
+    pub role: Role,
+    /// The paper's area: product of the two longest OBB sides, mm².
+    pub obb_area: f64,
+    /// Resampled, oriented fracture lines.
+    pub lines: Vec<FractureLine>,
+    /// Scale space of each line.
+    pub spaces: Vec<ScaleSpace>,
+    /// The outer cortex.
+    pub surface: Surface,
+    /// All line points (of every line), for nearest-neighbour queries.
+    pub line_points: Vec<Point3<f64>>,
+    /// Index over `line_points`.
+    pub line_index: PointIndex,
+    /// Index over the surface samples.
+    pub sample_index: PointIndex,
+}
+
+impl PreparedFragment {
+    /// Total fracture line length, mm.
+    pub fn line_length(&self, r_fl: f64) -> f64 {
+        self.line_points.len() as f64 * r_fl
+    }
+}
+
+/// Which fragments take part, and which is the reference.
+pub struct Selection {
+    /// Case indices of the fragments that take part, in case order.
+    pub included: Vec<usize>,
+    /// Roles of all case fragments (given or inferred).
+    pub roles: Vec<Role>,
+    /// OBB areas of all case fragments.
+    pub areas: Vec<f64>,
+    /// Case index of the reference fragment.
+    pub reference: usize,
+    /// Excluded fragments with reasons.
+    pub excluded: Vec<Excluded>,
+    /// Warnings (inferred roles).
+    pub warnings: Vec<Warning>,
+}
+
+/// Filter by area (section 3.2), infer missing roles and choose the reference fragment.
+pub fn select(case: &Case, params: &Params) -> Result<Selection, EngineError> {
+    let obbs: Vec<Obb> = case
+        .fragments
+        .iter()
+        .map(|f| Obb::of(&f.mesh.vertices))
+        .collect();
+    let areas: Vec<f64> = obbs.iter().map(Obb::area).collect();
+    let mut excluded = Vec::new();
+    let mut included = Vec::new();
+    for (i, f) in case.fragments.iter().enumerate() {
+        if areas[i] < params.min_fragment_area && f.role != Some(Role::Shaft) {
+            excluded.push(Excluded {
+                id: f.id.clone(),
+                reason: format!(
+                    "area {:.0} mm2 below min_fragment_area {:.0} mm2",
+                    areas[i], params.min_fragment_area
+                ),
+            });
+        } else {
+            included.push(i);
+        }
+    }
+    if included.len() < 2 {
+        return Err(EngineError::TooFewFragments(format!(
+            "{} of {} fragments remain after filtering by area (min_fragment_area {} mm2); \
+             at least two are needed",
+            included.len(),
+            case.fragments.len(),
+            params.min_fragment_area
+        )));
+    }
+    let mut warnings = Vec::new();
+    let mut roles: Vec<Role> = case
+        .fragments
+        .iter()
+        .map(|f| f.role.unwrap_or(Role::Other))
+        .collect();
+    let given = |r: Role| case.fragments.iter().any(|f| f.role == Some(r));
+    if !given(Role::Shaft) {
+        // The shaft is the most elongated fragment (its length depends on the scan).
+        if let Some(&s) = included.iter().max_by(|&&a, &&b| {
+            obbs[a]
+                .elongation()
+                .total_cmp(&obbs[b].elongation())
+                .then(b.cmp(&a))
+        }) {
+            if case.fragments[s].role.is_none() {
+                roles[s] = Role::Shaft;
+                warnings.push(Warning::new(
+                    "role_inferred",
+                    format!(
+                        "no fragment has role `shaft`; `{}` was taken as the shaft (most elongated, \
+                         {:.1}:1). Set `role` in the manifest if this is wrong",
+                        case.fragments[s].id,
+                        obbs[s].elongation()
+                    ),
+                ));
+            }
+        }
+    }
+    if !given(Role::Head) {
+        // The head is the fragment whose surface is best fitted by a sphere of humeral size.
+        let best = included
+            .iter()
+            .filter(|&&i| roles[i] != Role::Shaft && case.fragments[i].role.is_none())
+            .filter_map(|&i| {
+                let s = fit_sphere(&case.fragments[i].mesh.vertices)?;
+                (15.0..=40.0)
+                    .contains(&s.radius)
+                    .then_some((i, s.rms / s.radius))
+            })
+            .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        if let Some((h, rel)) = best {
+            if rel < 0.08 {
+                roles[h] = Role::Head;
+                warnings.push(Warning::new(
+                    "role_inferred",
+                    format!(
+                        "no fragment has role `head`; `{}` was taken as the head (best sphere fit). \
+                         Set `role` in the manifest if this is wrong",
+                        case.fragments[h].id
+                    ),
+                ));
+            }
+        }
+    }
+    let reference = included
+        .iter()
+        .copied()
+        .find(|&i| roles[i] == Role::Shaft)
+        .unwrap_or_else(|| {
+            *included
+                .iter()
+                .max_by(|&&a, &&b| areas[a].total_cmp(&areas[b]).then(b.cmp(&a)))
+                .expect("at least two included")
+        });
+    Ok(Selection {
+        included,
+        roles,
+        areas,
+        reference,
+        excluded,
+        warnings,
+    })
+}
+
+/// Resample and orient the fragment's lines, analyse its surface, build its scale spaces.
+pub fn prepare(
+    case_index: usize,
+    fragment: &Fragment,
+    role: Role,
+    obb_area: f64,
+    params: &Params,
+) -> Result<PreparedFragment, EngineError> {
+    let mut resampled = Vec::new();
+    for (k, input) in fragment.fracture_lines.iter().enumerate() {
+        let raw = dedup(&input.points, input.closed);
+        let pts = resample(
+            &smooth(&raw, input.closed, params.line_smoothing),
+            input.closed,
+            params.r_fl,
+        );
+        let min_len = 2 * params.min_interval.max(5);
+        if pts.len() < min_len {
+            return Err(EngineError::BadFragment {
+                fragment: fragment.id.clone(),
+                message: format!(
+                    "fracture line {k} is {:.1} mm long after resampling at r_fl = {} mm; at least \
+                     {} mm are needed to match it. Check the line's units and that it follows the \
+                     whole fracture",
+                    pts.len() as f64 * params.r_fl,
+                    params.r_fl,
+                    min_len as f64 * params.r_fl
+                ),
+            });
+        }
+        resampled.push((pts, input.closed));
+    }
+    if resampled.is_empty() {
+        return Err(EngineError::BadFragment {
+            fragment: fragment.id.clone(),
+            message: "the fragment has no fracture line".into(),
+        });
+    }
+    let all: Vec<Point3<f64>> = resampled
+        .iter()
+        .flat_map(|(p, _)| p.iter().copied())
+        .collect();
+    let surface = Surface::new(&fragment.mesh, &all);
+    let lines: Vec<FractureLine> = resampled
+        .into_iter()
+        .map(|(pts, closed)| orient(pts, closed, &surface, params))
+        .collect();
+    let spaces = lines.iter().map(|l| ScaleSpace::new(l, params)).collect();
+    let line_points: Vec<Point3<f64>> = lines
+        .iter()
+        .flat_map(|l| l.points.iter().copied())
+        .collect();
+    let sample_points: Vec<Point3<f64>> = surface.samples.iter().map(|s| s.point).collect();
+    Ok(PreparedFragment {
+        case_index,
+        id: fragment.id.clone(),
+        role,
+        obb_area,
+        lines,
+        spaces,
+        line_index: PointIndex::new(&line_points),
+        line_points,
+        sample_index: PointIndex::new(&sample_points),
+        surface,
+    })
+}

@@ -1,0 +1,247 @@
+//! Pairwise reduction (section 2.5): corresponding peaks of the scale spaces, matching
+//! intervals grown from them (Eq. 4), Horn's absolute orientation of the interval points and
+//! the pairwise reduction error prem = RMSE / λ (Eq. 5); the `b_max` best per scale, then the
+//! `b_max` best overall.
+
+use crate::fracture_line::FractureLine;
+use crate::geometry::{horn, rmse, Rigid};
+use crate::params::{Orientation, Params, SignVector};
+use crate::scale_space::ScaleSpace;
+use nalgebra::Point3;
+use std::collections::HashSet;
+
+/// A matching interval between line `a` (of one side) and line `b` (of the other), and the
+/// rigid transform that carries b's points onto a's.
+#[derive(Debug, Clone)]
+pub struct MatchingInterval {
+    /// Index of the line on side A.
+    pub line_a: usize,
+    /// Index of the line on side B.
+    pub line_b: usize,
+    /// Scale index the interval was found at.
+    pub scale: usize,
+    /// First index on line a (may exceed the length on loops; wrap it).
+    pub a_start: isize,
+    /// Index on line b paired with `a_start`.
+    pub b_start: isize,
+    /// λ: the interval has λ + 1 points.
+    pub len: usize,
+    /// Whether b runs backwards while a runs forwards (the consistent-orientation pairing).
+    pub reversed: bool,
+    /// Transform mapping line b's frame onto line a's.
+    pub transform: Rigid,
+    /// RMSE / λ (Eq. 5).
+    pub prem: f64,
+    /// RMSE of the aligned interval points, mm.
+    pub rmse: f64,
+}
+
+impl MatchingInterval {
+    /// Index on line a of interval position `t` in 0..=len.
+    #[inline]
+    pub fn a_index(&self, t: usize, a: &FractureLine) -> usize {
+        a.wrap(self.a_start + t as isize)
+    }
+    /// Index on line b of interval position `t` in 0..=len.
+    #[inline]
+    pub fn b_index(&self, t: usize, b: &FractureLine) -> usize {
+        if self.reversed {
+            b.wrap(self.b_start - t as isize)
+        } else {
+            b.wrap(self.b_start + t as isize)
+        }
+    }
+}
+
+/// Grow a matching interval around the peak pair (u on a, v on b); returns (λ1, λ2).
+/// `dir` is -1 when b is traversed backwards; `sb` multiplies b's curvature.
+#[allow(clippy::too_many_arguments)]
+fn grow(
+    ka: &[f64],
+    kb: &[f64],
+    a: &FractureLine,
+    b: &FractureLine,
+    u: usize,
+    v: usize,
+    dir: isize,
+    sb: f64,
+) -> (usize, usize) {
+    let thr = (ka[u].abs() + kb[v].abs()) / 2.0;
+    let na = a.len() as isize;
+    let nb = b.len() as isize;
+    let cap = (a.len().min(b.len()) as isize - 1).max(0);
+    let ok = |t: isize| -> bool {
+        let ia = u as isize + t;
+        let ib = v as isize + dir * t;
+        if (!a.closed && (ia < 0 || ia >= na)) || (!b.closed && (ib < 0 || ib >= nb)) {
+            return false;
+        }
+        let ca = ka[ia.rem_euclid(na) as usize];
+        let cb = sb * kb[ib.rem_euclid(nb) as usize];
+        (ca + cb).abs() < thr
+    };
+    // Backward and forward separately, each to its first failure; λ < min(|a|, |b|).
+    let mut l1 = 0isize;
+    while l1 < cap && ok(-(l1 + 1)) {
+        l1 += 1;
+    }
+    let mut l2 = 0isize;
+    while l1 + l2 < cap && ok(l2 + 1) {
+        l2 += 1;
+    }
+    (l1 as usize, l2 as usize)
+}
+
+/// All pairwise reductions between the lines of side A and side B: the `b_max` best matching
+/// intervals (smallest prem) per scale, then the `b_max` best overall, best first.
+pub fn pairwise_reduction(
+    lines_a: &[(&FractureLine, &ScaleSpace)],
+    lines_b: &[(&FractureLine, &ScaleSpace)],
+    params: &Params,
+    counter: &mut u64,
+) -> Vec<MatchingInterval> {
+    let mut per_scale: Vec<Vec<MatchingInterval>> = vec![Vec::new(); params.scales.len()];
+    let mut src: Vec<Point3<f64>> = Vec::new();
+    let mut dst: Vec<Point3<f64>> = Vec::new();
+    for (ia, (la, sa)) in lines_a.iter().enumerate() {
+        for (ib, (lb, sb)) in lines_b.iter().enumerate() {
+            let dirs: &[isize] = match params.orientation {
+                Orientation::Consistent => &[-1],
+                Orientation::BothDirections => &[-1, 1],
+            };
+            for (s, bucket) in per_scale.iter_mut().enumerate() {
+                let (ka, kb) = (&sa.k[s], &sb.k[s]);
+                let mut seen: HashSet<(usize, usize, usize, bool)> = HashSet::new();
+                for &dir in dirs {
+                    // Traversing b in the same direction as a flips the conormal sign vector.
+                    let sign_b = if dir == 1 && params.sign_vector == SignVector::Conormal {
+                        -1.0
+                    } else {
+                        1.0
+                    };
+                    for &u in &sa.peaks[s] {
+                        for &v in &sb.peaks[s] {
+                            if ka[u] * sign_b * kb[v] >= 0.0 {
+                                continue;
+                            }
+                            let (l1, l2) = grow(ka, kb, la, lb, u, v, dir, sign_b);
+                            let len = l1 + l2;
+                            if len < params.min_interval {
+                                continue;
+                            }
+                            let a_start = u as isize - l1 as isize;
+                            let b_start = v as isize - dir * l1 as isize;
+                            let key = (la.wrap(a_start), lb.wrap(b_start), len, dir == -1);
+                            if !seen.insert(key) {
+                                continue;
+                            }
+                            src.clear();
+                            dst.clear();
+                            for t in 0..=len as isize {
+                                dst.push(la.points[la.wrap(a_start + t)]);
+                                src.push(lb.points[lb.wrap(b_start + dir * t)]);
+                            }
+                            let tr = horn(&src, &dst, None);
+                            let e = rmse(&tr, &src, &dst);
+                            *counter += 1;
+                            bucket.push(MatchingInterval {
+                                line_a: ia,
+                                line_b: ib,
+                                scale: s,
+                                a_start,
+                                b_start,
+                                len,
+                                reversed: dir == -1,
+                                transform: tr,
+                                prem: e / len as f64,
+                                rmse: e,
+                            });
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let order = |x: &MatchingInterval, y: &MatchingInterval| {
+        x.prem
+            .total_cmp(&y.prem)
+            .then(x.line_a.cmp(&y.line_a))
+            .then(x.line_b.cmp(&y.line_b))
+            .then(x.a_start.cmp(&y.a_start))
+            .then(x.b_start.cmp(&y.b_start))
+            .then(x.len.cmp(&y.len))
+            .then(x.reversed.cmp(&y.reversed))
+            .then(x.scale.cmp(&y.scale))
+    };
+    let mut all = Vec::new();
+    for mut bucket in per_scale {
+        bucket.sort_by(order);
+        bucket.truncate(params.b_max);
+        all.extend(bucket);
+    }
+    all.sort_by(order);
+    // The same interval found at several scales counts once.
+    let mut seen = HashSet::new();
+    all.retain(|c| {
+        let la = lines_a[c.line_a].0;
+        let lb = lines_b[c.line_b].0;
+        seen.insert((
+            c.line_a,
+            c.line_b,
+            la.wrap(c.a_start),
+            lb.wrap(c.b_start),
+            c.len,
+            c.reversed,
+        ))
+    });
+    all.truncate(params.b_max);
+    all
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector3;
+
+    fn open_line(n: usize) -> FractureLine {
+        FractureLine {
+            points: (0..n).map(|i| Point3::new(i as f64, 0.0, 0.0)).collect(),
+            closed: false,
+            outer_normal: vec![Vector3::z(); n],
+            sign_vector: vec![Vector3::y(); n],
+        }
+    }
+
+    #[test]
+    fn interval_grows_to_the_first_failure_on_each_side() {
+        let a = open_line(40);
+        let b = open_line(40);
+        // a: a bump of +1 around 20; b (read backwards from 25) the mirror image with -1.
+        let mut ka = vec![0.0; 40];
+        let mut kb = vec![0.0; 40];
+        for t in -8isize..=8 {
+            ka[(20 + t) as usize] = 1.0 - (t as f64).abs() * 0.05;
+            kb[(25 - t) as usize] = -(1.0 - (t as f64).abs() * 0.05);
+        }
+        // Break the match at a offset -6 (backward) and +5 (forward).
+        ka[14] = 5.0;
+        ka[25] = -5.0;
+        let (l1, l2) = grow(&ka, &kb, &a, &b, 20, 25, -1, 1.0);
+        assert_eq!((l1, l2), (5, 4));
+        // Open lines stop at their ends.
+        let (l1, _) = grow(&vec![0.0; 40], &vec![0.0; 40], &a, &b, 2, 30, -1, 1.0);
+        assert_eq!(l1, 0, "zero threshold never grows");
+    }
+
+    #[test]
+    fn interval_on_loops_wraps_and_stays_below_the_shorter_loop() {
+        let mut a = open_line(30);
+        a.closed = true;
+        let mut b = open_line(50);
+        b.closed = true;
+        let ka = vec![1.0; 30];
+        let kb = vec![-1.0; 50];
+        let (l1, l2) = grow(&ka, &kb, &a, &b, 3, 10, -1, 1.0);
+        assert_eq!(l1 + l2, 29, "λ < min(|a|, |b|)");
+    }
+}

@@ -1,0 +1,142 @@
+//! Refinement over all contacts (beyond the paper): every fragment's fracture line points
+//! against its neighbours' nearest line points, all poses solved together (linearised
+//! Gauss-Newton, Huber-weighted, trimmed), one fragment held fixed. The matched intervals alone
+//! leave errors several times what the data allow (method-notes.md).
+
+use crate::assembly::{members_of, nearest_line_point, Members};
+use crate::fragments::PreparedFragment;
+use crate::geometry::Rigid;
+use nalgebra::{DMatrix, DVector, Matrix3, Translation3, UnitQuaternion, Vector3};
+
+/// Correspondences farther apart than this (mm) are ignored, by iteration: wide at first to
+/// pull in the whole contact, tight at the end to drop the neighbours that do not touch.
+fn trim_distance(iteration: usize, start: f64) -> f64 {
+    (start * 0.8f64.powi(iteration as i32)).max(1.5)
+}
+
+/// Huber weight: quadratic below `delta` mm, linear above.
+#[inline]
+fn huber(d: f64, delta: f64) -> f64 {
+    if d <= delta {
+        1.0
+    } else {
+        delta / d
+    }
+}
+
+#[inline]
+fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+/// Refine the poses of `members` (all but `fixed`) in place; returns the RMS contact
+/// distance of the last iteration (mm) and the number of correspondences used.
+pub fn refine(
+    frags: &[PreparedFragment],
+    poses: &mut [Rigid],
+    members: Members,
+    fixed: usize,
+    iterations: usize,
+    start_trim: f64,
+) -> (f64, usize) {
+    let free: Vec<usize> = members_of(members).filter(|&f| f != fixed).collect();
+    if free.is_empty() {
+        return (0.0, 0);
+    }
+    let mut slot = vec![usize::MAX; frags.len()];
+    for (k, &f) in free.iter().enumerate() {
+        slot[f] = k;
+    }
+    let dim = 6 * free.len();
+    let mut last = (0.0, 0);
+    for it in 0..iterations {
+        // Linearise about the centroid so rotations and translations are well conditioned.
+        let mut c = Vector3::zeros();
+        let mut cn = 0usize;
+        for f in members_of(members) {
+            for p in &frags[f].line_points {
+                c += (poses[f] * p).coords;
+                cn += 1;
+            }
+        }
+        let c = c / cn.max(1) as f64;
+        let trim = trim_distance(it, start_trim);
+        let mut h = DMatrix::<f64>::zeros(dim, dim);
+        let mut g = DVector::<f64>::zeros(dim);
+        let mut sq = 0.0;
+        let mut used = 0usize;
+        for f in members_of(members) {
+            let others = members & !(1 << f);
+            for p in &frags[f].line_points {
+                let x = poses[f] * p;
+                let Some((o, y, d)) = nearest_line_point(frags, poses, others, &x) else {
+                    continue;
+                };
+                if d > trim {
+                    continue;
+                }
+                let w = huber(d, 0.5);
+                sq += d * d;
+                used += 1;
+                let r = x - y;
+                let (xt, yt) = (x.coords - c, y.coords - c);
+                // r(δ) ≈ r + J_f δ_f + J_o δ_o; δ = (ω, t).
+                let mut blocks: Vec<(usize, nalgebra::SMatrix<f64, 3, 6>)> = Vec::with_capacity(2);
+                if slot[f] != usize::MAX {
+                    let mut j = nalgebra::SMatrix::<f64, 3, 6>::zeros();
+                    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-skew(&xt)));
+                    j.fixed_view_mut::<3, 3>(0, 3)
+                        .copy_from(&Matrix3::identity());
+                    blocks.push((slot[f], j));
+                }
+                if slot[o] != usize::MAX {
+                    let mut j = nalgebra::SMatrix::<f64, 3, 6>::zeros();
+                    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&skew(&yt));
+                    j.fixed_view_mut::<3, 3>(0, 3)
+                        .copy_from(&(-Matrix3::identity()));
+                    blocks.push((slot[o], j));
+                }
+                for (a, ja) in &blocks {
+                    let ga = ja.transpose() * r * w;
+                    for k in 0..6 {
+                        g[6 * a + k] += ga[k];
+                    }
+                    for (b, jb) in &blocks {
+                        let hab = ja.transpose() * jb * w;
+                        for r_ in 0..6 {
+                            for c_ in 0..6 {
+                                h[(6 * a + r_, 6 * b + c_)] += hab[(r_, c_)];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        last = ((sq / used.max(1) as f64).sqrt(), used);
+        if used < 6 {
+            break;
+        }
+        // Light damping keeps directions the contacts do not constrain where they are.
+        for k in 0..dim {
+            h[(k, k)] += 1e-3 * (1.0 + h[(k, k)] * 1e-3);
+        }
+        let Some(chol) = h.cholesky() else {
+            break;
+        };
+        let delta = chol.solve(&(-g));
+        let mut biggest: f64 = 0.0;
+        for (k, &f) in free.iter().enumerate() {
+            let w = Vector3::new(delta[6 * k], delta[6 * k + 1], delta[6 * k + 2]);
+            let t = Vector3::new(delta[6 * k + 3], delta[6 * k + 4], delta[6 * k + 5]);
+            biggest = biggest.max(w.norm() * 50.0).max(t.norm());
+            let rot = UnitQuaternion::from_scaled_axis(w);
+            // x' = c + R (x - c) + t
+            let step = Rigid::from_parts(Translation3::from(c + t - rot * c), rot);
+            poses[f] = step * poses[f];
+        }
+        if biggest < 1e-4 {
+            break;
+        }
+    }
+    last
+}
