@@ -324,7 +324,7 @@ fn check_lines_near_mesh(
                 })
                 .sum();
             let d = d2.sqrt();
-            if !(d <= LINE_TOLERANCE_MM) {
+            if d.is_nan() || d > LINE_TOLERANCE_MM {
                 return Err(CaseError::LineOffMesh {
                     path: format!("fragments[{i}].fracture_lines[{j}].points[{k}]"),
                     fragment: spec.id.clone(),

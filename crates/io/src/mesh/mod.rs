@@ -263,7 +263,7 @@ fn finish(file: &str, mesh: Mesh) -> Result<Mesh, MeshError> {
         ));
     }
     let area = area(&mesh);
-    if !(area >= MIN_MESH_AREA_MM2) {
+    if area.is_nan() || area < MIN_MESH_AREA_MM2 {
         return Err(MeshError::new(
             file,
             Place::File,

@@ -147,7 +147,7 @@ pub(super) fn read_ascii(file: &str, bytes: &[u8], limits: &Limits) -> Result<Me
                         )
                     })?;
                     *c = parse_number(file, ln, tok, &what())?;
-                    check_coord(file, Place::Line(ln), *c, &what)?;
+                    check_coord(file, Place::Line(ln), *c, what)?;
                 }
                 corners.push(welder.index(p));
                 State::InLoop
