@@ -1,0 +1,84 @@
+//! Helpers shared by the engine's integration tests.
+#![allow(dead_code)]
+
+use boneset_engine::geometry::{from_rows, Rigid};
+use boneset_engine::{Case, Reconstruction};
+use std::path::PathBuf;
+
+/// `shared/` beside the repository, if present.
+pub fn shared() -> Option<PathBuf> {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared");
+    if p.is_dir() {
+        Some(p)
+    } else {
+        eprintln!(
+            "SKIPPED: {} not found; tests that need the shared data are skipped",
+            p.display()
+        );
+        None
+    }
+}
+
+/// Load a shared example case and its ground truth transforms D (displaced = D original).
+pub fn example(name: &str) -> Option<(Case, std::collections::BTreeMap<String, Rigid>)> {
+    let dir = shared()?.join("examples").join(name);
+    let loaded =
+        boneset_io::load_case_dir(&dir.join("case"), &Default::default()).expect("example loads");
+    let truth: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("truth.json")).unwrap()).unwrap();
+    let mut d = std::collections::BTreeMap::new();
+    for (id, f) in truth["fragments"].as_object().unwrap() {
+        let rows: [[f64; 4]; 4] = serde_json::from_value(f["D"].clone()).unwrap();
+        d.insert(id.clone(), from_rows(&rows));
+    }
+    Some((loaded.case, d))
+}
+
+/// Per fragment (mean displacement of its mesh vertices in mm, rotation in degrees) of the
+/// best solution relative to the truth, following examples/README.md:
+/// inv(T_s D_s) (T_f D_f) should be the identity.
+pub fn errors(
+    case: &Case,
+    res: &Reconstruction,
+    d: &std::collections::BTreeMap<String, Rigid>,
+) -> Vec<(String, f64, f64)> {
+    let s = &res.solutions[0];
+    let r = &res.reference_fragment;
+    let ts = from_rows(&s.transforms[r]) * d[r];
+    s.transforms
+        .iter()
+        .map(|(id, m)| {
+            let e = ts.inverse() * (from_rows(m) * d[id]);
+            let frag = case.fragments.iter().find(|f| &f.id == id).unwrap();
+            let dinv = d[id].inverse();
+            let n = frag.mesh.vertices.len() as f64;
+            let disp = frag
+                .mesh
+                .vertices
+                .iter()
+                .map(|p| {
+                    let o = dinv * p;
+                    (e * o - o).norm()
+                })
+                .sum::<f64>()
+                / n;
+            (id.clone(), disp, e.rotation.angle().to_degrees())
+        })
+        .collect()
+}
+
+/// Move every fragment of `case` by its own rigid motion.
+pub fn moved(case: &Case, motions: &[Rigid]) -> Case {
+    let mut c = case.clone();
+    for (f, m) in c.fragments.iter_mut().zip(motions) {
+        for v in f.mesh.vertices.iter_mut() {
+            *v = m * *v;
+        }
+        for l in f.fracture_lines.iter_mut() {
+            for p in l.points.iter_mut() {
+                *p = m * *p;
+            }
+        }
+    }
+    c
+}
