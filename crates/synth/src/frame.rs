@@ -1,0 +1,450 @@
+//! Finding a humerus' frame in an arbitrary mesh: long axis by PCA, the proximal end as the
+//! end where a sphere (the head) fits best, the bicipital groove from the radial profile.
+//! Also crops a whole humerus to its proximal part and closes the cut.
+
+use crate::cut::CutMesh;
+use crate::meshops;
+use crate::{Anatomy, SynthError};
+use boneset_engine::Mesh;
+use nalgebra::{Isometry3, Matrix3, Matrix4, Point3, Rotation3, Translation3, UnitQuaternion, Vector3, Vector4};
+
+/// A bone ready for the fracture simulator: closed outward surface in the bone frame.
+#[derive(Debug, Clone)]
+pub struct Bone {
+    /// The surface in the bone frame (`z` proximal along the shaft, `x` lateral, origin on the
+    /// shaft axis level with the head centre), edges at most about 1.5 mm.
+    pub mesh: Mesh,
+    /// Head, groove and tuberosity directions in that frame.
+    pub anatomy: Anatomy,
+    /// The rigid map from the caller's mesh coordinates to the bone frame.
+    pub input_to_frame: Isometry3<f64>,
+}
+
+/// A sphere fit: centre, radius, inlier triangles' area-weighted centroid.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct SphereFit {
+    pub centre: Point3<f64>,
+    pub radius: f64,
+    /// Fraction of the sphere's area covered by surface within 1 mm of it.
+    pub coverage: f64,
+    pub inlier_centroid: Point3<f64>,
+}
+
+fn algebraic_sphere(pts: &[(Point3<f64>, f64)]) -> Option<(Point3<f64>, f64)> {
+    let wsum: f64 = pts.iter().map(|p| p.1).sum();
+    if pts.len() < 4 || wsum <= 0.0 {
+        return None;
+    }
+    let mean = pts.iter().fold(Vector3::zeros(), |s, p| s + p.0.coords * p.1) / wsum;
+    let mut ata = Matrix4::<f64>::zeros();
+    let mut atb = Vector4::<f64>::zeros();
+    for (p, w) in pts {
+        let d = p.coords - mean;
+        let row = Vector4::new(2.0 * d.x, 2.0 * d.y, 2.0 * d.z, 1.0);
+        ata += row * row.transpose() * *w;
+        atb += row * (d.norm_squared() * w);
+    }
+    let sol = ata.lu().solve(&atb)?;
+    let c = Vector3::new(sol[0], sol[1], sol[2]);
+    let r2 = sol[3] + c.norm_squared();
+    if r2 <= 0.0 {
+        return None;
+    }
+    Some((Point3::from(c + mean), r2.sqrt()))
+}
+
+/// Robust sphere fit to area-weighted surface samples: fit, keep points near the sphere, refit.
+pub(crate) fn fit_sphere(pts: &[(Point3<f64>, f64)]) -> Option<SphereFit> {
+    let (mut c, mut r) = algebraic_sphere(pts)?;
+    let mut inl: Vec<(Point3<f64>, f64)> = pts.to_vec();
+    for _ in 0..15 {
+        let mut res: Vec<f64> = pts.iter().map(|p| ((p.0 - c).norm() - r).abs()).collect();
+        let mut sorted = res.clone();
+        sorted.sort_by(|a, b| a.total_cmp(b));
+        let thr = (3.0 * sorted[sorted.len() / 2]).clamp(1.0, 6.0);
+        inl = pts
+            .iter()
+            .zip(res.iter_mut())
+            .filter(|(_, r)| **r < thr)
+            .map(|(p, _)| *p)
+            .collect();
+        let (c2, r2) = algebraic_sphere(&inl)?;
+        let moved = (c2 - c).norm() + (r2 - r).abs();
+        c = c2;
+        r = r2;
+        // After the first pass, trimming should shrink toward the dominant sphere only.
+        if moved < 1e-3 {
+            break;
+        }
+    }
+    let close: Vec<(Point3<f64>, f64)> = pts
+        .iter()
+        .filter(|p| ((p.0 - c).norm() - r).abs() < 1.0)
+        .copied()
+        .collect();
+    let area: f64 = close.iter().map(|p| p.1).sum();
+    let _ = inl;
+    if area <= 0.0 {
+        return None;
+    }
+    let centroid = close.iter().fold(Vector3::zeros(), |s, p| s + p.0.coords * p.1) / area;
+    Some(SphereFit {
+        centre: c,
+        radius: r,
+        coverage: area / (4.0 * std::f64::consts::PI * r * r),
+        inlier_centroid: Point3::from(centroid),
+    })
+}
+
+fn area_samples(mesh: &Mesh) -> Vec<(Point3<f64>, f64)> {
+    mesh.triangles
+        .iter()
+        .map(|t| {
+            let [a, b, c] = t.map(|i| mesh.vertices[i as usize]);
+            (
+                Point3::from((a.coords + b.coords + c.coords) / 3.0),
+                (b - a).cross(&(c - a)).norm() * 0.5,
+            )
+        })
+        .collect()
+}
+
+/// Checks and orients an input mesh: closed, consistently oriented, outward (flipped when its
+/// volume is negative).
+pub(crate) fn closed_outward(mesh: &Mesh) -> Result<Mesh, SynthError> {
+    let mut m = meshops::weld_exact(mesh);
+    if m.triangles.len() < 100 {
+        return Err(SynthError::BadMesh(format!(
+            "the mesh has {} triangles; a humerus needs thousands",
+            m.triangles.len()
+        )));
+    }
+    let check = meshops::check_closed(&m);
+    if !check.is_closed_and_oriented() {
+        return Err(SynthError::BadMesh(format!(
+            "the mesh must be watertight and consistently oriented: {} unmatched and {} duplicate directed edges, {} degenerate triangles",
+            check.unmatched_edges, check.duplicate_edges, check.degenerate_triangles
+        )));
+    }
+    if meshops::signed_volume(&m) < 0.0 {
+        for t in &mut m.triangles {
+            t.swap(1, 2);
+        }
+    }
+    Ok(m)
+}
+
+/// Ends of the bone kept below the head centre when a longer bone is cropped, mm.
+const KEEP_BELOW_HEAD: f64 = 125.0;
+
+/// Prepares a humerus mesh: frame, crop to the proximal part (closing the cut), edges to at
+/// most `max_edge` mm.
+pub fn prepare_mesh(mesh: &Mesh, max_edge: f64) -> Result<Bone, SynthError> {
+    let m = closed_outward(mesh)?;
+    let samples = area_samples(&m);
+    let pts: Vec<Point3<f64>> = samples.iter().map(|s| s.0).collect();
+    let (centroid, axes) = meshops::principal_axes(&pts);
+    let axis0: Vector3<f64> = axes.column(0).into_owned();
+    let proj: Vec<f64> = pts.iter().map(|p| (p - centroid).dot(&axis0)).collect();
+    let tmin = proj.iter().copied().fold(f64::INFINITY, f64::min);
+    let tmax = proj.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if tmax - tmin < 60.0 {
+        return Err(SynthError::FrameNotFound(format!(
+            "the mesh is {:.0} mm long; a proximal humerus is at least 60 mm",
+            tmax - tmin
+        )));
+    }
+    let end_fit = |top: bool| {
+        let slab: Vec<(Point3<f64>, f64)> = samples
+            .iter()
+            .zip(&proj)
+            .filter(|(_, &t)| if top { t > tmax - 45.0 } else { t < tmin + 45.0 })
+            .map(|(s, _)| *s)
+            .collect();
+        fit_sphere(&slab).filter(|f| (15.0..=35.0).contains(&f.radius))
+    };
+    let (fit_top, fit_bottom) = (end_fit(true), end_fit(false));
+    let score = |f: &Option<SphereFit>| f.map_or(0.0, |f| f.coverage);
+    let (head, z0) = if score(&fit_top) >= score(&fit_bottom) {
+        (fit_top, axis0)
+    } else {
+        (fit_bottom, -axis0)
+    };
+    let head = head.ok_or_else(|| {
+        SynthError::FrameNotFound("no end of the mesh fits a head sphere of radius 15-35 mm".into())
+    })?;
+    if head.coverage < 0.15 {
+        return Err(SynthError::FrameNotFound(format!(
+            "the best head sphere (radius {:.1} mm) covers only {:.0} % of its area",
+            head.radius,
+            100.0 * head.coverage
+        )));
+    }
+    let z = refine_shaft_axis(&samples, &head.centre, head.radius, z0);
+    // Origin: the shaft axis point level with the head centre; the axis passes through the
+    // shaft's slice centroids.
+    let axis_point = shaft_axis_point(&samples, &head.centre, head.radius, &z).unwrap_or(centroid);
+    let origin = axis_point + z * (head.centre - axis_point).dot(&z);
+    let head_axis = (head.inlier_centroid - head.centre).normalize();
+    let medial = head_axis - z * head_axis.dot(&z);
+    if medial.norm() < 0.2 {
+        return Err(SynthError::FrameNotFound(
+            "the head axis is nearly parallel to the shaft: cannot tell medial from lateral".into(),
+        ));
+    }
+    let x = -medial.normalize();
+    let y = z.cross(&x);
+    let rot = Rotation3::from_matrix_unchecked(Matrix3::from_rows(&[
+        x.transpose(),
+        y.transpose(),
+        z.transpose(),
+    ]));
+    let q = UnitQuaternion::from_rotation_matrix(&rot);
+    let input_to_frame = Isometry3::from_parts(Translation3::from(-(q * origin.coords)), q);
+    let mut fm = Mesh {
+        vertices: m.vertices.iter().map(|p| input_to_frame * p).collect(),
+        triangles: m.triangles.clone(),
+    };
+    let head_centre = input_to_frame * head.centre;
+    let zmin = fm.vertices.iter().map(|p| p.z).fold(f64::INFINITY, f64::min);
+    if zmin < -(KEEP_BELOW_HEAD + 15.0) {
+        fm = crop_below(&fm, -KEEP_BELOW_HEAD)?;
+    }
+    let fm = meshops::subdivide_long_edges(&fm, max_edge);
+    let mut anatomy = Anatomy {
+        head_centre,
+        head_radius: head.radius,
+        head_axis: input_to_frame.rotation * head_axis,
+        groove_angle: 40f64.to_radians(),
+        gt_direction: -1.0,
+    };
+    if let Some(g) = find_groove(&fm, &anatomy) {
+        anatomy.groove_angle = g;
+        anatomy.gt_direction = if g > 0.0 { -1.0 } else { 1.0 };
+    }
+    Ok(Bone {
+        mesh: fm,
+        anatomy,
+        input_to_frame,
+    })
+}
+
+/// Slice centroids of the shaft between 40 and 120 mm below the head centre.
+fn shaft_slices(
+    samples: &[(Point3<f64>, f64)],
+    head: &Point3<f64>,
+    radius: f64,
+    z: &Vector3<f64>,
+) -> Vec<Point3<f64>> {
+    let mut out = Vec::new();
+    let start = radius + 20.0;
+    let mut d = start;
+    while d < 120.0 {
+        let (mut s, mut w) = (Vector3::zeros(), 0.0);
+        for (p, a) in samples {
+            let t = (head - p).dot(z);
+            if (t - d).abs() < 3.0 {
+                s += p.coords * *a;
+                w += a;
+            }
+        }
+        if w > 0.0 {
+            out.push(Point3::from(s / w));
+        }
+        d += 6.0;
+    }
+    out
+}
+
+fn refine_shaft_axis(
+    samples: &[(Point3<f64>, f64)],
+    head: &Point3<f64>,
+    radius: f64,
+    z0: Vector3<f64>,
+) -> Vector3<f64> {
+    let mut z = z0;
+    for _ in 0..3 {
+        let sl = shaft_slices(samples, head, radius, &z);
+        if sl.len() < 5 {
+            return z;
+        }
+        let (_, axes) = meshops::principal_axes(&sl);
+        let a: Vector3<f64> = axes.column(0).into_owned();
+        z = if a.dot(&z0) >= 0.0 { a } else { -a };
+    }
+    z
+}
+
+fn shaft_axis_point(
+    samples: &[(Point3<f64>, f64)],
+    head: &Point3<f64>,
+    radius: f64,
+    z: &Vector3<f64>,
+) -> Option<Point3<f64>> {
+    let sl = shaft_slices(samples, head, radius, z);
+    if sl.is_empty() {
+        return None;
+    }
+    let n = sl.len() as f64;
+    Some(Point3::from(sl.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / n))
+}
+
+/// Cuts the bone at height `z_cut`, keeps the part above and closes the cut with a flat cap.
+pub(crate) fn crop_below(mesh: &Mesh, z_cut: f64) -> Result<Mesh, SynthError> {
+    let normals = meshops::vertex_normals(&mesh.vertices, &mesh.triangles);
+    let mut c = CutMesh::new(mesh, normals, 0);
+    c.cut(1, &|p: &Point3<f64>| p.z - z_cut, 1, 0.3);
+    let kept = c.triangles_of(1);
+    let (mut sub, _) = meshops::submesh(&c.verts, &kept);
+    let (ncomp, comp) = meshops::edge_components(&sub.triangles);
+    if ncomp != 1 {
+        // Keep the biggest piece (the shaft); anything else would be stray debris.
+        let mut count = vec![0usize; ncomp];
+        for &k in &comp {
+            count[k as usize] += 1;
+        }
+        let best = (0..ncomp).max_by_key(|&k| count[k]).unwrap() as u32;
+        let tris: Vec<[u32; 3]> = sub
+            .triangles
+            .iter()
+            .zip(&comp)
+            .filter(|(_, &k)| k == best)
+            .map(|(t, _)| *t)
+            .collect();
+        sub = meshops::submesh(&sub.vertices, &tris).0;
+    }
+    let loops = meshops::boundary_loops(&sub.triangles).map_err(SynthError::BadMesh)?;
+    if loops.len() != 1 {
+        return Err(SynthError::BadMesh(format!(
+            "cropping the shaft left {} boundary loops",
+            loops.len()
+        )));
+    }
+    cap_loop(&mut sub, &loops[0], 1.5);
+    Ok(sub)
+}
+
+/// Closes a star-shaped planar-ish boundary loop with concentric rings toward its centroid.
+/// `lp` runs as its edges do in the mesh's triangles; the cap uses them reversed.
+pub(crate) fn cap_loop(mesh: &mut Mesh, lp: &[u32], spacing: f64) {
+    let pts: Vec<Point3<f64>> = lp.iter().map(|&i| mesh.vertices[i as usize]).collect();
+    let n = pts.len();
+    let c = Point3::from(pts.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / n as f64);
+    let rmax = pts.iter().map(|p| (p - c).norm()).fold(0.0, f64::max);
+    let rings = ((rmax / spacing).ceil() as usize).max(1);
+    // Arc-length parameter of the outer loop, to place inner ring points alike.
+    let mut cum = vec![0.0; n + 1];
+    for i in 0..n {
+        cum[i + 1] = cum[i] + (pts[(i + 1) % n] - pts[i]).norm();
+    }
+    let total = cum[n];
+    let at = |u: f64| {
+        let s = u * total;
+        let k = cum.partition_point(|&x| x <= s).clamp(1, n) - 1;
+        let seg = (cum[k + 1] - cum[k]).max(1e-12);
+        let t = ((s - cum[k]) / seg).clamp(0.0, 1.0);
+        pts[k] + (pts[(k + 1) % n] - pts[k]) * t
+    };
+    let mut outer: Vec<u32> = lp.to_vec();
+    for j in 1..rings {
+        let f = 1.0 - j as f64 / rings as f64;
+        let m = ((n as f64 * f).round() as usize).max(3);
+        let mut ring = Vec::with_capacity(m);
+        for k in 0..m {
+            let p = at(k as f64 / m as f64);
+            mesh.vertices.push(c + (p - c) * f);
+            ring.push((mesh.vertices.len() - 1) as u32);
+        }
+        zip_rings(mesh, &outer, &ring);
+        outer = ring;
+    }
+    mesh.vertices.push(c);
+    let centre = (mesh.vertices.len() - 1) as u32;
+    for k in 0..outer.len() {
+        mesh.triangles
+            .push([outer[(k + 1) % outer.len()], outer[k], centre]);
+    }
+}
+
+/// Triangulates the band between loop `a` (outer, its edges used reversed) and loop `b`
+/// (inner, edges used forward), both running the same way round, by the shorter rung.
+fn zip_rings(mesh: &mut Mesh, a: &[u32], b: &[u32]) {
+    let (na, nb) = (a.len(), b.len());
+    let p = |i: u32| mesh.vertices[i as usize];
+    // Start b at the point nearest a[0].
+    let off = (0..nb)
+        .min_by(|&i, &j| {
+            (p(b[i]) - p(a[0]))
+                .norm_squared()
+                .total_cmp(&(p(b[j]) - p(a[0])).norm_squared())
+        })
+        .unwrap_or(0);
+    let bi = |j: usize| b[(j + off) % nb];
+    let (mut i, mut j) = (0usize, 0usize);
+    let mut tris = Vec::with_capacity(na + nb);
+    while i < na || j < nb {
+        let adv_a = if i == na {
+            false
+        } else if j == nb {
+            true
+        } else {
+            let da = (p(a[(i + 1) % na]) - p(bi(j))).norm_squared();
+            let db = (p(a[i % na]) - p(bi(j + 1))).norm_squared();
+            da <= db
+        };
+        if adv_a {
+            tris.push([a[(i + 1) % na], a[i % na], bi(j)]);
+            i += 1;
+        } else {
+            tris.push([a[i % na], bi(j), bi(j + 1)]);
+            j += 1;
+        }
+    }
+    mesh.triangles.extend(tris);
+}
+
+/// The bicipital groove: the deepest notch of the outer radial profile on the lateral half,
+/// between 5 and 22 mm below the head centre. Returns its angle from `x` toward `y`.
+pub(crate) fn find_groove(mesh: &Mesh, a: &Anatomy) -> Option<f64> {
+    const BINS: usize = 90;
+    let mut r = [0.0f64; BINS];
+    let (zlo, zhi) = (a.head_centre.z - 0.95 * a.head_radius, a.head_centre.z - 0.25 * a.head_radius);
+    for p in &mesh.vertices {
+        if p.z < zlo || p.z > zhi {
+            continue;
+        }
+        if ((p - a.head_centre).norm() - a.head_radius).abs() < 2.0 {
+            continue;
+        }
+        let th = p.y.atan2(p.x);
+        let b = (((th + std::f64::consts::PI) / (2.0 * std::f64::consts::PI) * BINS as f64) as usize)
+            .min(BINS - 1);
+        r[b] = r[b].max((p.x * p.x + p.y * p.y).sqrt());
+    }
+    if r.iter().filter(|&&v| v > 0.0).count() < BINS / 2 {
+        return None;
+    }
+    let sm: Vec<f64> = (0..BINS)
+        .map(|i| (r[(i + BINS - 1) % BINS] + 2.0 * r[i] + r[(i + 1) % BINS]) / 4.0)
+        .collect();
+    let angle = |i: usize| -std::f64::consts::PI + (i as f64 + 0.5) * 2.0 * std::f64::consts::PI / BINS as f64;
+    let span = BINS * 50 / 360;
+    let mut best: Option<(f64, f64)> = None;
+    for i in 0..BINS {
+        let th = angle(i);
+        if th.abs() > 80f64.to_radians() {
+            continue;
+        }
+        let (l, rr) = (sm[(i + BINS - 1) % BINS], sm[(i + 1) % BINS]);
+        if sm[i] > l || sm[i] > rr {
+            continue;
+        }
+        let left = (1..=span).map(|k| sm[(i + BINS - k) % BINS]).fold(0.0, f64::max);
+        let right = (1..=span).map(|k| sm[(i + k) % BINS]).fold(0.0, f64::max);
+        let depth = left.min(right) - sm[i];
+        if depth > 0.7 && best.is_none_or(|b| depth > b.1) {
+            best = Some((th, depth));
+        }
+    }
+    best.map(|b| b.0)
+}

@@ -1,0 +1,501 @@
+//! Tests of the generator and the scoring (they need crate internals, hence here).
+
+use super::*;
+use crate::meshops::{boundary_loops, check_closed, edge_components, signed_volume};
+use crate::score::Scorer;
+use std::path::PathBuf;
+use nalgebra::Unit;
+use std::time::Instant;
+
+fn shared_humerus() -> Option<PathBuf> {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/humerus");
+    if p.is_dir() {
+        Some(p)
+    } else {
+        eprintln!(
+            "SKIPPED: {} not found; the tests on real humerus meshes did not run",
+            p.display()
+        );
+        None
+    }
+}
+
+fn spec(seed: u64, fragments: usize, kind: MeshKind) -> SynthSpec {
+    SynthSpec {
+        fragments,
+        kind,
+        seed,
+        ..SynthSpec::default()
+    }
+}
+
+fn dist_to_polyline(p: &Point3<f64>, line: &[Point3<f64>]) -> f64 {
+    let n = line.len();
+    (0..n)
+        .map(|i| {
+            let (a, b) = (line[i], line[(i + 1) % n]);
+            let ab = b - a;
+            let t = ((p - a).dot(&ab) / ab.norm_squared().max(1e-18)).clamp(0.0, 1.0);
+            (p - (a + ab * t)).norm()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+fn inverse(d: &Matrix4<f64>) -> Matrix4<f64> {
+    d.try_inverse().expect("rigid transforms invert")
+}
+
+fn apply(m: &Matrix4<f64>, p: &Point3<f64>) -> Point3<f64> {
+    m.transform_point(p)
+}
+
+/// Everything a generated case must satisfy.
+fn check_case(c: &SynthCase, s: &SynthSpec) {
+    assert_eq!(c.fragments.len(), s.fragments);
+    let present = c.fragments.iter().filter(|f| !f.missing).count();
+    assert_eq!(c.case.fragments.len(), present);
+    assert_eq!(present, s.fragments - usize::from(s.drop_fragment));
+    assert!(!c.fragments[0].missing, "the shaft is never dropped");
+    assert!(check_closed(&c.original).is_closed_and_oriented());
+    for f in &c.fragments {
+        let m = &f.mesh_original;
+        match s.kind {
+            MeshKind::Shell => {
+                let ch = check_closed(m);
+                assert!(ch.is_closed_and_oriented(), "{}: shell not closed: {ch:?}", f.id);
+                assert!(signed_volume(m) > 0.0, "{}: shell inside out", f.id);
+            }
+            MeshKind::Open => {
+                let loops = boundary_loops(&m.triangles).unwrap();
+                assert_eq!(loops.len(), 1, "{}: {} boundary loops", f.id, loops.len());
+                assert_eq!(edge_components(&m.triangles).0, 1, "{}", f.id);
+            }
+        }
+        let outer_tris: Vec<[u32; 3]> = m
+            .triangles
+            .iter()
+            .filter(|t| t.iter().all(|&i| (i as usize) < f.outer_points.len()))
+            .copied()
+            .collect();
+        assert_eq!(boundary_loops(&outer_tris).unwrap().len(), 1, "{}", f.id);
+        assert!(c.truth.fragments[&f.id].area_obb_mm2 > fracture::MIN_OBB_AREA);
+        assert!(f.clean_line.len() >= 20);
+    }
+    if s.bone_loss == 0.0 {
+        // Neighbours' lines coincide: every clean line point lies on another fragment's line.
+        for (i, f) in c.fragments.iter().enumerate() {
+            for p in &f.clean_line {
+                let d = c
+                    .fragments
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, _)| *j != i)
+                    .map(|(_, g)| dist_to_polyline(p, &g.clean_line))
+                    .fold(f64::INFINITY, f64::min);
+                assert!(d < 0.2, "{}: line point {p:?} is {d:.3} mm from any neighbour's line", f.id);
+            }
+        }
+        // The outer pieces tile the unbroken surface.
+        let total: f64 = c
+            .fragments
+            .iter()
+            .map(|f| {
+                let n = f.outer_points.len() as u32;
+                Mesh {
+                    vertices: f.mesh_original.vertices.clone(),
+                    triangles: f
+                        .mesh_original
+                        .triangles
+                        .iter()
+                        .filter(|t| t.iter().all(|&i| i < n))
+                        .copied()
+                        .collect(),
+                }
+                .area()
+            })
+            .sum();
+        let orig = c.original.area();
+        assert!((total - orig).abs() < 1e-6 * orig, "pieces {total} vs original {orig}");
+        let scorer = Scorer::from_synth(c);
+        for f in &c.fragments {
+            for p in f.outer_points.iter().step_by(7) {
+                assert!(scorer.distance_to_original(p) < 1e-9);
+            }
+        }
+    }
+    // D as documented: inv(D) takes the case back onto the original.
+    let tol = 6.0 * s.mesh_noise + 1e-4;
+    let ltol = 6.0 * s.line_noise + 1e-3;
+    for cf in &c.case.fragments {
+        let f = c.fragments.iter().find(|f| f.id == cf.id).unwrap();
+        let back = inverse(&c.truth.fragments[&f.id].d);
+        assert_eq!(cf.mesh.vertices.len(), f.mesh_original.vertices.len());
+        assert_eq!(cf.mesh.triangles, f.mesh_original.triangles);
+        for (p, q) in cf.mesh.vertices.iter().zip(&f.mesh_original.vertices) {
+            let e = (apply(&back, p) - q).norm();
+            assert!(e < tol, "{}: vertex off by {e}", f.id);
+        }
+        let line = &cf.fracture_lines[0];
+        assert!(line.closed);
+        let mut len = 0.0;
+        for k in 0..line.points.len() {
+            let d = (line.points[(k + 1) % line.points.len()] - line.points[k]).norm();
+            len += d;
+            let p = apply(&back, &line.points[k]);
+            let e = dist_to_polyline(&p, &f.clean_line);
+            assert!(e < ltol, "{}: line point {e:.3} mm off", f.id);
+        }
+        let mean_spacing = len / line.points.len() as f64;
+        assert!((0.9..2.5).contains(&mean_spacing), "spacing {mean_spacing}");
+    }
+}
+
+#[test]
+fn phantom_is_watertight_oriented_and_humerus_sized() {
+    for seed in 0..3 {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let p = phantom::phantom(&PhantomParams::random(&mut rng));
+        let ch = check_closed(&p.mesh);
+        assert!(ch.is_closed_and_oriented(), "seed {seed}: {ch:?}");
+        assert_eq!(edge_components(&p.mesh.triangles).0, 1);
+        let vol = signed_volume(&p.mesh);
+        assert!(vol > 0.0, "seed {seed}: volume {vol}");
+        let e = meshops::mean_edge_length(&p.mesh);
+        assert!((0.6..1.3).contains(&e), "mean edge {e}");
+        let (lo, hi) = p.mesh.vertices.iter().fold(
+            (Vector3::repeat(f64::INFINITY), Vector3::repeat(f64::NEG_INFINITY)),
+            |(lo, hi), v| (lo.inf(&v.coords), hi.sup(&v.coords)),
+        );
+        let ext = hi - lo;
+        assert!((40.0..65.0).contains(&ext.x) && (35.0..65.0).contains(&ext.y), "{ext:?}");
+        assert!((115.0..165.0).contains(&ext.z), "{ext:?}");
+    }
+}
+
+#[test]
+fn frame_detection_recovers_the_phantom_anatomy() {
+    for right in [true, false] {
+        let params = PhantomParams {
+            right,
+            ..PhantomParams::default()
+        };
+        let p = phantom::phantom(&params);
+        let bone = prepare_mesh(&p.mesh, 1.5).unwrap();
+        let a = &bone.anatomy;
+        let truth_c = bone.input_to_frame * p.anatomy.head_centre;
+        assert!((a.head_radius - params.head_radius).abs() < 1.5, "radius {}", a.head_radius);
+        assert!((a.head_centre - truth_c).norm() < 2.0);
+        let axis_err = (bone.input_to_frame.rotation * p.anatomy.head_axis)
+            .angle(&a.head_axis)
+            .to_degrees();
+        assert!(axis_err < 12.0, "head axis off by {axis_err}°");
+        let nsa = a.head_axis.angle(&-Vector3::z()).to_degrees();
+        assert!((125.0..145.0).contains(&nsa), "neck-shaft angle {nsa}");
+        // The found frame's x is lateral without retroversion, so compare groove angles
+        // through the phantom's own frame.
+        let x_in = bone.input_to_frame.inverse().rotation * Vector3::x();
+        let offset = x_in.y.atan2(x_in.x);
+        let g = a.groove_angle + offset;
+        let diff = (g - p.anatomy.groove_angle).sin().asin().to_degrees().abs();
+        assert!(diff < 15.0, "right {right}: groove off by {diff}°");
+        assert_eq!(a.gt_direction, p.anatomy.gt_direction);
+    }
+}
+
+#[test]
+fn phantom_cases_of_every_size_and_kind_are_valid() {
+    for fragments in 2..=5 {
+        for kind in [MeshKind::Shell, MeshKind::Open] {
+            let s = spec(fragments as u64 * 10 + 1, fragments, kind);
+            let c = generate(&s).unwrap_or_else(|e| panic!("{fragments} {kind:?}: {e}"));
+            check_case(&c, &s);
+        }
+    }
+}
+
+#[test]
+fn noise_free_case_lands_exactly_on_the_original() {
+    let s = SynthSpec {
+        line_noise: 0.0,
+        mesh_noise: 0.0,
+        kind: MeshKind::Open,
+        seed: 7,
+        ..SynthSpec::default()
+    };
+    let c = generate(&s).unwrap();
+    check_case(&c, &s);
+    let scorer = Scorer::from_synth(&c);
+    for cf in &c.case.fragments {
+        let back = inverse(&c.truth.fragments[&cf.id].d);
+        for p in &cf.mesh.vertices {
+            assert!(scorer.distance_to_original(&apply(&back, p)) < 1e-4);
+        }
+    }
+}
+
+#[test]
+fn bone_loss_and_dropped_fragment() {
+    for kind in [MeshKind::Shell, MeshKind::Open] {
+        let s = SynthSpec {
+            bone_loss: 1.0,
+            drop_fragment: true,
+            kind,
+            seed: 3,
+            ..SynthSpec::default()
+        };
+        let c = generate(&s).unwrap();
+        check_case(&c, &s);
+        let dropped: Vec<&SynthFragment> = c.fragments.iter().filter(|f| f.missing).collect();
+        assert_eq!(dropped.len(), 1);
+        assert!(c.truth.fragments[&dropped[0].id].missing);
+        // Neighbours no longer touch: line points keep about 2 mm apart.
+        let (a, b) = (&c.fragments[0], &c.fragments[1]);
+        let gap = a
+            .clean_line
+            .iter()
+            .map(|p| dist_to_polyline(p, &b.clean_line))
+            .fold(f64::INFINITY, f64::min);
+        assert!(gap > 1.0, "shaft and head lines {gap} mm apart");
+    }
+}
+
+#[test]
+fn same_seed_same_case_other_seed_other_case() {
+    let a = generate(&spec(42, 4, MeshKind::Shell)).unwrap();
+    let b = generate(&spec(42, 4, MeshKind::Shell)).unwrap();
+    assert_eq!(a.case, b.case);
+    assert_eq!(a.truth, b.truth);
+    assert_eq!(a.original, b.original);
+    let c = generate(&spec(43, 4, MeshKind::Shell)).unwrap();
+    assert_ne!(a.case, c.case);
+    // Files too, byte for byte.
+    let base = std::env::temp_dir().join(format!("boneset-synth-det-{}", std::process::id()));
+    let (da, db) = (base.join("a"), base.join("b"));
+    a.write(&da).unwrap();
+    b.write(&db).unwrap();
+    for rel in [
+        "truth.json",
+        "original.ply",
+        "case/case.json",
+        "case/shaft.ply",
+        "case/head.obj",
+        "case/gt.stl",
+        "case/lt.ply",
+    ] {
+        let (x, y) = (std::fs::read(da.join(rel)), std::fs::read(db.join(rel)));
+        assert!(x.is_ok(), "{rel} missing");
+        assert_eq!(x.unwrap(), y.unwrap(), "{rel} differs");
+    }
+    std::fs::remove_dir_all(&base).ok();
+}
+
+#[test]
+fn written_case_matches_the_examples_layout_and_reads_back() {
+    let c = generate(&spec(5, 3, MeshKind::Open)).unwrap();
+    let dir = std::env::temp_dir().join(format!("boneset-synth-write-{}", std::process::id()));
+    c.write(&dir).unwrap();
+    let t = read_truth(&dir.join("truth.json")).unwrap();
+    assert_eq!(t, c.truth);
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("truth.json")).unwrap()).unwrap();
+    assert_eq!(v["format"], "boneset-truth/1");
+    assert_eq!(v["case_dir"], "case");
+    assert_eq!(v["original"], "original.ply");
+    assert_eq!(v["reference"], "shaft");
+    let d = &v["fragments"]["head"]["D"];
+    assert_eq!(d.as_array().unwrap().len(), 4);
+    assert_eq!(d[3], serde_json::json!([0.0, 0.0, 0.0, 1.0]));
+    assert_eq!(v["fragments"]["gt"]["role"], "other");
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("case/case.json")).unwrap()).unwrap();
+    assert_eq!(m["format"], "boneset-case/1");
+    assert_eq!(m["units"], "mm");
+    let frs = m["fragments"].as_array().unwrap();
+    assert_eq!(frs.len(), 3);
+    for f in frs {
+        assert!(dir.join("case").join(f["mesh"].as_str().unwrap()).is_file());
+        assert_eq!(f["fracture_lines"][0]["closed"], true);
+    }
+    let exts: std::collections::BTreeSet<&str> = frs
+        .iter()
+        .map(|f| f["mesh"].as_str().unwrap().rsplit('.').next().unwrap())
+        .collect();
+    assert_eq!(exts.len(), 3, "STL, PLY and OBJ mixed");
+    // STL round trip through the private reader: triangles back where they were.
+    let stl = frs.iter().find(|f| f["mesh"].as_str().unwrap().ends_with(".stl")).unwrap();
+    let id = stl["id"].as_str().unwrap();
+    let back = files::read_stl(&dir.join("case").join(stl["mesh"].as_str().unwrap())).unwrap();
+    let orig = &c.case.fragments.iter().find(|f| f.id == id).unwrap().mesh;
+    assert_eq!(back.triangles.len(), orig.triangles.len());
+    assert!((back.area() - orig.area()).abs() < 1e-3 * orig.area());
+    // Scoring from the files alone agrees with the in-memory scorer on the true answer.
+    let s = Scorer::from_original_faces(&t, &c.original).unwrap();
+    let r = s.score(&s.true_transforms()).unwrap();
+    assert!(r.clinically_acceptable);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn scoring_is_zero_for_the_truth_and_right_for_known_errors() {
+    let c = generate(&spec(11, 4, MeshKind::Shell)).unwrap();
+    let scorer = Scorer::from_synth(&c);
+    let truth_t = scorer.true_transforms();
+    let r = scorer.score(&truth_t).unwrap();
+    assert!(r.clinically_acceptable);
+    assert!(r.missing.is_empty() && r.unplaced.is_empty());
+    assert_eq!(r.fragments.len(), 4);
+    for f in &r.fragments {
+        assert!(f.rotation_deg < 1e-6, "{f:?}");
+        assert!(f.displacement_mm < 1e-9, "{f:?}");
+        assert!(f.distance_mean_mm < 1e-6, "{f:?}");
+    }
+    // Pose invariance of the convention: any common motion of all transforms changes nothing.
+    let g = Isometry3::from_parts(
+        Translation3::new(30.0, -20.0, 5.0),
+        UnitQuaternion::from_euler_angles(0.3, -1.0, 2.0),
+    )
+    .to_homogeneous();
+    let moved: BTreeMap<String, [[f64; 4]; 4]> = truth_t
+        .iter()
+        .map(|(k, v)| (k.clone(), matrix_rows(&(g * matrix_from_rows(v)))))
+        .collect();
+    assert!(scorer.score(&moved).unwrap().fragments.iter().all(|f| f.displacement_mm < 1e-6));
+
+    // The head rotated by 10° about an axis through its centroid: E_head = P.
+    let head = c.fragments.iter().find(|f| f.id == "head").unwrap();
+    let n = head.outer_points.len() as f64;
+    let centre = Point3::from(head.outer_points.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / n);
+    let axis = Unit::new_normalize(Vector3::new(0.3, -0.5, 0.8));
+    let rot = UnitQuaternion::from_axis_angle(&axis, 10f64.to_radians());
+    let p = Isometry3::from_parts(Translation3::from(centre.coords - rot * centre.coords), rot)
+        .to_homogeneous();
+    let ds = c.truth.fragments["shaft"].d;
+    let dh = c.truth.fragments["head"].d;
+    let mut t = truth_t.clone();
+    t.insert("head".into(), matrix_rows(&(ds * p * inverse(&dh))));
+    let r = scorer.score(&t).unwrap();
+    let h = r.fragments.iter().find(|f| f.id == "head").unwrap();
+    assert!((h.rotation_deg - 10.0).abs() < 1e-6, "{h:?}");
+    let expected: f64 = head
+        .outer_points
+        .iter()
+        .map(|q| {
+            let v = q - centre;
+            let radial = v - axis.into_inner() * v.dot(&axis);
+            2.0 * (5f64.to_radians()).sin() * radial.norm()
+        })
+        .sum::<f64>()
+        / n;
+    assert!((h.displacement_mm - expected).abs() < 1e-6, "{} vs {expected}", h.displacement_mm);
+    assert!(h.distance_mean_mm > 0.0 && h.distance_mean_mm <= h.displacement_mm + 1e-9);
+    assert!(!h.acceptable && !r.clinically_acceptable, "10° is not below 10°");
+    assert!(r.fragments.iter().filter(|f| f.id != "head").all(|f| f.acceptable));
+
+    // A 3 mm shift of the greater tuberosity is acceptable, 6 mm is not.
+    let dg = c.truth.fragments["gt"].d;
+    for (shift, ok) in [(3.0, true), (6.0, false)] {
+        let p = Translation3::new(shift, 0.0, 0.0).to_homogeneous();
+        let mut t = truth_t.clone();
+        t.insert("gt".into(), matrix_rows(&(ds * p * inverse(&dg))));
+        let r = scorer.score(&t).unwrap();
+        let f = r.fragments.iter().find(|f| f.id == "gt").unwrap();
+        assert!((f.displacement_mm - shift).abs() < 1e-9);
+        assert!(f.rotation_deg < 1e-6);
+        assert!(f.distance_mean_mm <= shift + 1e-9);
+        assert_eq!(f.acceptable, ok);
+        assert_eq!(r.clinically_acceptable, ok);
+    }
+    // A fragment without a transform is unplaced, a missing reference an error.
+    let mut t = truth_t.clone();
+    t.remove("lt");
+    let r = scorer.score(&t).unwrap();
+    assert_eq!(r.unplaced, vec!["lt".to_string()]);
+    assert!(!r.clinically_acceptable);
+    t.remove("shaft");
+    assert!(scorer.score(&t).is_err());
+}
+
+#[test]
+fn generating_a_phantom_case_is_fast() {
+    let start = Instant::now();
+    let c = generate(&spec(99, 5, MeshKind::Shell)).unwrap();
+    let ms = start.elapsed().as_secs_f64() * 1e3;
+    eprintln!(
+        "phantom case, 5 shells: {ms:.0} ms, {} attempts",
+        c.truth.synth.as_ref().unwrap().attempts
+    );
+    for f in &c.fragments {
+        let len: f64 = (0..f.clean_line.len())
+            .map(|k| (f.clean_line[(k + 1) % f.clean_line.len()] - f.clean_line[k]).norm())
+            .sum();
+        eprintln!(
+            "  {:5} {:6} triangles, OBB area {:6.0} mm², line {:5.1} mm",
+            f.id,
+            f.mesh_original.triangles.len(),
+            c.truth.fragments[&f.id].area_obb_mm2,
+            len
+        );
+    }
+    assert!(ms < 3000.0, "one case took {ms:.0} ms");
+}
+
+fn shared_case(file: &str, kind: MeshKind, fragments: usize, seed: u64) {
+    let Some(dir) = shared_humerus() else { return };
+    let mesh = files::read_stl(&dir.join(file)).unwrap();
+    let start = Instant::now();
+    let bone = prepare_mesh(&mesh, 1.5).unwrap();
+    let prep = start.elapsed().as_secs_f64() * 1e3;
+    let a = &bone.anatomy;
+    let nsa = a.head_axis.angle(&-Vector3::z()).to_degrees();
+    eprintln!(
+        "{file}: head radius {:.1} mm, neck-shaft angle {nsa:.0}°, groove {:.0}°, {} triangles, prepared in {prep:.0} ms",
+        a.head_radius,
+        a.groove_angle.to_degrees(),
+        bone.mesh.triangles.len()
+    );
+    assert!((18.0..30.0).contains(&a.head_radius));
+    assert!((115.0..155.0).contains(&nsa), "neck-shaft angle {nsa}");
+    assert!(check_closed(&bone.mesh).is_closed_and_oriented());
+    assert!(meshops::mean_edge_length(&bone.mesh) < 1.5);
+    let s = SynthSpec {
+        source: Source::Bone(Box::new(bone)),
+        fragments,
+        kind,
+        seed,
+        attribution: Some("CC BY 4.0, doi:10.5281/zenodo.4536684".into()),
+        ..SynthSpec::default()
+    };
+    let start = Instant::now();
+    let c = generate(&s).unwrap_or_else(|e| panic!("{file}: {e}"));
+    eprintln!(
+        "  {kind:?} x{fragments}: {:.0} ms, {} attempts",
+        start.elapsed().as_secs_f64() * 1e3,
+        c.truth.synth.as_ref().unwrap().attempts
+    );
+    for f in &c.fragments {
+        eprintln!(
+            "    {:5} {:6} triangles, OBB {:6.0} mm², {} line points",
+            f.id,
+            f.mesh_original.triangles.len(),
+            c.truth.fragments[&f.id].area_obb_mm2,
+            c.case
+                .fragments
+                .iter()
+                .find(|g| g.id == f.id)
+                .map_or(0, |g| g.fracture_lines[0].points.len())
+        );
+    }
+    check_case(&c, &s);
+}
+
+#[test]
+fn case_from_the_whole_male_humerus() {
+    shared_case("O35_M_humerus_right.stl", MeshKind::Shell, 4, 1);
+    shared_case("O35_M_humerus_right.stl", MeshKind::Open, 5, 2);
+}
+
+#[test]
+fn case_from_the_proximal_female_humerus() {
+    shared_case("U35_F_proximal_humerus.stl", MeshKind::Open, 4, 3);
+    shared_case("U35_F_proximal_humerus.stl", MeshKind::Shell, 3, 4);
+}
