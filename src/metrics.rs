@@ -1,1 +1,159 @@
-//! metrics
+//! Prometheus metrics in the text exposition format, hand-rolled: a few counters and
+//! histograms do not justify a metrics framework. Gauges (jobs by status, queue depth) are
+//! read from the store at scrape time so every replica reports the same truth.
+
+use crate::store::StoreStats;
+use std::collections::BTreeMap;
+use std::fmt::Write;
+use std::sync::Mutex;
+
+const LATENCY_BUCKETS: &[f64] = &[
+    0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
+];
+const JOB_BUCKETS: &[f64] = &[
+    0.1, 0.5, 1.0, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0,
+];
+
+#[derive(Debug, Clone)]
+struct Histogram {
+    bounds: &'static [f64],
+    counts: Vec<u64>,
+    sum: f64,
+    count: u64,
+}
+
+impl Histogram {
+    fn new(bounds: &'static [f64]) -> Self {
+        Histogram {
+            bounds,
+            counts: vec![0; bounds.len()],
+            sum: 0.0,
+            count: 0,
+        }
+    }
+    fn observe(&mut self, v: f64) {
+        for (i, b) in self.bounds.iter().enumerate() {
+            if v <= *b {
+                self.counts[i] += 1;
+            }
+        }
+        self.sum += v;
+        self.count += 1;
+    }
+    fn render(&self, out: &mut String, name: &str, labels: &str) {
+        let sep = if labels.is_empty() { "" } else { "," };
+        for (b, c) in self.bounds.iter().zip(&self.counts) {
+            let _ = writeln!(out, "{name}_bucket{{{labels}{sep}le=\"{b}\"}} {c}");
+        }
+        let _ = writeln!(
+            out,
+            "{name}_bucket{{{labels}{sep}le=\"+Inf\"}} {}",
+            self.count
+        );
+        let _ = writeln!(out, "{name}_sum{{{labels}}} {}", self.sum);
+        let _ = writeln!(out, "{name}_count{{{labels}}} {}", self.count);
+    }
+}
+
+/// The process's metrics registry.
+#[derive(Debug, Default)]
+pub struct Metrics {
+    requests: Mutex<BTreeMap<(String, String, u16), u64>>,
+    latency: Mutex<BTreeMap<String, Histogram>>,
+    job_duration: Mutex<BTreeMap<&'static str, Histogram>>,
+    webhooks: Mutex<BTreeMap<&'static str, u64>>,
+}
+
+fn escape(s: &str) -> String {
+    s.replace('\\', "\\\\")
+        .replace('"', "\\\"")
+        .replace('\n', "\\n")
+}
+
+impl Metrics {
+    /// Count one HTTP request on a route template (never a raw path: ids would explode the
+    /// label set and could identify patients' cases).
+    pub fn observe_request(&self, method: &str, route: &str, status: u16, seconds: f64) {
+        *self
+            .requests
+            .lock()
+            .unwrap()
+            .entry((method.into(), route.into(), status))
+            .or_default() += 1;
+        self.latency
+            .lock()
+            .unwrap()
+            .entry(route.into())
+            .or_insert_with(|| Histogram::new(LATENCY_BUCKETS))
+            .observe(seconds);
+    }
+
+    /// Record a finished run of the engine by its outcome.
+    pub fn observe_job(&self, outcome: &'static str, seconds: f64) {
+        self.job_duration
+            .lock()
+            .unwrap()
+            .entry(outcome)
+            .or_insert_with(|| Histogram::new(JOB_BUCKETS))
+            .observe(seconds);
+    }
+
+    /// Count a webhook delivery attempt by result (`delivered`, `retry`, `gave_up`).
+    pub fn observe_webhook(&self, result: &'static str) {
+        *self.webhooks.lock().unwrap().entry(result).or_default() += 1;
+    }
+
+    /// The exposition text, with the store's gauges and this process's running jobs.
+    pub fn render(&self, stats: &StoreStats, running_here: usize) -> String {
+        let mut out = String::new();
+        out.push_str(
+            "# HELP boneset_jobs Jobs in the store by status.\n# TYPE boneset_jobs gauge\n",
+        );
+        for (status, n) in &stats.jobs {
+            let _ = writeln!(out, "boneset_jobs{{status=\"{status}\"}} {n}");
+        }
+        out.push_str("# HELP boneset_queue_depth Jobs waiting for a worker.\n# TYPE boneset_queue_depth gauge\n");
+        let _ = writeln!(
+            out,
+            "boneset_queue_depth {}",
+            stats.jobs.get("queued").copied().unwrap_or(0)
+        );
+        out.push_str("# HELP boneset_cases Stored cases.\n# TYPE boneset_cases gauge\n");
+        let _ = writeln!(out, "boneset_cases {}", stats.cases);
+        out.push_str("# HELP boneset_webhooks_pending Webhook deliveries not yet done.\n# TYPE boneset_webhooks_pending gauge\n");
+        let _ = writeln!(out, "boneset_webhooks_pending {}", stats.pending_webhooks);
+        out.push_str("# HELP boneset_jobs_running_here Jobs running in this process.\n# TYPE boneset_jobs_running_here gauge\n");
+        let _ = writeln!(out, "boneset_jobs_running_here {running_here}");
+
+        out.push_str("# HELP boneset_http_requests_total HTTP requests by route and status.\n# TYPE boneset_http_requests_total counter\n");
+        for ((m, r, s), n) in self.requests.lock().unwrap().iter() {
+            let _ = writeln!(
+                out,
+                "boneset_http_requests_total{{method=\"{}\",route=\"{}\",status=\"{s}\"}} {n}",
+                escape(m),
+                escape(r)
+            );
+        }
+        out.push_str("# HELP boneset_http_request_duration_seconds HTTP request latency.\n# TYPE boneset_http_request_duration_seconds histogram\n");
+        for (r, h) in self.latency.lock().unwrap().iter() {
+            h.render(
+                &mut out,
+                "boneset_http_request_duration_seconds",
+                &format!("route=\"{}\"", escape(r)),
+            );
+        }
+        out.push_str("# HELP boneset_job_duration_seconds Engine run time by outcome.\n# TYPE boneset_job_duration_seconds histogram\n");
+        for (o, h) in self.job_duration.lock().unwrap().iter() {
+            h.render(
+                &mut out,
+                "boneset_job_duration_seconds",
+                &format!("outcome=\"{o}\""),
+            );
+        }
+        out.push_str("# HELP boneset_webhook_attempts_total Webhook delivery attempts by result.\n# TYPE boneset_webhook_attempts_total counter\n");
+        for (r, n) in self.webhooks.lock().unwrap().iter() {
+            let _ = writeln!(out, "boneset_webhook_attempts_total{{result=\"{r}\"}} {n}");
+        }
+        out
+    }
+}

@@ -72,7 +72,12 @@ impl Problem {
 
     /// `400`: the request is malformed (syntax, headers, encoding).
     pub fn bad_request(detail: impl Into<String>) -> Self {
-        Problem::new(StatusCode::BAD_REQUEST, "malformed-request", "Malformed request", detail)
+        Problem::new(
+            StatusCode::BAD_REQUEST,
+            "malformed-request",
+            "Malformed request",
+            detail,
+        )
     }
 
     /// `422`: the request is well-formed but a value is not acceptable.
@@ -109,8 +114,13 @@ impl Problem {
 
     /// `503` with `Retry-After`: the service cannot take the request now.
     pub fn unavailable(slug: &str, detail: impl Into<String>, retry_after: u64) -> Self {
-        Problem::new(StatusCode::SERVICE_UNAVAILABLE, slug, "Service unavailable", detail)
-            .retry_after(retry_after)
+        Problem::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            slug,
+            "Service unavailable",
+            detail,
+        )
+        .retry_after(retry_after)
     }
 }
 

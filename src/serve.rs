@@ -1,1 +1,121 @@
-//! serve
+//! `boneset serve`: logging, the store, the job runtime, the HTTP server and graceful
+//! shutdown (stop accepting and claiming, let running jobs finish or hand them back).
+
+use crate::api::{router, AppState};
+use crate::config::{Config, Mode, ServeArgs};
+use crate::jobs::failpoint::Failpoint;
+use crate::jobs::webhook::WebhookConfig;
+use crate::jobs::{Runtime, WorkerConfig};
+use crate::metrics::Metrics;
+use crate::store::sqlite::SqliteStore;
+use std::sync::Arc;
+use std::time::Duration;
+use tracing::{info, warn};
+
+/// Structured JSON logs on stderr.
+pub fn init_logging(filter: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_new(filter)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .json()
+        .with_env_filter(filter)
+        .with_current_span(true)
+        .with_span_list(false)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Run the service until SIGINT or SIGTERM.
+pub async fn serve(args: ServeArgs) -> Result<(), String> {
+    init_logging(&args.log);
+    let cfg = Config::from_args(args)?;
+    let failpoint = Failpoint::parse(cfg.args.failpoint.as_deref())?;
+    match cfg.args.mode {
+        Mode::Development => warn!(
+            listen = %cfg.listen,
+            data_dir = %cfg.args.data_dir.display(),
+            auth = if cfg.keys.is_empty() { "none" } else { "api keys" },
+            "DEVELOPMENT MODE: loopback only, permissive CORS; SQLite and uploads kept in the data directory on local disk. Use --mode production with API keys for real patients' data"
+        ),
+        Mode::Production => {
+            info!(listen = %cfg.listen, data_dir = %cfg.args.data_dir.display(), tenants = cfg.keys.values().collect::<std::collections::BTreeSet<_>>().len(), "production mode")
+        }
+    }
+    if failpoint != Failpoint::None {
+        warn!(failpoint = ?failpoint, "fault injection is on (tests only)");
+    }
+    let store = SqliteStore::open(&cfg.args.data_dir)
+        .await
+        .map_err(|e| format!("store at {}: {e}", cfg.args.data_dir.display()))?;
+    let engine_threads = cfg.args.engine_threads.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    let wcfg = WorkerConfig {
+        concurrent_jobs: cfg.args.concurrent_jobs,
+        lease: cfg.lease(),
+        max_lost_leases: cfg.args.max_lost_leases,
+        poll: Duration::from_millis(cfg.args.poll_ms.max(10)),
+        shutdown_grace: Duration::from_secs(cfg.args.shutdown_grace_seconds),
+        retention: Duration::from_secs(cfg.args.retention_hours.saturating_mul(3600)),
+        limits: cfg.limits,
+        failpoint,
+        webhooks: WebhookConfig {
+            allow_private: cfg.args.webhook_allow_private,
+            max_attempts: cfg.args.webhook_max_attempts.max(1),
+            backoff: Duration::from_millis(cfg.args.webhook_backoff_ms),
+        },
+    };
+    let rt = Runtime::new(
+        Arc::new(store),
+        Arc::new(Metrics::default()),
+        wcfg,
+        engine_threads,
+    )?;
+    let listener = tokio::net::TcpListener::bind(cfg.listen)
+        .await
+        .map_err(|e| format!("listen on {}: {e}", cfg.listen))?;
+    let local = listener.local_addr().map_err(|e| e.to_string())?;
+    let cfg = Arc::new(cfg);
+    let mut background = rt.start();
+    let app = router(AppState {
+        rt: rt.clone(),
+        cfg: cfg.clone(),
+    });
+    // Tests and scripts read this line to learn the port when listening on port 0.
+    info!(addr = %local, concurrent_jobs = cfg.args.concurrent_jobs, engine_threads, "listening");
+    let shutdown_rt = rt.clone();
+    axum::serve(listener, app)
+        .with_graceful_shutdown(async move {
+            shutdown_signal().await;
+            info!("shutdown: no new requests or claims; readiness is now false");
+            shutdown_rt.shutdown();
+        })
+        .await
+        .map_err(|e| format!("server: {e}"))?;
+    while background.join_next().await.is_some() {}
+    info!("stopped");
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+}

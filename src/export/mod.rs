@@ -1,1 +1,3 @@
-//! export
+//! Exports of results: the binary glTF scene of a solution.
+
+pub mod gltf;

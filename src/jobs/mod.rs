@@ -1,1 +1,491 @@
-//! jobs
+//! The job lifecycle, readable in one place:
+//!
+//! 1. the API queues a job (`store.create_job`) and wakes the scheduler;
+//! 2. the scheduler, a task that only waits and claims, takes the oldest queued job when a
+//!    slot of `--concurrent-jobs` is free (`store.claim`: `running`, `attempt + 1`, a lease);
+//! 3. the run parses the case and calls the engine on the dedicated Rayon pool inside
+//!    `catch_unwind`; progress goes to the [`hub`] for SSE; meanwhile the async side renews
+//!    the lease every third of it and learns about cancel requests;
+//! 4. the outcome is written with `store.finish`, fenced by the attempt: a worker that lost
+//!    its lease writes nothing. A succeeded status and its result are one transaction;
+//! 5. a lease that expires (crash, `kill -9`) puts the job back in the queue
+//!    ([`maintenance`]); after `--max-lost-leases` losses it fails;
+//! 6. on shutdown the scheduler stops claiming, running jobs get a grace period, then are
+//!    stopped at the engine's next checkpoint and handed back (`store.release`).
+
+pub mod doc;
+pub mod failpoint;
+pub mod hub;
+pub mod webhook;
+
+use crate::metrics::Metrics;
+use crate::problem::Problem;
+use crate::store::{CaseBytes, Claim, Heartbeat, JobRecord, JobStore, Outcome};
+use axum::http::StatusCode;
+use boneset_engine::{EngineError, Params};
+use failpoint::Failpoint;
+use hub::{Hub, JobChannel, Sink, StopReason};
+use std::panic::AssertUnwindSafe;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::sync::{watch, Notify, Semaphore};
+use tokio::task::JoinSet;
+use tracing::{error, info, warn, Instrument};
+
+/// Settings of the workers.
+#[derive(Debug, Clone)]
+pub struct WorkerConfig {
+    /// Jobs running at once in this process (0: none).
+    pub concurrent_jobs: usize,
+    /// Lease of a claim.
+    pub lease: Duration,
+    /// Leases a job may lose before it fails.
+    pub max_lost_leases: i64,
+    /// Idle poll interval (work queued by other processes, expired leases).
+    pub poll: Duration,
+    /// Grace period for running jobs on shutdown.
+    pub shutdown_grace: Duration,
+    /// Retention of finished jobs and their uploads.
+    pub retention: Duration,
+    /// Limits for parsing cases (as at upload).
+    pub limits: boneset_io::Limits,
+    /// Injected fault (tests).
+    pub failpoint: Failpoint,
+    /// Webhook delivery settings.
+    pub webhooks: webhook::WebhookConfig,
+}
+
+/// Everything the workers share with the API.
+pub struct Runtime {
+    /// The store.
+    pub store: Arc<dyn JobStore>,
+    /// Live progress of local runs.
+    pub hub: Hub,
+    /// Metrics registry.
+    pub metrics: Arc<Metrics>,
+    /// Settings.
+    pub cfg: WorkerConfig,
+    pool: rayon::ThreadPool,
+    wake: Notify,
+    webhook_wake: Notify,
+    shutdown: watch::Sender<bool>,
+    worker_id: String,
+    draining: AtomicBool,
+}
+
+/// How the engine side of a run ended.
+enum RunEnd {
+    Done(String),
+    Cancelled,
+    Failed(Problem),
+}
+
+impl Runtime {
+    /// Build the runtime with its Rayon pool of `engine_threads` threads.
+    pub fn new(
+        store: Arc<dyn JobStore>,
+        metrics: Arc<Metrics>,
+        cfg: WorkerConfig,
+        engine_threads: usize,
+    ) -> Result<Arc<Runtime>, String> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(engine_threads.max(1))
+            .thread_name(|i| format!("boneset-engine-{i}"))
+            // A panic that escapes catch_unwind (it should not) is logged, not an abort.
+            .panic_handler(|_| error!("panic escaped a job on the engine pool"))
+            .build()
+            .map_err(|e| format!("engine thread pool: {e}"))?;
+        Ok(Arc::new(Runtime {
+            store,
+            hub: Hub::default(),
+            metrics,
+            cfg,
+            pool,
+            wake: Notify::new(),
+            webhook_wake: Notify::new(),
+            shutdown: watch::channel(false).0,
+            worker_id: crate::util::new_id("worker"),
+            draining: AtomicBool::new(false),
+        }))
+    }
+
+    /// A job was queued: let an idle worker claim it now rather than at the next poll.
+    pub fn wake(&self) {
+        self.wake.notify_one();
+    }
+
+    /// Whether shutdown has begun (readiness turns false).
+    pub fn is_draining(&self) -> bool {
+        self.draining.load(Ordering::SeqCst)
+    }
+
+    /// Start the scheduler, the maintenance loop and the webhook sender. The returned set
+    /// finishes after [`Runtime::shutdown`] once running jobs are finished or handed back.
+    pub fn start(self: &Arc<Self>) -> JoinSet<()> {
+        let mut set = JoinSet::new();
+        set.spawn(self.clone().scheduler());
+        set.spawn(self.clone().maintenance());
+        set.spawn(webhook::sender(self.clone()));
+        set
+    }
+
+    /// Stop claiming; running jobs get the grace period, then are handed back.
+    pub fn shutdown(&self) {
+        self.draining.store(true, Ordering::SeqCst);
+        let _ = self.shutdown.send(true);
+    }
+
+    async fn stopped(&self) {
+        let mut rx = self.shutdown.subscribe();
+        let _ = rx.wait_for(|s| *s).await;
+    }
+
+    async fn scheduler(self: Arc<Self>) {
+        let slots = Arc::new(Semaphore::new(self.cfg.concurrent_jobs));
+        let mut runs = JoinSet::new();
+        if self.cfg.concurrent_jobs > 0 {
+            loop {
+                let permit = tokio::select! {
+                    p = slots.clone().acquire_owned() => p.expect("semaphore is never closed"),
+                    _ = self.stopped() => break,
+                };
+                if self.is_draining() {
+                    break;
+                }
+                match self.store.claim(&self.worker_id, self.cfg.lease).await {
+                    Ok(Some(claim)) => {
+                        let rt = self.clone();
+                        runs.spawn(async move {
+                            rt.run(claim).await;
+                            drop(permit);
+                        });
+                    }
+                    Ok(None) => {
+                        drop(permit);
+                        tokio::select! {
+                            _ = self.wake.notified() => {}
+                            _ = tokio::time::sleep(self.cfg.poll) => {}
+                            _ = self.stopped() => break,
+                        }
+                    }
+                    Err(e) => {
+                        drop(permit);
+                        warn!(error = %e, "claim failed; retrying");
+                        tokio::time::sleep(self.cfg.poll).await;
+                    }
+                }
+                while let Some(r) = runs.try_join_next() {
+                    if let Err(e) = r {
+                        error!(error = %e, "job task failed");
+                    }
+                }
+            }
+        }
+        self.drain(runs).await;
+    }
+
+    async fn drain(&self, mut runs: JoinSet<()>) {
+        if runs.is_empty() {
+            return;
+        }
+        info!(
+            running = runs.len(),
+            grace_s = self.cfg.shutdown_grace.as_secs(),
+            "shutdown: letting running jobs finish"
+        );
+        let all_done = async { while runs.join_next().await.is_some() {} };
+        if tokio::time::timeout(self.cfg.shutdown_grace, all_done)
+            .await
+            .is_ok()
+        {
+            return;
+        }
+        for (id, ch) in self.hub.running() {
+            info!(job_id = %id, "shutdown: handing the job back");
+            ch.stop(StopReason::Shutdown);
+        }
+        // The engine stops at its next checkpoint; past this the lease expiry re-runs the job.
+        let all_done = async { while runs.join_next().await.is_some() {} };
+        if tokio::time::timeout(Duration::from_secs(10), all_done)
+            .await
+            .is_err()
+        {
+            warn!(
+                "shutdown: a job did not stop in time; its lease will expire and it will run again"
+            );
+        }
+    }
+
+    async fn maintenance(self: Arc<Self>) {
+        let every = (self.cfg.lease / 2).clamp(Duration::from_millis(200), Duration::from_secs(10));
+        let mut last_purge = Instant::now() - Duration::from_secs(3600);
+        loop {
+            tokio::select! {
+                _ = tokio::time::sleep(every) => {}
+                _ = self.stopped() => return,
+            }
+            match self.store.requeue_expired(self.cfg.max_lost_leases).await {
+                Ok(expired) => {
+                    for e in &expired {
+                        warn!(job_id = %e.job_id, now = e.now.as_str(), "lease expired");
+                    }
+                    if !expired.is_empty() {
+                        self.wake();
+                        self.webhook_wake.notify_one();
+                    }
+                }
+                Err(e) => warn!(error = %e, "requeue of expired leases failed"),
+            }
+            if last_purge.elapsed() >= Duration::from_secs(60) {
+                last_purge = Instant::now();
+                let cutoff = crate::util::now_ms() - self.cfg.retention.as_millis() as i64;
+                match self.store.purge(cutoff).await {
+                    Ok((0, 0)) => {}
+                    Ok((jobs, cases)) => info!(
+                        jobs,
+                        cases, "retention: deleted finished jobs and their uploads"
+                    ),
+                    Err(e) => warn!(error = %e, "retention purge failed"),
+                }
+            }
+        }
+    }
+
+    async fn run(self: Arc<Self>, claim: Claim) {
+        let Claim { job, attempt } = claim;
+        let span = tracing::info_span!("job", job_id = %job.id, tenant = %job.tenant, attempt);
+        async move {
+            info!("job started");
+            self.cfg.failpoint.abort_if(Failpoint::AbortAfterClaim);
+            let ch = self.hub.open(&job.id);
+            let started = Instant::now();
+            let end = match self.load(&job).await {
+                Ok((bytes, case_params)) => {
+                    self.execute(&job, attempt, bytes, case_params, &ch).await
+                }
+                Err(p) => Some(RunEnd::Failed(p)),
+            };
+            let outcome = match end {
+                None => None,
+                Some(RunEnd::Done(result)) => Some(("succeeded", Outcome::Succeeded(result))),
+                Some(RunEnd::Failed(p)) => Some((
+                    "failed",
+                    Outcome::Failed(serde_json::to_value(&p).expect("problem serialises")),
+                )),
+                Some(RunEnd::Cancelled) => match ch.stop_reason() {
+                    StopReason::Client => Some(("canceled", Outcome::Canceled)),
+                    StopReason::Shutdown => {
+                        match self.store.release(&job.id, attempt).await {
+                            Ok(true) => info!("job handed back to the queue"),
+                            Ok(false) => warn!("job was no longer ours to hand back"),
+                            Err(e) => warn!(error = %e, "hand-back failed; the lease will expire"),
+                        }
+                        None
+                    }
+                    StopReason::LeaseLost => None,
+                    StopReason::None => Some((
+                        "failed",
+                        Outcome::Failed(
+                            serde_json::to_value(Problem::internal()).expect("problem serialises"),
+                        ),
+                    )),
+                },
+            };
+            let Some((label, outcome)) = outcome else {
+                // Handed back or taken over: no terminal event; streams fall back to the store.
+                self.hub.remove(&job.id, &ch);
+                return;
+            };
+            self.metrics
+                .observe_job(label, started.elapsed().as_secs_f64());
+            self.cfg.failpoint.abort_if(Failpoint::AbortBeforeFinish);
+            if self.finish(&job.id, attempt, outcome, label).await {
+                ch.finish();
+            } else {
+                self.hub.remove(&job.id, &ch);
+                return;
+            }
+            self.webhook_wake.notify_one();
+            // Late SSE subscribers still find the log for a while.
+            let rt = self.clone();
+            let id = job.id.clone();
+            tokio::spawn(async move {
+                tokio::time::sleep(Duration::from_secs(60)).await;
+                rt.hub.remove(&id, &ch);
+            });
+        }
+        .instrument(span)
+        .await
+    }
+
+    /// Write the outcome (retrying store errors); true when it was written.
+    async fn finish(&self, job_id: &str, attempt: i64, outcome: Outcome, label: &str) -> bool {
+        for delay_ms in [0u64, 200, 1000, 3000] {
+            tokio::time::sleep(Duration::from_millis(delay_ms)).await;
+            match self.store.finish(job_id, attempt, outcome.clone()).await {
+                Ok(true) => {
+                    info!(status = label, "job finished");
+                    return true;
+                }
+                Ok(false) => {
+                    warn!(
+                        "lease lost before the outcome was written; another attempt owns the job"
+                    );
+                    return false;
+                }
+                Err(e) => warn!(error = %e, "writing the outcome failed; retrying"),
+            }
+        }
+        error!("could not write the outcome; the lease will expire and the job will run again");
+        false
+    }
+
+    async fn load(&self, job: &JobRecord) -> Result<(CaseBytes, serde_json::Value), Problem> {
+        let case = self
+            .store
+            .get_case(&job.tenant, &job.case_id)
+            .await?
+            .ok_or_else(|| {
+                Problem::new(
+                    StatusCode::CONFLICT,
+                    "case-gone",
+                    "The case is gone",
+                    format!("case `{}` was deleted before the job ran", job.case_id),
+                )
+            })?;
+        let bytes = self.store.read_case(&case).await?;
+        Ok((bytes, case.parameters))
+    }
+
+    /// Run the engine on the pool while renewing the lease; `None` when the lease was lost.
+    async fn execute(
+        &self,
+        job: &JobRecord,
+        attempt: i64,
+        bytes: CaseBytes,
+        case_params: serde_json::Value,
+        ch: &Arc<JobChannel>,
+    ) -> Option<RunEnd> {
+        let (tx, mut rx) = tokio::sync::oneshot::channel();
+        let run_ch = ch.clone();
+        let case_id = job.case_id.clone();
+        let job_params = job.parameters.clone();
+        let limits = self.cfg.limits;
+        let fp = self.cfg.failpoint;
+        self.pool.spawn(move || {
+            let r = std::panic::catch_unwind(AssertUnwindSafe(|| {
+                engine_run(
+                    &bytes,
+                    &case_id,
+                    &case_params,
+                    &job_params,
+                    &limits,
+                    &run_ch,
+                    fp,
+                )
+            }));
+            let _ = tx.send(r);
+        });
+        let mut beat = tokio::time::interval(self.cfg.lease / 3);
+        beat.tick().await;
+        let r = loop {
+            tokio::select! {
+                r = &mut rx => break r,
+                _ = beat.tick() => {
+                    let step = ch.last_step();
+                    let (p, stage) = step.map(|s| (s.progress, Some(s.stage))).unwrap_or((0.0, None));
+                    match self.store.heartbeat(&job.id, attempt, p, stage, self.cfg.lease).await {
+                        Ok(Heartbeat::Renewed { cancel_requested: true }) => ch.stop(StopReason::Client),
+                        Ok(Heartbeat::Renewed { .. }) => {}
+                        Ok(Heartbeat::Lost) => {
+                            warn!("lease lost; stopping the run");
+                            ch.stop(StopReason::LeaseLost);
+                        }
+                        Err(e) => warn!(error = %e, "heartbeat failed"),
+                    }
+                }
+            }
+        };
+        if ch.stop_reason() == StopReason::LeaseLost {
+            return None;
+        }
+        Some(match r {
+            Ok(Ok(end)) => end,
+            Ok(Err(panic)) => {
+                let msg = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_default();
+                error!(panic = %msg, "the engine panicked; the job fails");
+                RunEnd::Failed(Problem::new(
+                    StatusCode::INTERNAL_SERVER_ERROR,
+                    "engine-failure",
+                    "The reconstruction stopped on an internal error",
+                    "the engine failed on this case; the failure has been logged for the developers. Retrying will not help until it is fixed",
+                ))
+            }
+            Err(_) => RunEnd::Failed(Problem::internal()),
+        })
+    }
+}
+
+/// Parse the case and reconstruct it: the CPU part of a run, on the engine pool.
+fn engine_run(
+    bytes: &CaseBytes,
+    case_id: &str,
+    case_params: &serde_json::Value,
+    job_params: &serde_json::Value,
+    limits: &boneset_io::Limits,
+    ch: &Arc<JobChannel>,
+    fp: Failpoint,
+) -> RunEnd {
+    if fp == Failpoint::PanicInEngine {
+        panic!("failpoint panic_in_engine");
+    }
+    if let Failpoint::DelayEngine(ms) = fp {
+        let until = Instant::now() + Duration::from_millis(ms);
+        while Instant::now() < until {
+            if ch.cancel.is_cancelled() {
+                return RunEnd::Cancelled;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    let mut case = match crate::api::cases::build(bytes, limits) {
+        Ok(c) => c,
+        Err(p) => return RunEnd::Failed(p),
+    };
+    case.id = case_id.to_string();
+    let params = match Params::default()
+        .with_overrides(case_params)
+        .and_then(|p| p.with_overrides(job_params))
+    {
+        Ok(p) => p,
+        Err(e) => return RunEnd::Failed(Problem::invalid("parameters", e)),
+    };
+    match boneset_engine::reconstruct(&case, &params, &Sink(ch.clone()), &ch.cancel) {
+        Ok(r) => RunEnd::Done(serde_json::to_string(&r).expect("the result serialises")),
+        Err(EngineError::Cancelled) => RunEnd::Cancelled,
+        Err(e) => RunEnd::Failed(engine_problem(&e)),
+    }
+}
+
+/// The problem document of a reconstruction that could not be done.
+pub fn engine_problem(e: &EngineError) -> Problem {
+    let p = Problem::new(
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "reconstruction-failed",
+        "The case cannot be reconstructed",
+        e.to_string(),
+    );
+    match e {
+        EngineError::BadFragment { fragment, .. } => p
+            .with("fragment", fragment.as_str())
+            .with("reason", "bad_fragment"),
+        EngineError::TooFewFragments(_) => p.with("reason", "too_few_fragments"),
+        // The engine may grow variants; they keep the generic problem.
+        _ => p,
+    }
+}

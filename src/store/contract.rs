@@ -6,7 +6,10 @@ use crate::util::{new_id, now_ms, sha256_hex};
 use std::future::Future;
 
 const LEASE: Duration = Duration::from_secs(30);
-const LIMITS: QueueLimits = QueueLimits { max_queued: 100, max_queued_per_tenant: 100 };
+const LIMITS: QueueLimits = QueueLimits {
+    max_queued: 100,
+    max_queued_per_tenant: 100,
+};
 
 fn case(tenant: &str) -> (CaseRecord, CaseBytes) {
     let manifest = format!("{{\"id\":\"{}\"}}", new_id("m")).into_bytes();
@@ -17,10 +20,21 @@ fn case(tenant: &str) -> (CaseRecord, CaseBytes) {
         created_at: now_ms(),
         fragments: vec!["a".into()],
         parameters: serde_json::json!({}),
-        manifest: CaseFile { name: "manifest".into(), sha256: sha256_hex(&manifest), size: manifest.len() as u64 },
-        files: vec![CaseFile { name: "a.stl".into(), sha256: sha256_hex(&mesh), size: mesh.len() as u64 }],
+        manifest: CaseFile {
+            name: "manifest".into(),
+            sha256: sha256_hex(&manifest),
+            size: manifest.len() as u64,
+        },
+        files: vec![CaseFile {
+            name: "a.stl".into(),
+            sha256: sha256_hex(&mesh),
+            size: mesh.len() as u64,
+        }],
     };
-    let bytes = CaseBytes { manifest, files: [("a.stl".to_string(), mesh)].into() };
+    let bytes = CaseBytes {
+        manifest,
+        files: [("a.stl".to_string(), mesh)].into(),
+    };
     (rec, bytes)
 }
 
@@ -70,11 +84,21 @@ where
 async fn cases_are_per_tenant<S: JobStore>(s: &S) {
     let (rec, bytes) = case("t1");
     s.put_case(rec.clone(), bytes.clone()).await.unwrap();
-    let got = s.get_case("t1", &rec.id).await.unwrap().expect("own case visible");
+    let got = s
+        .get_case("t1", &rec.id)
+        .await
+        .unwrap()
+        .expect("own case visible");
     assert_eq!(got, rec);
     assert_eq!(s.read_case(&got).await.unwrap(), bytes);
-    assert!(s.get_case("t2", &rec.id).await.unwrap().is_none(), "other tenant sees nothing");
-    assert_eq!(s.create_job(new_job("t2", &rec.id), LIMITS).await.unwrap(), CreateJob::CaseNotFound);
+    assert!(
+        s.get_case("t2", &rec.id).await.unwrap().is_none(),
+        "other tenant sees nothing"
+    );
+    assert_eq!(
+        s.create_job(new_job("t2", &rec.id), LIMITS).await.unwrap(),
+        CreateJob::CaseNotFound
+    );
     assert_eq!(s.stats().await.unwrap().cases, 1);
 }
 
@@ -85,9 +109,15 @@ async fn idempotency_replays_and_refuses_other_bodies<S: JobStore>(s: &S) {
     let first = created(s, a.clone()).await;
     let mut again = a.clone();
     again.id = new_id("job");
-    assert_eq!(s.create_job(again.clone(), LIMITS).await.unwrap(), CreateJob::Replayed(first.clone()));
+    assert_eq!(
+        s.create_job(again.clone(), LIMITS).await.unwrap(),
+        CreateJob::Replayed(first.clone())
+    );
     again.idempotency = Some(("k1".into(), "hash-b".into()));
-    assert_eq!(s.create_job(again.clone(), LIMITS).await.unwrap(), CreateJob::KeyReused);
+    assert_eq!(
+        s.create_job(again.clone(), LIMITS).await.unwrap(),
+        CreateJob::KeyReused
+    );
     // Keys are per tenant.
     let c2 = stored_case(s, "t2").await;
     let mut other = new_job("t2", &c2.id);
@@ -99,16 +129,34 @@ async fn idempotency_replays_and_refuses_other_bodies<S: JobStore>(s: &S) {
 async fn queue_bounds<S: JobStore>(s: &S) {
     let c1 = stored_case(s, "t1").await;
     let c2 = stored_case(s, "t2").await;
-    let limits = QueueLimits { max_queued: 3, max_queued_per_tenant: 2 };
+    let limits = QueueLimits {
+        max_queued: 3,
+        max_queued_per_tenant: 2,
+    };
     for _ in 0..2 {
-        assert!(matches!(s.create_job(new_job("t1", &c1.id), limits).await.unwrap(), CreateJob::Created(_)));
+        assert!(matches!(
+            s.create_job(new_job("t1", &c1.id), limits).await.unwrap(),
+            CreateJob::Created(_)
+        ));
     }
-    assert_eq!(s.create_job(new_job("t1", &c1.id), limits).await.unwrap(), CreateJob::TenantQueueFull);
-    assert!(matches!(s.create_job(new_job("t2", &c2.id), limits).await.unwrap(), CreateJob::Created(_)));
-    assert_eq!(s.create_job(new_job("t2", &c2.id), limits).await.unwrap(), CreateJob::QueueFull);
+    assert_eq!(
+        s.create_job(new_job("t1", &c1.id), limits).await.unwrap(),
+        CreateJob::TenantQueueFull
+    );
+    assert!(matches!(
+        s.create_job(new_job("t2", &c2.id), limits).await.unwrap(),
+        CreateJob::Created(_)
+    ));
+    assert_eq!(
+        s.create_job(new_job("t2", &c2.id), limits).await.unwrap(),
+        CreateJob::QueueFull
+    );
     // A claimed job no longer counts against the queue.
     s.claim("w", LEASE).await.unwrap().unwrap();
-    assert!(matches!(s.create_job(new_job("t2", &c2.id), limits).await.unwrap(), CreateJob::Created(_)));
+    assert!(matches!(
+        s.create_job(new_job("t2", &c2.id), limits).await.unwrap(),
+        CreateJob::Created(_)
+    ));
 }
 
 async fn claims_are_fifo_and_fenced<S: JobStore>(s: &S) {
@@ -121,13 +169,27 @@ async fn claims_are_fifo_and_fenced<S: JobStore>(s: &S) {
     assert_eq!(claim.job.status, JobStatus::Running);
     assert!(claim.job.started_at.is_some());
     assert_eq!(
-        s.heartbeat(&j1.id, 1, 0.5, Some("search"), LEASE).await.unwrap(),
-        Heartbeat::Renewed { cancel_requested: false }
+        s.heartbeat(&j1.id, 1, 0.5, Some("search"), LEASE)
+            .await
+            .unwrap(),
+        Heartbeat::Renewed {
+            cancel_requested: false
+        }
     );
     let seen = s.get_job("t1", &j1.id).await.unwrap().unwrap();
-    assert_eq!((seen.progress, seen.stage.as_deref()), (0.5, Some("search")));
-    assert_eq!(s.heartbeat(&j1.id, 0, 0.6, None, LEASE).await.unwrap(), Heartbeat::Lost, "stale attempt fenced");
-    assert!(!s.finish(&j1.id, 7, Outcome::Canceled).await.unwrap(), "stale attempt cannot finish");
+    assert_eq!(
+        (seen.progress, seen.stage.as_deref()),
+        (0.5, Some("search"))
+    );
+    assert_eq!(
+        s.heartbeat(&j1.id, 0, 0.6, None, LEASE).await.unwrap(),
+        Heartbeat::Lost,
+        "stale attempt fenced"
+    );
+    assert!(
+        !s.finish(&j1.id, 7, Outcome::Canceled).await.unwrap(),
+        "stale attempt cannot finish"
+    );
     assert_eq!(s.claim("w2", LEASE).await.unwrap().unwrap().job.id, j2.id);
     assert!(s.claim("w3", LEASE).await.unwrap().is_none());
 }
@@ -137,20 +199,38 @@ async fn result_only_with_success<S: JobStore>(s: &S) {
     let j = created(s, new_job("t1", &c.id)).await;
     assert!(s.get_result("t1", &j.id).await.unwrap().is_none());
     let claim = s.claim("w", LEASE).await.unwrap().unwrap();
-    assert!(s.finish(&j.id, claim.attempt, Outcome::Succeeded("{\"ok\":1}".into())).await.unwrap());
+    assert!(s
+        .finish(
+            &j.id,
+            claim.attempt,
+            Outcome::Succeeded("{\"ok\":1}".into())
+        )
+        .await
+        .unwrap());
     let job = s.get_job("t1", &j.id).await.unwrap().unwrap();
     assert_eq!((job.status, job.progress), (JobStatus::Succeeded, 1.0));
     assert!(job.finished_at.is_some());
     let r = s.get_result("t1", &j.id).await.unwrap().unwrap();
     assert_eq!(r.body, "{\"ok\":1}");
     assert_eq!(r.sha256, sha256_hex(b"{\"ok\":1}"));
-    assert!(s.get_result("t2", &j.id).await.unwrap().is_none(), "tenant filter on results");
-    assert!(!s.finish(&j.id, claim.attempt, Outcome::Canceled).await.unwrap(), "finished once");
+    assert!(
+        s.get_result("t2", &j.id).await.unwrap().is_none(),
+        "tenant filter on results"
+    );
+    assert!(
+        !s.finish(&j.id, claim.attempt, Outcome::Canceled)
+            .await
+            .unwrap(),
+        "finished once"
+    );
 
     let f = created(s, new_job("t1", &c.id)).await;
     let claim = s.claim("w", LEASE).await.unwrap().unwrap();
     let problem = serde_json::json!({"type": "urn:boneset:problem:x", "status": 422});
-    assert!(s.finish(&f.id, claim.attempt, Outcome::Failed(problem.clone())).await.unwrap());
+    assert!(s
+        .finish(&f.id, claim.attempt, Outcome::Failed(problem.clone()))
+        .await
+        .unwrap());
     let job = s.get_job("t1", &f.id).await.unwrap().unwrap();
     assert_eq!((job.status, job.error), (JobStatus::Failed, Some(problem)));
     assert!(s.get_result("t1", &f.id).await.unwrap().is_none());
@@ -161,22 +241,40 @@ async fn cancel_queued_and_running<S: JobStore>(s: &S) {
     let running = created(s, new_job("t1", &c.id)).await;
     let queued = created(s, new_job("t1", &c.id)).await;
     let claim = s.claim("w", LEASE).await.unwrap().unwrap();
-    assert_eq!(s.request_cancel("t2", &queued.id).await.unwrap(), CancelOutcome::NotFound);
+    assert_eq!(
+        s.request_cancel("t2", &queued.id).await.unwrap(),
+        CancelOutcome::NotFound
+    );
     match s.request_cancel("t1", &queued.id).await.unwrap() {
         CancelOutcome::Canceled(j) => assert_eq!(j.status, JobStatus::Canceled),
         o => panic!("{o:?}"),
     }
-    assert!(s.claim("w", LEASE).await.unwrap().is_none(), "a canceled job is never claimed");
+    assert!(
+        s.claim("w", LEASE).await.unwrap().is_none(),
+        "a canceled job is never claimed"
+    );
     match s.request_cancel("t1", &running.id).await.unwrap() {
-        CancelOutcome::Requested(j) => assert!(j.cancel_requested && j.status == JobStatus::Running),
+        CancelOutcome::Requested(j) => {
+            assert!(j.cancel_requested && j.status == JobStatus::Running)
+        }
         o => panic!("{o:?}"),
     }
     assert_eq!(
-        s.heartbeat(&running.id, claim.attempt, 0.1, None, LEASE).await.unwrap(),
-        Heartbeat::Renewed { cancel_requested: true }
+        s.heartbeat(&running.id, claim.attempt, 0.1, None, LEASE)
+            .await
+            .unwrap(),
+        Heartbeat::Renewed {
+            cancel_requested: true
+        }
     );
-    assert!(s.finish(&running.id, claim.attempt, Outcome::Canceled).await.unwrap());
-    assert!(matches!(s.request_cancel("t1", &running.id).await.unwrap(), CancelOutcome::AlreadyFinished(_)));
+    assert!(s
+        .finish(&running.id, claim.attempt, Outcome::Canceled)
+        .await
+        .unwrap());
+    assert!(matches!(
+        s.request_cancel("t1", &running.id).await.unwrap(),
+        CancelOutcome::AlreadyFinished(_)
+    ));
 }
 
 async fn expired_leases_requeue_then_fail<S: JobStore>(s: &S) {
@@ -184,13 +282,33 @@ async fn expired_leases_requeue_then_fail<S: JobStore>(s: &S) {
     let j = created(s, new_job("t1", &c.id)).await;
     let first = s.claim("w1", Duration::ZERO).await.unwrap().unwrap();
     tokio::time::sleep(Duration::from_millis(5)).await;
-    assert_eq!(s.requeue_expired(2).await.unwrap(), vec![Expired { job_id: j.id.clone(), now: JobStatus::Queued }]);
-    assert_eq!(s.get_job("t1", &j.id).await.unwrap().unwrap().status, JobStatus::Queued);
+    assert_eq!(
+        s.requeue_expired(2).await.unwrap(),
+        vec![Expired {
+            job_id: j.id.clone(),
+            now: JobStatus::Queued
+        }]
+    );
+    assert_eq!(
+        s.get_job("t1", &j.id).await.unwrap().unwrap().status,
+        JobStatus::Queued
+    );
     let second = s.claim("w2", Duration::ZERO).await.unwrap().unwrap();
     assert_eq!(second.attempt, first.attempt + 1);
-    assert!(!s.finish(&j.id, first.attempt, Outcome::Succeeded("{}".into())).await.unwrap(), "old worker fenced");
+    assert!(
+        !s.finish(&j.id, first.attempt, Outcome::Succeeded("{}".into()))
+            .await
+            .unwrap(),
+        "old worker fenced"
+    );
     tokio::time::sleep(Duration::from_millis(5)).await;
-    assert_eq!(s.requeue_expired(2).await.unwrap(), vec![Expired { job_id: j.id.clone(), now: JobStatus::Failed }]);
+    assert_eq!(
+        s.requeue_expired(2).await.unwrap(),
+        vec![Expired {
+            job_id: j.id.clone(),
+            now: JobStatus::Failed
+        }]
+    );
     let job = s.get_job("t1", &j.id).await.unwrap().unwrap();
     assert_eq!(job.status, JobStatus::Failed);
     assert!(job.error.is_some());
@@ -207,7 +325,10 @@ async fn release_hands_back<S: JobStore>(s: &S) {
     assert!(!s.release(&j.id, claim.attempt + 1).await.unwrap());
     assert!(s.release(&j.id, claim.attempt).await.unwrap());
     let again = s.claim("w", LEASE).await.unwrap().unwrap();
-    assert_eq!((again.job.id.as_str(), again.attempt), (j.id.as_str(), claim.attempt + 1));
+    assert_eq!(
+        (again.job.id.as_str(), again.attempt),
+        (j.id.as_str(), claim.attempt + 1)
+    );
 }
 
 async fn deletes_and_purge<S: JobStore>(s: &S) {
@@ -217,7 +338,9 @@ async fn deletes_and_purge<S: JobStore>(s: &S) {
     assert_eq!(s.delete_case("t1", &c.id).await.unwrap(), Deleted::InUse);
     assert_eq!(s.delete_case("t2", &c.id).await.unwrap(), Deleted::NotFound);
     let claim = s.claim("w", LEASE).await.unwrap().unwrap();
-    s.finish(&j.id, claim.attempt, Outcome::Succeeded("{}".into())).await.unwrap();
+    s.finish(&j.id, claim.attempt, Outcome::Succeeded("{}".into()))
+        .await
+        .unwrap();
     assert_eq!(s.delete_job("t2", &j.id).await.unwrap(), Deleted::NotFound);
     assert_eq!(s.delete_job("t1", &j.id).await.unwrap(), Deleted::Yes);
     assert!(s.get_job("t1", &j.id).await.unwrap().is_none());
@@ -227,8 +350,14 @@ async fn deletes_and_purge<S: JobStore>(s: &S) {
     let old = stored_case(s, "t1").await;
     let job = created(s, new_job("t1", &old.id)).await;
     let claim = s.claim("w", LEASE).await.unwrap().unwrap();
-    s.finish(&job.id, claim.attempt, Outcome::Canceled).await.unwrap();
-    assert_eq!(s.purge(now_ms() - 60_000).await.unwrap(), (0, 0), "nothing old enough");
+    s.finish(&job.id, claim.attempt, Outcome::Canceled)
+        .await
+        .unwrap();
+    assert_eq!(
+        s.purge(now_ms() - 60_000).await.unwrap(),
+        (0, 0),
+        "nothing old enough"
+    );
     assert_eq!(s.purge(now_ms() + 1).await.unwrap(), (1, 1));
     assert!(s.get_case("t1", &old.id).await.unwrap().is_none());
     assert_eq!(s.stats().await.unwrap().cases, 0);
@@ -237,17 +366,33 @@ async fn deletes_and_purge<S: JobStore>(s: &S) {
 async fn webhook_deliveries<S: JobStore>(s: &S) {
     let c = stored_case(s, "t1").await;
     let mut nj = new_job("t1", &c.id);
-    nj.webhook = Some(WebhookSpec { url: "https://example.org/hook".into(), secret: "s3cret-s3cret-s3cret".into() });
+    nj.webhook = Some(WebhookSpec {
+        url: "https://example.org/hook".into(),
+        secret: "s3cret-s3cret-s3cret".into(),
+    });
     let j = created(s, nj).await;
-    assert!(s.due_deliveries(10).await.unwrap().is_empty(), "nothing before completion");
+    assert!(
+        s.due_deliveries(10).await.unwrap().is_empty(),
+        "nothing before completion"
+    );
     let claim = s.claim("w", LEASE).await.unwrap().unwrap();
-    s.finish(&j.id, claim.attempt, Outcome::Canceled).await.unwrap();
+    s.finish(&j.id, claim.attempt, Outcome::Canceled)
+        .await
+        .unwrap();
     let due = s.due_deliveries(10).await.unwrap();
     assert_eq!(due.len(), 1);
-    assert_eq!((due[0].job.id.as_str(), due[0].job.status, due[0].attempts), (j.id.as_str(), JobStatus::Canceled, 0));
+    assert_eq!(
+        (due[0].job.id.as_str(), due[0].job.status, due[0].attempts),
+        (j.id.as_str(), JobStatus::Canceled, 0)
+    );
     assert_eq!(due[0].url, "https://example.org/hook");
-    s.delivery_attempted(&due[0].id, false, Some(now_ms() + 60_000)).await.unwrap();
-    assert!(s.due_deliveries(10).await.unwrap().is_empty(), "retry is in the future");
+    s.delivery_attempted(&due[0].id, false, Some(now_ms() + 60_000))
+        .await
+        .unwrap();
+    assert!(
+        s.due_deliveries(10).await.unwrap().is_empty(),
+        "retry is in the future"
+    );
     assert_eq!(s.stats().await.unwrap().pending_webhooks, 1);
     s.delivery_attempted(&due[0].id, true, None).await.unwrap();
     assert_eq!(s.stats().await.unwrap().pending_webhooks, 0);

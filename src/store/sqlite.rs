@@ -6,7 +6,9 @@
 
 use super::*;
 use crate::util::{new_id, now_ms, sha256_hex};
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteRow, SqliteSynchronous};
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteRow, SqliteSynchronous,
+};
 use sqlx::{Row, SqlitePool};
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
@@ -135,7 +137,9 @@ fn job_from_row(row: &SqliteRow) -> StoreResult<JobRecord> {
         started_at: row.try_get("started_at").map_err(db_err)?,
         finished_at: row.try_get("finished_at").map_err(db_err)?,
         error: match error {
-            Some(e) => Some(serde_json::from_str(&e).map_err(|e| StoreError::Corrupt(e.to_string()))?),
+            Some(e) => {
+                Some(serde_json::from_str(&e).map_err(|e| StoreError::Corrupt(e.to_string()))?)
+            }
             None => None,
         },
         webhook: match (url, secret) {
@@ -180,7 +184,13 @@ impl SqliteStore {
             .connect_with(opts.read_only(true))
             .await
             .map_err(db_err)?;
-        let store = SqliteStore { reader, writer, blobs, tmp, blob_lock: Default::default() };
+        let store = SqliteStore {
+            reader,
+            writer,
+            blobs,
+            tmp,
+            blob_lock: Default::default(),
+        };
         store.migrate().await?;
         Ok(store)
     }
@@ -240,7 +250,9 @@ impl SqliteStore {
     async fn read_blob(&self, sha: &str) -> StoreResult<Vec<u8>> {
         let bytes = tokio::fs::read(self.blob_path(sha)).await.map_err(io_err)?;
         if sha256_hex(&bytes) != sha {
-            return Err(StoreError::Corrupt(format!("blob {sha} does not match its hash")));
+            return Err(StoreError::Corrupt(format!(
+                "blob {sha} does not match its hash"
+            )));
         }
         Ok(bytes)
     }
@@ -267,11 +279,13 @@ impl SqliteStore {
     }
 
     async fn case_files(&self, case_id: &str) -> StoreResult<Vec<CaseFile>> {
-        let rows = sqlx::query("SELECT name, sha256, size FROM case_files WHERE case_id = ? ORDER BY name")
-            .bind(case_id)
-            .fetch_all(&self.reader)
-            .await
-            .map_err(db_err)?;
+        let rows = sqlx::query(
+            "SELECT name, sha256, size FROM case_files WHERE case_id = ? ORDER BY name",
+        )
+        .bind(case_id)
+        .fetch_all(&self.reader)
+        .await
+        .map_err(db_err)?;
         rows.iter()
             .map(|r| {
                 Ok(CaseFile {
@@ -294,7 +308,10 @@ impl SqliteStore {
         .map_err(db_err)
     }
 
-    async fn insert_delivery_if_webhook(tx: &mut sqlx::SqliteConnection, job_id: &str) -> StoreResult<()> {
+    async fn insert_delivery_if_webhook(
+        tx: &mut sqlx::SqliteConnection,
+        job_id: &str,
+    ) -> StoreResult<()> {
         sqlx::query(
             "INSERT INTO deliveries (id, job_id, state, attempts, next_at) SELECT ?1, id, 'pending', 0, ?2 FROM jobs WHERE id = ?3 AND webhook_url IS NOT NULL",
         )
@@ -315,7 +332,10 @@ fn lease_ms(d: Duration) -> i64 {
 #[async_trait]
 impl JobStore for SqliteStore {
     async fn ping(&self) -> StoreResult<()> {
-        sqlx::query("SELECT 1").execute(&self.reader).await.map_err(db_err)?;
+        sqlx::query("SELECT 1")
+            .execute(&self.reader)
+            .await
+            .map_err(db_err)?;
         Ok(())
     }
 
@@ -410,12 +430,13 @@ impl JobStore for SqliteStore {
     async fn delete_case(&self, tenant: &str, id: &str) -> StoreResult<Deleted> {
         let _guard = self.blob_lock.lock().await;
         let mut tx = self.writer.begin().await.map_err(db_err)?;
-        let exists: Option<i64> = sqlx::query_scalar("SELECT 1 FROM cases WHERE tenant = ? AND id = ?")
-            .bind(tenant)
-            .bind(id)
-            .fetch_optional(&mut *tx)
-            .await
-            .map_err(db_err)?;
+        let exists: Option<i64> =
+            sqlx::query_scalar("SELECT 1 FROM cases WHERE tenant = ? AND id = ?")
+                .bind(tenant)
+                .bind(id)
+                .fetch_optional(&mut *tx)
+                .await
+                .map_err(db_err)?;
         if exists.is_none() {
             return Ok(Deleted::NotFound);
         }
@@ -430,8 +451,16 @@ impl JobStore for SqliteStore {
             return Ok(Deleted::InUse);
         }
         let shas = Self::case_shas(&mut tx, id).await?;
-        sqlx::query("DELETE FROM jobs WHERE case_id = ?").bind(id).execute(&mut *tx).await.map_err(db_err)?;
-        sqlx::query("DELETE FROM cases WHERE id = ?").bind(id).execute(&mut *tx).await.map_err(db_err)?;
+        sqlx::query("DELETE FROM jobs WHERE case_id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await
+            .map_err(db_err)?;
+        sqlx::query("DELETE FROM cases WHERE id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await
+            .map_err(db_err)?;
         tx.commit().await.map_err(db_err)?;
         self.gc_blobs(&shas).await?;
         Ok(Deleted::Yes)
@@ -440,12 +469,14 @@ impl JobStore for SqliteStore {
     async fn create_job(&self, job: NewJob, limits: QueueLimits) -> StoreResult<CreateJob> {
         let mut tx = self.writer.begin().await.map_err(db_err)?;
         if let Some((key, hash)) = &job.idempotency {
-            let seen = sqlx::query("SELECT request_sha256, job_id FROM idempotency_keys WHERE tenant = ? AND key = ?")
-                .bind(&job.tenant)
-                .bind(key)
-                .fetch_optional(&mut *tx)
-                .await
-                .map_err(db_err)?;
+            let seen = sqlx::query(
+                "SELECT request_sha256, job_id FROM idempotency_keys WHERE tenant = ? AND key = ?",
+            )
+            .bind(&job.tenant)
+            .bind(key)
+            .fetch_optional(&mut *tx)
+            .await
+            .map_err(db_err)?;
             if let Some(row) = seen {
                 let seen_hash: String = row.try_get("request_sha256").map_err(db_err)?;
                 if &seen_hash != hash {
@@ -460,12 +491,13 @@ impl JobStore for SqliteStore {
                 return Ok(CreateJob::Replayed(job_from_row(&row)?));
             }
         }
-        let case: Option<i64> = sqlx::query_scalar("SELECT 1 FROM cases WHERE tenant = ? AND id = ?")
-            .bind(&job.tenant)
-            .bind(&job.case_id)
-            .fetch_optional(&mut *tx)
-            .await
-            .map_err(db_err)?;
+        let case: Option<i64> =
+            sqlx::query_scalar("SELECT 1 FROM cases WHERE tenant = ? AND id = ?")
+                .bind(&job.tenant)
+                .bind(&job.case_id)
+                .fetch_optional(&mut *tx)
+                .await
+                .map_err(db_err)?;
         if case.is_none() {
             return Ok(CreateJob::CaseNotFound);
         }
@@ -513,28 +545,35 @@ impl JobStore for SqliteStore {
     }
 
     async fn get_job(&self, tenant: &str, id: &str) -> StoreResult<Option<JobRecord>> {
-        let row = sqlx::query(&format!("SELECT {JOB_COLS} FROM jobs WHERE tenant = ? AND id = ?"))
-            .bind(tenant)
-            .bind(id)
-            .fetch_optional(&self.reader)
-            .await
-            .map_err(db_err)?;
+        let row = sqlx::query(&format!(
+            "SELECT {JOB_COLS} FROM jobs WHERE tenant = ? AND id = ?"
+        ))
+        .bind(tenant)
+        .bind(id)
+        .fetch_optional(&self.reader)
+        .await
+        .map_err(db_err)?;
         row.as_ref().map(job_from_row).transpose()
     }
 
     async fn delete_job(&self, tenant: &str, id: &str) -> StoreResult<Deleted> {
         let mut tx = self.writer.begin().await.map_err(db_err)?;
-        let status: Option<String> = sqlx::query_scalar("SELECT status FROM jobs WHERE tenant = ? AND id = ?")
-            .bind(tenant)
-            .bind(id)
-            .fetch_optional(&mut *tx)
-            .await
-            .map_err(db_err)?;
+        let status: Option<String> =
+            sqlx::query_scalar("SELECT status FROM jobs WHERE tenant = ? AND id = ?")
+                .bind(tenant)
+                .bind(id)
+                .fetch_optional(&mut *tx)
+                .await
+                .map_err(db_err)?;
         match status.as_deref().and_then(JobStatus::parse) {
             None => Ok(Deleted::NotFound),
             Some(s) if !s.is_terminal() => Ok(Deleted::InUse),
             Some(_) => {
-                sqlx::query("DELETE FROM jobs WHERE id = ?").bind(id).execute(&mut *tx).await.map_err(db_err)?;
+                sqlx::query("DELETE FROM jobs WHERE id = ?")
+                    .bind(id)
+                    .execute(&mut *tx)
+                    .await
+                    .map_err(db_err)?;
                 tx.commit().await.map_err(db_err)?;
                 Ok(Deleted::Yes)
             }
@@ -575,7 +614,10 @@ impl JobStore for SqliteStore {
             None => Ok(None),
             Some(r) => {
                 let job = job_from_row(&r)?;
-                Ok(Some(Claim { attempt: job.attempt, job }))
+                Ok(Some(Claim {
+                    attempt: job.attempt,
+                    job,
+                }))
             }
         }
     }
@@ -602,7 +644,9 @@ impl JobStore for SqliteStore {
         .map_err(db_err)?;
         Ok(match row {
             None => Heartbeat::Lost,
-            Some(c) => Heartbeat::Renewed { cancel_requested: c != 0 },
+            Some(c) => Heartbeat::Renewed {
+                cancel_requested: c != 0,
+            },
         })
     }
 
@@ -665,12 +709,14 @@ impl JobStore for SqliteStore {
 
     async fn request_cancel(&self, tenant: &str, id: &str) -> StoreResult<CancelOutcome> {
         let mut tx = self.writer.begin().await.map_err(db_err)?;
-        let Some(row) = sqlx::query(&format!("SELECT {JOB_COLS} FROM jobs WHERE tenant = ? AND id = ?"))
-            .bind(tenant)
-            .bind(id)
-            .fetch_optional(&mut *tx)
-            .await
-            .map_err(db_err)?
+        let Some(row) = sqlx::query(&format!(
+            "SELECT {JOB_COLS} FROM jobs WHERE tenant = ? AND id = ?"
+        ))
+        .bind(tenant)
+        .bind(id)
+        .fetch_optional(&mut *tx)
+        .await
+        .map_err(db_err)?
         else {
             return Ok(CancelOutcome::NotFound);
         };
@@ -686,7 +732,12 @@ impl JobStore for SqliteStore {
                 CancelOutcome::Requested,
             ),
         };
-        sqlx::query(sql).bind(now_ms()).bind(id).execute(&mut *tx).await.map_err(db_err)?;
+        sqlx::query(sql)
+            .bind(now_ms())
+            .bind(id)
+            .execute(&mut *tx)
+            .await
+            .map_err(db_err)?;
         if job.status == JobStatus::Queued {
             Self::insert_delivery_if_webhook(&mut tx, id).await?;
         }
@@ -740,7 +791,10 @@ impl JobStore for SqliteStore {
             if status.is_terminal() {
                 Self::insert_delivery_if_webhook(&mut tx, &id).await?;
             }
-            out.push(Expired { job_id: id, now: status });
+            out.push(Expired {
+                job_id: id,
+                now: status,
+            });
         }
         tx.commit().await.map_err(db_err)?;
         Ok(out)
@@ -767,7 +821,11 @@ impl JobStore for SqliteStore {
         let mut shas = Vec::new();
         for id in &cases {
             shas.extend(Self::case_shas(&mut tx, id).await?);
-            sqlx::query("DELETE FROM cases WHERE id = ?").bind(id).execute(&mut *tx).await.map_err(db_err)?;
+            sqlx::query("DELETE FROM cases WHERE id = ?")
+                .bind(id)
+                .execute(&mut *tx)
+                .await
+                .map_err(db_err)?;
         }
         tx.commit().await.map_err(db_err)?;
         self.gc_blobs(&shas).await?;
@@ -779,27 +837,36 @@ impl JobStore for SqliteStore {
         for s in JobStatus::ALL {
             stats.jobs.insert(s.as_str(), 0);
         }
-        let rows: Vec<(String, i64)> = sqlx::query_as("SELECT status, COUNT(*) FROM jobs GROUP BY status")
-            .fetch_all(&self.reader)
-            .await
-            .map_err(db_err)?;
+        let rows: Vec<(String, i64)> =
+            sqlx::query_as("SELECT status, COUNT(*) FROM jobs GROUP BY status")
+                .fetch_all(&self.reader)
+                .await
+                .map_err(db_err)?;
         for (s, n) in rows {
             if let Some(st) = JobStatus::parse(&s) {
                 stats.jobs.insert(st.as_str(), n as u64);
             }
         }
-        let cases: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM cases").fetch_one(&self.reader).await.map_err(db_err)?;
-        let pending: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM deliveries WHERE state = 'pending'")
+        let cases: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM cases")
             .fetch_one(&self.reader)
             .await
             .map_err(db_err)?;
+        let pending: i64 =
+            sqlx::query_scalar("SELECT COUNT(*) FROM deliveries WHERE state = 'pending'")
+                .fetch_one(&self.reader)
+                .await
+                .map_err(db_err)?;
         stats.cases = cases as u64;
         stats.pending_webhooks = pending as u64;
         Ok(stats)
     }
 
     async fn due_deliveries(&self, limit: i64) -> StoreResult<Vec<Delivery>> {
-        let cols: String = JOB_COLS.split(", ").map(|c| format!("j.{c}")).collect::<Vec<_>>().join(", ");
+        let cols: String = JOB_COLS
+            .split(", ")
+            .map(|c| format!("j.{c}"))
+            .collect::<Vec<_>>()
+            .join(", ");
         let rows = sqlx::query(&format!(
             "SELECT d.id AS delivery_id, d.attempts AS delivery_attempts, {cols} FROM deliveries d JOIN jobs j ON j.id = d.job_id \
              WHERE d.state = 'pending' AND d.next_at <= ? ORDER BY d.next_at LIMIT ?"
@@ -812,7 +879,10 @@ impl JobStore for SqliteStore {
         rows.iter()
             .map(|r| {
                 let job = job_from_row(r)?;
-                let hook = job.webhook.clone().ok_or_else(|| StoreError::Corrupt("delivery without webhook".into()))?;
+                let hook = job
+                    .webhook
+                    .clone()
+                    .ok_or_else(|| StoreError::Corrupt("delivery without webhook".into()))?;
                 Ok(Delivery {
                     id: r.try_get("delivery_id").map_err(db_err)?,
                     attempts: r.try_get("delivery_attempts").map_err(db_err)?,
@@ -824,7 +894,12 @@ impl JobStore for SqliteStore {
             .collect()
     }
 
-    async fn delivery_attempted(&self, id: &str, delivered: bool, retry_at_ms: Option<i64>) -> StoreResult<()> {
+    async fn delivery_attempted(
+        &self,
+        id: &str,
+        delivered: bool,
+        retry_at_ms: Option<i64>,
+    ) -> StoreResult<()> {
         let state = match (delivered, retry_at_ms) {
             (true, _) => "delivered",
             (false, Some(_)) => "pending",
@@ -850,7 +925,10 @@ mod tests {
         let root = tempfile::tempdir().unwrap();
         let n = std::sync::atomic::AtomicUsize::new(0);
         super::super::contract::run_all(|| {
-            let dir = root.path().join(n.fetch_add(1, std::sync::atomic::Ordering::SeqCst).to_string());
+            let dir = root.path().join(
+                n.fetch_add(1, std::sync::atomic::Ordering::SeqCst)
+                    .to_string(),
+            );
             async move { SqliteStore::open(&dir).await.unwrap() }
         })
         .await;
@@ -860,8 +938,15 @@ mod tests {
     async fn failed_case_insert_leaves_no_blob() {
         let root = tempfile::tempdir().unwrap();
         let s = SqliteStore::open(root.path()).await.unwrap();
-        let bytes = CaseBytes { manifest: b"{}".to_vec(), files: [("a.stl".to_string(), b"mesh".to_vec())].into() };
-        let file = |name: &str, b: &[u8]| CaseFile { name: name.into(), sha256: sha256_hex(b), size: b.len() as u64 };
+        let bytes = CaseBytes {
+            manifest: b"{}".to_vec(),
+            files: [("a.stl".to_string(), b"mesh".to_vec())].into(),
+        };
+        let file = |name: &str, b: &[u8]| CaseFile {
+            name: name.into(),
+            sha256: sha256_hex(b),
+            size: b.len() as u64,
+        };
         let rec = CaseRecord {
             id: "c1".into(),
             tenant: "t".into(),

@@ -1,0 +1,495 @@
+openapi: 3.1.0
+info:
+  title: boneset
+  version: 0.1.0
+  summary: Reconstruction of complex proximal humerus fractures from their fracture lines.
+  description: |
+    Upload a case (a fractured bone: fragments with meshes and annotated fracture lines, see
+    `case-format.md`), create a job, follow its progress (polling or Server-Sent Events),
+    then read the result document and a binary glTF scene per ranked solution.
+
+    Every error is an RFC 9457 problem document (`application/problem+json`) with a stable
+    `type` of the form `urn:boneset:problem:<slug>`. In production mode every `/v1` call
+    needs `Authorization: Bearer <API key>`; a tenant sees only its own cases and jobs
+    (another tenant's are `404`).
+  license:
+    name: MIT OR Apache-2.0
+    identifier: MIT OR Apache-2.0
+servers:
+  - url: http://127.0.0.1:8080
+    description: development mode (loopback only)
+security:
+  - bearer: []
+tags:
+  - name: cases
+  - name: jobs
+  - name: artefacts
+  - name: operations
+paths:
+  /v1/cases:
+    post:
+      tags: [cases]
+      operationId: uploadCase
+      summary: Upload a case
+      description: |
+        Multipart form: a part `manifest` holding `case.json`, and one part per mesh named by
+        its file name (as the manifest's `mesh` fields name it). STL (binary or ASCII), PLY
+        (ASCII or binary) and OBJ. The whole case is validated before anything is stored; a
+        rejected upload leaves nothing behind and is answered with a problem document naming
+        the `fault`, the `fragment` and the `part`.
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required: [manifest]
+              properties:
+                manifest:
+                  type: string
+                  format: binary
+                  description: case.json (`boneset-case/1`).
+              additionalProperties:
+                type: string
+                format: binary
+                description: A mesh, the part named by its file name.
+      responses:
+        '201':
+          description: The case was stored.
+          headers:
+            Location:
+              schema: { type: string }
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Case' }
+        '400': { $ref: '#/components/responses/Problem' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '413': { $ref: '#/components/responses/Problem' }
+        '415': { $ref: '#/components/responses/Problem' }
+        '422': { $ref: '#/components/responses/InvalidCase' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/cases/{id}:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+    get:
+      tags: [cases]
+      operationId: getCase
+      summary: A case
+      responses:
+        '200':
+          description: The case.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Case' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+    delete:
+      tags: [cases]
+      operationId: deleteCase
+      summary: Delete a case, its files and its finished jobs
+      responses:
+        '204': { description: Deleted. }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        '409': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/jobs:
+    post:
+      tags: [jobs]
+      operationId: createJob
+      summary: Queue a reconstruction of a case
+      parameters:
+        - name: Idempotency-Key
+          in: header
+          required: false
+          description: The same key with the same body replays the original answer; with another body it is `422`.
+          schema: { type: string, minLength: 1, maxLength: 255, pattern: '^[\x21-\x7e]+$' }
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: '#/components/schemas/CreateJob' }
+      responses:
+        '202':
+          description: The job was queued (or replayed for a repeated Idempotency-Key).
+          headers:
+            Location:
+              schema: { type: string }
+            Retry-After:
+              schema: { type: integer }
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Job' }
+        '400': { $ref: '#/components/responses/Problem' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '413': { $ref: '#/components/responses/Problem' }
+        '415': { $ref: '#/components/responses/Problem' }
+        '422': { $ref: '#/components/responses/Problem' }
+        '429': { $ref: '#/components/responses/Busy' }
+        '503': { $ref: '#/components/responses/Busy' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/jobs/{id}:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+    get:
+      tags: [jobs]
+      operationId: getJob
+      summary: A job, with its progress
+      responses:
+        '200':
+          description: The job; `Retry-After` while it has not finished.
+          headers:
+            Retry-After:
+              schema: { type: integer }
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Job' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+    delete:
+      tags: [jobs]
+      operationId: deleteJob
+      summary: Delete a finished job and its result
+      responses:
+        '204': { description: Deleted. }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        '409': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/jobs/{id}/cancel:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+    post:
+      tags: [jobs]
+      operationId: cancelJob
+      summary: Cancel a queued or running job
+      description: A queued job is canceled at once; a running one stops at the engine's next checkpoint.
+      responses:
+        '202':
+          description: Canceled, or asked to stop.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Job' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        '409': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/jobs/{id}/events:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+    get:
+      tags: [jobs]
+      operationId: jobEvents
+      summary: Progress as Server-Sent Events
+      description: |
+        `event: snapshot` (data: the job) first, then one `event: progress` per engine step
+        (data: `{status, done, total, stage, progress}`), then one `event: terminal` (data:
+        the finished job), then the stream ends. Event ids number the steps; reconnect with
+        `Last-Event-ID` to get the steps missed since, after a fresh snapshot.
+      parameters:
+        - name: Last-Event-ID
+          in: header
+          required: false
+          schema: { type: string }
+      responses:
+        '200':
+          description: The event stream.
+          content:
+            text/event-stream:
+              schema: { type: string }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/jobs/{id}/result:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+    get:
+      tags: [artefacts]
+      operationId: getResult
+      summary: The result document of a succeeded job
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The result document (`boneset-result/1`), immutable, with a strong ETag.
+          headers:
+            ETag:
+              schema: { type: string }
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Result' }
+        '304': { description: Not modified. }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        '409': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/jobs/{id}/solutions/{rank}/scene.glb:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+      - name: rank
+        in: path
+        required: true
+        description: 1-based rank of the solution.
+        schema: { type: string }
+    get:
+      tags: [artefacts]
+      operationId: getScene
+      summary: Binary glTF scene of one solution
+      description: |
+        A root node scales millimetres to metres; under it one node per reconstructed
+        fragment with its mesh and the solution's transform (`matrix`), a distinct colour per
+        fragment, and its fracture lines as line primitives. Excluded fragments are left out.
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The scene, immutable, with a strong ETag.
+          headers:
+            ETag:
+              schema: { type: string }
+          content:
+            model/gltf-binary:
+              schema: { type: string, format: binary }
+        '304': { description: Not modified. }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        '409': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+  /healthz:
+    get:
+      tags: [operations]
+      operationId: healthz
+      summary: Liveness
+      security: []
+      responses:
+        '200':
+          description: Alive.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Status' }
+  /readyz:
+    get:
+      tags: [operations]
+      operationId: readyz
+      summary: Readiness (store reachable, not shutting down)
+      security: []
+      responses:
+        '200':
+          description: Ready.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Status' }
+        '503': { $ref: '#/components/responses/Busy' }
+  /metrics:
+    get:
+      tags: [operations]
+      operationId: metrics
+      summary: Prometheus metrics
+      security: []
+      responses:
+        '200':
+          description: Text exposition format.
+          content:
+            text/plain:
+              schema: { type: string }
+        default: { $ref: '#/components/responses/Problem' }
+  /openapi.yaml:
+    get:
+      tags: [operations]
+      operationId: openapi
+      summary: This document
+      security: []
+      responses:
+        '200':
+          description: OpenAPI 3.1.
+          content:
+            application/yaml:
+              schema: { type: string }
+components:
+  securitySchemes:
+    bearer:
+      type: http
+      scheme: bearer
+      description: An API key bound to a tenant (production mode).
+  parameters:
+    Id:
+      name: id
+      in: path
+      required: true
+      schema: { type: string }
+    IfNoneMatch:
+      name: If-None-Match
+      in: header
+      required: false
+      schema: { type: string }
+  responses:
+    Problem:
+      description: A problem document.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+    Unauthorized:
+      description: Missing or unknown API key.
+      headers:
+        WWW-Authenticate:
+          schema: { type: string }
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+    InvalidCase:
+      description: The case is not valid (`urn:boneset:problem:invalid-case`), or a limit is exceeded.
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/CaseProblem' }
+    Busy:
+      description: Over a bound; retry after `Retry-After` seconds.
+      headers:
+        Retry-After:
+          schema: { type: integer }
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+  schemas:
+    Problem:
+      type: object
+      description: RFC 9457 problem document.
+      required: [type, title, status, detail]
+      properties:
+        type: { type: string, description: 'urn:boneset:problem:<slug>' }
+        title: { type: string }
+        status: { type: integer }
+        detail: { type: string }
+        field: { type: string, description: The request field at fault. }
+        limit: {}
+      additionalProperties: true
+    CaseProblem:
+      allOf:
+        - $ref: '#/components/schemas/Problem'
+        - type: object
+          properties:
+            fault: { type: string, description: 'Stable code of the fault (e.g. `missing_mesh`, `bad_mesh`, `non_finite`, `too_few_points`).' }
+            fragment: { type: string }
+            part: { type: string, description: The multipart part (mesh file name, or `manifest`). }
+            path: { type: string, description: JSON path in case.json. }
+            mesh_fault: { type: string }
+    Status:
+      type: object
+      required: [status]
+      properties:
+        status: { type: string }
+    Case:
+      type: object
+      required: [id, created_at, fragments, parameters, files, links]
+      properties:
+        id: { type: string }
+        created_at: { type: string, format: date-time }
+        fragments: { type: array, items: { type: string } }
+        parameters: { type: object }
+        files:
+          type: array
+          items:
+            type: object
+            required: [name, size, sha256]
+            properties:
+              name: { type: string }
+              size: { type: integer }
+              sha256: { type: string }
+        links: { type: object }
+    CreateJob:
+      type: object
+      required: [case_id]
+      additionalProperties: false
+      properties:
+        case_id: { type: string }
+        parameters:
+          type: object
+          description: Overrides of the method's parameters, on top of the manifest's; unknown keys are an error.
+        webhook:
+          type: object
+          required: [url, secret]
+          additionalProperties: false
+          description: Called once when the job finishes; body `{event, delivery_id, job}`, header `Boneset-Signature` = `sha256=` hex HMAC-SHA256 of the body with `secret`.
+          properties:
+            url: { type: string, format: uri }
+            secret: { type: string, minLength: 16, maxLength: 256 }
+    Job:
+      type: object
+      required: [id, case_id, status, progress, attempt, parameters, created_at, links]
+      properties:
+        id: { type: string }
+        case_id: { type: string }
+        status: { type: string, enum: [queued, running, succeeded, failed, canceled] }
+        progress: { type: number, minimum: 0, maximum: 1 }
+        stage: { type: [string, 'null'] }
+        attempt: { type: integer, description: Runs started so far (a job interrupted by a crash runs again). }
+        cancel_requested: { type: boolean }
+        parameters: { type: object }
+        created_at: { type: string, format: date-time }
+        started_at: { type: [string, 'null'], format: date-time }
+        finished_at: { type: [string, 'null'], format: date-time }
+        error:
+          description: Problem document of a failed job.
+          oneOf:
+            - type: 'null'
+            - $ref: '#/components/schemas/Problem'
+        webhook:
+          type: object
+          properties:
+            url: { type: string }
+        links: { type: object }
+    Matrix4:
+      type: array
+      minItems: 4
+      maxItems: 4
+      items:
+        type: array
+        minItems: 4
+        maxItems: 4
+        items: { type: number }
+    Result:
+      type: object
+      description: The result document (`boneset-result/1`, see case-format.md).
+      required: [format, case_id, reference_fragment, excluded_fragments, warnings, solutions, stats]
+      properties:
+        format: { const: boneset-result/1 }
+        case_id: { type: string }
+        reference_fragment: { type: string }
+        excluded_fragments:
+          type: array
+          items:
+            type: object
+            required: [id, reason]
+            properties:
+              id: { type: string }
+              reason: { type: string }
+        warnings:
+          type: array
+          items: { $ref: '#/components/schemas/Warning' }
+        solutions:
+          type: array
+          items:
+            type: object
+            required: [rank, frem, transforms, merge_tree, warnings]
+            properties:
+              rank: { type: integer, minimum: 1 }
+              frem: { type: number }
+              transforms:
+                type: object
+                additionalProperties: { $ref: '#/components/schemas/Matrix4' }
+              merge_tree: { type: string }
+              warnings:
+                type: array
+                items: { $ref: '#/components/schemas/Warning' }
+              confidence: { type: number }
+              unmatched_line_mm:
+                type: object
+                additionalProperties: { type: number }
+        stats: { type: object }
+    Warning:
+      type: object
+      required: [code, message]
+      properties:
+        code: { type: string }
+        message: { type: string }

@@ -1,0 +1,274 @@
+//! `POST /v1/cases` (multipart upload, validated completely before anything is stored),
+//! `GET` and `DELETE /v1/cases/{id}`.
+
+use super::auth::Caller;
+use super::extract::ApiPath;
+use super::AppState;
+use crate::problem::Problem;
+use crate::store::{CaseBytes, CaseFile, CaseRecord, Deleted};
+use crate::util::{new_id, now_ms, rfc3339, sha256_hex};
+use axum::extract::multipart::MultipartError;
+use axum::extract::{FromRequest, Multipart, Request, State};
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use boneset_engine::Case;
+use boneset_io::CaseError;
+use serde_json::{json, Value};
+use std::collections::BTreeMap;
+
+/// The multipart part that carries `case.json`.
+pub const MANIFEST_PART: &str = "manifest";
+
+/// The problem document of a rejected case: `invalid-case` naming the fault (the stable
+/// code of `boneset-io`), and the fragment, the part and the manifest path when known.
+pub fn case_problem(e: &CaseError) -> Problem {
+    if e.is_server_fault() {
+        tracing::error!(error = %e, "case limits are misconfigured");
+        return Problem::internal();
+    }
+    let status = match e.limit() {
+        Some(("max_mesh_bytes" | "max_manifest_bytes", _)) => StatusCode::PAYLOAD_TOO_LARGE,
+        _ => StatusCode::UNPROCESSABLE_ENTITY,
+    };
+    let mut p = Problem::new(
+        status,
+        "invalid-case",
+        "The case is not valid",
+        e.to_string(),
+    )
+    .with("fault", e.kind());
+    if let Some(f) = e.fragment() {
+        p = p.with("fragment", f);
+    }
+    if let Some(part) = e.part() {
+        p = p.with("part", part);
+    } else if e.path().is_some() {
+        p = p.with("part", MANIFEST_PART);
+    }
+    if let Some(path) = e.path().filter(|p| !p.is_empty()) {
+        p = p.with("path", path);
+    }
+    if let Some(m) = e.mesh_error() {
+        p = p.with("mesh_fault", m.kind.code());
+    }
+    if let Some((limit, max)) = e.limit() {
+        p = p.with("limit", json!({ "name": limit, "max": max }));
+    }
+    p
+}
+
+/// Parse and validate a case's bytes (CPU work: call it off the async threads).
+pub fn build(bytes: &CaseBytes, limits: &boneset_io::Limits) -> Result<Case, Problem> {
+    boneset_io::build_case(&bytes.manifest, &bytes.files, limits)
+        .map(|l| l.case)
+        .map_err(|e| case_problem(&e))
+}
+
+fn upload_problem(fault: &str, part: Option<&str>, detail: String) -> Problem {
+    let mut p = Problem::new(
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "invalid-case",
+        "The case is not valid",
+        detail,
+    )
+    .with("fault", fault);
+    if let Some(part) = part {
+        p = p.with("part", part);
+    }
+    p
+}
+
+fn multipart_problem(e: MultipartError, limit: usize) -> Problem {
+    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        Problem::too_large(limit)
+    } else {
+        Problem::bad_request(format!(
+            "the multipart body could not be read: {}",
+            e.body_text()
+        ))
+    }
+}
+
+/// Read every part into memory (bounded by the body limit), refusing malformed uploads.
+async fn read_parts(req: Request, st: &AppState) -> Result<CaseBytes, Problem> {
+    let limit = st.cfg.args.max_body_bytes;
+    if let Some(len) = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok())
+    {
+        if len > limit as u64 {
+            return Err(Problem::too_large(limit));
+        }
+    }
+    let mut mp = Multipart::from_request(req, st).await.map_err(|rej| {
+        if rej.status() == StatusCode::UNSUPPORTED_MEDIA_TYPE || rej.status() == StatusCode::BAD_REQUEST {
+            Problem::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported-media-type",
+                "Unsupported media type",
+                "upload a case as multipart/form-data: a part `manifest` (case.json) and one part per mesh, named by its file name",
+            )
+        } else {
+            Problem::bad_request(rej.body_text())
+        }
+    })?;
+    let mut manifest = None;
+    let mut files = BTreeMap::new();
+    while let Some(field) = mp
+        .next_field()
+        .await
+        .map_err(|e| multipart_problem(e, limit))?
+    {
+        let Some(name) = field.name().map(str::to_string).filter(|n| !n.is_empty()) else {
+            return Err(upload_problem(
+                "unnamed_part",
+                None,
+                "every part needs a name: `manifest` or the mesh's file name".into(),
+            ));
+        };
+        let data = field
+            .bytes()
+            .await
+            .map_err(|e| multipart_problem(e, limit))?;
+        if name == MANIFEST_PART {
+            if manifest.replace(data.to_vec()).is_some() {
+                return Err(upload_problem(
+                    "duplicate_part",
+                    Some(&name),
+                    "the part `manifest` was sent twice".into(),
+                ));
+            }
+            continue;
+        }
+        if let Err(why) = boneset_io::check_mesh_name(&name) {
+            return Err(upload_problem(
+                "bad_part_name",
+                Some(&name),
+                format!("part `{}`: {why}", name.escape_debug()),
+            ));
+        }
+        if files.insert(name.clone(), data.to_vec()).is_some() {
+            return Err(upload_problem(
+                "duplicate_part",
+                Some(&name),
+                format!("the part `{name}` was sent twice"),
+            ));
+        }
+    }
+    let manifest = manifest.ok_or_else(|| {
+        upload_problem(
+            "missing_manifest",
+            Some(MANIFEST_PART),
+            "no part `manifest`: send case.json in a part named `manifest`".into(),
+        )
+    })?;
+    Ok(CaseBytes { manifest, files })
+}
+
+fn case_document(c: &CaseRecord) -> Value {
+    json!({
+        "id": c.id,
+        "created_at": rfc3339(c.created_at),
+        "fragments": c.fragments,
+        "parameters": c.parameters,
+        "files": c.files.iter().map(|f| json!({"name": f.name, "size": f.size, "sha256": f.sha256})).collect::<Vec<_>>(),
+        "links": { "self": format!("/v1/cases/{}", c.id), "jobs": "/v1/jobs" },
+    })
+}
+
+/// `POST /v1/cases`: validate the whole case, then store it; `201` with the case.
+pub async fn upload(
+    State(st): State<AppState>,
+    caller: Caller,
+    req: Request,
+) -> Result<Response, Problem> {
+    let bytes = read_parts(req, &st).await?;
+    let limits = st.cfg.limits;
+    let (bytes, built) = tokio::task::spawn_blocking(move || {
+        let r = build(&bytes, &limits);
+        (bytes, r)
+    })
+    .await
+    .map_err(|e| {
+        tracing::error!(error = %e, "case validation task failed");
+        Problem::internal()
+    })?;
+    let case = built.map_err(|p| {
+        tracing::info!(
+            fault = p
+                .extensions
+                .get("fault")
+                .and_then(|v| v.as_str())
+                .unwrap_or(""),
+            "case rejected"
+        );
+        p
+    })?;
+    let manifest_json: Value = serde_json::from_slice(&bytes.manifest).unwrap_or(Value::Null);
+    let file = |name: &str, b: &[u8]| CaseFile {
+        name: name.to_string(),
+        sha256: sha256_hex(b),
+        size: b.len() as u64,
+    };
+    let record = CaseRecord {
+        id: new_id("case"),
+        tenant: caller.tenant.clone(),
+        created_at: now_ms(),
+        fragments: case.fragments.iter().map(|f| f.id.clone()).collect(),
+        parameters: manifest_json
+            .get("parameters")
+            .cloned()
+            .unwrap_or_else(|| json!({})),
+        manifest: file(MANIFEST_PART, &bytes.manifest),
+        files: bytes.files.iter().map(|(n, b)| file(n, b)).collect(),
+    };
+    st.rt.store.put_case(record.clone(), bytes).await?;
+    tracing::info!(target: "audit", action = "case.create", case_id = %record.id, tenant = %caller.tenant, fragments = record.fragments.len(), "case stored");
+    let loc = format!("/v1/cases/{}", record.id);
+    Ok((
+        StatusCode::CREATED,
+        [(header::LOCATION, loc)],
+        Json(case_document(&record)),
+    )
+        .into_response())
+}
+
+/// `GET /v1/cases/{id}`.
+pub async fn get(
+    State(st): State<AppState>,
+    caller: Caller,
+    ApiPath(id): ApiPath<String>,
+) -> Result<Json<Value>, Problem> {
+    let c = st
+        .rt
+        .store
+        .get_case(&caller.tenant, &id)
+        .await?
+        .ok_or_else(|| Problem::not_found("case", &id))?;
+    Ok(Json(case_document(&c)))
+}
+
+/// `DELETE /v1/cases/{id}`: the case, its files and its finished jobs; `409` while a job of
+/// it is queued or running.
+pub async fn delete(
+    State(st): State<AppState>,
+    caller: Caller,
+    ApiPath(id): ApiPath<String>,
+) -> Result<StatusCode, Problem> {
+    match st.rt.store.delete_case(&caller.tenant, &id).await? {
+        Deleted::Yes => {
+            tracing::info!(target: "audit", action = "case.delete", case_id = %id, tenant = %caller.tenant, "case deleted");
+            Ok(StatusCode::NO_CONTENT)
+        }
+        Deleted::NotFound => Err(Problem::not_found("case", &id)),
+        Deleted::InUse => Err(Problem::new(
+            StatusCode::CONFLICT,
+            "case-in-use",
+            "The case is in use",
+            format!("case `{id}` has queued or running jobs; cancel them first"),
+        )),
+    }
+}

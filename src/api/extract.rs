@@ -1,0 +1,70 @@
+//! axum's extractors wrapped so that their rejections are problem documents.
+
+use crate::problem::Problem;
+use axum::extract::rejection::{JsonRejection, PathRejection};
+use axum::extract::{FromRequest, FromRequestParts, Request};
+use axum::http::request::Parts;
+use axum::http::StatusCode;
+use serde::de::DeserializeOwned;
+
+/// `axum::Json` with problem-document rejections.
+pub struct ApiJson<T>(pub T);
+
+impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
+    type Rejection = Problem;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, Problem> {
+        match axum::Json::<T>::from_request(req, state).await {
+            Ok(axum::Json(v)) => Ok(ApiJson(v)),
+            Err(rej) => Err(json_problem(rej)),
+        }
+    }
+}
+
+fn json_problem(rej: JsonRejection) -> Problem {
+    let status = rej.status();
+    let text = rej.body_text();
+    match status {
+        StatusCode::UNSUPPORTED_MEDIA_TYPE => Problem::new(
+            status,
+            "unsupported-media-type",
+            "Unsupported media type",
+            "send the body as JSON with `Content-Type: application/json`",
+        ),
+        StatusCode::PAYLOAD_TOO_LARGE => {
+            Problem::new(status, "payload-too-large", "Request body too large", text)
+        }
+        StatusCode::UNPROCESSABLE_ENTITY => Problem::new(
+            status,
+            "validation-failed",
+            "A value in the request is not acceptable",
+            text.replace(
+                "Failed to deserialize the JSON body into the target type: ",
+                "",
+            ),
+        ),
+        _ => Problem::bad_request(text),
+    }
+}
+
+/// `axum::extract::Path` with problem-document rejections.
+pub struct ApiPath<T>(pub T);
+
+impl<S: Send + Sync, T: DeserializeOwned + Send> FromRequestParts<S> for ApiPath<T> {
+    type Rejection = Problem;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Problem> {
+        match axum::extract::Path::<T>::from_request_parts(parts, state).await {
+            Ok(axum::extract::Path(v)) => Ok(ApiPath(v)),
+            Err(rej) => Err(path_problem(rej)),
+        }
+    }
+}
+
+fn path_problem(rej: PathRejection) -> Problem {
+    if rej.status().is_server_error() {
+        tracing::error!(error = %rej.body_text(), "path extraction failed");
+        return Problem::internal();
+    }
+    Problem::bad_request(format!("invalid path: {}", rej.body_text()))
+}

@@ -1,0 +1,250 @@
+//! `POST /v1/jobs`, `GET`/`DELETE /v1/jobs/{id}`, `POST /v1/jobs/{id}/cancel`.
+
+use super::auth::Caller;
+use super::extract::{ApiJson, ApiPath};
+use super::AppState;
+use crate::jobs::doc::job_document;
+use crate::jobs::hub::StopReason;
+use crate::jobs::webhook::check_url;
+use crate::problem::Problem;
+use crate::store::{
+    CancelOutcome, CreateJob, Deleted, JobRecord, NewJob, QueueLimits, WebhookSpec,
+};
+use crate::util::{new_id, sha256_hex};
+use axum::extract::State;
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use boneset_engine::Params;
+use serde::Deserialize;
+use serde_json::Value;
+
+/// The body of `POST /v1/jobs`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CreateJobBody {
+    /// The case to reconstruct.
+    pub case_id: String,
+    /// Parameter overrides on top of the manifest's.
+    #[serde(default)]
+    pub parameters: Option<Value>,
+    /// Optional completion webhook.
+    #[serde(default)]
+    pub webhook: Option<WebhookBody>,
+}
+
+/// A webhook as requested.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WebhookBody {
+    /// http(s) URL to POST to.
+    pub url: String,
+    /// HMAC-SHA256 key, 16-256 characters.
+    pub secret: String,
+}
+
+/// Seconds a poller should wait before asking again about an unfinished job.
+pub const POLL_AFTER_S: u64 = 1;
+
+fn job_response(status: StatusCode, job: &JobRecord, location: bool) -> Response {
+    let mut res = (status, Json(job_document(job))).into_response();
+    let h = res.headers_mut();
+    if location {
+        h.insert(
+            header::LOCATION,
+            HeaderValue::from_str(&format!("/v1/jobs/{}", job.id)).expect("ids are ASCII"),
+        );
+    }
+    if !job.status.is_terminal() {
+        h.insert(header::RETRY_AFTER, HeaderValue::from(POLL_AFTER_S));
+    }
+    res
+}
+
+fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, Problem> {
+    let Some(v) = headers.get("idempotency-key") else {
+        return Ok(None);
+    };
+    let k = v.to_str().ok().map(str::trim).unwrap_or("");
+    if k.is_empty() || k.len() > 255 || !k.bytes().all(|b| (0x21..0x7f).contains(&b)) {
+        return Err(Problem::bad_request(
+            "`Idempotency-Key` must be 1-255 visible ASCII characters",
+        ));
+    }
+    Ok(Some(k.to_string()))
+}
+
+/// `POST /v1/jobs`: `202` with `Location`; the same `Idempotency-Key` and body replays it.
+pub async fn create(
+    State(st): State<AppState>,
+    caller: Caller,
+    headers: HeaderMap,
+    ApiJson(body): ApiJson<Value>,
+) -> Result<Response, Problem> {
+    let key = idempotency_key(&headers)?;
+    // Hash of the parsed body: the same JSON with other whitespace or key order is the same
+    // request (serde_json's map is ordered).
+    let request_hash = sha256_hex(body.to_string().as_bytes());
+    let req: CreateJobBody =
+        serde_json::from_value(body).map_err(|e| Problem::invalid("body", e.to_string()))?;
+    let parameters = req.parameters.unwrap_or_else(|| serde_json::json!({}));
+    if !parameters.is_object() {
+        return Err(Problem::invalid(
+            "parameters",
+            "`parameters` must be a JSON object",
+        ));
+    }
+    if let Some(w) = &req.webhook {
+        check_url(&w.url, st.cfg.args.webhook_allow_private)
+            .map_err(|why| Problem::invalid("webhook.url", format!("webhook url {why}")))?;
+        if !(16..=256).contains(&w.secret.chars().count()) {
+            return Err(Problem::invalid(
+                "webhook.secret",
+                "webhook secret must be 16-256 characters",
+            ));
+        }
+    }
+    let case = st
+        .rt
+        .store
+        .get_case(&caller.tenant, &req.case_id)
+        .await?
+        .ok_or_else(|| {
+            Problem::invalid(
+                "case_id",
+                format!(
+                    "no case with id `{}`; upload it first with POST /v1/cases",
+                    req.case_id
+                ),
+            )
+        })?;
+    Params::default()
+        .with_overrides(&case.parameters)
+        .and_then(|p| p.with_overrides(&parameters))
+        .map_err(|e| Problem::invalid("parameters", e))?;
+    let job = NewJob {
+        id: new_id("job"),
+        tenant: caller.tenant.clone(),
+        case_id: req.case_id.clone(),
+        parameters,
+        webhook: req.webhook.map(|w| WebhookSpec {
+            url: w.url,
+            secret: w.secret,
+        }),
+        idempotency: key.map(|k| (k, request_hash)),
+    };
+    let limits = QueueLimits {
+        max_queued: st.cfg.args.max_queued,
+        max_queued_per_tenant: st.cfg.args.max_queued_per_tenant,
+    };
+    match st.rt.store.create_job(job, limits).await? {
+        CreateJob::Created(j) => {
+            tracing::info!(target: "audit", action = "job.create", job_id = %j.id, case_id = %j.case_id, tenant = %caller.tenant, "job queued");
+            st.rt.wake();
+            Ok(job_response(StatusCode::ACCEPTED, &j, true))
+        }
+        CreateJob::Replayed(j) => {
+            let mut res = job_response(StatusCode::ACCEPTED, &j, true);
+            res.headers_mut().insert("idempotent-replayed", HeaderValue::from_static("true"));
+            Ok(res)
+        }
+        CreateJob::KeyReused => Err(Problem::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "idempotency-key-reused",
+            "Idempotency key reused",
+            "this Idempotency-Key was used with a different request body; use a new key for a new request",
+        )),
+        CreateJob::CaseNotFound => Err(Problem::invalid("case_id", format!("no case with id `{}`", req.case_id))),
+        CreateJob::QueueFull => Err(Problem::unavailable(
+            "queue-full",
+            format!("the job queue is full ({} queued jobs); retry later", st.cfg.args.max_queued),
+            10,
+        )),
+        CreateJob::TenantQueueFull => Err(Problem::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "tenant-queue-full",
+            "Too many queued jobs",
+            format!("you have {} queued jobs, the most allowed; wait for some to finish", st.cfg.args.max_queued_per_tenant),
+        )
+        .retry_after(10)),
+    }
+}
+
+/// `GET /v1/jobs/{id}`, with `Retry-After` while the job is not finished.
+pub async fn get(
+    State(st): State<AppState>,
+    caller: Caller,
+    ApiPath(id): ApiPath<String>,
+) -> Result<Response, Problem> {
+    let mut job = st
+        .rt
+        .store
+        .get_job(&caller.tenant, &id)
+        .await?
+        .ok_or_else(|| Problem::not_found("job", &id))?;
+    // Fresher progress than the last heartbeat when the job runs here.
+    if let (false, Some(step)) = (
+        job.status.is_terminal(),
+        st.rt.hub.get(&id).and_then(|c| c.last_step()),
+    ) {
+        if step.progress > job.progress {
+            job.progress = step.progress;
+            job.stage = Some(step.stage.to_string());
+        }
+    }
+    Ok(job_response(StatusCode::OK, &job, false))
+}
+
+/// `POST /v1/jobs/{id}/cancel`: a queued job is canceled at once, a running one at the
+/// engine's next checkpoint; `202` with the job.
+pub async fn cancel(
+    State(st): State<AppState>,
+    caller: Caller,
+    ApiPath(id): ApiPath<String>,
+) -> Result<Response, Problem> {
+    let out = st.rt.store.request_cancel(&caller.tenant, &id).await?;
+    let job = match out {
+        CancelOutcome::NotFound => return Err(Problem::not_found("job", &id)),
+        CancelOutcome::AlreadyFinished(j) => {
+            return Err(Problem::new(
+                StatusCode::CONFLICT,
+                "job-finished",
+                "The job has already finished",
+                format!(
+                    "job `{id}` is {}; there is nothing to cancel",
+                    j.status.as_str()
+                ),
+            ))
+        }
+        CancelOutcome::Canceled(j) => j,
+        CancelOutcome::Requested(j) => {
+            if let Some(ch) = st.rt.hub.get(&id) {
+                ch.stop(StopReason::Client);
+            }
+            j
+        }
+    };
+    tracing::info!(target: "audit", action = "job.cancel", job_id = %id, tenant = %caller.tenant, "job cancel requested");
+    Ok(job_response(StatusCode::ACCEPTED, &job, true))
+}
+
+/// `DELETE /v1/jobs/{id}`: a finished job and its result; `409` while queued or running.
+pub async fn delete(
+    State(st): State<AppState>,
+    caller: Caller,
+    ApiPath(id): ApiPath<String>,
+) -> Result<StatusCode, Problem> {
+    match st.rt.store.delete_job(&caller.tenant, &id).await? {
+        Deleted::Yes => {
+            tracing::info!(target: "audit", action = "job.delete", job_id = %id, tenant = %caller.tenant, "job deleted");
+            Ok(StatusCode::NO_CONTENT)
+        }
+        Deleted::NotFound => Err(Problem::not_found("job", &id)),
+        Deleted::InUse => Err(Problem::new(
+            StatusCode::CONFLICT,
+            "job-not-finished",
+            "The job has not finished",
+            format!("job `{id}` is still queued or running; cancel it first"),
+        )),
+    }
+}

@@ -1,0 +1,54 @@
+//! Fault injection at named points, for the failure tests (`BONESET_FAILPOINT`, a hidden
+//! setting). Each point is one `if` on a value parsed at start-up; without the setting they
+//! cost nothing.
+//!
+//! - `abort_after_claim`: the process dies (as with `kill -9`) right after claiming a job;
+//! - `abort_before_finish`: the process dies after the engine returned, before the result
+//!   is written;
+//! - `panic_in_engine`: the engine's thread panics (the panic must be caught);
+//! - `delay_engine=MS`: the run waits MS ms before the engine, honouring cancellation like
+//!   an engine checkpoint (for cancel and shutdown tests that need a run to last).
+
+/// The configured fault, if any.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Failpoint {
+    /// No fault.
+    #[default]
+    None,
+    /// Abort after a claim.
+    AbortAfterClaim,
+    /// Abort before writing the outcome.
+    AbortBeforeFinish,
+    /// Panic on the engine's thread.
+    PanicInEngine,
+    /// Delay the engine by this many ms.
+    DelayEngine(u64),
+}
+
+impl Failpoint {
+    /// Parse `NAME` or `NAME=ARG`.
+    pub fn parse(s: Option<&str>) -> Result<Failpoint, String> {
+        let Some(s) = s.map(str::trim).filter(|s| !s.is_empty()) else {
+            return Ok(Failpoint::None);
+        };
+        let (name, arg) = s.split_once('=').unwrap_or((s, ""));
+        Ok(match name {
+            "abort_after_claim" => Failpoint::AbortAfterClaim,
+            "abort_before_finish" => Failpoint::AbortBeforeFinish,
+            "panic_in_engine" => Failpoint::PanicInEngine,
+            "delay_engine" => Failpoint::DelayEngine(
+                arg.parse()
+                    .map_err(|_| format!("failpoint delay_engine needs ms, got `{arg}`"))?,
+            ),
+            _ => return Err(format!("unknown failpoint `{name}`")),
+        })
+    }
+
+    /// Die like `kill -9` if this is the configured point.
+    pub fn abort_if(self, point: Failpoint) {
+        if self == point {
+            tracing::warn!(failpoint = ?point, "failpoint: aborting the process");
+            std::process::abort();
+        }
+    }
+}
