@@ -145,8 +145,9 @@ pub enum CaseError {
 
     /// A key the format does not define.
     #[error(
-        "case.json{}: unknown key `{key}`; allowed keys here: {}",
+        "case.json{}: {}unknown key `{key}`; allowed keys here: {}",
         at(path),
+        frag(fragment),
         expected.join(", ")
     )]
     UnknownKey {
@@ -161,7 +162,11 @@ pub enum CaseError {
     },
 
     /// A required key is absent.
-    #[error("case.json{}: missing required key `{key}`", at(path))]
+    #[error(
+        "case.json{}: {}missing required key `{key}`",
+        at(path),
+        frag(fragment)
+    )]
     MissingField {
         /// JSON path of the object that lacks the key.
         path: String,
@@ -172,7 +177,11 @@ pub enum CaseError {
     },
 
     /// A value of the wrong type or outside the allowed values.
-    #[error("case.json{}: expected {expected}, found {found}", at(path))]
+    #[error(
+        "case.json{}: {}expected {expected}, found {found}",
+        at(path),
+        frag(fragment)
+    )]
     BadValue {
         /// JSON path of the value.
         path: String,
@@ -238,7 +247,7 @@ pub enum CaseError {
     },
 
     /// A mesh name that is not a plain file name with a supported extension.
-    #[error("case.json{}: mesh name {found} {reason}", at(path))]
+    #[error("case.json{}: {}mesh name {found} {reason}", at(path), frag(fragment))]
     BadMeshName {
         /// JSON path of the mesh name.
         path: String,

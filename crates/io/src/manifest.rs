@@ -209,6 +209,8 @@ pub fn parse_manifest(bytes: &[u8], limits: &Limits) -> Result<Manifest, CaseErr
             place: String::new(),
         });
     }
+    // Editors on Windows like to prepend a BOM; it is not JSON but harmless.
+    let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes);
     let ctx = Ctx {
         limits,
         failure: RefCell::new(None),
