@@ -2,7 +2,7 @@
 //! (the HTTP upload) or from a case directory (the command line), and writing case directories.
 
 use crate::error::{limit_detail, CaseError, LIMIT_ADVICE_CASE};
-use crate::limits::Limits;
+use crate::limits::{LimitName, Limits};
 use crate::manifest::{parse_manifest, write_manifest, Manifest, MANIFEST_FILE};
 use crate::mesh::read_mesh;
 use boneset_engine::{Case, FractureLineInput, Fragment, Mesh};
@@ -72,11 +72,11 @@ pub fn load_case_dir(dir: &Path, limits: &Limits) -> Result<LoadedCase, CaseErro
             }
             ReadError::Io(e) => io_error(&manifest_path, &e),
             ReadError::TooLarge(len) => CaseError::LimitExceeded {
-                limit: "max_manifest_bytes",
+                limit: LimitName::MaxManifestBytes,
                 max: limits.max_manifest_bytes,
                 detail: limit_detail(
                     format!("a manifest of {len} bytes"),
-                    "max_manifest_bytes",
+                    LimitName::MaxManifestBytes,
                     limits.max_manifest_bytes,
                     LIMIT_ADVICE_CASE,
                 ),
@@ -107,11 +107,11 @@ pub fn load_case_dir(dir: &Path, limits: &Limits) -> Result<LoadedCase, CaseErro
                 }
                 ReadError::Io(e) => io_error(&path, &e),
                 ReadError::TooLarge(len) => CaseError::LimitExceeded {
-                    limit: "max_mesh_bytes",
+                    limit: LimitName::MaxMeshBytes,
                     max: limits.max_mesh_bytes,
                     detail: limit_detail(
                         format!("a file of {len} bytes"),
-                        "max_mesh_bytes",
+                        LimitName::MaxMeshBytes,
                         limits.max_mesh_bytes,
                         crate::error::LIMIT_ADVICE_MESH,
                     ),
@@ -252,11 +252,11 @@ fn assemble<'m>(
         total_triangles += mesh.triangles.len();
         if total_triangles > limits.max_total_triangles {
             return Err(CaseError::LimitExceeded {
-                limit: "max_total_triangles",
+                limit: LimitName::MaxTotalTriangles,
                 max: limits.max_total_triangles as u64,
                 detail: limit_detail(
                     format!("{total_triangles} triangles up to this fragment"),
-                    "max_total_triangles",
+                    LimitName::MaxTotalTriangles,
                     limits.max_total_triangles as u64,
                     crate::error::LIMIT_ADVICE_MESH,
                 ),

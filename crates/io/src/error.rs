@@ -4,7 +4,7 @@
 //! layer can build RFC 9457 problem documents without parsing messages; the `Display` text is
 //! the `detail` a person reads and says what to do.
 
-use crate::limits::BadLimits;
+use crate::limits::{BadLimits, LimitName};
 use std::fmt;
 
 /// Where in a mesh file a problem is.
@@ -53,7 +53,7 @@ pub enum MeshErrorKind {
     /// A [`crate::Limits`] bound is exceeded.
     LimitExceeded {
         /// The [`crate::Limits`] field.
-        limit: &'static str,
+        limit: LimitName,
         /// Its value.
         max: u64,
     },
@@ -318,7 +318,7 @@ pub enum CaseError {
     #[error("{}{detail}", where_limit(fragment, part, place))]
     LimitExceeded {
         /// The [`crate::Limits`] field.
-        limit: &'static str,
+        limit: LimitName,
         /// Its value.
         max: u64,
         /// What was found, the limit and what to do.
@@ -432,7 +432,7 @@ fn where_limit(fragment: &Option<String>, part: &Option<String>, place: &str) ->
 /// The sentence of a limit violation: what was found, the limit, what to do.
 pub(crate) fn limit_detail(
     found: impl fmt::Display,
-    limit: &str,
+    limit: LimitName,
     max: u64,
     advice: &str,
 ) -> String {
@@ -542,7 +542,7 @@ impl CaseError {
     /// The exceeded limit and its value, for [`CaseError::LimitExceeded`].
     pub fn limit(&self) -> Option<(&'static str, u64)> {
         match self {
-            CaseError::LimitExceeded { limit, max, .. } => Some((limit, *max)),
+            CaseError::LimitExceeded { limit, max, .. } => Some((limit.as_str(), *max)),
             _ => None,
         }
     }

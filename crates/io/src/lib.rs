@@ -11,6 +11,8 @@
 //! readers alone) with a stable code, the fragment, the file and the place, for RFC 9457
 //! problem documents. Nothing here panics on any input.
 
+#![warn(missing_docs)]
+
 mod case;
 mod error;
 mod limits;
@@ -23,7 +25,7 @@ pub use case::{
     build_case, content_case_id, load_case_dir, write_case_dir, LoadedCase, LINE_TOLERANCE_MM,
 };
 pub use error::{CaseError, MeshError, MeshErrorKind, Place};
-pub use limits::{BadLimits, Limits};
+pub use limits::{BadLimits, LimitName, Limits};
 pub use manifest::{
     check_id, check_mesh_name, parse_manifest, write_manifest, FractureLineSpec, FragmentSpec,
     Manifest, CASE_FORMAT, CASE_UNITS, MANIFEST_FILE, MAX_NAME_CHARS, MESH_EXTENSIONS,

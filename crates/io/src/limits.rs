@@ -43,6 +43,46 @@ impl Default for Limits {
     }
 }
 
+/// The name of one [`Limits`] field, as used in errors and configuration.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum LimitName {
+    /// [`Limits::max_fragments`].
+    MaxFragments,
+    /// [`Limits::max_triangles_per_mesh`].
+    MaxTrianglesPerMesh,
+    /// [`Limits::max_total_triangles`].
+    MaxTotalTriangles,
+    /// [`Limits::max_points_per_line`].
+    MaxPointsPerLine,
+    /// [`Limits::max_total_points`].
+    MaxTotalPoints,
+    /// [`Limits::max_mesh_bytes`].
+    MaxMeshBytes,
+    /// [`Limits::max_manifest_bytes`].
+    MaxManifestBytes,
+}
+
+impl LimitName {
+    /// The field name, e.g. `max_fragments`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LimitName::MaxFragments => "max_fragments",
+            LimitName::MaxTrianglesPerMesh => "max_triangles_per_mesh",
+            LimitName::MaxTotalTriangles => "max_total_triangles",
+            LimitName::MaxPointsPerLine => "max_points_per_line",
+            LimitName::MaxTotalPoints => "max_total_points",
+            LimitName::MaxMeshBytes => "max_mesh_bytes",
+            LimitName::MaxManifestBytes => "max_manifest_bytes",
+        }
+    }
+}
+
+impl std::fmt::Display for LimitName {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// Limits that cannot admit any valid case (a zero bound, or one too large for the engine's
 /// 32-bit vertex indices).
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

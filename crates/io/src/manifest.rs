@@ -6,7 +6,7 @@
 //! enforced while streaming, before a huge manifest is held in memory.
 
 use crate::error::{limit_detail, CaseError, LIMIT_ADVICE_CASE};
-use crate::limits::Limits;
+use crate::limits::{LimitName, Limits};
 use boneset_engine::{Params, Role};
 use serde::de::{self, DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor};
 use serde::{Deserializer, Serialize};
@@ -196,11 +196,11 @@ pub fn parse_manifest(bytes: &[u8], limits: &Limits) -> Result<Manifest, CaseErr
     limits.validate()?;
     if bytes.len() as u64 > limits.max_manifest_bytes {
         return Err(CaseError::LimitExceeded {
-            limit: "max_manifest_bytes",
+            limit: LimitName::MaxManifestBytes,
             max: limits.max_manifest_bytes,
             detail: limit_detail(
                 format!("a manifest of {} bytes", bytes.len()),
-                "max_manifest_bytes",
+                LimitName::MaxManifestBytes,
                 limits.max_manifest_bytes,
                 LIMIT_ADVICE_CASE,
             ),
@@ -289,13 +289,7 @@ impl Ctx<'_> {
         }
     }
 
-    fn limit<E: de::Error>(
-        &self,
-        limit: &'static str,
-        max: usize,
-        found: String,
-        path: String,
-    ) -> E {
+    fn limit<E: de::Error>(&self, limit: LimitName, max: usize, found: String, path: String) -> E {
         self.fail(CaseError::LimitExceeded {
             limit,
             max: max as u64,
@@ -565,7 +559,7 @@ impl<'de> Visitor<'de> for FragmentsSeed<'_, '_> {
                     .is_some()
                 {
                     return Err(ctx.limit(
-                        "max_fragments",
+                        LimitName::MaxFragments,
                         ctx.limits.max_fragments,
                         "more fragments".into(),
                         format!("fragments[{i}]"),
@@ -809,7 +803,7 @@ impl<'de> Visitor<'de> for PointsSeed<'_, '_> {
             ctx.total_points.set(total);
             if raw.count > lim.max_points_per_line {
                 return Err(ctx.limit(
-                    "max_points_per_line",
+                    LimitName::MaxPointsPerLine,
                     lim.max_points_per_line,
                     "more points in one fracture line".into(),
                     path(),
@@ -817,7 +811,7 @@ impl<'de> Visitor<'de> for PointsSeed<'_, '_> {
             }
             if total > lim.max_total_points {
                 return Err(ctx.limit(
-                    "max_total_points",
+                    LimitName::MaxTotalPoints,
                     lim.max_total_points,
                     "more fracture line points in the case".into(),
                     path(),

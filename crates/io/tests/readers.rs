@@ -137,7 +137,7 @@ fn binary_stl_triangle_limit() {
     assert_eq!(
         e.kind,
         MeshErrorKind::LimitExceeded {
-            limit: "max_triangles_per_mesh",
+            limit: boneset_io::LimitName::MaxTrianglesPerMesh,
             max: 1
         }
     );
@@ -515,9 +515,9 @@ fn ply_binary(big: bool) -> Vec<u8> {
             }
         };
     }
-    let verts = [[0., 0., 0.], [10., 0., 0.], [10., 10., 0.], [0., 10., 5.]];
+    let verts: [[f64; 3]; 4] = [[0., 0., 0.], [10., 0., 0.], [10., 10., 0.], [0., 10., 5.]];
     for (k, v) in verts.iter().enumerate() {
-        put!(v[0] as f64);
+        put!(v[0]);
         put!(-7i16);
         put!(v[1] as f32);
         put!(k as u16);

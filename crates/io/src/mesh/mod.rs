@@ -9,7 +9,7 @@ mod ply;
 mod stl;
 
 use crate::error::{limit_detail, MeshError, MeshErrorKind, Place, LIMIT_ADVICE_MESH};
-use crate::limits::Limits;
+use crate::limits::{LimitName, Limits};
 use boneset_engine::Mesh;
 use nalgebra::Point3;
 use std::collections::HashMap;
@@ -79,7 +79,7 @@ pub fn read_mesh(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, Mesh
             file,
             Place::File,
             format!("a file of {} bytes", bytes.len()),
-            "max_mesh_bytes",
+            LimitName::MaxMeshBytes,
             limits.max_mesh_bytes,
         ));
     }
@@ -111,7 +111,7 @@ pub fn read_mesh_file(path: &Path, limits: &Limits) -> Result<Mesh, MeshError> {
             &name,
             Place::File,
             format!("a file of {len} bytes"),
-            "max_mesh_bytes",
+            LimitName::MaxMeshBytes,
             limits.max_mesh_bytes,
         ),
     })?;
@@ -204,7 +204,7 @@ pub(crate) fn limit_error(
     file: &str,
     place: Place,
     found: impl std::fmt::Display,
-    limit: &'static str,
+    limit: LimitName,
     max: u64,
 ) -> MeshError {
     MeshError::new(

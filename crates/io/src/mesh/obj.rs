@@ -3,7 +3,7 @@
 
 use super::{check_coord, limit_error, line_text, parse_number, shorten, Lines};
 use crate::error::{MeshError, MeshErrorKind, Place};
-use crate::limits::Limits;
+use crate::limits::{LimitName, Limits};
 use boneset_engine::Mesh;
 use nalgebra::Point3;
 
@@ -62,7 +62,7 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, Me
                         file,
                         Place::Line(ln),
                         format!("more than {max_vertices} vertices (3 per allowed triangle)"),
-                        "max_triangles_per_mesh",
+                        LimitName::MaxTrianglesPerMesh,
                         limits.max_triangles_per_mesh as u64,
                     ));
                 }
@@ -121,7 +121,7 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, Me
                                 "more than {} triangles after splitting polygons",
                                 limits.max_triangles_per_mesh
                             ),
-                            "max_triangles_per_mesh",
+                            LimitName::MaxTrianglesPerMesh,
                             limits.max_triangles_per_mesh as u64,
                         ));
                     }

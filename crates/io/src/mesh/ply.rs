@@ -3,7 +3,7 @@
 
 use super::{check_coord, limit_error, line_text, shorten, Lines, MeshFormat};
 use crate::error::{MeshError, MeshErrorKind, Place};
-use crate::limits::Limits;
+use crate::limits::{LimitName, Limits};
 use boneset_engine::Mesh;
 use nalgebra::Point3;
 
@@ -491,7 +491,7 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, Me
             file,
             Place::Line(ve.line),
             format!("{} vertices (more than 3 per allowed triangle)", ve.count),
-            "max_triangles_per_mesh",
+            LimitName::MaxTrianglesPerMesh,
             limits.max_triangles_per_mesh as u64,
         ));
     }
@@ -500,7 +500,7 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, Me
             file,
             Place::Line(fe.line),
             format!("{} faces", fe.count),
-            "max_triangles_per_mesh",
+            LimitName::MaxTrianglesPerMesh,
             limits.max_triangles_per_mesh as u64,
         ));
     }
@@ -624,7 +624,7 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, Me
                                         "more than {} triangles after splitting polygons",
                                         limits.max_triangles_per_mesh
                                     ),
-                                    "max_triangles_per_mesh",
+                                    LimitName::MaxTrianglesPerMesh,
                                     limits.max_triangles_per_mesh as u64,
                                 ));
                             }

@@ -2,7 +2,7 @@
 
 use super::{check_coord, limit_error, line_text, parse_number, shorten, Lines, Welder};
 use crate::error::{MeshError, MeshErrorKind, Place};
-use crate::limits::Limits;
+use crate::limits::{LimitName, Limits};
 use boneset_engine::Mesh;
 
 const AXES: [char; 3] = ['x', 'y', 'z'];
@@ -53,7 +53,7 @@ pub(super) fn read_binary(file: &str, bytes: &[u8], limits: &Limits) -> Result<M
             file,
             Place::Byte(80),
             format!("{n} triangles"),
-            "max_triangles_per_mesh",
+            LimitName::MaxTrianglesPerMesh,
             limits.max_triangles_per_mesh as u64,
         ));
     }
@@ -167,7 +167,7 @@ pub(super) fn read_ascii(file: &str, bytes: &[u8], limits: &Limits) -> Result<Me
                             file,
                             Place::Line(ln),
                             format!("more than {} triangles", limits.max_triangles_per_mesh),
-                            "max_triangles_per_mesh",
+                            LimitName::MaxTrianglesPerMesh,
                             limits.max_triangles_per_mesh as u64,
                         ));
                     }
