@@ -45,27 +45,68 @@ fn soft(d: f64, tau: f64) -> f64 {
 }
 
 /// Nearest line point of any fragment in `others` to the world point `x`: (fragment, world
-/// point, distance).
+/// point, distance). Fragments whose lines are all farther than `bound` are skipped, so the
+/// answer is only guaranteed when the nearest point is within `bound`.
 pub fn nearest_line_point(
     frags: &[PreparedFragment],
     poses: &[Rigid],
     others: Members,
     x: &Point3<f64>,
+    bound: f64,
 ) -> Option<(usize, Point3<f64>, f64)> {
-    let mut best: Option<(usize, Point3<f64>, f64)> = None;
+    nearest_line_point_index(frags, poses, others, x, bound).map(|(g, _, y, d)| (g, y, d))
+}
+
+/// As [`nearest_line_point`], also giving the point's index in the fragment's line points:
+/// (fragment, index, world point, distance).
+pub fn nearest_line_point_index(
+    frags: &[PreparedFragment],
+    poses: &[Rigid],
+    others: Members,
+    x: &Point3<f64>,
+    bound: f64,
+) -> Option<(usize, usize, Point3<f64>, f64)> {
+    let mut best: Option<(usize, usize, Point3<f64>, f64)> = None;
     for g in members_of(others) {
         let local = poses[g].inverse_transform_point(x);
+        let (lo, hi) = &frags[g].line_bounds;
+        let limit = best.map_or(bound, |b| b.3.min(bound));
+        let outside = (0..3).any(|k| local[k] < lo[k] - limit || local[k] > hi[k] + limit);
+        if outside {
+            continue;
+        }
         if let Some((k, d)) = frags[g].line_index.nearest(&local) {
-            if best.is_none_or(|b| d < b.2) {
-                best = Some((g, poses[g] * frags[g].line_points[k], d));
+            if best.is_none_or(|b| d < b.3) {
+                best = Some((g, k, poses[g] * frags[g].line_points[k], d));
             }
         }
     }
     best
 }
 
-/// Contact between the fragments of `a` and those of `b`: line points (both ways) weighted by
-/// how close their nearest partner on the other side is (within `tau` mm), times r_fl.
+/// Whether the outer cortex continues across a contact: the outward normals of the two
+/// fragments at the touching line points point the same way. A fragment turned inside out
+/// (its cortex facing into the bone) can match a line but not this.
+#[inline]
+pub fn normals_agree(
+    frags: &[PreparedFragment],
+    poses: &[Rigid],
+    f: usize,
+    i: usize,
+    g: usize,
+    k: usize,
+) -> bool {
+    let a = poses[f] * frags[f].line_normals[i];
+    let b = poses[g] * frags[g].line_normals[k];
+    a.dot(&b) > NORMAL_AGREEMENT
+}
+
+/// Minimum cosine between the outer normals of two touching line points.
+pub const NORMAL_AGREEMENT: f64 = 0.3;
+
+/// Contact between the fragments of `a` and those of `b`: line points (both ways, every
+/// `step`-th) weighted by how close their nearest partner on the other side is (within `tau`
+/// mm), times r_fl.
 pub fn contact_score(
     frags: &[PreparedFragment],
     poses: &[Rigid],
@@ -73,19 +114,22 @@ pub fn contact_score(
     b: Members,
     tau: f64,
     r_fl: f64,
+    step: usize,
 ) -> f64 {
     let mut s = 0.0;
     for (from, to) in [(a, b), (b, a)] {
         for f in members_of(from) {
-            for p in &frags[f].line_points {
+            for (i, p) in frags[f].line_points.iter().enumerate().step_by(step) {
                 let x = poses[f] * p;
-                if let Some((_, _, d)) = nearest_line_point(frags, poses, to, &x) {
-                    s += soft(d, tau);
+                if let Some((g, k, _, d)) = nearest_line_point_index(frags, poses, to, &x, tau) {
+                    if normals_agree(frags, poses, f, i, g, k) {
+                        s += soft(d, tau);
+                    }
                 }
             }
         }
     }
-    s * r_fl
+    s * r_fl * step as f64
 }
 
 /// Contact of every member's line points with the nearest line of any other member (soft
@@ -101,9 +145,13 @@ pub fn total_contact(
     let mut s = 0.0;
     for f in members_of(members) {
         let others = members & !(1 << f);
-        for p in &frags[f].line_points {
-            if let Some((_, _, d)) = nearest_line_point(frags, poses, others, &(poses[f] * p)) {
-                s += soft(d, tau);
+        for (i, p) in frags[f].line_points.iter().enumerate() {
+            if let Some((g, k, _, d)) =
+                nearest_line_point_index(frags, poses, others, &(poses[f] * p), tau)
+            {
+                if normals_agree(frags, poses, f, i, g, k) {
+                    s += soft(d, tau);
+                }
             }
         }
     }
@@ -118,7 +166,9 @@ pub fn frem(frags: &[PreparedFragment], poses: &[Rigid], members: Members) -> f6
     for f in members_of(members) {
         let others = members & !(1 << f);
         for p in &frags[f].line_points {
-            if let Some((_, _, d)) = nearest_line_point(frags, poses, others, &(poses[f] * p)) {
+            if let Some((_, _, d)) =
+                nearest_line_point(frags, poses, others, &(poses[f] * p), f64::INFINITY)
+            {
                 sum += d;
                 count += 1;
             }
@@ -147,7 +197,7 @@ pub fn unmatched_length(
                 .line_points
                 .iter()
                 .filter(|p| {
-                    nearest_line_point(frags, poses, others, &(poses[f] * *p))
+                    nearest_line_point(frags, poses, others, &(poses[f] * *p), dist)
                         .is_none_or(|(_, _, d)| d > dist)
                 })
                 .count();

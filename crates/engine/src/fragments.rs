@@ -29,8 +29,12 @@ pub struct PreparedFragment {
     pub surface: Surface,
     /// All line points (of every line), for nearest-neighbour queries.
     pub line_points: Vec<Point3<f64>>,
+    /// Outer-cortex normal at each of `line_points`.
+    pub line_normals: Vec<nalgebra::Vector3<f64>>,
     /// Index over `line_points`.
     pub line_index: PointIndex,
+    /// Axis-aligned bounds of `line_points` (min, max), for cheap rejection of far queries.
+    pub line_bounds: (Point3<f64>, Point3<f64>),
     /// Index over the surface samples.
     pub sample_index: PointIndex,
 }
@@ -217,7 +221,18 @@ pub fn prepare(
         .iter()
         .flat_map(|l| l.points.iter().copied())
         .collect();
+    let line_normals = lines
+        .iter()
+        .flat_map(|l| l.outer_normal.iter().copied())
+        .collect();
     let sample_points: Vec<Point3<f64>> = surface.samples.iter().map(|s| s.point).collect();
+    let line_bounds = line_points.iter().fold(
+        (
+            Point3::from([f64::INFINITY; 3]),
+            Point3::from([f64::NEG_INFINITY; 3]),
+        ),
+        |(lo, hi), p| (lo.inf(p), hi.sup(p)),
+    );
     Ok(PreparedFragment {
         case_index,
         id: fragment.id.clone(),
@@ -226,6 +241,8 @@ pub fn prepare(
         lines,
         spaces,
         line_index: PointIndex::new(&line_points),
+        line_normals,
+        line_bounds,
         line_points,
         sample_index: PointIndex::new(&sample_points),
         surface,

@@ -3,7 +3,7 @@
 //! Gauss-Newton, Huber-weighted, trimmed), one fragment held fixed. The matched intervals alone
 //! leave errors several times what the data allow (method-notes.md).
 
-use crate::assembly::{members_of, nearest_line_point, Members};
+use crate::assembly::{members_of, nearest_line_point_index, normals_agree, Members};
 use crate::fragments::PreparedFragment;
 use crate::geometry::Rigid;
 use nalgebra::{DMatrix, DVector, Matrix3, Translation3, UnitQuaternion, Vector3};
@@ -67,12 +67,13 @@ pub fn refine(
         let mut used = 0usize;
         for f in members_of(members) {
             let others = members & !(1 << f);
-            for p in &frags[f].line_points {
+            for (i, p) in frags[f].line_points.iter().enumerate() {
                 let x = poses[f] * p;
-                let Some((o, y, d)) = nearest_line_point(frags, poses, others, &x) else {
+                let Some((o, k, y, d)) = nearest_line_point_index(frags, poses, others, &x, trim)
+                else {
                     continue;
                 };
-                if d > trim {
+                if d > trim || !normals_agree(frags, poses, f, i, o, k) {
                     continue;
                 }
                 let w = huber(d, 0.5);

@@ -33,6 +33,8 @@ const CONTACT_TAU: f64 = 2.0;
 /// In splits where both sides hold several fragments, only this many of each side's best
 /// assemblies are combined (the product grows quadratically).
 const PRODUCT_BEAM: usize = 4;
+/// Candidates are first ranked on every PRESCORE_STEP-th line point (most are far off).
+const PRESCORE_STEP: usize = 3;
 /// Refinement iterations for partial assemblies.
 const PARTIAL_REFINE_ITERATIONS: usize = 6;
 /// Two partial assemblies are duplicates when every fragment agrees within these.
@@ -258,7 +260,15 @@ fn build_subset(
                     let poses = combined_poses(a, b, &c.transform);
                     let score = a.score
                         + b.score
-                        + contact_score(frags, &poses, am, bm, CONTACT_TAU, params.r_fl);
+                        + contact_score(
+                            frags,
+                            &poses,
+                            am,
+                            bm,
+                            CONTACT_TAU,
+                            params.r_fl,
+                            PRESCORE_STEP,
+                        );
                     candidates.push(Candidate {
                         poses,
                         score,

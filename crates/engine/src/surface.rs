@@ -99,21 +99,25 @@ impl Surface {
             None => (0..nt).collect(),
         };
 
-        // Outward: the outer cortex is convex-ish, so its normals point away from its centroid.
-        let total: f64 = outer_faces
-            .iter()
-            .map(|&t| areas[t])
-            .sum::<f64>()
-            .max(1e-12);
-        let cen = outer_faces
-            .iter()
-            .fold(Vector3::zeros(), |a, &t| a + centroids[t].coords * areas[t])
-            / total;
-        let convexity: f64 = outer_faces
-            .iter()
-            .map(|&t| areas[t] * normals[t].dot(&(centroids[t].coords - cen)))
-            .sum();
-        if convexity < 0.0 {
+        // Outward: a closed shell's winding is right when its signed volume is positive; an
+        // open patch keeps the winding most of its area was uploaded with (meshes are written
+        // outward-facing by convention, and the outer cortex alone cannot tell: a patch in the
+        // bicipital groove is concave).
+        let flipped_area: f64 = (0..nt).filter(|&t| flip[t]).map(|t| areas[t]).sum();
+        let total_area: f64 = areas.iter().sum();
+        let closed = adjacency.iter().all(|a| a.len() == 3);
+        let invert = if closed {
+            let mut vol = 0.0;
+            for (t, tri) in mesh.triangles.iter().enumerate() {
+                let [a, b, c] = tri.map(|i| mesh.vertices[i as usize].coords);
+                let v = a.dot(&b.cross(&c));
+                vol += if flip[t] { -v } else { v };
+            }
+            vol < 0.0
+        } else {
+            flipped_area > total_area / 2.0
+        };
+        if invert {
             for n in normals.iter_mut() {
                 *n = -*n;
             }
