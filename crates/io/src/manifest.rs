@@ -234,16 +234,17 @@ pub fn parse_manifest(bytes: &[u8], limits: &Limits) -> Result<Manifest, CaseErr
 /// numbers as the non-finite coordinates they are meant to be.
 fn json_error(bytes: &[u8], path: String, e: &serde_json::Error) -> CaseError {
     let msg = e.to_string();
-    let near = || -> String {
+    // serde_json's column (1-based) points at the token it could not parse.
+    let at_non_finite_literal = || {
         let line = bytes.split(|&c| c == b'\n').nth(e.line().saturating_sub(1));
-        let line = line.unwrap_or_default();
-        let from = e.column().saturating_sub(12).min(line.len());
-        let to = (e.column() + 12).min(line.len());
-        String::from_utf8_lossy(&line[from..to]).to_lowercase()
+        let rest = line.unwrap_or_default();
+        let rest = rest.get(e.column().saturating_sub(1)..).unwrap_or_default();
+        let rest = rest.strip_prefix(b"-").unwrap_or(rest);
+        let head = rest.get(..3).unwrap_or(rest);
+        head.eq_ignore_ascii_case(b"nan") || head.eq_ignore_ascii_case(b"inf")
     };
     let non_finite = msg.starts_with("number out of range")
-        || (e.classify() == serde_json::error::Category::Syntax
-            && (near().contains("nan") || near().contains("inf")));
+        || (e.classify() == serde_json::error::Category::Syntax && at_non_finite_literal());
     if non_finite {
         return CaseError::NonFinite {
             path,

@@ -518,6 +518,13 @@ fn not_json_or_not_an_object() {
     assert_eq!(e.kind(), "bad_manifest");
     assert_eq!(e.path(), Some("fragments[0]"), "{e}");
     assert!(e.to_string().contains("line 3"), "{e}");
+    // A syntax error next to a string that merely contains "inf" is not a non-finite number.
+    let text = valid()
+        .to_string()
+        .replace(r#""mesh":"head.PLY""#, r#""mesh":"info.ply" x"#);
+    let e = parse_manifest(text.as_bytes(), &Limits::default()).unwrap_err();
+    assert_eq!(e.kind(), "bad_manifest", "{e}");
+    assert_eq!(e.path(), Some("fragments[1]"), "{e}");
     let bom = format!("\u{feff}{}", valid());
     parse_manifest(bom.as_bytes(), &Limits::default()).unwrap();
     let e = parse_manifest(&[0xff, 0xfe, b'{', b'}'], &Limits::default()).unwrap_err();
