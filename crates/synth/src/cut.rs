@@ -84,7 +84,11 @@ impl CutMesh {
     /// slivers; neighbours outside the domain are split where they share a crossing edge, so
     /// the mesh stays closed.
     pub fn cut(&mut self, domain: u32, f: &dyn Fn(&Point3<f64>) -> f64, pos_label: u8, snap: f64) {
-        let in_dom: Vec<bool> = self.labels.iter().map(|&l| domain & (1 << l) != 0).collect();
+        let in_dom: Vec<bool> = self
+            .labels
+            .iter()
+            .map(|&l| domain & (1 << l) != 0)
+            .collect();
         let nv = self.verts.len();
         let mut vdom = vec![false; nv];
         for (t, &d) in self.tris.iter().zip(&in_dom) {

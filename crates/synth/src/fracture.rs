@@ -153,7 +153,9 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
     let mut steps = Vec::new();
     // Head cut near the anatomical neck; positive toward the metaphysis.
     let nh = tilt(rng, &a.head_axis, 10.0);
-    let ph = a.head_centre + a.head_axis * (r * rng.random_range(0.06..0.28));
+    // Through the articular surface just above its margin: below the margin the neck's
+    // concave surface lies nearly in the cut plane and would leave islands.
+    let ph = a.head_centre + a.head_axis * (a.rim_offset + r * rng.random_range(-0.02..0.12));
     let head_cut = CutSurface {
         base: Base::Plane { p: ph, n: -nh },
         waves: random_waves(rng),
@@ -166,8 +168,13 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
         .filter(|v| (*v - ph).dot(&nh).abs() < 1.0)
         .map(|v| v.z)
         .fold(f64::INFINITY, f64::min);
-    let z_low = if z_low.is_finite() { z_low } else { a.head_centre.z - r };
-    let z_sn = z_low - rng.random_range(4.0..12.0);
+    let z_low = if z_low.is_finite() {
+        z_low
+    } else {
+        a.head_centre.z - r
+    };
+    // Low enough to pass below the tuberosities, where the metaphysis narrows.
+    let z_sn = z_low - rng.random_range(8.0..16.0);
     let ns = tilt(rng, &Vector3::z(), 12.0);
     let shaft_cut = CutSurface {
         base: Base::Plane {
@@ -208,7 +215,11 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
         let span_lt = rng.random_range(55.0f64..95.0).to_radians();
         steps.push(Step {
             domain: 1 << REST,
-            surface: wedge(g + dir * 10f64.to_radians(), g - dir * span_lt, random_waves(rng)),
+            surface: wedge(
+                g + dir * 10f64.to_radians(),
+                g - dir * span_lt,
+                random_waves(rng),
+            ),
             label: LT,
         });
     }
@@ -216,7 +227,11 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
         let split = g + dir * span_gt * rng.random_range(0.4..0.6);
         steps.push(Step {
             domain: 1 << GT,
-            surface: wedge(split, g + dir * (span_gt + 10f64.to_radians()), random_waves(rng)),
+            surface: wedge(
+                split,
+                g + dir * (span_gt + 10f64.to_radians()),
+                random_waves(rng),
+            ),
             label: GTP,
         });
     }
@@ -429,7 +444,11 @@ pub(crate) fn shell(piece: &Piece, t: f64) -> (Mesh, Vec<Point3<f64>>) {
             .map(|(p, n)| p - n * t),
     );
     let mut tris = o.triangles.clone();
-    tris.extend(o.triangles.iter().map(|f| [f[0] + nv, f[2] + nv, f[1] + nv]));
+    tris.extend(
+        o.triangles
+            .iter()
+            .map(|f| [f[0] + nv, f[2] + nv, f[1] + nv]),
+    );
     let b = &piece.boundary;
     let nb = b.len();
     let rings = ((t / 1.0).round() as usize).max(1);

@@ -6,7 +6,9 @@ use crate::cut::CutMesh;
 use crate::meshops;
 use crate::{Anatomy, SynthError};
 use boneset_engine::Mesh;
-use nalgebra::{Isometry3, Matrix3, Matrix4, Point3, Rotation3, Translation3, UnitQuaternion, Vector3, Vector4};
+use nalgebra::{
+    Isometry3, Matrix3, Matrix4, Point3, Rotation3, Translation3, UnitQuaternion, Vector3, Vector4,
+};
 
 /// A bone ready for the fracture simulator: closed outward surface in the bone frame.
 #[derive(Debug, Clone)]
@@ -20,14 +22,17 @@ pub struct Bone {
     pub input_to_frame: Isometry3<f64>,
 }
 
-/// A sphere fit: centre, radius, inlier triangles' area-weighted centroid.
+/// A head sphere and the articular cap found on it.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct SphereFit {
     pub centre: Point3<f64>,
     pub radius: f64,
     /// Fraction of the sphere's area covered by surface within 1 mm of it.
     pub coverage: f64,
-    pub inlier_centroid: Point3<f64>,
+    /// Unit direction from the centre to the cap's area centroid.
+    pub axis: Vector3<f64>,
+    /// Offset along `axis` of the cap's margin plane.
+    pub rim_offset: f64,
 }
 
 fn algebraic_sphere(pts: &[(Point3<f64>, f64)]) -> Option<(Point3<f64>, f64)> {
@@ -35,7 +40,10 @@ fn algebraic_sphere(pts: &[(Point3<f64>, f64)]) -> Option<(Point3<f64>, f64)> {
     if pts.len() < 4 || wsum <= 0.0 {
         return None;
     }
-    let mean = pts.iter().fold(Vector3::zeros(), |s, p| s + p.0.coords * p.1) / wsum;
+    let mean = pts
+        .iter()
+        .fold(Vector3::zeros(), |s, p| s + p.0.coords * p.1)
+        / wsum;
     let mut ata = Matrix4::<f64>::zeros();
     let mut atb = Vector4::<f64>::zeros();
     for (p, w) in pts {
@@ -54,17 +62,16 @@ fn algebraic_sphere(pts: &[(Point3<f64>, f64)]) -> Option<(Point3<f64>, f64)> {
 }
 
 /// Robust sphere fit to area-weighted surface samples: fit, keep points near the sphere, refit.
-pub(crate) fn fit_sphere(pts: &[(Point3<f64>, f64)]) -> Option<SphereFit> {
+pub(crate) fn fit_sphere(pts: &[(Point3<f64>, f64)]) -> Option<(Point3<f64>, f64)> {
     let (mut c, mut r) = algebraic_sphere(pts)?;
-    let mut inl: Vec<(Point3<f64>, f64)> = pts.to_vec();
-    for _ in 0..15 {
-        let mut res: Vec<f64> = pts.iter().map(|p| ((p.0 - c).norm() - r).abs()).collect();
+    for _ in 0..20 {
+        let res: Vec<f64> = pts.iter().map(|p| ((p.0 - c).norm() - r).abs()).collect();
         let mut sorted = res.clone();
         sorted.sort_by(|a, b| a.total_cmp(b));
         let thr = (3.0 * sorted[sorted.len() / 2]).clamp(1.0, 6.0);
-        inl = pts
+        let inl: Vec<(Point3<f64>, f64)> = pts
             .iter()
-            .zip(res.iter_mut())
+            .zip(&res)
             .filter(|(_, r)| **r < thr)
             .map(|(p, _)| *p)
             .collect();
@@ -72,28 +79,143 @@ pub(crate) fn fit_sphere(pts: &[(Point3<f64>, f64)]) -> Option<SphereFit> {
         let moved = (c2 - c).norm() + (r2 - r).abs();
         c = c2;
         r = r2;
-        // After the first pass, trimming should shrink toward the dominant sphere only.
         if moved < 1e-3 {
             break;
         }
     }
+    Some((c, r))
+}
+
+/// The articular cap on a fitted sphere: the surface within 1 mm of it.
+fn cap_of(
+    pts: &[(Point3<f64>, f64)],
+    normals: &[Vector3<f64>],
+    c: Point3<f64>,
+    r: f64,
+) -> Option<SphereFit> {
     let close: Vec<(Point3<f64>, f64)> = pts
         .iter()
-        .filter(|p| ((p.0 - c).norm() - r).abs() < 1.0)
-        .copied()
+        .zip(normals)
+        .filter(|(p, n)| {
+            let d = p.0 - c;
+            (d.norm() - r).abs() < 1.0 && n.dot(&d) > 0.9 * d.norm()
+        })
+        .map(|(p, _)| *p)
         .collect();
     let area: f64 = close.iter().map(|p| p.1).sum();
-    let _ = inl;
     if area <= 0.0 {
         return None;
     }
-    let centroid = close.iter().fold(Vector3::zeros(), |s, p| s + p.0.coords * p.1) / area;
+    let centroid = close
+        .iter()
+        .fold(Vector3::zeros(), |s, p| s + p.0.coords * p.1)
+        / area;
+    let axis = (centroid - c.coords).try_normalize(1e-9)?;
+    // The margin from the cap's area (2πR(R - d) beyond offset d): robust to stray
+    // inliers, unlike an extreme of their positions.
+    let rim = (r - area / (2.0 * std::f64::consts::PI * r)).clamp(-0.2 * r, 0.6 * r);
     Some(SphereFit {
         centre: c,
         radius: r,
         coverage: area / (4.0 * std::f64::consts::PI * r * r),
-        inlier_centroid: Point3::from(centroid),
+        axis,
+        rim_offset: rim,
     })
+}
+
+/// Sphere centre by Hough voting: every surface sample votes, weighted by its area, for the
+/// points 15-35 mm inside along its normal; the head's normals all meet at its centre, the
+/// tuberosities' do not. The radius is the area-weighted median distance of the samples whose
+/// normal lines pass the winning centre.
+fn hough_sphere(
+    pts: &[(Point3<f64>, f64)],
+    normals: &[Vector3<f64>],
+    rmin: f64,
+    rmax: f64,
+) -> Option<(Point3<f64>, f64)> {
+    if pts.len() < 50 {
+        return None;
+    }
+    let cell = 1.0;
+    let lo = pts
+        .iter()
+        .fold(Vector3::repeat(f64::INFINITY), |a, p| a.inf(&p.0.coords))
+        - Vector3::repeat(rmax);
+    let hi = pts.iter().fold(Vector3::repeat(f64::NEG_INFINITY), |a, p| {
+        a.sup(&p.0.coords)
+    }) + Vector3::repeat(rmax);
+    let dims = (hi - lo).map(|x| (x / cell).ceil() as usize + 1);
+    let mut acc = vec![0.0f32; dims.x * dims.y * dims.z];
+    let index = |q: &Point3<f64>| {
+        let g = (q.coords - lo) / cell;
+        let (i, j, k) = (g.x as usize, g.y as usize, g.z as usize);
+        (i < dims.x && j < dims.y && k < dims.z).then(|| i + dims.x * (j + dims.y * k))
+    };
+    for ((p, w), n) in pts.iter().zip(normals) {
+        let mut t = rmin;
+        while t <= rmax {
+            if let Some(i) = index(&(p - n * t)) {
+                acc[i] += *w as f32;
+            }
+            t += 0.5 * cell;
+        }
+    }
+    // Peak of the 3x3x3-smoothed accumulator.
+    let mut best = (0.0f32, 0usize, 0usize, 0usize);
+    for k in 1..dims.z - 1 {
+        for j in 1..dims.y - 1 {
+            for i in 1..dims.x - 1 {
+                if acc[i + dims.x * (j + dims.y * k)] * 27.0 < best.0 {
+                    continue;
+                }
+                let mut s = 0.0;
+                for dk in 0..3 {
+                    for dj in 0..3 {
+                        for di in 0..3 {
+                            s +=
+                                acc[(i + di - 1) + dims.x * ((j + dj - 1) + dims.y * (k + dk - 1))];
+                        }
+                    }
+                }
+                if s > best.0 {
+                    best = (s, i, j, k);
+                }
+            }
+        }
+    }
+    if best.0 <= 0.0 {
+        return None;
+    }
+    let c = Point3::from(
+        lo + Vector3::new(
+            best.1 as f64 + 0.5,
+            best.2 as f64 + 0.5,
+            best.3 as f64 + 0.5,
+        ) * cell,
+    );
+    let mut d: Vec<(f64, f64)> = pts
+        .iter()
+        .zip(normals)
+        .filter_map(|(p, n)| {
+            let v = p.0 - c;
+            let along = v.dot(n);
+            let off = (v - n * along).norm();
+            (off < 2.0 && (rmin..=rmax).contains(&along)).then_some((v.norm(), p.1))
+        })
+        .collect();
+    if d.is_empty() {
+        return None;
+    }
+    d.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let total: f64 = d.iter().map(|x| x.1).sum();
+    let mut acc_w = 0.0;
+    for (r, w) in &d {
+        acc_w += w;
+        if acc_w >= 0.5 * total {
+            return Some((c, *r));
+        }
+    }
+    None
 }
 
 fn area_samples(mesh: &Mesh) -> Vec<(Point3<f64>, f64)> {
@@ -154,14 +276,51 @@ pub fn prepare_mesh(mesh: &Mesh, max_edge: f64) -> Result<Bone, SynthError> {
             tmax - tmin
         )));
     }
+    let normals: Vec<Vector3<f64>> = m
+        .triangles
+        .iter()
+        .map(|t| {
+            let [a, b, c] = t.map(|i| m.vertices[i as usize]);
+            (b - a)
+                .cross(&(c - a))
+                .try_normalize(1e-12)
+                .unwrap_or_else(Vector3::zeros)
+        })
+        .collect();
     let end_fit = |top: bool| {
-        let slab: Vec<(Point3<f64>, f64)> = samples
-            .iter()
-            .zip(&proj)
-            .filter(|(_, &t)| if top { t > tmax - 45.0 } else { t < tmin + 45.0 })
-            .map(|(s, _)| *s)
+        let near_end = |t: f64, depth: f64| {
+            if top {
+                t > tmax - depth
+            } else {
+                t < tmin + depth
+            }
+        };
+        let idx: Vec<usize> = (0..samples.len())
+            .filter(|&i| near_end(proj[i], 80.0))
             .collect();
-        fit_sphere(&slab).filter(|f| (15.0..=35.0).contains(&f.radius))
+        let region: Vec<(Point3<f64>, f64)> = idx.iter().map(|&i| samples[i]).collect();
+        let nrm: Vec<Vector3<f64>> = idx.iter().map(|&i| normals[i]).collect();
+        let (c, r) = hough_sphere(&region, &nrm, 15.0, 35.0)?;
+        // Refine on the surface that lies on the sphere and faces away from its centre.
+        let (mut c, mut r) = (c, r);
+        for _ in 0..3 {
+            let inl: Vec<(Point3<f64>, f64)> = region
+                .iter()
+                .zip(&nrm)
+                .filter(|(p, n)| {
+                    let d = p.0 - c;
+                    (d.norm() - r).abs() < 1.5 && n.dot(&d) > 0.9 * d.norm()
+                })
+                .map(|(p, _)| *p)
+                .collect();
+            let (c2, r2) = fit_sphere(&inl)?;
+            c = c2;
+            r = r2;
+        }
+        if !(15.0..=35.0).contains(&r) {
+            return None;
+        }
+        cap_of(&region, &nrm, c, r)
     };
     let (fit_top, fit_bottom) = (end_fit(true), end_fit(false));
     let score = |f: &Option<SphereFit>| f.map_or(0.0, |f| f.coverage);
@@ -185,7 +344,7 @@ pub fn prepare_mesh(mesh: &Mesh, max_edge: f64) -> Result<Bone, SynthError> {
     // shaft's slice centroids.
     let axis_point = shaft_axis_point(&samples, &head.centre, head.radius, &z).unwrap_or(centroid);
     let origin = axis_point + z * (head.centre - axis_point).dot(&z);
-    let head_axis = (head.inlier_centroid - head.centre).normalize();
+    let head_axis = head.axis;
     let medial = head_axis - z * head_axis.dot(&z);
     if medial.norm() < 0.2 {
         return Err(SynthError::FrameNotFound(
@@ -206,7 +365,11 @@ pub fn prepare_mesh(mesh: &Mesh, max_edge: f64) -> Result<Bone, SynthError> {
         triangles: m.triangles.clone(),
     };
     let head_centre = input_to_frame * head.centre;
-    let zmin = fm.vertices.iter().map(|p| p.z).fold(f64::INFINITY, f64::min);
+    let zmin = fm
+        .vertices
+        .iter()
+        .map(|p| p.z)
+        .fold(f64::INFINITY, f64::min);
     if zmin < -(KEEP_BELOW_HEAD + 15.0) {
         fm = crop_below(&fm, -KEEP_BELOW_HEAD)?;
     }
@@ -215,6 +378,7 @@ pub fn prepare_mesh(mesh: &Mesh, max_edge: f64) -> Result<Bone, SynthError> {
         head_centre,
         head_radius: head.radius,
         head_axis: input_to_frame.rotation * head_axis,
+        rim_offset: head.rim_offset,
         groove_angle: 40f64.to_radians(),
         gt_direction: -1.0,
     };
@@ -286,7 +450,9 @@ fn shaft_axis_point(
         return None;
     }
     let n = sl.len() as f64;
-    Some(Point3::from(sl.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / n))
+    Some(Point3::from(
+        sl.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / n,
+    ))
 }
 
 /// Cuts the bone at height `z_cut`, keeps the part above and closes the cut with a flat cap.
@@ -408,7 +574,10 @@ fn zip_rings(mesh: &mut Mesh, a: &[u32], b: &[u32]) {
 pub(crate) fn find_groove(mesh: &Mesh, a: &Anatomy) -> Option<f64> {
     const BINS: usize = 90;
     let mut r = [0.0f64; BINS];
-    let (zlo, zhi) = (a.head_centre.z - 0.95 * a.head_radius, a.head_centre.z - 0.25 * a.head_radius);
+    let (zlo, zhi) = (
+        a.head_centre.z - 0.95 * a.head_radius,
+        a.head_centre.z - 0.25 * a.head_radius,
+    );
     for p in &mesh.vertices {
         if p.z < zlo || p.z > zhi {
             continue;
@@ -417,7 +586,8 @@ pub(crate) fn find_groove(mesh: &Mesh, a: &Anatomy) -> Option<f64> {
             continue;
         }
         let th = p.y.atan2(p.x);
-        let b = (((th + std::f64::consts::PI) / (2.0 * std::f64::consts::PI) * BINS as f64) as usize)
+        let b = (((th + std::f64::consts::PI) / (2.0 * std::f64::consts::PI) * BINS as f64)
+            as usize)
             .min(BINS - 1);
         r[b] = r[b].max((p.x * p.x + p.y * p.y).sqrt());
     }
@@ -427,7 +597,14 @@ pub(crate) fn find_groove(mesh: &Mesh, a: &Anatomy) -> Option<f64> {
     let sm: Vec<f64> = (0..BINS)
         .map(|i| (r[(i + BINS - 1) % BINS] + 2.0 * r[i] + r[(i + 1) % BINS]) / 4.0)
         .collect();
-    let angle = |i: usize| -std::f64::consts::PI + (i as f64 + 0.5) * 2.0 * std::f64::consts::PI / BINS as f64;
+    let angle = |i: usize| {
+        -std::f64::consts::PI + (i as f64 + 0.5) * 2.0 * std::f64::consts::PI / BINS as f64
+    };
+    if std::env::var("SYNTH_DEBUG").is_ok() {
+        for i in 0..BINS {
+            eprintln!("{:6.1} {:6.2}", angle(i).to_degrees(), sm[i]);
+        }
+    }
     let span = BINS * 50 / 360;
     let mut best: Option<(f64, f64)> = None;
     for i in 0..BINS {
@@ -439,7 +616,9 @@ pub(crate) fn find_groove(mesh: &Mesh, a: &Anatomy) -> Option<f64> {
         if sm[i] > l || sm[i] > rr {
             continue;
         }
-        let left = (1..=span).map(|k| sm[(i + BINS - k) % BINS]).fold(0.0, f64::max);
+        let left = (1..=span)
+            .map(|k| sm[(i + BINS - k) % BINS])
+            .fold(0.0, f64::max);
         let right = (1..=span).map(|k| sm[(i + k) % BINS]).fold(0.0, f64::max);
         let depth = left.min(right) - sm[i];
         if depth > 0.7 && best.is_none_or(|b| depth > b.1) {

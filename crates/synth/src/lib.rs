@@ -20,13 +20,13 @@ pub mod phantom;
 pub mod score;
 
 mod cut;
-mod files;
 mod fracture;
 
 pub use frame::{prepare_mesh, Bone};
 pub use phantom::{Phantom, PhantomParams};
 
-use boneset_engine::{Case, Fragment, FractureLineInput, Mesh, Role};
+use boneset_engine::{Case, FractureLineInput, Fragment, Mesh, Role};
+use boneset_io::{encode_mesh, FractureLineSpec, FragmentSpec, Manifest, MeshFormat};
 use nalgebra::{Isometry3, Matrix4, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use rand::Rng;
 use rand_chacha::rand_core::SeedableRng;
@@ -49,6 +49,9 @@ pub struct Anatomy {
     pub head_radius: f64,
     /// Unit direction from the head centre to the middle of the articular surface.
     pub head_axis: Vector3<f64>,
+    /// Distance from the head centre, along `head_axis`, of the plane of the articular margin
+    /// (the anatomical neck), mm.
+    pub rim_offset: f64,
     /// Angle of the bicipital groove about `z`, from `x` toward `y`, radians.
     pub groove_angle: f64,
     /// +1 when the greater tuberosity lies at increasing angles from the groove, -1 when at
@@ -147,6 +150,9 @@ pub enum SynthError {
         /// The error.
         source: std::io::Error,
     },
+    /// The case directory could not be written.
+    #[error("cannot write the case: {0}")]
+    Write(String),
     /// A truth file is malformed.
     #[error("bad truth file: {0}")]
     BadTruth(String),
@@ -457,7 +463,9 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
         ("bone_loss", spec.bone_loss, 5.0),
     ] {
         if !(v.is_finite() && (0.0..=max).contains(&v)) {
-            return Err(SynthError::InvalidSpec(format!("{name} must be in [0, {max}] mm, not {v}")));
+            return Err(SynthError::InvalidSpec(format!(
+                "{name} must be in [0, {max}] mm, not {v}"
+            )));
         }
     }
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
@@ -495,8 +503,18 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
             MeshKind::Shell => fracture::shell(piece, thickness),
             MeshKind::Open => fracture::open_patch(piece),
         };
+        // Vertices in order of first use, as an STL reader rebuilds them, so a case read back
+        // from its files equals this one. The outer vertices stay first.
+        let (mesh0, _) = meshops::submesh(&mesh0.vertices, &mesh0.triangles);
+        let n_outer = piece.outer.vertices.len();
         let n = mesh0.vertices.len() as f64;
-        let centre = Point3::from(mesh0.vertices.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / n);
+        let centre = Point3::from(
+            mesh0
+                .vertices
+                .iter()
+                .fold(Vector3::zeros(), |s, p| s + p.coords)
+                / n,
+        );
         let rot = random_rotation(&mut rng);
         let shift = random_in_ball(&mut rng, 150.0);
         let iso = Isometry3::from_parts(
@@ -547,7 +565,7 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
             role: piece.role,
             d,
             missing,
-            outer_points: piece.outer.vertices.clone(),
+            outer_points: mesh0.vertices[..n_outer].to_vec(),
             clean_line,
             mesh_original: mesh0,
             mesh_file,
@@ -584,70 +602,60 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
 }
 
 impl SynthCase {
-    /// The `case.json` manifest of the case (format `boneset-case/1`).
-    pub fn manifest(&self) -> serde_json::Value {
-        let frags: Vec<serde_json::Value> = self
+    /// The `case.json` manifest of the case (format `boneset-case/1`, with `case_id`).
+    pub fn manifest(&self) -> Manifest {
+        let frags = self
             .case
             .fragments
             .iter()
-            .map(|f| {
-                let file = &self
-                    .fragments
+            .map(|f| FragmentSpec {
+                id: f.id.clone(),
+                mesh: self.mesh_file(&f.id).to_string(),
+                role: f.role,
+                fracture_lines: f
+                    .fracture_lines
                     .iter()
-                    .find(|s| s.id == f.id)
-                    .expect("every case fragment is a synth fragment")
-                    .mesh_file;
-                serde_json::json!({
-                    "id": f.id,
-                    "mesh": file,
-                    "role": f.role,
-                    "fracture_lines": f.fracture_lines.iter().map(|l| serde_json::json!({
-                        "points": l.points.iter().map(|p| [p.x, p.y, p.z]).collect::<Vec<_>>(),
-                        "closed": l.closed,
-                    })).collect::<Vec<_>>(),
-                })
+                    .map(|l| FractureLineSpec {
+                        points: l.points.iter().map(|p| [p.x, p.y, p.z]).collect(),
+                        closed: l.closed,
+                    })
+                    .collect(),
             })
             .collect();
-        serde_json::json!({
-            "format": "boneset-case/1",
-            "units": "mm",
-            "fragments": frags,
-        })
+        let mut m = Manifest::new(frags);
+        m.case_id = Some(self.case.id.clone());
+        m
     }
 
-    /// Writes `dir/case/` (case.json and one mesh per fragment, STL, PLY and OBJ mixed),
-    /// `dir/truth.json` and `dir/original.ply`.
+    fn mesh_file(&self, id: &str) -> &str {
+        &self
+            .fragments
+            .iter()
+            .find(|s| s.id == id)
+            .expect("every case fragment is a synth fragment")
+            .mesh_file
+    }
+
+    /// Writes `dir/case/` (case.json and one mesh per fragment, binary STL, binary PLY and OBJ
+    /// mixed), `dir/truth.json` and `dir/original.ply` (binary PLY). Loading `dir/case` with
+    /// `boneset_io::load_case_dir` gives back exactly [`SynthCase::case`].
     pub fn write(&self, dir: &Path) -> Result<(), SynthError> {
         let case_dir = dir.join(&self.truth.case_dir);
-        std::fs::create_dir_all(&case_dir).map_err(io_err(&case_dir))?;
-        let mut comments = vec!["boneset synthetic fragment (mm)".to_string()];
-        if let Some(a) = &self.truth.source_attribution {
-            comments.push(a.replace('\n', " "));
-        }
-        let comments: Vec<&str> = comments.iter().map(|s| s.as_str()).collect();
+        let mut meshes = BTreeMap::new();
         for f in &self.case.fragments {
-            let file = &self
-                .fragments
-                .iter()
-                .find(|s| s.id == f.id)
-                .expect("every case fragment is a synth fragment")
-                .mesh_file;
-            let path = case_dir.join(file);
-            let r = if file.ends_with(".stl") {
-                files::write_stl_binary(&path, &f.mesh, comments[comments.len() - 1])
+            let file = self.mesh_file(&f.id);
+            let format = if file.ends_with(".stl") {
+                MeshFormat::StlBinary
             } else if file.ends_with(".ply") {
-                files::write_ply_binary(&path, &f.mesh, &comments)
+                MeshFormat::PlyBinaryLittleEndian
             } else {
-                files::write_obj(&path, &f.mesh, &comments)
+                MeshFormat::Obj
             };
-            r.map_err(io_err(&path))?;
+            let bytes = encode_mesh(&f.mesh, format).map_err(io_err(&case_dir.join(file)))?;
+            meshes.insert(file.to_string(), bytes);
         }
-        let manifest = case_dir.join("case.json");
-        std::fs::write(
-            &manifest,
-            serde_json::to_string(&self.manifest()).expect("manifest serialises"),
-        )
-        .map_err(io_err(&manifest))?;
+        boneset_io::write_case_dir(&case_dir, &self.manifest(), &meshes)
+            .map_err(|e| SynthError::Write(e.to_string()))?;
         let truth = dir.join("truth.json");
         std::fs::write(
             &truth,
@@ -655,11 +663,9 @@ impl SynthCase {
         )
         .map_err(io_err(&truth))?;
         let orig = dir.join(&self.truth.original);
-        let mut oc = vec!["boneset synthetic unbroken bone, original frame (mm)"];
-        if let Some(a) = &self.truth.source_attribution {
-            oc.push(a);
-        }
-        files::write_ply_binary(&orig, &self.original, &oc).map_err(io_err(&orig))?;
+        let bytes = encode_mesh(&self.original, MeshFormat::PlyBinaryLittleEndian)
+            .map_err(io_err(&orig))?;
+        std::fs::write(&orig, bytes).map_err(io_err(&orig))?;
         Ok(())
     }
 }

@@ -315,10 +315,10 @@ pub fn subdivide_long_edges(mesh: &Mesh, max_len: f64) -> Mesh {
             for e in 0..3 {
                 let (a, b) = (t[e], t[(e + 1) % 3]);
                 let key = (a.min(b), a.max(b));
-                if !mids.contains_key(&key)
-                    && (v[a as usize] - v[b as usize]).norm_squared() > max2
+                if !mids.contains_key(&key) && (v[a as usize] - v[b as usize]).norm_squared() > max2
                 {
-                    let m = Point3::from((v[key.0 as usize].coords + v[key.1 as usize].coords) * 0.5);
+                    let m =
+                        Point3::from((v[key.0 as usize].coords + v[key.1 as usize].coords) * 0.5);
                     v.push(m);
                     mids.insert(key, (v.len() - 1) as u32);
                 }

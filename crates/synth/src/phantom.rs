@@ -47,7 +47,7 @@ impl Default for PhantomParams {
             shaft_length: 110.0,
             groove_angle_deg: 42.0,
             right: true,
-            grid: 0.9,
+            grid: 1.05,
         }
     }
 }
@@ -67,7 +67,7 @@ impl PhantomParams {
             shaft_length: rng.random_range(100.0..125.0),
             groove_angle_deg: rng.random_range(36.0..48.0),
             right: rng.random_bool(0.5),
-            grid: 0.9,
+            grid: 1.05,
         }
     }
 }
@@ -98,6 +98,24 @@ fn capsule(q: &Point3<f64>, a: &Point3<f64>, b: &Point3<f64>, r: f64) -> f64 {
     (q - (a + ab * t)).norm() - r
 }
 
+/// A cylinder along `axis` through `c`, axial offsets [lo, hi], radius `r`, edges rounded by `rr`.
+fn rounded_cylinder(
+    q: &Point3<f64>,
+    c: &Point3<f64>,
+    axis: &Vector3<f64>,
+    lo: f64,
+    hi: f64,
+    r: f64,
+    rr: f64,
+) -> f64 {
+    let v = q - c;
+    let t = v.dot(axis);
+    let rho = (v - axis * t).norm();
+    let dx = rho - (r - rr);
+    let dy = (t - 0.5 * (lo + hi)).abs() - (0.5 * (hi - lo) - rr);
+    Vector3::new(dx.max(0.0), dy.max(0.0), 0.0).norm() + dx.max(dy).min(0.0) - rr
+}
+
 fn ellipsoid(q: &Point3<f64>, c: &Point3<f64>, r: &Vector3<f64>) -> f64 {
     // Quilez' bound: exact on the surface, close to a distance near it.
     let d = q - c;
@@ -115,8 +133,9 @@ struct Sdf {
     head_r: f64,
     head_axis: Vector3<f64>,
     rim: f64,
-    neck_a: Point3<f64>,
-    neck_b: Point3<f64>,
+    /// The neck: a rounded cylinder along the head axis under the cap, offsets [lo, hi].
+    neck_lo: f64,
+    neck_hi: f64,
     neck_r: f64,
     meta_c: Point3<f64>,
     meta_r: Vector3<f64>,
@@ -139,24 +158,20 @@ impl Sdf {
         let beta = (180.0 - p.neck_shaft_angle_deg).to_radians();
         let ret = p.retroversion_deg.to_radians();
         // Medial is -x, posterior is -y for a right humerus in this frame.
-        let head_axis = Vector3::new(
-            -beta.sin() * ret.cos(),
-            -beta.sin() * ret.sin(),
-            beta.cos(),
-        );
+        let head_axis = Vector3::new(-beta.sin() * ret.cos(), -beta.sin() * ret.sin(), beta.cos());
         let head_c = Point3::new(-p.head_offset, -0.3 * p.head_offset, 0.0);
         let r = p.head_radius;
         let rim = 0.2 * r;
         let g = p.groove_angle_deg.to_radians();
-        let rho = 18.0 * s;
+        let rho = 16.5 * s;
         Sdf {
             head_c,
             head_r: r,
             head_axis,
             rim,
-            neck_a: head_c - head_axis * (0.6 * r),
-            neck_b: head_c + head_axis * (rim - 0.3 * r),
-            neck_r: 0.88 * r,
+            neck_lo: rim - 0.45 * r,
+            neck_hi: rim,
+            neck_r: 0.9 * r,
             meta_c: Point3::new(1.0 * s, 0.0, -8.0 * s),
             meta_r: Vector3::new(18.0, 17.0, 28.0) * s,
             shaft_a: Point3::new(0.0, 0.0, -p.shaft_length + p.shaft_radius),
@@ -166,9 +181,9 @@ impl Sdf {
             gt_r: Vector3::new(8.0, 12.0, 15.0) * s,
             lt_c: Point3::new(2.0 * s, 14.0 * s, -9.0 * s),
             lt_r: Vector3::new(6.0, 6.0, 10.0) * s,
-            groove_a: Point3::new(rho * g.cos(), rho * g.sin(), -40.0 * s),
-            groove_b: Point3::new(rho * g.cos(), rho * g.sin(), 6.0 * s),
-            groove_r: 3.5 * s,
+            groove_a: Point3::new(rho * g.cos(), rho * g.sin(), -45.0 * s),
+            groove_b: Point3::new(rho * g.cos(), rho * g.sin(), 30.0 * s),
+            groove_r: 3.0 * s,
             s,
         }
     }
@@ -178,7 +193,15 @@ impl Sdf {
         let sphere = (q - self.head_c).norm() - self.head_r;
         let below_rim = self.rim - (q - self.head_c).dot(&self.head_axis);
         let cap = smax(sphere, below_rim, 3.0 * s);
-        let neck = capsule(q, &self.neck_a, &self.neck_b, self.neck_r);
+        let neck = rounded_cylinder(
+            q,
+            &self.head_c,
+            &self.head_axis,
+            self.neck_lo,
+            self.neck_hi,
+            self.neck_r,
+            4.0 * s,
+        );
         let meta = ellipsoid(q, &self.meta_c, &self.meta_r);
         let shaft = capsule(q, &self.shaft_a, &self.shaft_b, self.shaft_r);
         let gt = ellipsoid(q, &self.gt_c, &self.gt_r);
@@ -192,13 +215,18 @@ impl Sdf {
         smax(body, -groove, 3.0 * s)
     }
 
-    fn gradient(&self, q: &Point3<f64>) -> Vector3<f64> {
-        let h = 1e-3;
-        let d = |v: Vector3<f64>| (self.eval(&(q + v)) - self.eval(&(q - v))) / (2.0 * h);
-        Vector3::new(
-            d(Vector3::new(h, 0.0, 0.0)),
-            d(Vector3::new(0.0, h, 0.0)),
-            d(Vector3::new(0.0, 0.0, h)),
+    /// Value and forward-difference gradient.
+    fn value_gradient(&self, q: &Point3<f64>) -> (f64, Vector3<f64>) {
+        let h = 1e-4;
+        let f0 = self.eval(q);
+        let d = |v: Vector3<f64>| (self.eval(&(q + v)) - f0) / h;
+        (
+            f0,
+            Vector3::new(
+                d(Vector3::new(h, 0.0, 0.0)),
+                d(Vector3::new(0.0, h, 0.0)),
+                d(Vector3::new(0.0, 0.0, h)),
+            ),
         )
     }
 }
@@ -209,11 +237,18 @@ pub fn phantom(params: &PhantomParams) -> Phantom {
     let s = params.scale;
     let lo = Point3::new(-36.0 * s, -34.0 * s, -params.shaft_length - 3.0);
     let hi = Point3::new(30.0 * s, 30.0 * s, params.head_radius + 6.0);
-    let mut mesh = surface_nets(&|q| sdf.eval(q), &|q| sdf.gradient(q), lo, hi, params.grid);
+    let mut mesh = surface_nets(
+        &|q| sdf.eval(q),
+        &|q| sdf.value_gradient(q),
+        lo,
+        hi,
+        params.grid,
+    );
     let mut anatomy = Anatomy {
         head_centre: sdf.head_c,
         head_radius: sdf.head_r,
         head_axis: sdf.head_axis,
+        rim_offset: sdf.rim,
         groove_angle: params.groove_angle_deg.to_radians(),
         // From the anterolateral groove the greater tuberosity extends posteriorly (-y).
         gt_direction: -1.0,
@@ -242,7 +277,7 @@ pub fn phantom(params: &PhantomParams) -> Phantom {
 /// their shorter diagonal; vertices are projected onto the zero level by Newton steps.
 fn surface_nets(
     f: &dyn Fn(&Point3<f64>) -> f64,
-    grad: &dyn Fn(&Point3<f64>) -> Vector3<f64>,
+    grad: &dyn Fn(&Point3<f64>) -> (f64, Vector3<f64>),
     lo: Point3<f64>,
     hi: Point3<f64>,
     h: f64,
@@ -256,14 +291,32 @@ fn surface_nets(
             lo.z + k as f64 * h,
         )
     };
+    // Narrow band: evaluate blocks of B³ points only where the surface may pass (the SDF is
+    // about 1-Lipschitz; 1.5 for safety), elsewhere copy the block centre's value.
+    const B: usize = 4;
     let mut val = vec![0.0f64; n[0] * n[1] * n[2]];
-    for k in 0..n[2] {
-        for j in 0..n[1] {
-            for i in 0..n[0] {
-                val[idx(i, j, k)] = f(&pos(i, j, k));
+    let reach = 1.5 * (0.5 * (B as f64) * h * 3f64.sqrt() + h);
+    for bk in (0..n[2]).step_by(B) {
+        for bj in (0..n[1]).step_by(B) {
+            for bi in (0..n[0]).step_by(B) {
+                let c = Point3::new(
+                    lo.x + (bi as f64 + 0.5 * (B - 1) as f64) * h,
+                    lo.y + (bj as f64 + 0.5 * (B - 1) as f64) * h,
+                    lo.z + (bk as f64 + 0.5 * (B - 1) as f64) * h,
+                );
+                let fc = f(&c);
+                let far = fc.abs() > reach;
+                for k in bk..(bk + B).min(n[2]) {
+                    for j in bj..(bj + B).min(n[1]) {
+                        for i in bi..(bi + B).min(n[0]) {
+                            val[idx(i, j, k)] = if far { fc } else { f(&pos(i, j, k)) };
+                        }
+                    }
+                }
             }
         }
     }
+    resolve_ambiguous_faces(&mut val, n);
     let inside = |v: f64| v < 0.0;
     let mut cell_vertex = vec![u32::MAX; n[0] * n[1] * n[2]];
     let mut vertices = Vec::new();
@@ -305,20 +358,28 @@ fn surface_nets(
                     let (a, b) = (c[e[0]], c[e[1]]);
                     if inside(a) != inside(b) {
                         let t = a / (a - b);
-                        let pa = pos(i + CORNERS[e[0]][0], j + CORNERS[e[0]][1], k + CORNERS[e[0]][2]);
-                        let pb = pos(i + CORNERS[e[1]][0], j + CORNERS[e[1]][1], k + CORNERS[e[1]][2]);
+                        let pa = pos(
+                            i + CORNERS[e[0]][0],
+                            j + CORNERS[e[0]][1],
+                            k + CORNERS[e[0]][2],
+                        );
+                        let pb = pos(
+                            i + CORNERS[e[1]][0],
+                            j + CORNERS[e[1]][1],
+                            k + CORNERS[e[1]][2],
+                        );
                         sum += pa.coords + (pb - pa) * t;
                         cnt += 1.0;
                     }
                 }
                 let mut p = Point3::from(sum / cnt);
-                for _ in 0..3 {
-                    let g = grad(&p);
+                for _ in 0..2 {
+                    let (fp, g) = grad(&p);
                     let g2 = g.norm_squared();
                     if g2 < 1e-12 {
                         break;
                     }
-                    let mut step = g * (f(&p) / g2);
+                    let mut step = g * (fp / g2);
                     let l = step.norm();
                     if l > 0.5 * h {
                         step *= 0.5 * h / l;
@@ -354,8 +415,10 @@ fn surface_nets(
                     if !inside(here) {
                         quad.reverse();
                     }
-                    let d02 = (vertices[quad[0] as usize] - vertices[quad[2] as usize]).norm_squared();
-                    let d13 = (vertices[quad[1] as usize] - vertices[quad[3] as usize]).norm_squared();
+                    let d02 =
+                        (vertices[quad[0] as usize] - vertices[quad[2] as usize]).norm_squared();
+                    let d13 =
+                        (vertices[quad[1] as usize] - vertices[quad[3] as usize]).norm_squared();
                     if d02 <= d13 {
                         triangles.push([quad[0], quad[1], quad[2]]);
                         triangles.push([quad[0], quad[2], quad[3]]);
@@ -374,4 +437,46 @@ fn surface_nets(
     // Drop vertices no quad used (cells touching the surface only at a corner).
     let (m, _) = meshops::submesh(&mesh.vertices, &mesh.triangles);
     m
+}
+
+/// A grid face whose corners alternate in sign would give its dual edge four quads (a
+/// non-manifold edge). Flip the corner nearest the level on every such face, a sub-grid change
+/// of the surface, until none is left.
+fn resolve_ambiguous_faces(val: &mut [f64], n: [usize; 3]) {
+    let idx = |i: usize, j: usize, k: usize| i + n[0] * (j + n[1] * k);
+    for _ in 0..10 {
+        let mut changed = false;
+        for a in 0..3 {
+            let (b, c) = ((a + 1) % 3, (a + 2) % 3);
+            for k in 0..n[2] {
+                for j in 0..n[1] {
+                    for i in 0..n[0] {
+                        let o = [i, j, k];
+                        if o[b] + 1 >= n[b] || o[c] + 1 >= n[c] {
+                            continue;
+                        }
+                        let corner = |db: usize, dc: usize| {
+                            let mut q = o;
+                            q[b] += db;
+                            q[c] += dc;
+                            idx(q[0], q[1], q[2])
+                        };
+                        let ids = [corner(0, 0), corner(1, 0), corner(1, 1), corner(0, 1)];
+                        let s = ids.map(|x| val[x] < 0.0);
+                        if s[0] == s[2] && s[1] == s[3] && s[0] != s[1] {
+                            let m = *ids
+                                .iter()
+                                .min_by(|&&x, &&y| val[x].abs().total_cmp(&val[y].abs()))
+                                .unwrap();
+                            val[m] = if val[m] < 0.0 { 1e-9 } else { -1e-9 };
+                            changed = true;
+                        }
+                    }
+                }
+            }
+        }
+        if !changed {
+            break;
+        }
+    }
 }

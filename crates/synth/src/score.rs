@@ -182,7 +182,8 @@ impl Scorer {
         let mut best = f64::INFINITY;
         for n in near {
             for &f in &self.vertex_faces[n.item as usize] {
-                let [a, b, c] = self.original.triangles[f as usize].map(|i| self.original.vertices[i as usize]);
+                let [a, b, c] =
+                    self.original.triangles[f as usize].map(|i| self.original.vertices[i as usize]);
                 best = best.min((closest_point_on_triangle(q, &a, &b, &c) - q).norm());
             }
         }
@@ -191,7 +192,10 @@ impl Scorer {
 
     /// Scores one result: `transforms` maps fragment ids to row-major 4x4 transforms, as in
     /// the result document's `solutions[k].transforms`.
-    pub fn score(&self, transforms: &BTreeMap<String, [[f64; 4]; 4]>) -> Result<CaseScore, ScoreError> {
+    pub fn score(
+        &self,
+        transforms: &BTreeMap<String, [[f64; 4]; 4]>,
+    ) -> Result<CaseScore, ScoreError> {
         let t: BTreeMap<String, Matrix4<f64>> = transforms
             .iter()
             .map(|(k, v)| (k.clone(), crate::matrix_from_rows(v)))
@@ -252,7 +256,8 @@ impl Scorer {
             let mean = dsum / n;
             let rotation_deg = rotation_angle_deg(&r);
             let displacement_mm = disp / n;
-            let acceptable = displacement_mm < MAX_DISPLACEMENT_MM && rotation_deg < MAX_ROTATION_DEG;
+            let acceptable =
+                displacement_mm < MAX_DISPLACEMENT_MM && rotation_deg < MAX_ROTATION_DEG;
             out.clinically_acceptable &= acceptable;
             out.fragments.push(FragmentScore {
                 id: id.clone(),

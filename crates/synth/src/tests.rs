@@ -3,8 +3,8 @@
 use super::*;
 use crate::meshops::{boundary_loops, check_closed, edge_components, signed_volume};
 use crate::score::Scorer;
-use std::path::PathBuf;
 use nalgebra::Unit;
+use std::path::PathBuf;
 use std::time::Instant;
 
 fn shared_humerus() -> Option<PathBuf> {
@@ -62,7 +62,11 @@ fn check_case(c: &SynthCase, s: &SynthSpec) {
         match s.kind {
             MeshKind::Shell => {
                 let ch = check_closed(m);
-                assert!(ch.is_closed_and_oriented(), "{}: shell not closed: {ch:?}", f.id);
+                assert!(
+                    ch.is_closed_and_oriented(),
+                    "{}: shell not closed: {ch:?}",
+                    f.id
+                );
                 assert!(signed_volume(m) > 0.0, "{}: shell inside out", f.id);
             }
             MeshKind::Open => {
@@ -92,7 +96,11 @@ fn check_case(c: &SynthCase, s: &SynthSpec) {
                     .filter(|(j, _)| *j != i)
                     .map(|(_, g)| dist_to_polyline(p, &g.clean_line))
                     .fold(f64::INFINITY, f64::min);
-                assert!(d < 0.2, "{}: line point {p:?} is {d:.3} mm from any neighbour's line", f.id);
+                assert!(
+                    d < 0.2,
+                    "{}: line point {p:?} is {d:.3} mm from any neighbour's line",
+                    f.id
+                );
             }
         }
         // The outer pieces tile the unbroken surface.
@@ -115,7 +123,10 @@ fn check_case(c: &SynthCase, s: &SynthSpec) {
             })
             .sum();
         let orig = c.original.area();
-        assert!((total - orig).abs() < 1e-6 * orig, "pieces {total} vs original {orig}");
+        assert!(
+            (total - orig).abs() < 1e-6 * orig,
+            "pieces {total} vs original {orig}"
+        );
         let scorer = Scorer::from_synth(c);
         for f in &c.fragments {
             for p in f.outer_points.iter().step_by(7) {
@@ -163,11 +174,17 @@ fn phantom_is_watertight_oriented_and_humerus_sized() {
         let e = meshops::mean_edge_length(&p.mesh);
         assert!((0.6..1.3).contains(&e), "mean edge {e}");
         let (lo, hi) = p.mesh.vertices.iter().fold(
-            (Vector3::repeat(f64::INFINITY), Vector3::repeat(f64::NEG_INFINITY)),
+            (
+                Vector3::repeat(f64::INFINITY),
+                Vector3::repeat(f64::NEG_INFINITY),
+            ),
             |(lo, hi), v| (lo.inf(&v.coords), hi.sup(&v.coords)),
         );
         let ext = hi - lo;
-        assert!((40.0..65.0).contains(&ext.x) && (35.0..65.0).contains(&ext.y), "{ext:?}");
+        assert!(
+            (40.0..65.0).contains(&ext.x) && (35.0..65.0).contains(&ext.y),
+            "{ext:?}"
+        );
         assert!((115.0..165.0).contains(&ext.z), "{ext:?}");
     }
 }
@@ -183,7 +200,20 @@ fn frame_detection_recovers_the_phantom_anatomy() {
         let bone = prepare_mesh(&p.mesh, 1.5).unwrap();
         let a = &bone.anatomy;
         let truth_c = bone.input_to_frame * p.anatomy.head_centre;
-        assert!((a.head_radius - params.head_radius).abs() < 1.5, "radius {}", a.head_radius);
+        assert!(
+            (a.head_radius - params.head_radius).abs() < 1.5,
+            "radius {}",
+            a.head_radius
+        );
+        eprintln!(
+            "right {right}: radius {:.2} vs {:.2}, centre {:?} vs {:?}, rim {:.1} vs {:.1}",
+            a.head_radius,
+            params.head_radius,
+            a.head_centre,
+            truth_c,
+            a.rim_offset,
+            p.anatomy.rim_offset
+        );
         assert!((a.head_centre - truth_c).norm() < 2.0);
         let axis_err = (bone.input_to_frame.rotation * p.anatomy.head_axis)
             .angle(&a.head_axis)
@@ -191,12 +221,19 @@ fn frame_detection_recovers_the_phantom_anatomy() {
         assert!(axis_err < 12.0, "head axis off by {axis_err}°");
         let nsa = a.head_axis.angle(&-Vector3::z()).to_degrees();
         assert!((125.0..145.0).contains(&nsa), "neck-shaft angle {nsa}");
+        let rim = a.rim_offset - p.anatomy.rim_offset;
+        assert!(rim.abs() < 4.0, "articular margin off by {rim} mm");
         // The found frame's x is lateral without retroversion, so compare groove angles
         // through the phantom's own frame.
         let x_in = bone.input_to_frame.inverse().rotation * Vector3::x();
         let offset = x_in.y.atan2(x_in.x);
         let g = a.groove_angle + offset;
         let diff = (g - p.anatomy.groove_angle).sin().asin().to_degrees().abs();
+        eprintln!(
+            "groove {:.1} vs {:.1}",
+            g.to_degrees(),
+            p.anatomy.groove_angle.to_degrees()
+        );
         assert!(diff < 15.0, "right {right}: groove off by {diff}°");
         assert_eq!(a.gt_direction, p.anatomy.gt_direction);
     }
@@ -273,19 +310,18 @@ fn same_seed_same_case_other_seed_other_case() {
     let (da, db) = (base.join("a"), base.join("b"));
     a.write(&da).unwrap();
     b.write(&db).unwrap();
-    for rel in [
-        "truth.json",
-        "original.ply",
-        "case/case.json",
-        "case/shaft.ply",
-        "case/head.obj",
-        "case/gt.stl",
-        "case/lt.ply",
-    ] {
+    let mut rels = vec![
+        "truth.json".to_string(),
+        "original.ply".into(),
+        "case/case.json".into(),
+    ];
+    rels.extend(a.fragments.iter().map(|f| format!("case/{}", f.mesh_file)));
+    for rel in &rels {
         let (x, y) = (std::fs::read(da.join(rel)), std::fs::read(db.join(rel)));
         assert!(x.is_ok(), "{rel} missing");
         assert_eq!(x.unwrap(), y.unwrap(), "{rel} differs");
     }
+    assert_eq!(std::fs::read_dir(da.join("case")).unwrap().count(), 5);
     std::fs::remove_dir_all(&base).ok();
 }
 
@@ -307,7 +343,8 @@ fn written_case_matches_the_examples_layout_and_reads_back() {
     assert_eq!(d[3], serde_json::json!([0.0, 0.0, 0.0, 1.0]));
     assert_eq!(v["fragments"]["gt"]["role"], "other");
     let m: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("case/case.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(dir.join("case/case.json")).unwrap())
+            .unwrap();
     assert_eq!(m["format"], "boneset-case/1");
     assert_eq!(m["units"], "mm");
     let frs = m["fragments"].as_array().unwrap();
@@ -321,13 +358,14 @@ fn written_case_matches_the_examples_layout_and_reads_back() {
         .map(|f| f["mesh"].as_str().unwrap().rsplit('.').next().unwrap())
         .collect();
     assert_eq!(exts.len(), 3, "STL, PLY and OBJ mixed");
-    // STL round trip through the private reader: triangles back where they were.
-    let stl = frs.iter().find(|f| f["mesh"].as_str().unwrap().ends_with(".stl")).unwrap();
-    let id = stl["id"].as_str().unwrap();
-    let back = files::read_stl(&dir.join("case").join(stl["mesh"].as_str().unwrap())).unwrap();
-    let orig = &c.case.fragments.iter().find(|f| f.id == id).unwrap().mesh;
-    assert_eq!(back.triangles.len(), orig.triangles.len());
-    assert!((back.area() - orig.area()).abs() < 1e-3 * orig.area());
+    // The written case reads back exactly.
+    let loaded =
+        boneset_io::load_case_dir(&dir.join("case"), &boneset_io::Limits::default()).unwrap();
+    assert_eq!(loaded.case, c.case);
+    let orig =
+        boneset_io::read_mesh_file(&dir.join("original.ply"), &boneset_io::Limits::default())
+            .unwrap();
+    assert_eq!(orig.triangles, c.original.triangles);
     // Scoring from the files alone agrees with the in-memory scorer on the true answer.
     let s = Scorer::from_original_faces(&t, &c.original).unwrap();
     let r = s.score(&s.true_transforms()).unwrap();
@@ -359,12 +397,22 @@ fn scoring_is_zero_for_the_truth_and_right_for_known_errors() {
         .iter()
         .map(|(k, v)| (k.clone(), matrix_rows(&(g * matrix_from_rows(v)))))
         .collect();
-    assert!(scorer.score(&moved).unwrap().fragments.iter().all(|f| f.displacement_mm < 1e-6));
+    assert!(scorer
+        .score(&moved)
+        .unwrap()
+        .fragments
+        .iter()
+        .all(|f| f.displacement_mm < 1e-6));
 
     // The head rotated by 10° about an axis through its centroid: E_head = P.
     let head = c.fragments.iter().find(|f| f.id == "head").unwrap();
     let n = head.outer_points.len() as f64;
-    let centre = Point3::from(head.outer_points.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / n);
+    let centre = Point3::from(
+        head.outer_points
+            .iter()
+            .fold(Vector3::zeros(), |s, p| s + p.coords)
+            / n,
+    );
     let axis = Unit::new_normalize(Vector3::new(0.3, -0.5, 0.8));
     let rot = UnitQuaternion::from_axis_angle(&axis, 10f64.to_radians());
     let p = Isometry3::from_parts(Translation3::from(centre.coords - rot * centre.coords), rot)
@@ -386,10 +434,21 @@ fn scoring_is_zero_for_the_truth_and_right_for_known_errors() {
         })
         .sum::<f64>()
         / n;
-    assert!((h.displacement_mm - expected).abs() < 1e-6, "{} vs {expected}", h.displacement_mm);
+    assert!(
+        (h.displacement_mm - expected).abs() < 1e-6,
+        "{} vs {expected}",
+        h.displacement_mm
+    );
     assert!(h.distance_mean_mm > 0.0 && h.distance_mean_mm <= h.displacement_mm + 1e-9);
-    assert!(!h.acceptable && !r.clinically_acceptable, "10° is not below 10°");
-    assert!(r.fragments.iter().filter(|f| f.id != "head").all(|f| f.acceptable));
+    assert!(
+        !h.acceptable && !r.clinically_acceptable,
+        "10° is not below 10°"
+    );
+    assert!(r
+        .fragments
+        .iter()
+        .filter(|f| f.id != "head")
+        .all(|f| f.acceptable));
 
     // A 3 mm shift of the greater tuberosity is acceptable, 6 mm is not.
     let dg = c.truth.fragments["gt"].d;
@@ -418,6 +477,13 @@ fn scoring_is_zero_for_the_truth_and_right_for_known_errors() {
 #[test]
 fn generating_a_phantom_case_is_fast() {
     let start = Instant::now();
+    let p = phantom::phantom(&PhantomParams::default());
+    eprintln!(
+        "phantom alone: {:.0} ms",
+        start.elapsed().as_secs_f64() * 1e3
+    );
+    drop(p);
+    let start = Instant::now();
     let c = generate(&spec(99, 5, MeshKind::Shell)).unwrap();
     let ms = start.elapsed().as_secs_f64() * 1e3;
     eprintln!(
@@ -441,7 +507,7 @@ fn generating_a_phantom_case_is_fast() {
 
 fn shared_case(file: &str, kind: MeshKind, fragments: usize, seed: u64) {
     let Some(dir) = shared_humerus() else { return };
-    let mesh = files::read_stl(&dir.join(file)).unwrap();
+    let mesh = boneset_io::read_mesh_file(&dir.join(file), &boneset_io::Limits::default()).unwrap();
     let start = Instant::now();
     let bone = prepare_mesh(&mesh, 1.5).unwrap();
     let prep = start.elapsed().as_secs_f64() * 1e3;
@@ -498,4 +564,158 @@ fn case_from_the_whole_male_humerus() {
 fn case_from_the_proximal_female_humerus() {
     shared_case("U35_F_proximal_humerus.stl", MeshKind::Open, 4, 3);
     shared_case("U35_F_proximal_humerus.stl", MeshKind::Shell, 3, 4);
+}
+
+/// Writes a shaded orthographic view of a mesh as an uncompressed PNG (for looking at it).
+#[allow(dead_code)]
+fn render_png(meshes: &[(&Mesh, [f64; 3])], view: nalgebra::Rotation3<f64>, path: &Path) {
+    let (w, h) = (600usize, 800usize);
+    let mut z = vec![f64::NEG_INFINITY; w * h];
+    let mut img = vec![[255u8; 3]; w * h];
+    let all: Vec<Point3<f64>> = meshes
+        .iter()
+        .flat_map(|(m, _)| m.vertices.iter().map(|p| view * p))
+        .collect();
+    let lo = all
+        .iter()
+        .fold(Vector3::repeat(f64::INFINITY), |a, p| a.inf(&p.coords));
+    let hi = all
+        .iter()
+        .fold(Vector3::repeat(f64::NEG_INFINITY), |a, p| a.sup(&p.coords));
+    let s = ((w as f64 - 20.0) / (hi.x - lo.x)).min((h as f64 - 20.0) / (hi.y - lo.y));
+    let light = Vector3::new(0.3, 0.4, 1.0).normalize();
+    for (m, col) in meshes {
+        for t in &m.triangles {
+            let [a, b, c] = t.map(|i| view * m.vertices[i as usize]);
+            let n = (b - a).cross(&(c - a));
+            if n.norm() == 0.0 {
+                continue;
+            }
+            let n = n.normalize();
+            let shade = if n.z > 0.0 {
+                0.25 + 0.75 * n.dot(&light).max(0.0)
+            } else {
+                0.15
+            };
+            let px = |p: &Point3<f64>| ((p.x - lo.x) * s + 10.0, (hi.y - p.y) * s + 10.0, p.z);
+            let (pa, pb, pc) = (px(&a), px(&b), px(&c));
+            let minx = pa.0.min(pb.0).min(pc.0).floor().max(0.0) as usize;
+            let maxx = (pa.0.max(pb.0).max(pc.0).ceil() as usize).min(w - 1);
+            let miny = pa.1.min(pb.1).min(pc.1).floor().max(0.0) as usize;
+            let maxy = (pa.1.max(pb.1).max(pc.1).ceil() as usize).min(h - 1);
+            let area = (pb.0 - pa.0) * (pc.1 - pa.1) - (pb.1 - pa.1) * (pc.0 - pa.0);
+            if area.abs() < 1e-12 {
+                continue;
+            }
+            for y in miny..=maxy {
+                for x in minx..=maxx {
+                    let (fx, fy) = (x as f64 + 0.5, y as f64 + 0.5);
+                    let w0 = ((pb.0 - fx) * (pc.1 - fy) - (pb.1 - fy) * (pc.0 - fx)) / area;
+                    let w1 = ((pc.0 - fx) * (pa.1 - fy) - (pc.1 - fy) * (pa.0 - fx)) / area;
+                    let w2 = 1.0 - w0 - w1;
+                    if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
+                        continue;
+                    }
+                    let depth = w0 * pa.2 + w1 * pb.2 + w2 * pc.2;
+                    if depth > z[y * w + x] {
+                        z[y * w + x] = depth;
+                        img[y * w + x] = col.map(|c| (c * shade * 255.0) as u8);
+                    }
+                }
+            }
+        }
+    }
+    // PNG with stored (uncompressed) deflate blocks.
+    fn crc32(data: &[u8]) -> u32 {
+        let mut c = 0xffff_ffffu32;
+        for &b in data {
+            c ^= b as u32;
+            for _ in 0..8 {
+                c = if c & 1 != 0 {
+                    0xedb8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
+            }
+        }
+        !c
+    }
+    let mut raw = Vec::new();
+    for y in 0..h {
+        raw.push(0u8);
+        for x in 0..w {
+            raw.extend_from_slice(&img[y * w + x]);
+        }
+    }
+    let mut z = vec![0x78u8, 0x01];
+    for (i, chunk) in raw.chunks(65535).enumerate() {
+        let last = (i + 1) * 65535 >= raw.len();
+        z.push(u8::from(last));
+        z.extend_from_slice(&(chunk.len() as u16).to_le_bytes());
+        z.extend_from_slice(&(!(chunk.len() as u16)).to_le_bytes());
+        z.extend_from_slice(chunk);
+    }
+    let (mut a, mut b) = (1u32, 0u32);
+    for &x in &raw {
+        a = (a + x as u32) % 65521;
+        b = (b + a) % 65521;
+    }
+    z.extend_from_slice(&((b << 16) | a).to_be_bytes());
+    let mut png = vec![0x89, b'P', b'N', b'G', 0x0d, 0x0a, 0x1a, 0x0a];
+    let mut chunk = |kind: &[u8], data: &[u8]| {
+        png.extend_from_slice(&(data.len() as u32).to_be_bytes());
+        let mut c = kind.to_vec();
+        c.extend_from_slice(data);
+        png.extend_from_slice(&c);
+        png.extend_from_slice(&crc32(&c).to_be_bytes());
+    };
+    let mut ihdr = Vec::new();
+    ihdr.extend_from_slice(&(w as u32).to_be_bytes());
+    ihdr.extend_from_slice(&(h as u32).to_be_bytes());
+    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]);
+    chunk(b"IHDR", &ihdr);
+    chunk(b"IDAT", &z);
+    chunk(b"IEND", &[]);
+    std::fs::write(path, png).unwrap();
+}
+
+#[test]
+#[ignore = "writes pictures to /tmp for a person to look at"]
+fn pictures() {
+    let p = phantom::phantom(&PhantomParams::default());
+    eprintln!(
+        "phantom: {} vertices, {} triangles, area {:.0} mm², check {:?}",
+        p.mesh.vertices.len(),
+        p.mesh.triangles.len(),
+        p.mesh.area(),
+        check_closed(&p.mesh)
+    );
+    let front = nalgebra::Rotation3::from_euler_angles(-std::f64::consts::FRAC_PI_2, 0.0, 0.0);
+    render_png(
+        &[(&p.mesh, [0.9, 0.85, 0.7])],
+        front,
+        Path::new("/tmp/phantom_front.png"),
+    );
+    let side =
+        front * nalgebra::Rotation3::from_euler_angles(0.0, 0.0, -std::f64::consts::FRAC_PI_2);
+    render_png(
+        &[(&p.mesh, [0.9, 0.85, 0.7])],
+        side,
+        Path::new("/tmp/phantom_side.png"),
+    );
+    let top = nalgebra::Rotation3::identity();
+    render_png(
+        &[(&p.mesh, [0.9, 0.85, 0.7])],
+        top,
+        Path::new("/tmp/phantom_top.png"),
+    );
+    // Slice profile: outer radius by angle at the tuberosity level.
+    let mut prof = [0.0f64; 36];
+    for v in &p.mesh.vertices {
+        if v.z > -22.0 && v.z < -6.0 {
+            let b = ((v.y.atan2(v.x).to_degrees() + 180.0) / 10.0) as usize % 36;
+            prof[b] = prof[b].max((v.x * v.x + v.y * v.y).sqrt());
+        }
+    }
+    eprintln!("{:?}", prof.map(|x| x.round()));
 }
