@@ -289,6 +289,9 @@ fn check_piece(tris: &[[u32; 3]], verts: &[Point3<f64>]) -> Result<Vec<u32>, Str
     Ok(lp)
 }
 
+/// A surface patch: mesh, per-vertex normals, boundary loop.
+type Patch = (Mesh, Vec<Vector3<f64>>, Vec<u32>);
+
 /// Removes a band of `width` mm along the boundary of a patch: cut at that distance from the
 /// boundary curve and keep the inner part.
 fn remove_band(
@@ -296,7 +299,7 @@ fn remove_band(
     normals: &[Vector3<f64>],
     boundary: &[u32],
     width: f64,
-) -> Result<(Mesh, Vec<Vector3<f64>>, Vec<u32>), String> {
+) -> Result<Patch, String> {
     let mut samples: Vec<[f64; 3]> = Vec::new();
     let n = boundary.len();
     for k in 0..n {

@@ -600,11 +600,6 @@ pub(crate) fn find_groove(mesh: &Mesh, a: &Anatomy) -> Option<f64> {
     let angle = |i: usize| {
         -std::f64::consts::PI + (i as f64 + 0.5) * 2.0 * std::f64::consts::PI / BINS as f64
     };
-    if std::env::var("SYNTH_DEBUG").is_ok() {
-        for i in 0..BINS {
-            eprintln!("{:6.1} {:6.2}", angle(i).to_degrees(), sm[i]);
-        }
-    }
     let span = BINS * 50 / 360;
     let mut best: Option<(f64, f64)> = None;
     for i in 0..BINS {

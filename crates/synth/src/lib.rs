@@ -13,6 +13,16 @@
 //! directory, `truth.json` and `original.ply` in the layout of `shared/examples`.
 //!
 //! The same seed gives the same case, bit for bit: one ChaCha stream, no threads.
+//!
+//! Conventions. The original frame is the bone frame ([`Anatomy`]). A fragment's fracture line
+//! is its boundary loop, counter-clockwise around the fragment seen from outside: for an open
+//! patch the patch boundary itself (as in `shared/examples/k4-open`, whose line points lie on
+//! the surface within noise of the boundary), for a shell the outer boundary moved inward along
+//! the surface normal by half the cortical thickness, i.e. the middle of the fracture band.
+//! Annotation resamples it at irregular arc-length steps (log-uniform 0.6-3 mm, mean 1.5 mm)
+//! and adds N(0, `line_noise`²) to each coordinate; mesh vertices get N(0, `mesh_noise`²).
+
+#![warn(missing_docs)]
 
 pub mod frame;
 pub mod meshops;

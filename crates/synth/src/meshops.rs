@@ -153,10 +153,10 @@ pub fn edge_components(triangles: &[[u32; 3]]) -> (usize, Vec<u32>) {
     }
     let mut id = vec![u32::MAX; triangles.len()];
     let mut label: HashMap<u32, u32> = HashMap::new();
-    for ti in 0..triangles.len() {
+    for (ti, slot) in id.iter_mut().enumerate() {
         let r = find(&mut parent, ti as u32);
         let next = label.len() as u32;
-        id[ti] = *label.entry(r).or_insert(next);
+        *slot = *label.entry(r).or_insert(next);
     }
     (label.len(), id)
 }

@@ -272,12 +272,15 @@ pub fn phantom(params: &PhantomParams) -> Phantom {
     }
 }
 
+/// A function returning its value and gradient at a point.
+type ValueGradient<'a> = dyn Fn(&Point3<f64>) -> (f64, Vector3<f64>) + 'a;
+
 /// Surface nets (one vertex per sign-changing cell, one quad per sign-changing grid edge) of
 /// `f < 0` on the box [lo, hi]. Quads are oriented outward (toward `f > 0`) and split along
 /// their shorter diagonal; vertices are projected onto the zero level by Newton steps.
 fn surface_nets(
     f: &dyn Fn(&Point3<f64>) -> f64,
-    grad: &dyn Fn(&Point3<f64>) -> (f64, Vector3<f64>),
+    grad: &ValueGradient<'_>,
     lo: Point3<f64>,
     hi: Point3<f64>,
     h: f64,

@@ -173,6 +173,21 @@ impl Scorer {
         Scorer::new(truth, original, points)
     }
 
+    /// A scorer from a written case folder: `dir/truth.json` and the `original.ply` it names,
+    /// with points from `original_faces` (see [`Scorer::from_original_faces`]).
+    pub fn from_dir(dir: &std::path::Path) -> Result<Scorer, SynthError> {
+        let truth = crate::read_truth(&dir.join("truth.json"))?;
+        let original =
+            boneset_io::read_mesh_file(&dir.join(&truth.original), &boneset_io::Limits::default())
+                .map_err(|e| SynthError::BadMesh(e.to_string()))?;
+        Scorer::from_original_faces(&truth, &original)
+    }
+
+    /// The truth this scorer holds.
+    pub fn truth(&self) -> &Truth {
+        &self.truth
+    }
+
     /// Distance from `q` to the unbroken surface (closest point on the triangles around its
     /// nearest vertices).
     pub fn distance_to_original(&self, q: &Point3<f64>) -> f64 {
