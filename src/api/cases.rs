@@ -90,6 +90,18 @@ fn multipart_problem(e: MultipartError, limit: usize) -> Problem {
     }
 }
 
+/// Bytes of an oversized body read and discarded before answering `413`.
+const DRAIN_MAX: u64 = 64 * 1024 * 1024;
+
+async fn drain(body: axum::body::Body) {
+    use futures_util::StreamExt;
+    let mut stream = body.into_data_stream();
+    let _ = tokio::time::timeout(std::time::Duration::from_secs(10), async {
+        while let Some(Ok(_)) = stream.next().await {}
+    })
+    .await;
+}
+
 /// Read every part into memory (bounded by the body limit), refusing malformed uploads.
 async fn read_parts(req: Request, st: &AppState) -> Result<CaseBytes, Problem> {
     let limit = st.cfg.args.max_body_bytes;
@@ -100,6 +112,11 @@ async fn read_parts(req: Request, st: &AppState) -> Result<CaseBytes, Problem> {
         .and_then(|v| v.parse::<u64>().ok())
     {
         if len > limit as u64 {
+            // Read (and drop) a moderately oversized body so the client sees the 413 rather
+            // than a reset connection; a huge one is cut off.
+            if len <= limit as u64 + DRAIN_MAX {
+                drain(req.into_body()).await;
+            }
             return Err(Problem::too_large(limit));
         }
     }
