@@ -10,6 +10,16 @@
 //! [`write_case_dir`]. Every error is a [`CaseError`] (or a [`MeshError`] from the mesh
 //! readers alone) with a stable code, the fragment, the file and the place, for RFC 9457
 //! problem documents. Nothing here panics on any input.
+//!
+//! [`CaseError::kind`] codes: `bad_manifest` (not JSON, not an object, duplicate key),
+//! `unknown_key`, `missing_field`, `bad_value`, `bad_format`, `bad_units`, `bad_id`,
+//! `duplicate_id`, `duplicate_mesh`, `bad_mesh_name`, `no_fragments`, `no_fracture_lines`,
+//! `too_few_points`, `bad_point`, `non_finite`, `bad_parameters`, `limit_exceeded`,
+//! `missing_manifest`, `missing_mesh`, `extra_part`, `bad_mesh` (refined by
+//! [`MeshErrorKind::code`]: `unknown_format`, `truncated`, `malformed`, `non_finite`,
+//! `out_of_range`, `index_out_of_range`, `unsupported`, `empty_mesh`, `zero_area`),
+//! `line_off_mesh`, `io_error`, and `bad_limits` (a server misconfiguration, see
+//! [`CaseError::is_server_fault`]).
 
 #![warn(missing_docs)]
 

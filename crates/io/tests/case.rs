@@ -323,3 +323,27 @@ fn case_error_accessors_are_consistent() {
     assert!(!e.kind().is_empty() && e.kind().chars().all(|c| c.is_ascii_lowercase() || c == '_'));
     assert!(!e.is_server_fault());
 }
+
+#[test]
+fn result_document_round_trip() {
+    use boneset_engine::{Reconstruction, Stats, RESULT_FORMAT};
+    use boneset_io::{read_result, write_result, ResultError};
+    let r = Reconstruction {
+        format: RESULT_FORMAT.into(),
+        case_id: "c1".into(),
+        reference_fragment: "shaft".into(),
+        excluded_fragments: vec![],
+        warnings: vec![],
+        solutions: vec![],
+        stats: Stats::default(),
+    };
+    let bytes = write_result(&r);
+    assert_eq!(read_result(&bytes).unwrap(), r);
+    let mut other = r.clone();
+    other.format = "boneset-result/9".into();
+    assert!(matches!(
+        read_result(&write_result(&other)),
+        Err(ResultError::WrongFormat(_))
+    ));
+    assert!(matches!(read_result(b"{}"), Err(ResultError::Invalid(_))));
+}
