@@ -181,6 +181,34 @@ pub fn frem(frags: &[PreparedFragment], poses: &[Rigid], members: Members) -> f6
     }
 }
 
+/// frem estimated on every `step`-th line point with distances capped at `cap` mm: the
+/// exhaustive search ranks its many leaves with it, then computes [`frem`] exactly for the
+/// best of them.
+pub fn frem_estimate(
+    frags: &[PreparedFragment],
+    poses: &[Rigid],
+    members: Members,
+    step: usize,
+    cap: f64,
+) -> f64 {
+    let mut sum = 0.0;
+    let mut count = 0usize;
+    for f in members_of(members) {
+        let others = members & !(1 << f);
+        for p in frags[f].line_points.iter().step_by(step) {
+            let d = nearest_line_point(frags, poses, others, &(poses[f] * p), cap)
+                .map_or(cap, |(_, _, d)| d.min(cap));
+            sum += d;
+            count += 1;
+        }
+    }
+    if count == 0 {
+        f64::INFINITY
+    } else {
+        sum / count as f64
+    }
+}
+
 /// Per member, the length of its fracture line (mm) farther than `dist` from every other
 /// member's line.
 pub fn unmatched_length(

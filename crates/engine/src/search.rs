@@ -12,8 +12,8 @@
 //!   per reduction, complete assemblies ranked by frem (Eq. 6).
 
 use crate::assembly::{
-    contact_score, frem, interpenetration, members_of, pose_difference, total_contact, Assembly,
-    Members,
+    contact_score, frem, frem_estimate, interpenetration, members_of, pose_difference,
+    total_contact, Assembly, Members,
 };
 use crate::fragments::PreparedFragment;
 use crate::geometry::Rigid;
@@ -37,6 +37,8 @@ const PRODUCT_BEAM: usize = 4;
 const PRESCORE_STEP: usize = 3;
 /// Refinement iterations for partial assemblies.
 const PARTIAL_REFINE_ITERATIONS: usize = 6;
+/// Leaves of the exhaustive search whose exact frem is computed after the estimate.
+const EXACT_FREM_LEAVES: usize = 200;
 /// Two partial assemblies are duplicates when every fragment agrees within these.
 const DEDUP_MM: f64 = 1.5;
 const DEDUP_DEG: f64 = 3.0;
@@ -457,17 +459,25 @@ fn search_exhaustive(
         complete.append(&mut out);
         tracker.step(Stage::Search);
     }
-    // The paper ranks complete assemblies by frem (Eq. 6), smallest first.
-    let scored: Vec<(f64, usize)> = complete
+    // The paper ranks complete assemblies by frem (Eq. 6), smallest first. There are
+    // b_max^(n-1) leaves per merge order: rank them by an estimate first (every 4th point,
+    // distances capped at 10 mm), then by the exact frem for the best of them.
+    let estimates: Vec<(f64, usize)> = complete
         .par_iter()
         .enumerate()
-        .map(|(i, a)| (frem(frags, &a.poses, a.members), i))
+        .map(|(i, a)| (frem_estimate(frags, &a.poses, a.members, 4, 10.0), i))
         .collect();
-    let mut order = scored;
+    let mut order = estimates;
     order.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
-    let mut ranked: Vec<Assembly> = Vec::with_capacity(order.len());
+    order.truncate(EXACT_FREM_LEAVES.max(params.max_solutions * 4));
+    let mut exact: Vec<(f64, usize)> = order
+        .par_iter()
+        .map(|&(_, i)| (frem(frags, &complete[i].poses, complete[i].members), i))
+        .collect();
+    exact.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
     let mut slots: Vec<Option<Assembly>> = complete.into_iter().map(Some).collect();
-    for (f, i) in order {
+    let mut ranked: Vec<Assembly> = Vec::with_capacity(exact.len());
+    for (f, i) in exact {
         let mut a = slots[i].take().expect("each index once");
         a.score = -f;
         ranked.push(a);
