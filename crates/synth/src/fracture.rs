@@ -10,6 +10,7 @@ use boneset_engine::{Mesh, Role};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Point3, Rotation3, Unit, Vector3};
 use rand::Rng;
+use std::collections::HashMap;
 use std::f64::consts::PI;
 
 pub(crate) const SHAFT: u8 = 0;
@@ -95,24 +96,43 @@ fn unit_vector<R: Rng>(rng: &mut R) -> Vector3<f64> {
     }
 }
 
-/// A displacement of amplitude ~1.5-4 mm at wavelengths 10-30 mm whose slope stays below 1,
-/// so the displaced surface never folds over its base.
-fn random_waves<R: Rng>(rng: &mut R) -> Vec<Wave> {
+/// Where a cut's displacement waves run.
+#[derive(Clone, Copy)]
+enum WaveDir {
+    /// Within the plane of normal `n`: the displaced sheet stays a graph over the plane, so
+    /// it never folds whatever the slope, and all of the amplitude shows along the line.
+    Tangent(Vector3<f64>),
+    /// Mostly along the shaft axis: a wedge face (a half-plane containing the axis) then
+    /// wiggles along its length on the bone surface.
+    Axial,
+}
+
+/// A displacement of amplitude ~1.5-4 mm at wavelengths ~8-30 mm.
+fn random_waves<R: Rng>(rng: &mut R, dir: WaveDir) -> Vec<Wave> {
     let mut waves = Vec::new();
     let mut push = |rng: &mut R, lambda: f64, amp: f64, max_slope: f64| {
-        let amp = amp.min(max_slope * lambda / (2.0 * PI));
+        let d = match dir {
+            WaveDir::Tangent(n) => loop {
+                let v = unit_vector(rng);
+                let t = v - n * v.dot(&n);
+                if t.norm() > 0.2 {
+                    break t.normalize();
+                }
+            },
+            WaveDir::Axial => (Vector3::z() + unit_vector(rng) * 0.5).normalize(),
+        };
         waves.push(Wave {
-            k: unit_vector(rng) * (2.0 * PI / lambda),
-            amp,
+            k: d * (2.0 * PI / lambda),
+            amp: amp.min(max_slope * lambda / (2.0 * PI)),
             phase: rng.random_range(0.0..2.0 * PI),
         });
     };
-    let (l1, a1) = (rng.random_range(20.0..32.0), rng.random_range(1.5..3.5));
-    push(rng, l1, a1, 0.62);
-    let (l2, a2) = (rng.random_range(12.0..20.0), rng.random_range(0.5..1.2));
-    push(rng, l2, a2, 0.18);
-    let (l3, a3) = (rng.random_range(9.0..13.0), rng.random_range(0.3..0.8));
-    push(rng, l3, a3, 0.12);
+    let (l1, a1) = (rng.random_range(16.0..30.0), rng.random_range(1.5..4.0));
+    push(rng, l1, a1, 0.9);
+    let (l2, a2) = (rng.random_range(10.0..16.0), rng.random_range(0.5..1.5));
+    push(rng, l2, a2, 0.35);
+    let (l3, a3) = (rng.random_range(7.0..10.0), rng.random_range(0.2..0.6));
+    push(rng, l3, a3, 0.2);
     waves
 }
 
@@ -158,7 +178,7 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
     let ph = a.head_centre + a.head_axis * (a.rim_offset + r * rng.random_range(-0.02..0.12));
     let head_cut = CutSurface {
         base: Base::Plane { p: ph, n: -nh },
-        waves: random_waves(rng),
+        waves: random_waves(rng, WaveDir::Tangent(nh)),
     };
     // Surgical neck: below the lowest point of the anatomical neck on the surface.
     let z_low = bone
@@ -174,14 +194,14 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
         a.head_centre.z - r
     };
     // Low enough to pass below the tuberosities, where the metaphysis narrows.
-    let z_sn = z_low - rng.random_range(8.0..16.0);
+    let z_sn = z_low - rng.random_range(10.0..18.0);
     let ns = tilt(rng, &Vector3::z(), 12.0);
     let shaft_cut = CutSurface {
         base: Base::Plane {
             p: Point3::new(0.0, 0.0, z_sn),
             n: -ns,
         },
-        waves: random_waves(rng),
+        waves: random_waves(rng, WaveDir::Tangent(ns)),
     };
     steps.push(Step {
         domain: 1 << HEAD,
@@ -206,7 +226,7 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
     .to_radians();
     steps.push(Step {
         domain: 1 << REST,
-        surface: wedge(g, g + dir * span_gt, random_waves(rng)),
+        surface: wedge(g, g + dir * span_gt, random_waves(rng, WaveDir::Axial)),
         label: GT,
     });
     if n >= 4 {
@@ -218,7 +238,7 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
             surface: wedge(
                 g + dir * 10f64.to_radians(),
                 g - dir * span_lt,
-                random_waves(rng),
+                random_waves(rng, WaveDir::Axial),
             ),
             label: LT,
         });
@@ -230,7 +250,7 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
             surface: wedge(
                 split,
                 g + dir * (span_gt + 10f64.to_radians()),
-                random_waves(rng),
+                random_waves(rng, WaveDir::Axial),
             ),
             label: GTP,
         });
@@ -260,6 +280,69 @@ pub(crate) struct Fractured {
     pub original: Mesh,
     pub pieces: Vec<Piece>,
     pub attempts: usize,
+}
+
+/// Gives every piece of a label but its largest to the neighbouring label it shares most
+/// edges with: wavy cuts leave small islands (a strip of the metaphysis cut off by two
+/// waves), which a real fracture would leave attached to a neighbour.
+fn absorb_islands(cm: &mut CutMesh, n: usize) {
+    for _ in 0..3 {
+        let mut changed = false;
+        for label in 0..n as u8 {
+            let idx: Vec<usize> = (0..cm.tris.len()).filter(|&i| cm.labels[i] == label).collect();
+            if idx.is_empty() {
+                continue;
+            }
+            let tris: Vec<[u32; 3]> = idx.iter().map(|&i| cm.tris[i]).collect();
+            let (ncomp, comp) = meshops::edge_components(&tris);
+            if ncomp < 2 {
+                continue;
+            }
+            let mut size = vec![0usize; ncomp];
+            for &c in &comp {
+                size[c as usize] += 1;
+            }
+            let keep = (0..ncomp).max_by_key(|&c| (size[c], std::cmp::Reverse(c))).unwrap();
+            // Undirected edge -> labels of the triangles using it.
+            let mut edge_labels: HashMap<(u32, u32), Vec<u8>> = HashMap::new();
+            for (t, &l) in cm.tris.iter().zip(&cm.labels) {
+                for e in 0..3 {
+                    let (a, b) = (t[e], t[(e + 1) % 3]);
+                    edge_labels.entry((a.min(b), a.max(b))).or_default().push(l);
+                }
+            }
+            for c in (0..ncomp).filter(|&c| c != keep) {
+                let mut votes = [0usize; 8];
+                for (k, &ti) in idx.iter().enumerate() {
+                    if comp[k] as usize != c {
+                        continue;
+                    }
+                    let t = cm.tris[ti];
+                    for e in 0..3 {
+                        let (a, b) = (t[e], t[(e + 1) % 3]);
+                        for &l in &edge_labels[&(a.min(b), a.max(b))] {
+                            if l != label {
+                                votes[l as usize] += 1;
+                            }
+                        }
+                    }
+                }
+                let best = (0..8).max_by_key(|&l| (votes[l], std::cmp::Reverse(l))).unwrap();
+                if votes[best] == 0 {
+                    continue;
+                }
+                for (k, &ti) in idx.iter().enumerate() {
+                    if comp[k] as usize == c {
+                        cm.labels[ti] = best as u8;
+                    }
+                }
+                changed = true;
+            }
+        }
+        if !changed {
+            break;
+        }
+    }
 }
 
 fn check_piece(tris: &[[u32; 3]], verts: &[Point3<f64>]) -> Result<Vec<u32>, String> {
@@ -359,12 +442,16 @@ pub(crate) fn fracture<R: Rng>(
     let base = CutMesh::new(&bone.mesh, normals, HEAD);
     let mut last = String::new();
     'attempt: for attempt in 1..=MAX_ATTEMPTS {
+        if std::env::var_os("SYNTH_DEBUG").is_some() && !last.is_empty() {
+            eprintln!("attempt {}: {last}", attempt - 1);
+        }
         let plan = draw_plan(rng, bone, n);
         let mut cm = base.clone();
         for s in &plan {
             cm.cut(s.domain, &|p| s.surface.eval(p), s.label, SNAP);
         }
         cm.relabel(REST, HEAD);
+        absorb_islands(&mut cm, n);
         let mut pieces = Vec::new();
         let mut ordered: Vec<[u32; 3]> = Vec::with_capacity(cm.tris.len());
         for &(id, role, label) in FRAGMENTS.iter().take(n) {

@@ -718,4 +718,51 @@ fn pictures() {
         }
     }
     eprintln!("{:?}", prof.map(|x| x.round()));
+    let colours = [
+        [0.85, 0.85, 0.8],
+        [0.9, 0.5, 0.4],
+        [0.4, 0.7, 0.9],
+        [0.5, 0.85, 0.5],
+        [0.9, 0.8, 0.3],
+    ];
+    let mut sources = vec![("phantom".to_string(), Source::Phantom)];
+    if let Some(dir) = shared_humerus() {
+        for f in ["O35_M_humerus_right.stl", "U35_F_proximal_humerus.stl"] {
+            let m = boneset_io::read_mesh_file(&dir.join(f), &boneset_io::Limits::default()).unwrap();
+            sources.push((f[..3].to_string(), Source::Mesh(m)));
+        }
+    }
+    for (name, source) in sources {
+        let c = generate(&SynthSpec {
+            source,
+            fragments: 5,
+            seed: 1,
+            ..SynthSpec::default()
+        })
+        .unwrap();
+        let outers: Vec<Mesh> = c
+            .fragments
+            .iter()
+            .map(|f| {
+                let n = f.outer_points.len() as u32;
+                Mesh {
+                    vertices: f.mesh_original.vertices.clone(),
+                    triangles: f
+                        .mesh_original
+                        .triangles
+                        .iter()
+                        .filter(|t| t.iter().all(|&i| i < n))
+                        .copied()
+                        .collect(),
+                }
+            })
+            .collect();
+        let parts: Vec<(&Mesh, [f64; 3])> = outers.iter().zip(colours).collect();
+        let sl = &c.fragments[0].clean_line;
+        let (zl, zh) = sl.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| (a.0.min(p.z), a.1.max(p.z)));
+        eprintln!("{name}: shaft line z from {zl:.1} to {zh:.1}, {} points", sl.len());
+        for (view, r) in [("front", front), ("side", side), ("back", front * nalgebra::Rotation3::from_euler_angles(0.0, 0.0, std::f64::consts::PI))] {
+            render_png(&parts, r, Path::new(&format!("/tmp/case_{name}_{view}.png")));
+        }
+    }
 }
