@@ -18,8 +18,10 @@ info:
 servers:
   - url: http://127.0.0.1:8080
     description: development mode (loopback only)
+# Production mode requires the bearer key; development mode runs without keys.
 security:
   - bearer: []
+  - {}
 tags:
   - name: cases
   - name: jobs
@@ -62,6 +64,16 @@ paths:
           content:
             application/json:
               schema: { $ref: '#/components/schemas/Case' }
+          links:
+            GetCase:
+              operationId: getCase
+              parameters: { id: '$response.body#/id' }
+            DeleteCase:
+              operationId: deleteCase
+              parameters: { id: '$response.body#/id' }
+            CreateJob:
+              operationId: createJob
+              requestBody: { case_id: '$response.body#/id' }
         '400': { $ref: '#/components/responses/Problem' }
         '401': { $ref: '#/components/responses/Unauthorized' }
         '413': { $ref: '#/components/responses/Problem' }
@@ -121,6 +133,19 @@ paths:
           content:
             application/json:
               schema: { $ref: '#/components/schemas/Job' }
+          links:
+            GetJob:
+              operationId: getJob
+              parameters: { id: '$response.body#/id' }
+            CancelJob:
+              operationId: cancelJob
+              parameters: { id: '$response.body#/id' }
+            JobEvents:
+              operationId: jobEvents
+              parameters: { id: '$response.body#/id' }
+            GetResult:
+              operationId: getResult
+              parameters: { id: '$response.body#/id' }
         '400': { $ref: '#/components/responses/Problem' }
         '401': { $ref: '#/components/responses/Unauthorized' }
         '413': { $ref: '#/components/responses/Problem' }
@@ -305,8 +330,7 @@ paths:
         '200':
           description: OpenAPI 3.1.
           content:
-            application/yaml:
-              schema: { type: string }
+            application/yaml: {}
 components:
   securitySchemes:
     bearer:
