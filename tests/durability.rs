@@ -22,17 +22,26 @@ async fn a_queued_job_survives_kill_9_and_runs_after_restart() {
     s.spawn(&[], &[]);
     let j = wait_job(&c, &s, None, &id, Duration::from_secs(60), terminal).await;
     assert_eq!(j["attempt"], 1, "{j}");
-    assert!(j["started_at"].is_string() && j["finished_at"].is_string(), "{j}");
+    assert!(
+        j["started_at"].is_string() && j["finished_at"].is_string(),
+        "{j}"
+    );
 }
 
 #[tokio::test]
 async fn a_crash_before_the_outcome_is_written_reruns_the_job() {
-    let mut s = Server::start(&["--lease-seconds", "1"], &[("BONESET_FAILPOINT", "abort_before_finish")]);
+    let mut s = Server::start(
+        &["--lease-seconds", "1"],
+        &[("BONESET_FAILPOINT", "abort_before_finish")],
+    );
     let c = client();
     let case = upload_ok(&c, &s, None, &tiny_case()).await;
     let job = job_ok(&c, &s, None, &case).await;
     let id = job["id"].as_str().unwrap().to_string();
-    assert!(s.wait_exit(Duration::from_secs(60)).is_some(), "the failpoint aborts the process");
+    assert!(
+        s.wait_exit(Duration::from_secs(60)).is_some(),
+        "the failpoint aborts the process"
+    );
     s.spawn(&["--lease-seconds", "1"], &[]);
     let j = wait_job(&c, &s, None, &id, Duration::from_secs(60), terminal).await;
     assert_eq!(j["attempt"], 2, "ran again after the crash: {j}");
@@ -49,12 +58,22 @@ async fn graceful_shutdown_hands_a_running_job_back() {
     let case = upload_ok(&c, &s, None, &tiny_case()).await;
     let job = job_ok(&c, &s, None, &case).await;
     let id = job["id"].as_str().unwrap().to_string();
-    wait_job(&c, &s, None, &id, Duration::from_secs(10), |j| j["status"] == "running").await;
-    assert!(s.terminate(Duration::from_secs(20)), "exits cleanly on SIGTERM:\n{}", s.log_text());
+    wait_job(&c, &s, None, &id, Duration::from_secs(10), |j| {
+        j["status"] == "running"
+    })
+    .await;
+    assert!(
+        s.terminate(Duration::from_secs(20)),
+        "exits cleanly on SIGTERM:\n{}",
+        s.log_text()
+    );
     assert!(s.log_text().contains("handed back"), "{}", s.log_text());
     s.spawn(&["--concurrent-jobs", "0"], &[]);
     let (_, j) = get_json(&c, &s, None, &format!("/v1/jobs/{id}")).await;
-    assert_eq!(j["status"], "queued", "back in the queue at once, not after a lease expiry: {j}");
+    assert_eq!(
+        j["status"], "queued",
+        "back in the queue at once, not after a lease expiry: {j}"
+    );
     s.kill9();
     s.spawn(&[], &[]);
     let j = wait_job(&c, &s, None, &id, Duration::from_secs(60), terminal).await;
@@ -65,12 +84,18 @@ async fn graceful_shutdown_hands_a_running_job_back() {
 /// runs again after the restart and succeeds with its result.
 #[tokio::test]
 async fn a_running_job_killed_with_kill_9_succeeds_after_restart() {
-    let mut s = Server::start(&["--lease-seconds", "1"], &[("BONESET_FAILPOINT", "delay_engine=60000")]);
+    let mut s = Server::start(
+        &["--lease-seconds", "1"],
+        &[("BONESET_FAILPOINT", "delay_engine=60000")],
+    );
     let c = client();
     let case = upload_ok(&c, &s, None, &phantom_case(11)).await;
     let job = job_ok(&c, &s, None, &case).await;
     let id = job["id"].as_str().unwrap().to_string();
-    wait_job(&c, &s, None, &id, Duration::from_secs(10), |j| j["status"] == "running").await;
+    wait_job(&c, &s, None, &id, Duration::from_secs(10), |j| {
+        j["status"] == "running"
+    })
+    .await;
     s.kill9();
     s.spawn(&["--lease-seconds", "1"], &[]);
     let j = wait_job(&c, &s, None, &id, Duration::from_secs(600), terminal).await;

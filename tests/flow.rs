@@ -18,35 +18,75 @@ async fn full_flow(parts: Parts) {
     let id = job["id"].as_str().unwrap().to_string();
     assert_eq!(loc, format!("/v1/jobs/{id}"));
 
-    let events = read_sse(&c, &s, None, &format!("/v1/jobs/{id}/events"), None, Duration::from_secs(900)).await;
+    let events = read_sse(
+        &c,
+        &s,
+        None,
+        &format!("/v1/jobs/{id}/events"),
+        None,
+        Duration::from_secs(900),
+    )
+    .await;
     assert!(events.len() >= 2, "{events:?}");
     assert_eq!(events[0].event, "snapshot");
     let last = events.last().unwrap();
     assert_eq!(last.event, "terminal");
     assert_eq!(last.data["status"], "succeeded", "{}", last.data);
     let progress: Vec<_> = events[1..events.len() - 1].iter().collect();
-    assert!(progress.iter().all(|e| e.event == "progress"), "only progress between snapshot and terminal");
+    assert!(
+        progress.iter().all(|e| e.event == "progress"),
+        "only progress between snapshot and terminal"
+    );
     assert!(!progress.is_empty(), "the engine reported progress");
-    let ids: Vec<u64> = progress.iter().map(|e| e.id.as_deref().unwrap().parse().unwrap()).collect();
-    assert!(ids.windows(2).all(|w| w[1] == w[0] + 1), "every step, in order, none collapsed: {ids:?}");
-    let p: Vec<f64> = progress.iter().map(|e| e.data["progress"].as_f64().unwrap()).collect();
+    let ids: Vec<u64> = progress
+        .iter()
+        .map(|e| e.id.as_deref().unwrap().parse().unwrap())
+        .collect();
+    assert!(
+        ids.windows(2).all(|w| w[1] == w[0] + 1),
+        "every step, in order, none collapsed: {ids:?}"
+    );
+    let p: Vec<f64> = progress
+        .iter()
+        .map(|e| e.data["progress"].as_f64().unwrap())
+        .collect();
     assert!(p.iter().all(|x| (0.0..=1.0).contains(x)));
 
     // Reconnecting with Last-Event-ID after the end: snapshot and terminal.
-    let again = read_sse(&c, &s, None, &format!("/v1/jobs/{id}/events"), Some(&ids[0].to_string()), Duration::from_secs(10)).await;
+    let again = read_sse(
+        &c,
+        &s,
+        None,
+        &format!("/v1/jobs/{id}/events"),
+        Some(&ids[0].to_string()),
+        Duration::from_secs(10),
+    )
+    .await;
     assert_eq!(again.first().unwrap().event, "snapshot");
     assert_eq!(again.last().unwrap().event, "terminal");
 
     let j = wait_job(&c, &s, None, &id, Duration::from_secs(5), terminal).await;
-    assert_eq!((j["status"].as_str(), j["progress"].as_f64()), (Some("succeeded"), Some(1.0)));
-    let r = c.get(s.url(&format!("/v1/jobs/{id}/result"))).send().await.unwrap();
+    assert_eq!(
+        (j["status"].as_str(), j["progress"].as_f64()),
+        (Some("succeeded"), Some(1.0))
+    );
+    let r = c
+        .get(s.url(&format!("/v1/jobs/{id}/result")))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 200);
     let etag = r.headers()["etag"].to_str().unwrap().to_string();
     assert!(etag.starts_with('"'), "strong ETag");
     let result: Value = r.json().await.unwrap();
     assert_eq!(result["format"], "boneset-result/1");
     assert_eq!(result["case_id"], case);
-    let r304 = c.get(s.url(&format!("/v1/jobs/{id}/result"))).header("if-none-match", &etag).send().await.unwrap();
+    let r304 = c
+        .get(s.url(&format!("/v1/jobs/{id}/result")))
+        .header("if-none-match", &etag)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r304.status(), 304);
 
     let solutions = result["solutions"].as_array().unwrap();
@@ -54,7 +94,11 @@ async fn full_flow(parts: Parts) {
     let mut validated = 0;
     for sol in solutions {
         let rank = sol["rank"].as_u64().unwrap();
-        let r = c.get(s.url(&format!("/v1/jobs/{id}/solutions/{rank}/scene.glb"))).send().await.unwrap();
+        let r = c
+            .get(s.url(&format!("/v1/jobs/{id}/solutions/{rank}/scene.glb")))
+            .send()
+            .await
+            .unwrap();
         assert_eq!(r.status(), 200);
         assert_eq!(r.headers()["content-type"], "model/gltf-binary");
         let glb = r.bytes().await.unwrap();
@@ -65,7 +109,14 @@ async fn full_flow(parts: Parts) {
         }
     }
     let n = solutions.len() as u64;
-    problem(c.get(s.url(&format!("/v1/jobs/{id}/solutions/{}/scene.glb", n + 1))).send().await.unwrap(), 404).await;
+    problem(
+        c.get(s.url(&format!("/v1/jobs/{id}/solutions/{}/scene.glb", n + 1)))
+            .send()
+            .await
+            .unwrap(),
+        404,
+    )
+    .await;
     if validated == 0 {
         eprintln!("SKIPPED: no GLB was validated (gltf-validator not installed)");
     }

@@ -8,7 +8,8 @@ use common::*;
 use nalgebra::{Rotation3, Vector3};
 
 fn rigid(i: usize) -> [[f64; 4]; 4] {
-    let r = Rotation3::from_axis_angle(&Vector3::y_axis(), 0.3 * i as f64) * Rotation3::from_axis_angle(&Vector3::x_axis(), 0.7);
+    let r = Rotation3::from_axis_angle(&Vector3::y_axis(), 0.3 * i as f64)
+        * Rotation3::from_axis_angle(&Vector3::x_axis(), 0.7);
     let m = r.matrix();
     let mut t = [[0.0; 4]; 4];
     for a in 0..3 {
@@ -30,7 +31,16 @@ fn check(case: &boneset_engine::Case) {
             id: &f.id,
             mesh: &f.mesh,
             lines: &f.fracture_lines,
-            transform: if i == 0 { [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]] } else { rigid(i) },
+            transform: if i == 0 {
+                [
+                    [1.0, 0.0, 0.0, 0.0],
+                    [0.0, 1.0, 0.0, 0.0],
+                    [0.0, 0.0, 1.0, 0.0],
+                    [0.0, 0.0, 0.0, 1.0],
+                ]
+            } else {
+                rigid(i)
+            },
         })
         .collect();
     let glb = scene_glb(&frags, &case.id, 1, 0.5);
@@ -38,7 +48,10 @@ fn check(case: &boneset_engine::Case) {
         Some(report) => {
             assert_eq!(report["numErrors"], 0, "{report}");
             assert_eq!(report["numWarnings"], 0, "{report}");
-            assert_eq!(report["info"]["drawCallCount"].as_u64().unwrap() as usize, frags.len() + frags.iter().map(|f| f.lines.len()).sum::<usize>());
+            assert_eq!(
+                report["info"]["drawCallCount"].as_u64().unwrap() as usize,
+                frags.len() + frags.iter().map(|f| f.lines.len()).sum::<usize>()
+            );
         }
         None => eprintln!("SKIPPED: gltf-validator not installed; the GLB was not validated"),
     }
@@ -56,6 +69,11 @@ fn scene_of_the_shared_k3_example_validates() {
 
 #[test]
 fn scene_of_a_phantom_case_validates() {
-    let case = boneset_synth::generate(&boneset_synth::SynthSpec { fragments: 4, seed: 5, ..Default::default() }).unwrap();
+    let case = boneset_synth::generate(&boneset_synth::SynthSpec {
+        fragments: 4,
+        seed: 5,
+        ..Default::default()
+    })
+    .unwrap();
     check(&case.case);
 }

@@ -213,16 +213,9 @@ pub async fn upload(
         tracing::error!(error = %e, "case validation task failed");
         Problem::internal()
     })?;
-    let case = built.map_err(|p| {
-        tracing::info!(
-            fault = p
-                .extensions
-                .get("fault")
-                .and_then(|v| v.as_str())
-                .unwrap_or(""),
-            "case rejected"
-        );
-        p
+    let case = built.inspect_err(|p| {
+        let fault = p.extensions.get("fault").and_then(|v| v.as_str());
+        tracing::info!(fault = fault.unwrap_or(""), "case rejected");
     })?;
     let manifest_json: Value = serde_json::from_slice(&bytes.manifest).unwrap_or(Value::Null);
     let file = |name: &str, b: &[u8]| CaseFile {
