@@ -289,7 +289,9 @@ fn absorb_islands(cm: &mut CutMesh, n: usize) {
     for _ in 0..3 {
         let mut changed = false;
         for label in 0..n as u8 {
-            let idx: Vec<usize> = (0..cm.tris.len()).filter(|&i| cm.labels[i] == label).collect();
+            let idx: Vec<usize> = (0..cm.tris.len())
+                .filter(|&i| cm.labels[i] == label)
+                .collect();
             if idx.is_empty() {
                 continue;
             }
@@ -302,7 +304,9 @@ fn absorb_islands(cm: &mut CutMesh, n: usize) {
             for &c in &comp {
                 size[c as usize] += 1;
             }
-            let keep = (0..ncomp).max_by_key(|&c| (size[c], std::cmp::Reverse(c))).unwrap();
+            let keep = (0..ncomp)
+                .max_by_key(|&c| (size[c], std::cmp::Reverse(c)))
+                .unwrap();
             // Undirected edge -> labels of the triangles using it.
             let mut edge_labels: HashMap<(u32, u32), Vec<u8>> = HashMap::new();
             for (t, &l) in cm.tris.iter().zip(&cm.labels) {
@@ -327,7 +331,9 @@ fn absorb_islands(cm: &mut CutMesh, n: usize) {
                         }
                     }
                 }
-                let best = (0..8).max_by_key(|&l| (votes[l], std::cmp::Reverse(l))).unwrap();
+                let best = (0..8)
+                    .max_by_key(|&l| (votes[l], std::cmp::Reverse(l)))
+                    .unwrap();
                 if votes[best] == 0 {
                     continue;
                 }
@@ -438,7 +444,7 @@ pub(crate) fn fracture<R: Rng>(
     n: usize,
     bone_loss: f64,
 ) -> Result<Fractured, SynthError> {
-    let normals = meshops::smoothed_normals(&bone.mesh.vertices, &bone.mesh.triangles, 3);
+    let normals = meshops::smoothed_normals(&bone.mesh.vertices, &bone.mesh.triangles, 6);
     let base = CutMesh::new(&bone.mesh, normals, HEAD);
     let mut last = String::new();
     'attempt: for attempt in 1..=MAX_ATTEMPTS {

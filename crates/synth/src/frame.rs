@@ -301,26 +301,41 @@ pub fn prepare_mesh(mesh: &Mesh, max_edge: f64) -> Result<Bone, SynthError> {
         let region: Vec<(Point3<f64>, f64)> = idx.iter().map(|&i| samples[i]).collect();
         let nrm: Vec<Vector3<f64>> = idx.iter().map(|&i| normals[i]).collect();
         let (c, r) = hough_sphere(&region, &nrm, 15.0, 35.0)?;
-        // Refine on the surface that lies on the sphere and faces away from its centre.
+        // Refine on the largest connected patch lying on the sphere and facing away from its
+        // centre: the articular surface. Other surface near the sphere (a greater tuberosity
+        // continuing the head's contour) is cut off from it by the anatomical neck.
         let (mut c, mut r) = (c, r);
-        for _ in 0..3 {
-            let inl: Vec<(Point3<f64>, f64)> = region
+        let mut cap: Vec<usize> = Vec::new();
+        for _ in 0..4 {
+            let on_sphere = |k: usize, tol: f64, align: f64| {
+                let d = region[k].0 - c;
+                (d.norm() - r).abs() < tol && nrm[k].dot(&d) > align * d.norm()
+            };
+            let sel: Vec<usize> = (0..idx.len()).filter(|&k| on_sphere(k, 1.0, 0.9)).collect();
+            let tris: Vec<[u32; 3]> = sel.iter().map(|&k| m.triangles[idx[k]]).collect();
+            let (ncomp, comp) = meshops::edge_components(&tris);
+            let mut area = vec![0.0; ncomp];
+            for (j, &k) in sel.iter().enumerate() {
+                area[comp[j] as usize] += region[k].1;
+            }
+            let best = (0..ncomp).max_by(|&x, &y| area[x].total_cmp(&area[y]))? as u32;
+            cap = sel
                 .iter()
-                .zip(&nrm)
-                .filter(|(p, n)| {
-                    let d = p.0 - c;
-                    (d.norm() - r).abs() < 1.5 && n.dot(&d) > 0.9 * d.norm()
-                })
-                .map(|(p, _)| *p)
+                .zip(&comp)
+                .filter(|(k, &cc)| cc == best && on_sphere(**k, 1.5, 0.9))
+                .map(|(k, _)| *k)
                 .collect();
-            let (c2, r2) = fit_sphere(&inl)?;
+            let pts: Vec<(Point3<f64>, f64)> = cap.iter().map(|&k| region[k]).collect();
+            let (c2, r2) = fit_sphere(&pts)?;
             c = c2;
             r = r2;
         }
         if !(15.0..=35.0).contains(&r) {
             return None;
         }
-        cap_of(&region, &nrm, c, r)
+        let pts: Vec<(Point3<f64>, f64)> = cap.iter().map(|&k| region[k]).collect();
+        let cn: Vec<Vector3<f64>> = cap.iter().map(|&k| nrm[k]).collect();
+        cap_of(&pts, &cn, c, r)
     };
     let (fit_top, fit_bottom) = (end_fit(true), end_fit(false));
     let score = |f: &Option<SphereFit>| f.map_or(0.0, |f| f.coverage);

@@ -134,6 +134,27 @@ fn check_case(c: &SynthCase, s: &SynthSpec) {
             }
         }
     }
+    if s.kind == MeshKind::Shell {
+        // The inner cortex lies about one thickness inside the outer surface.
+        let t = c.truth.synth.as_ref().unwrap().cortical_thickness_mm;
+        let scorer = Scorer::from_synth(c);
+        let (mut bad, mut all) = (0usize, 0usize);
+        for f in &c.fragments {
+            let n = f.outer_points.len();
+            for p in f.mesh_original.vertices[n..2 * n].iter().step_by(3) {
+                let d = scorer.distance_to_original(p);
+                all += 1;
+                if !(0.6 * t..=1.15 * t).contains(&d) {
+                    bad += 1;
+                }
+            }
+        }
+        eprintln!("inner cortex: {bad} of {all} sampled vertices off the offset (t = {t:.2} mm)");
+        assert!(
+            (bad as f64) < 0.01 * all as f64,
+            "{bad} of {all} inner vertices misplaced"
+        );
+    }
     // D as documented: inv(D) takes the case back onto the original.
     let tol = 6.0 * s.mesh_noise + 1e-4;
     let ltol = 6.0 * s.line_noise + 1e-3;
@@ -728,8 +749,43 @@ fn pictures() {
     let mut sources = vec![("phantom".to_string(), Source::Phantom)];
     if let Some(dir) = shared_humerus() {
         for f in ["O35_M_humerus_right.stl", "U35_F_proximal_humerus.stl"] {
-            let m = boneset_io::read_mesh_file(&dir.join(f), &boneset_io::Limits::default()).unwrap();
+            let m =
+                boneset_io::read_mesh_file(&dir.join(f), &boneset_io::Limits::default()).unwrap();
             sources.push((f[..3].to_string(), Source::Mesh(m)));
+        }
+    }
+    if let Some(dir) = shared_humerus() {
+        for f in ["O35_M_humerus_right.stl", "U35_F_proximal_humerus.stl"] {
+            let m =
+                boneset_io::read_mesh_file(&dir.join(f), &boneset_io::Limits::default()).unwrap();
+            let bone = prepare_mesh(&m, 1.5).unwrap();
+            let a = &bone.anatomy;
+            let (mut cap, mut rest) = (Mesh::default(), Mesh::default());
+            cap.vertices = bone.mesh.vertices.clone();
+            rest.vertices = bone.mesh.vertices.clone();
+            for t in &bone.mesh.triangles {
+                let [p, q, r] = t.map(|i| bone.mesh.vertices[i as usize]);
+                let c = Point3::from((p.coords + q.coords + r.coords) / 3.0);
+                let n = (q - p).cross(&(r - p)).normalize();
+                let d = c - a.head_centre;
+                if (d.norm() - a.head_radius).abs() < 1.0 && n.dot(&d) > 0.9 * d.norm() {
+                    cap.triangles.push(*t);
+                } else {
+                    rest.triangles.push(*t);
+                }
+            }
+            let parts = [(&cap, [0.9, 0.4, 0.3]), (&rest, [0.85, 0.85, 0.8])];
+            render_png(
+                &parts,
+                front,
+                Path::new(&format!("/tmp/cap_{}_front.png", &f[..3])),
+            );
+            render_png(
+                &parts,
+                side,
+                Path::new(&format!("/tmp/cap_{}_side.png", &f[..3])),
+            );
+            eprintln!("{f}: head axis {:?}, rim {:.1}", a.head_axis, a.rim_offset);
         }
     }
     for (name, source) in sources {
@@ -759,10 +815,26 @@ fn pictures() {
             .collect();
         let parts: Vec<(&Mesh, [f64; 3])> = outers.iter().zip(colours).collect();
         let sl = &c.fragments[0].clean_line;
-        let (zl, zh) = sl.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| (a.0.min(p.z), a.1.max(p.z)));
-        eprintln!("{name}: shaft line z from {zl:.1} to {zh:.1}, {} points", sl.len());
-        for (view, r) in [("front", front), ("side", side), ("back", front * nalgebra::Rotation3::from_euler_angles(0.0, 0.0, std::f64::consts::PI))] {
-            render_png(&parts, r, Path::new(&format!("/tmp/case_{name}_{view}.png")));
+        let (zl, zh) = sl.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, p| {
+            (a.0.min(p.z), a.1.max(p.z))
+        });
+        eprintln!(
+            "{name}: shaft line z from {zl:.1} to {zh:.1}, {} points",
+            sl.len()
+        );
+        for (view, r) in [
+            ("front", front),
+            ("side", side),
+            (
+                "back",
+                front * nalgebra::Rotation3::from_euler_angles(0.0, 0.0, std::f64::consts::PI),
+            ),
+        ] {
+            render_png(
+                &parts,
+                r,
+                Path::new(&format!("/tmp/case_{name}_{view}.png")),
+            );
         }
     }
 }
