@@ -444,7 +444,7 @@ pub(crate) fn fracture<R: Rng>(
     n: usize,
     bone_loss: f64,
 ) -> Result<Fractured, SynthError> {
-    let normals = meshops::smoothed_normals(&bone.mesh.vertices, &bone.mesh.triangles, 6);
+    let normals = meshops::smoothed_normals(&bone.mesh.vertices, &bone.mesh.triangles, 12);
     let base = CutMesh::new(&bone.mesh, normals, HEAD);
     let mut last = String::new();
     'attempt: for attempt in 1..=MAX_ATTEMPTS {

@@ -838,3 +838,41 @@ fn pictures() {
         }
     }
 }
+
+#[test]
+#[ignore = "many cases: run by hand to check robustness"]
+fn many_seeds() {
+    let mut bones = vec![("phantom".to_string(), None)];
+    if let Some(dir) = shared_humerus() {
+        for f in ["O35_M_humerus_right.stl", "U35_F_proximal_humerus.stl"] {
+            let m = boneset_io::read_mesh_file(&dir.join(f), &boneset_io::Limits::default()).unwrap();
+            bones.push((f[..3].to_string(), Some(prepare_mesh(&m, 1.5).unwrap())));
+        }
+    }
+    for (name, bone) in &bones {
+        let start = Instant::now();
+        let (mut max_att, mut total_att, mut count) = (0, 0, 0);
+        for seed in 0..40u64 {
+            let s = SynthSpec {
+                source: bone.clone().map_or(Source::Phantom, |b| Source::Bone(Box::new(b))),
+                fragments: 2 + (seed as usize % 4),
+                kind: if seed % 2 == 0 { MeshKind::Shell } else { MeshKind::Open },
+                bone_loss: if seed % 5 == 0 { 1.0 } else { 0.0 },
+                drop_fragment: seed % 7 == 0,
+                seed: 1000 + seed,
+                ..SynthSpec::default()
+            };
+            let c = generate(&s).unwrap_or_else(|e| panic!("{name} seed {seed}: {e}"));
+            check_case(&c, &s);
+            let a = c.truth.synth.as_ref().unwrap().attempts;
+            max_att = max_att.max(a);
+            total_att += a;
+            count += 1;
+        }
+        eprintln!(
+            "{name}: {count} cases in {:.1} s, attempts mean {:.2} max {max_att}",
+            start.elapsed().as_secs_f64(),
+            total_att as f64 / count as f64
+        );
+    }
+}
