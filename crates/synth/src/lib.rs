@@ -178,7 +178,9 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
 /// Ground truth of one fragment.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FragmentTruth {
-    /// Rigid transform with `displaced = D · original` (homogeneous column vectors).
+    /// Rigid transform with `displaced = D · original` (homogeneous column vectors): a
+    /// uniformly random rotation about the fragment's centroid, then a shift of the centroid
+    /// uniformly within a 150 mm ball.
     pub d: Matrix4<f64>,
     /// The fragment's role.
     pub role: Role,
@@ -277,7 +279,16 @@ pub fn matrix_from_rows(r: &[[f64; 4]; 4]) -> Matrix4<f64> {
 impl Truth {
     /// The `truth.json` document.
     pub fn to_json(&self) -> serde_json::Value {
-        let t = TruthJson {
+        serde_json::to_value(self.file()).expect("truth serialises")
+    }
+
+    /// The `truth.json` text, keys in the order of `shared/examples`.
+    pub fn to_json_string(&self) -> String {
+        serde_json::to_string_pretty(&self.file()).expect("truth serialises")
+    }
+
+    fn file(&self) -> TruthJson {
+        TruthJson {
             format: TRUTH_FORMAT.into(),
             case_id: self.case_id.clone(),
             case_dir: self.case_dir.clone(),
@@ -301,8 +312,7 @@ impl Truth {
                 .collect(),
             source_attribution: self.source_attribution.clone(),
             synth: self.synth.clone(),
-        };
-        serde_json::to_value(t).expect("truth serialises")
+        }
     }
 
     /// Parses a `truth.json` document (format `boneset-truth/1`).
@@ -667,11 +677,7 @@ impl SynthCase {
         boneset_io::write_case_dir(&case_dir, &self.manifest(), &meshes)
             .map_err(|e| SynthError::Write(e.to_string()))?;
         let truth = dir.join("truth.json");
-        std::fs::write(
-            &truth,
-            serde_json::to_string_pretty(&self.truth.to_json()).expect("truth serialises"),
-        )
-        .map_err(io_err(&truth))?;
+        std::fs::write(&truth, self.truth.to_json_string()).map_err(io_err(&truth))?;
         let orig = dir.join(&self.truth.original);
         let bytes = encode_mesh(&self.original, MeshFormat::PlyBinaryLittleEndian)
             .map_err(io_err(&orig))?;

@@ -391,6 +391,13 @@ fn written_case_matches_the_examples_layout_and_reads_back() {
     let s = Scorer::from_original_faces(&t, &c.original).unwrap();
     let r = s.score(&s.true_transforms()).unwrap();
     assert!(r.clinically_acceptable);
+    let s = Scorer::from_dir(&dir).unwrap();
+    let r = s.score(&s.true_transforms()).unwrap();
+    assert!(r.clinically_acceptable && r.fragments.len() == 3);
+    assert!(
+        r.fragments.iter().all(|f| f.distance_mean_mm < 1e-4),
+        "{r:?}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -845,7 +852,8 @@ fn many_seeds() {
     let mut bones = vec![("phantom".to_string(), None)];
     if let Some(dir) = shared_humerus() {
         for f in ["O35_M_humerus_right.stl", "U35_F_proximal_humerus.stl"] {
-            let m = boneset_io::read_mesh_file(&dir.join(f), &boneset_io::Limits::default()).unwrap();
+            let m =
+                boneset_io::read_mesh_file(&dir.join(f), &boneset_io::Limits::default()).unwrap();
             bones.push((f[..3].to_string(), Some(prepare_mesh(&m, 1.5).unwrap())));
         }
     }
@@ -854,9 +862,15 @@ fn many_seeds() {
         let (mut max_att, mut total_att, mut count) = (0, 0, 0);
         for seed in 0..40u64 {
             let s = SynthSpec {
-                source: bone.clone().map_or(Source::Phantom, |b| Source::Bone(Box::new(b))),
+                source: bone
+                    .clone()
+                    .map_or(Source::Phantom, |b| Source::Bone(Box::new(b))),
                 fragments: 2 + (seed as usize % 4),
-                kind: if seed % 2 == 0 { MeshKind::Shell } else { MeshKind::Open },
+                kind: if seed % 2 == 0 {
+                    MeshKind::Shell
+                } else {
+                    MeshKind::Open
+                },
                 bone_loss: if seed % 5 == 0 { 1.0 } else { 0.0 },
                 drop_fragment: seed % 7 == 0,
                 seed: 1000 + seed,
@@ -875,4 +889,11 @@ fn many_seeds() {
             total_att as f64 / count as f64
         );
     }
+}
+
+#[test]
+#[ignore = "writes a sample case to /tmp/boneset-synth-sample for a person to look at"]
+fn sample_case() {
+    let c = generate(&spec(1, 4, MeshKind::Shell)).unwrap();
+    c.write(Path::new("/tmp/boneset-synth-sample")).unwrap();
 }
