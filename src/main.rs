@@ -29,6 +29,8 @@ enum Command {
     Reconstruct(ReconstructArgs),
     /// Generate synthetic fractured cases with ground truth.
     Synth(SynthArgs),
+    /// Measure accuracy and speed on synthetic cases; prints markdown tables.
+    Eval(Box<boneset::eval::EvalArgs>),
 }
 
 #[derive(clap::Args)]
@@ -182,6 +184,7 @@ fn main() -> ExitCode {
         },
         Command::Reconstruct(a) => reconstruct(a),
         Command::Synth(a) => synth(a),
+        Command::Eval(a) => boneset::eval::run(*a),
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,

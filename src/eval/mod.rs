@@ -1,0 +1,437 @@
+//! `boneset eval`: how accurate is the engine, and how long does it take?
+//!
+//! Generates suites of synthetic fractures (the phantom and any given humerus meshes, through
+//! `boneset-synth`), runs the engine on each case, scores the best solution against the ground
+//! truth and prints tables by fragment count, noise and condition, beside the paper's figures.
+//! The same suite for the same seed, so a run can be repeated and compared.
+
+mod report;
+
+use boneset_engine::{reconstruct, CancelToken, NoProgress, Params};
+use boneset_synth::score::Scorer;
+use boneset_synth::{generate, Bone, MeshKind, Source, SynthSpec};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::time::Instant;
+
+pub use report::{markdown, Summary};
+
+/// What to evaluate.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    /// Cases per fragment count (2 to 5) in the main table.
+    #[arg(long, default_value_t = 10)]
+    pub per_count: usize,
+    /// Fragment counts of the main table.
+    #[arg(long, value_delimiter = ',', default_value = "2,3,4,5")]
+    pub counts: Vec<usize>,
+    /// Humerus meshes to break besides the phantom (STL/PLY/OBJ, mm), used in turn.
+    #[arg(long = "source")]
+    pub sources: Vec<PathBuf>,
+    /// Fracture line noise of the main table, mm.
+    #[arg(long, default_value_t = 0.3)]
+    pub noise: f64,
+    /// Also run the sweeps: line noise 0 / 0.25 / 0.5 / 1.0 mm, 1 mm bone loss, a missing
+    /// fragment.
+    #[arg(long)]
+    pub sweep: bool,
+    /// Also run the ablation: each of the engine's departures from the paper switched back.
+    #[arg(long)]
+    pub ablation: bool,
+    /// Parameter overrides (JSON object) for every run.
+    #[arg(long)]
+    pub params: Option<String>,
+    /// Seed of the first case.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Write the tables as markdown here.
+    #[arg(long)]
+    pub markdown: Option<PathBuf>,
+    /// Write every case's figures and the summaries as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// One case to generate and run.
+#[derive(Debug, Clone, Serialize)]
+pub struct CaseSpec {
+    /// Which table the case belongs to.
+    pub group: String,
+    /// Fragments before any is dropped.
+    pub fragments: usize,
+    /// "phantom" or the mesh file name.
+    pub source: String,
+    /// Shell or open patches.
+    pub kind: MeshKind,
+    /// Line noise, mm.
+    pub line_noise: f64,
+    /// Bone loss, mm.
+    pub bone_loss: f64,
+    /// One fragment left out of the upload.
+    pub drop_fragment: bool,
+    /// Generator seed.
+    pub seed: u64,
+    /// Engine parameter overrides of this run (ablation variants).
+    pub params: serde_json::Value,
+    #[serde(skip)]
+    source_index: Option<usize>,
+}
+
+/// Figures of one fragment of one case.
+#[derive(Debug, Clone, Serialize)]
+pub struct FragmentResult {
+    /// Fragment id.
+    pub id: String,
+    /// `head`, `shaft` or `other`.
+    pub role: String,
+    /// Rotation error relative to the reference, degrees.
+    pub rotation_deg: f64,
+    /// Mean displacement of its surface points relative to the reference, mm.
+    pub displacement_mm: f64,
+    /// The paper's measure: mean distance of its outer cortex points to the original bone, mm.
+    pub distance_mean_mm: f64,
+    /// Standard deviation of that distance, mm.
+    pub distance_sd_mm: f64,
+    /// Within 5 mm and 10 degrees.
+    pub acceptable: bool,
+}
+
+/// The outcome of one case.
+#[derive(Debug, Clone, Serialize)]
+pub struct CaseResult {
+    /// What was run.
+    pub spec: CaseSpec,
+    /// Engine wall time, ms.
+    pub elapsed_ms: f64,
+    /// Why it failed (generation or engine), if it did.
+    pub error: Option<String>,
+    /// Per fragment figures (the reference included, at zero error).
+    pub fragments: Vec<FragmentResult>,
+    /// Every present fragment within the clinical cut-off.
+    pub acceptable: bool,
+    /// frem of the best solution, mm.
+    pub frem: f64,
+    /// Warning codes of the result.
+    pub warnings: Vec<String>,
+}
+
+impl CaseResult {
+    /// An incompleteness warning fired (the paper's sphere test or the unmatched line).
+    pub fn incomplete_warned(&self) -> bool {
+        self.warnings
+            .iter()
+            .any(|w| w == "incomplete_reconstruction" || w == "unmatched_fracture_line")
+    }
+    /// The ambiguity warning fired.
+    pub fn ambiguity_warned(&self) -> bool {
+        self.warnings.iter().any(|w| w == "ambiguous_solution")
+    }
+}
+
+/// The suite for `args`.
+pub fn plan(args: &EvalArgs, source_names: &[String], base: &serde_json::Value) -> Vec<CaseSpec> {
+    let mut out = Vec::new();
+    let n_sources = source_names.len() + 1;
+    let mut next_seed = args.seed;
+    let mut add = |group: &str,
+                   fragments: usize,
+                   k: usize,
+                   noise: f64,
+                   loss: f64,
+                   drop: bool,
+                   params: &serde_json::Value,
+                   seed: u64| {
+        let pick = k % n_sources;
+        let kind = if (k / n_sources) % 2 == 0 {
+            MeshKind::Shell
+        } else {
+            MeshKind::Open
+        };
+        out.push(CaseSpec {
+            group: group.to_string(),
+            fragments,
+            source: if pick == 0 {
+                "phantom".into()
+            } else {
+                source_names[pick - 1].clone()
+            },
+            kind,
+            line_noise: noise,
+            bone_loss: loss,
+            drop_fragment: drop,
+            seed,
+            params: params.clone(),
+            source_index: (pick > 0).then(|| pick - 1),
+        });
+    };
+    let mut fresh = || {
+        next_seed += 1;
+        next_seed - 1
+    };
+    for &n in &args.counts {
+        for k in 0..args.per_count {
+            add("main", n, k, args.noise, 0.0, false, base, fresh());
+        }
+    }
+    let small = (args.per_count / 2).max(2);
+    if args.sweep {
+        for noise in [0.0, 0.25, 0.5, 1.0] {
+            for k in 0..small {
+                add(
+                    &format!("noise {noise:.2} mm"),
+                    3 + k % 2,
+                    k,
+                    noise,
+                    0.0,
+                    false,
+                    base,
+                    fresh(),
+                );
+            }
+        }
+        for k in 0..small {
+            add(
+                "bone loss 1 mm",
+                3 + k % 2,
+                k,
+                args.noise,
+                1.0,
+                false,
+                base,
+                fresh(),
+            );
+        }
+        for k in 0..small * 2 {
+            add(
+                "one fragment missing",
+                3 + k % 3,
+                k,
+                args.noise,
+                0.0,
+                true,
+                base,
+                fresh(),
+            );
+        }
+    }
+    if args.ablation {
+        let variants: [(&str, serde_json::Value); 8] = [
+            ("boneset (default)", serde_json::json!({})),
+            (
+                "paper: no line smoothing",
+                serde_json::json!({"line_smoothing": 0.0}),
+            ),
+            (
+                "paper: surface-normal sign",
+                serde_json::json!({"sign_vector": "surface_normal"}),
+            ),
+            ("paper: λ >= 10", serde_json::json!({"min_interval": 10})),
+            (
+                "paper: true maximum for peaks",
+                serde_json::json!({"peak_reference_percentile": 1.0}),
+            ),
+            (
+                "paper: both directions",
+                serde_json::json!({"orientation": "both_directions"}),
+            ),
+            ("no final refinement", serde_json::json!({"refine": false})),
+            (
+                "no interpenetration pruning",
+                serde_json::json!({"interpenetration_pruning": false}),
+            ),
+        ];
+        // The same cases for every variant.
+        let ablation_seed = fresh() + 10_000;
+        for (name, v) in variants {
+            let mut p = base.clone();
+            if let (Some(p), Some(v)) = (p.as_object_mut(), v.as_object()) {
+                for (k, x) in v {
+                    p.insert(k.clone(), x.clone());
+                }
+            }
+            for k in 0..small * 2 {
+                add(
+                    &format!("ablation: {name}"),
+                    3 + k % 2,
+                    k,
+                    args.noise,
+                    0.0,
+                    false,
+                    &p,
+                    ablation_seed + k as u64,
+                );
+            }
+        }
+    }
+    out
+}
+
+/// Run one planned case.
+pub fn run_case(spec: &CaseSpec, bones: &[Bone]) -> CaseResult {
+    let mut result = CaseResult {
+        spec: spec.clone(),
+        elapsed_ms: 0.0,
+        error: None,
+        fragments: Vec::new(),
+        acceptable: false,
+        frem: f64::NAN,
+        warnings: Vec::new(),
+    };
+    let source = match spec.source_index {
+        None => Source::Phantom,
+        Some(i) => Source::Bone(Box::new(bones[i].clone())),
+    };
+    let synth = SynthSpec {
+        source,
+        fragments: spec.fragments,
+        kind: spec.kind,
+        line_noise: spec.line_noise,
+        bone_loss: spec.bone_loss,
+        drop_fragment: spec.drop_fragment,
+        seed: spec.seed,
+        ..SynthSpec::default()
+    };
+    let case = match generate(&synth) {
+        Ok(c) => c,
+        Err(e) => {
+            result.error = Some(format!("generation: {e}"));
+            return result;
+        }
+    };
+    let params = match Params::default().with_overrides(&spec.params) {
+        Ok(p) => p,
+        Err(e) => {
+            result.error = Some(e);
+            return result;
+        }
+    };
+    let t = Instant::now();
+    let res = reconstruct(&case.case, &params, &NoProgress, &CancelToken::new());
+    result.elapsed_ms = t.elapsed().as_secs_f64() * 1000.0;
+    let res = match res {
+        Ok(r) => r,
+        Err(e) => {
+            result.error = Some(format!("engine: {e}"));
+            return result;
+        }
+    };
+    result.warnings = res.warnings.iter().map(|w| w.code.clone()).collect();
+    let best = &res.solutions[0];
+    result.frem = best.frem;
+    match Scorer::from_synth(&case).score(&best.transforms) {
+        Ok(s) => {
+            result.acceptable = s.clinically_acceptable;
+            result.fragments = s
+                .fragments
+                .iter()
+                .map(|f| FragmentResult {
+                    id: f.id.clone(),
+                    role: format!("{:?}", f.role).to_lowercase(),
+                    rotation_deg: f.rotation_deg,
+                    displacement_mm: f.displacement_mm,
+                    distance_mean_mm: f.distance_mean_mm,
+                    distance_sd_mm: f.distance_sd_mm,
+                    acceptable: f.acceptable,
+                })
+                .collect();
+        }
+        Err(e) => result.error = Some(format!("scoring: {e}")),
+    }
+    result
+}
+
+/// Run the evaluation: plan, generate, reconstruct, score, report.
+pub fn run(args: EvalArgs) -> Result<(), String> {
+    let base: serde_json::Value = match &args.params {
+        Some(p) => serde_json::from_str(p).map_err(|e| format!("--params: {e}"))?,
+        None => serde_json::json!({}),
+    };
+    Params::default().with_overrides(&base)?;
+    let mut bones = Vec::new();
+    let mut names = Vec::new();
+    for p in &args.sources {
+        let mesh = boneset_io::read_mesh_file(p, &boneset_io::Limits::default())
+            .map_err(|e| e.to_string())?;
+        bones.push(
+            boneset_synth::prepare_mesh(&mesh, 2.0).map_err(|e| format!("{}: {e}", p.display()))?,
+        );
+        names.push(p.file_name().map_or_else(
+            || p.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        ));
+    }
+    let specs = plan(&args, &names, &base);
+    let bar = if args.quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(specs.len() as u64)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} {msg}")
+            .map_err(|e| e.to_string())?
+            .progress_chars("=> "),
+    );
+    let started = Instant::now();
+    let mut results = Vec::with_capacity(specs.len());
+    for s in &specs {
+        bar.set_message(format!(
+            "{} · {} fragments · {}",
+            s.group, s.fragments, s.source
+        ));
+        results.push(run_case(s, &bones));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let summary = report::summarise(&results, started.elapsed().as_secs_f64(), &machine());
+    let md = markdown(&summary, &args_line(&args));
+    println!("{md}");
+    if let Some(p) = &args.markdown {
+        std::fs::write(p, &md).map_err(|e| format!("{}: {e}", p.display()))?;
+    }
+    if let Some(p) = &args.json {
+        let doc = serde_json::json!({ "summary": summary, "cases": results });
+        std::fs::write(
+            p,
+            serde_json::to_vec_pretty(&doc).map_err(|e| e.to_string())?,
+        )
+        .map_err(|e| format!("{}: {e}", p.display()))?;
+    }
+    Ok(())
+}
+
+fn args_line(a: &EvalArgs) -> String {
+    let mut s = format!(
+        "boneset eval --per-count {} --noise {} --seed {}",
+        a.per_count, a.noise, a.seed
+    );
+    for p in &a.sources {
+        s.push_str(&format!(" --source {}", p.display()));
+    }
+    if a.sweep {
+        s.push_str(" --sweep");
+    }
+    if a.ablation {
+        s.push_str(" --ablation");
+    }
+    if let Some(p) = &a.params {
+        s.push_str(&format!(" --params '{p}'"));
+    }
+    s
+}
+
+/// CPU model and core count, for the report.
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    format!("{cpu}, {cores} cores")
+}
