@@ -28,6 +28,13 @@ pub struct ServeArgs {
     /// Data directory: the SQLite database and the uploaded files.
     #[arg(long, env = "BONESET_DATA_DIR", default_value = "data")]
     pub data_dir: PathBuf,
+    /// Database URL: unset for the embedded SQLite store in the data directory (one process);
+    /// `postgres://user:password@host:5432/db` for PostgreSQL (any number of replicas).
+    #[arg(long, env = "BONESET_DATABASE_URL", hide_env_values = true)]
+    pub database: Option<String>,
+    /// Connections in this process's PostgreSQL pool (ignored with SQLite).
+    #[arg(long, env = "BONESET_DATABASE_MAX_CONNECTIONS", default_value_t = 10)]
+    pub database_max_connections: u32,
     /// JSON file of API keys: `{"keys": [{"tenant": "...", "sha256": "<hex of the key>"}]}`.
     #[arg(long, env = "BONESET_API_KEYS_FILE")]
     pub api_keys_file: Option<PathBuf>,

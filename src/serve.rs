@@ -7,7 +7,6 @@ use crate::jobs::failpoint::Failpoint;
 use crate::jobs::webhook::WebhookConfig;
 use crate::jobs::{Runtime, WorkerConfig};
 use crate::metrics::Metrics;
-use crate::store::sqlite::SqliteStore;
 use std::sync::Arc;
 use std::time::Duration;
 use tracing::{info, warn};
@@ -44,9 +43,18 @@ pub async fn serve(args: ServeArgs) -> Result<(), String> {
     if failpoint != Failpoint::None {
         warn!(failpoint = ?failpoint, "fault injection is on (tests only)");
     }
-    let store = SqliteStore::open(&cfg.args.data_dir)
-        .await
-        .map_err(|e| format!("store at {}: {e}", cfg.args.data_dir.display()))?;
+    let backend = match cfg.args.database.as_deref() {
+        Some(_) => "postgres".to_string(),
+        None => format!("sqlite in {}", cfg.args.data_dir.display()),
+    };
+    let store = crate::store::open(
+        cfg.args.database.as_deref(),
+        &cfg.args.data_dir,
+        cfg.args.database_max_connections,
+    )
+    .await
+    .map_err(|e| format!("store ({backend}): {e}"))?;
+    info!(store = %backend, "store open");
     let engine_threads = cfg.args.engine_threads.unwrap_or_else(|| {
         std::thread::available_parallelism()
             .map(|n| n.get())
@@ -67,18 +75,22 @@ pub async fn serve(args: ServeArgs) -> Result<(), String> {
             backoff: Duration::from_millis(cfg.args.webhook_backoff_ms),
         },
     };
-    let rt = Runtime::new(
-        Arc::new(store),
-        Arc::new(Metrics::default()),
-        wcfg,
-        engine_threads,
-    )?;
+    let rt = Runtime::new(store, Arc::new(Metrics::default()), wcfg, engine_threads)?;
     let listener = tokio::net::TcpListener::bind(cfg.listen)
         .await
         .map_err(|e| format!("listen on {}: {e}", cfg.listen))?;
     let local = listener.local_addr().map_err(|e| e.to_string())?;
     let cfg = Arc::new(cfg);
     let mut background = rt.start();
+    // Work queued or handed back by another replica (PostgreSQL NOTIFY) wakes this one's
+    // idle workers at once; with SQLite this never fires and the poll covers the rest.
+    let waker = rt.clone();
+    tokio::spawn(async move {
+        loop {
+            waker.store.work_available().await;
+            waker.wake();
+        }
+    });
     let app = router(AppState {
         rt: rt.clone(),
         cfg: cfg.clone(),

@@ -15,7 +15,28 @@ use std::time::Duration;
 
 #[cfg(test)]
 pub(crate) mod contract;
+pub mod postgres;
 pub mod sqlite;
+
+/// Open the store that `--database` names: PostgreSQL for a `postgres://` or `postgresql://`
+/// URL (several replicas, nothing on local disk), else the embedded SQLite store in
+/// `data_dir`. The error never repeats the URL (it may carry a password).
+pub async fn open(
+    database: Option<&str>,
+    data_dir: &std::path::Path,
+    max_connections: u32,
+) -> StoreResult<std::sync::Arc<dyn JobStore>> {
+    match database.map(str::trim).filter(|u| !u.is_empty()) {
+        Some(url) if postgres::is_postgres_url(url) => Ok(std::sync::Arc::new(
+            postgres::PgStore::connect(url, max_connections).await?,
+        )),
+        Some(url) => Err(StoreError::Db(format!(
+            "unsupported database URL scheme `{}`: use postgres://... or leave it unset for SQLite in the data directory",
+            url.split(':').next().unwrap_or_default()
+        ))),
+        None => Ok(std::sync::Arc::new(sqlite::SqliteStore::open(data_dir).await?)),
+    }
+}
 
 /// Why the store failed. Callers map these to `500`/`503`; details are logged, not shown.
 #[derive(Debug, thiserror::Error)]
@@ -378,4 +399,11 @@ pub trait JobStore: Send + Sync + 'static {
         delivered: bool,
         retry_at_ms: Option<i64>,
     ) -> StoreResult<()>;
+
+    /// Resolves when another process may have queued work (PostgreSQL: `LISTEN`/`NOTIFY`),
+    /// so idle workers claim at once rather than at their next poll. The default never
+    /// resolves: one process wakes its own workers, and the poll covers the rest.
+    async fn work_available(&self) {
+        std::future::pending::<()>().await
+    }
 }

@@ -1,0 +1,258 @@
+//! The PostgreSQL store: the shared contract suite (each check on a fresh database), plus
+//! what only a shared database can get wrong: concurrent claimers in several stores,
+//! wake-ups across stores, blobs shared between cases, replicas migrating at once.
+
+use super::scratch::ScratchDatabase;
+use super::*;
+use crate::store::contract;
+use crate::util::now_ms;
+use std::sync::Mutex;
+
+const LEASE: Duration = Duration::from_secs(30);
+const LIMITS: QueueLimits = QueueLimits {
+    max_queued: 1000,
+    max_queued_per_tenant: 1000,
+};
+
+async fn store(db: &ScratchDatabase) -> PgStore {
+    PgStore::connect(db.url(), 4).await.expect("connect")
+}
+
+fn case_with_mesh(tenant: &str, mesh: &[u8]) -> (CaseRecord, CaseBytes) {
+    let manifest = format!("{{\"id\":\"{}\"}}", new_id("m")).into_bytes();
+    let file = |name: &str, b: &[u8]| CaseFile {
+        name: name.into(),
+        sha256: sha256_hex(b),
+        size: b.len() as u64,
+    };
+    let rec = CaseRecord {
+        id: new_id("case"),
+        tenant: tenant.into(),
+        created_at: now_ms(),
+        fragments: vec!["a".into()],
+        parameters: serde_json::json!({}),
+        manifest: file("manifest", &manifest),
+        files: vec![file("a.stl", mesh)],
+    };
+    let bytes = CaseBytes {
+        manifest,
+        files: [("a.stl".to_string(), mesh.to_vec())].into(),
+    };
+    (rec, bytes)
+}
+
+fn new_job(case_id: &str) -> NewJob {
+    NewJob {
+        id: new_id("job"),
+        tenant: "t1".into(),
+        case_id: case_id.into(),
+        parameters: serde_json::json!({}),
+        webhook: None,
+        idempotency: None,
+    }
+}
+
+async fn count(s: &PgStore, table: &str) -> i64 {
+    sqlx::query_scalar(&format!("SELECT COUNT(*) FROM {table}"))
+        .fetch_one(s.pool())
+        .await
+        .unwrap()
+}
+
+#[tokio::test]
+async fn postgres_store_meets_the_contract() {
+    // Probe once: unreachable means skipped (loudly), not ten failures.
+    let Some(probe) = ScratchDatabase::create("postgres_store_meets_the_contract").await else {
+        return;
+    };
+    drop(probe);
+    let dbs = Mutex::new(Vec::new());
+    let dbs_ref = &dbs;
+    contract::run_all(|| async move {
+        let db = ScratchDatabase::create("postgres_store_meets_the_contract")
+            .await
+            .expect("the server answered a moment ago");
+        let s = store(&db).await;
+        dbs_ref.lock().unwrap().push(db);
+        s
+    })
+    .await;
+}
+
+#[tokio::test]
+async fn concurrent_claimers_in_several_stores_take_each_job_once() {
+    let Some(db) = ScratchDatabase::create("concurrent_claimers").await else {
+        return;
+    };
+    // Four stores stand for four replicas: separate pools, one database.
+    let mut stores = Vec::new();
+    for _ in 0..4 {
+        stores.push(Arc::new(store(&db).await));
+    }
+    let (rec, bytes) = case_with_mesh("t1", b"mesh");
+    stores[0].put_case(rec.clone(), bytes).await.unwrap();
+    let mut ids = Vec::new();
+    for i in 0..60 {
+        match stores[i % 4]
+            .create_job(new_job(&rec.id), LIMITS)
+            .await
+            .unwrap()
+        {
+            CreateJob::Created(j) => ids.push(j.id),
+            o => panic!("{o:?}"),
+        }
+    }
+    let mut workers = tokio::task::JoinSet::new();
+    for w in 0..8 {
+        let s = stores[w % 4].clone();
+        workers.spawn(async move {
+            let mut mine = Vec::new();
+            while let Some(c) = s.claim(&format!("w{w}"), LEASE).await.unwrap() {
+                assert_eq!(c.attempt, 1, "claimed once");
+                let body = format!("{{\"job\":\"{}\"}}", c.job.id);
+                assert!(s
+                    .finish(&c.job.id, c.attempt, Outcome::Succeeded(body))
+                    .await
+                    .unwrap());
+                mine.push(c.job.id);
+            }
+            mine
+        });
+    }
+    let mut claimed = Vec::new();
+    while let Some(r) = workers.join_next().await {
+        claimed.extend(r.unwrap());
+    }
+    claimed.sort();
+    ids.sort();
+    assert_eq!(claimed, ids, "every job claimed exactly once");
+    assert_eq!(count(&stores[0], "results").await, 60);
+    let st = stores[1].stats().await.unwrap();
+    assert_eq!(st.jobs["succeeded"], 60);
+    for id in &ids {
+        let r = stores[3].get_result("t1", id).await.unwrap().unwrap();
+        assert_eq!(r.body, format!("{{\"job\":\"{id}\"}}"));
+    }
+    drop(stores);
+}
+
+#[tokio::test]
+async fn notify_wakes_the_other_stores() {
+    let Some(db) = ScratchDatabase::create("notify_wakes").await else {
+        return;
+    };
+    let a = store(&db).await;
+    let b = store(&db).await;
+    let within = Duration::from_secs(5);
+    // The listener wakes once when it starts listening: from then on nothing is missed.
+    tokio::time::timeout(within, b.work_available())
+        .await
+        .expect("listener up");
+    assert!(
+        tokio::time::timeout(Duration::from_millis(300), b.work_available())
+            .await
+            .is_err(),
+        "no work, no wake-up"
+    );
+    let (rec, bytes) = case_with_mesh("t1", b"mesh");
+    a.put_case(rec.clone(), bytes).await.unwrap();
+    let CreateJob::Created(job) = a.create_job(new_job(&rec.id), LIMITS).await.unwrap() else {
+        panic!("created")
+    };
+    tokio::time::timeout(within, b.work_available())
+        .await
+        .expect("a job queued by another store wakes this one");
+    // Wake-ups are one stored permit at most: drain `a` (its own NOTIFY came back to it).
+    while tokio::time::timeout(Duration::from_millis(300), a.work_available())
+        .await
+        .is_ok()
+    {}
+    // A hand-back wakes the others.
+    let c = b.claim("w", LEASE).await.unwrap().unwrap();
+    assert_eq!(c.job.id, job.id);
+    assert!(b.release(&job.id, c.attempt).await.unwrap());
+    tokio::time::timeout(within, a.work_available())
+        .await
+        .expect("a hand-back wakes the others");
+    // And so does an expired lease put back in the queue.
+    b.claim("w", Duration::ZERO).await.unwrap().unwrap();
+    tokio::time::sleep(Duration::from_millis(5)).await;
+    while tokio::time::timeout(Duration::from_millis(300), a.work_available())
+        .await
+        .is_ok()
+    {}
+    assert_eq!(b.requeue_expired(5).await.unwrap().len(), 1);
+    tokio::time::timeout(within, a.work_available())
+        .await
+        .expect("a requeued job wakes the others");
+}
+
+#[tokio::test]
+async fn blobs_are_shared_by_content_and_collected_with_their_last_reference() {
+    let Some(db) = ScratchDatabase::create("blobs_shared").await else {
+        return;
+    };
+    let s = store(&db).await;
+    let (c1, b1) = case_with_mesh("t1", b"the same mesh");
+    let (c2, b2) = case_with_mesh("t2", b"the same mesh");
+    s.put_case(c1.clone(), b1.clone()).await.unwrap();
+    s.put_case(c2.clone(), b2.clone()).await.unwrap();
+    assert_eq!(count(&s, "blobs").await, 3, "two manifests, one mesh");
+    assert_eq!(s.read_case(&c2).await.unwrap(), b2);
+    let CreateJob::Created(j) = s.create_job(new_job(&c1.id), LIMITS).await.unwrap() else {
+        panic!("created")
+    };
+    let c = s.claim("w", LEASE).await.unwrap().unwrap();
+    assert!(s
+        .finish(&j.id, c.attempt, Outcome::Succeeded("{\"r\":1}".into()))
+        .await
+        .unwrap());
+    assert_eq!(count(&s, "blobs").await, 4, "the result is a blob too");
+    // The case goes with its finished job and that job's result; the shared mesh stays.
+    assert_eq!(s.delete_case("t1", &c1.id).await.unwrap(), Deleted::Yes);
+    assert_eq!(count(&s, "blobs").await, 2);
+    assert_eq!(s.read_case(&c2).await.unwrap(), b2, "the other case intact");
+    assert_eq!(s.delete_case("t2", &c2.id).await.unwrap(), Deleted::Yes);
+    assert_eq!(count(&s, "blobs").await, 0, "no patient data left behind");
+}
+
+#[tokio::test]
+async fn a_failed_upload_leaves_no_blob() {
+    let Some(db) = ScratchDatabase::create("failed_upload").await else {
+        return;
+    };
+    let s = store(&db).await;
+    let (mut rec, bytes) = case_with_mesh("t1", b"mesh");
+    // The same part twice violates the primary key after the blobs were written.
+    rec.files.push(rec.files[0].clone());
+    assert!(s.put_case(rec, bytes).await.is_err());
+    assert_eq!(count(&s, "blobs").await, 0);
+    assert_eq!(count(&s, "cases").await, 0);
+}
+
+#[tokio::test]
+async fn replicas_starting_together_migrate_once() {
+    let Some(db) = ScratchDatabase::create("migrate_together").await else {
+        return;
+    };
+    let (a, b, c) = tokio::join!(store(&db), store(&db), store(&db));
+    let versions: Vec<i64> = sqlx::query_scalar("SELECT version FROM schema_migrations")
+        .fetch_all(a.pool())
+        .await
+        .unwrap();
+    assert_eq!(versions, vec![1]);
+    // A restart finds the schema current and changes nothing.
+    drop((a, b, c));
+    let again = store(&db).await;
+    assert_eq!(count(&again, "schema_migrations").await, 1);
+}
+
+#[tokio::test]
+async fn unsupported_database_urls_are_refused_without_echoing_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let err = match crate::store::open(Some("mysql://u:secret@h/db"), dir.path(), 2).await {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("mysql is not a backend"),
+    };
+    assert!(err.contains("`mysql`") && !err.contains("secret"), "{err}");
+}
