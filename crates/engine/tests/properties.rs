@@ -11,6 +11,8 @@ use proptest::prelude::*;
 fn config() -> ProptestConfig {
     ProptestConfig {
         cases: 96,
+        // Failures are reported with their minimal input; no files in the source tree.
+        failure_persistence: None,
         ..ProptestConfig::default()
     }
 }
@@ -37,26 +39,33 @@ fn point(r: f64) -> impl Strategy<Value = Point3<f64>> {
 
 /// Points spread along three clearly different extents (so principal axes are well defined).
 fn anisotropic_cloud() -> impl Strategy<Value = Vec<Point3<f64>>> {
-    prop::collection::vec(prop::array::uniform3(-1.0f64..1.0), 30..200)
-        .prop_map(|v| v.into_iter().map(|[x, y, z]| Point3::new(40.0 * x, 15.0 * y, 4.0 * z)).collect())
+    prop::collection::vec(prop::array::uniform3(-1.0f64..1.0), 30..200).prop_map(|v| {
+        v.into_iter()
+            .map(|[x, y, z]| Point3::new(40.0 * x, 15.0 * y, 4.0 * z))
+            .collect()
+    })
 }
 
 /// A smooth closed curve: an ellipse with a gentle out-of-plane wave, radii 20-60 mm,
 /// sampled irregularly.
 fn closed_curve() -> impl Strategy<Value = Vec<Point3<f64>>> {
-    (20.0f64..60.0, 0.6f64..1.0, 0.0f64..3.0, 40usize..120, 0.0f64..0.4).prop_map(
-        |(a, ratio, wave, n, jitter)| {
+    (
+        20.0f64..60.0,
+        0.6f64..1.0,
+        0.0f64..3.0,
+        40usize..120,
+        0.0f64..0.4,
+    )
+        .prop_map(|(a, ratio, wave, n, jitter)| {
             (0..n)
                 .map(|i| {
                     // Irregular but monotone parameter: hand annotation spacing.
-                    let t = (i as f64 + jitter * ((i * 7919 % 13) as f64 / 13.0 - 0.5))
-                        / n as f64
+                    let t = (i as f64 + jitter * ((i * 7919 % 13) as f64 / 13.0 - 0.5)) / n as f64
                         * std::f64::consts::TAU;
                     Point3::new(a * t.cos(), a * ratio * t.sin(), wave * (3.0 * t).sin())
                 })
                 .collect()
-        },
-    )
+        })
 }
 
 fn close(a: f64, b: f64, tol: f64) -> bool {
@@ -237,7 +246,7 @@ proptest! {
         let n = verts.len() as u64;
         let triangles: Vec<[u32; 3]> = (0..n)
             .map(|i| {
-                let h = seed.wrapping_mul(6364136223846793005).wrapping_add(i * 1442695040888963407);
+                let h = seed.wrapping_mul(6364136223846793005).wrapping_add(i.wrapping_mul(1442695040888963407));
                 [i as u32, ((h >> 20) % n) as u32, ((h >> 40) % n) as u32]
             })
             .collect();
