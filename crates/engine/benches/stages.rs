@@ -13,9 +13,15 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use std::time::Duration;
 
 fn case(fragments: usize, seed: u64) -> Case {
-    generate(&SynthSpec { source: Source::Phantom, fragments, kind: MeshKind::Shell, seed, ..Default::default() })
-        .expect("phantom case")
-        .case
+    generate(&SynthSpec {
+        source: Source::Phantom,
+        fragments,
+        kind: MeshKind::Shell,
+        seed,
+        ..Default::default()
+    })
+    .expect("phantom case")
+    .case
 }
 
 fn prepared(case: &Case, params: &Params) -> Vec<PreparedFragment> {
@@ -45,8 +51,13 @@ fn stages(c: &mut Criterion) {
         let mut n = 0;
         pairwise_reduction(&la, &lb, &params, &mut n)
     };
-    g.bench_function("pairwise_reduction (two fragments)", |b| b.iter(|| pair(&frags[0], &frags[1])));
-    let best = pair(&frags[0], &frags[1]).into_iter().next().expect("a candidate");
+    g.bench_function("pairwise_reduction (two fragments)", |b| {
+        b.iter(|| pair(&frags[0], &frags[1]))
+    });
+    let best = pair(&frags[0], &frags[1])
+        .into_iter()
+        .next()
+        .expect("a candidate");
     g.bench_function("merge (merged fracture line)", |b| {
         b.iter(|| merge_lines(&frags[0].lines, &frags[1].lines, &best, &params))
     });
