@@ -1,0 +1,13 @@
+# The API key hashes. A placeholder: create the real Secret out of band (kubectl create secret
+# generic, an external secrets operator, sealed secrets) and never commit it.
+apiVersion: v1
+kind: Secret
+metadata:
+  name: boneset-secrets
+  namespace: boneset
+  labels:
+    app.kubernetes.io/name: boneset
+type: Opaque
+stringData:
+  # tenant:sha256hex[,tenant:sha256hex...] of the keys (hashes, never the keys themselves).
+  api-keys: radiology:0000000000000000000000000000000000000000000000000000000000000000

@@ -1,0 +1,17 @@
+# One pod behind a stable name.
+apiVersion: v1
+kind: Service
+metadata:
+  name: boneset
+  namespace: boneset
+  labels:
+    app.kubernetes.io/name: boneset
+spec:
+  type: ClusterIP
+  selector:
+    app.kubernetes.io/name: boneset
+  ports:
+    - name: http
+      port: 80
+      targetPort: http
+      protocol: TCP
