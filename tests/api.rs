@@ -558,3 +558,87 @@ async fn probes_metrics_and_request_ids() {
         "{line}"
     );
 }
+
+#[tokio::test]
+async fn concurrent_jobs_bound_what_runs_at_once() {
+    let s = Server::start(
+        &["--concurrent-jobs", "2", "--lease-seconds", "2"],
+        &[("BONESET_FAILPOINT", "delay_engine=60000")],
+    );
+    let c = client();
+    let case = upload_ok(&c, &s, None, &tiny_case()).await;
+    let mut ids = Vec::new();
+    for _ in 0..3 {
+        ids.push(
+            job_ok(&c, &s, None, &case).await["id"]
+                .as_str()
+                .unwrap()
+                .to_string(),
+        );
+    }
+    wait_job(&c, &s, None, &ids[1], Duration::from_secs(10), |j| {
+        j["status"] == "running"
+    })
+    .await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let mut statuses = Vec::new();
+    for id in &ids {
+        statuses.push(
+            get_json(&c, &s, None, &format!("/v1/jobs/{id}")).await.1["status"]
+                .as_str()
+                .unwrap()
+                .to_string(),
+        );
+    }
+    assert_eq!(
+        statuses,
+        ["running", "running", "queued"],
+        "oldest first, two at a time"
+    );
+    // Freeing a slot starts the next one.
+    c.post(s.url(&format!("/v1/jobs/{}/cancel", ids[0])))
+        .send()
+        .await
+        .unwrap();
+    wait_job(&c, &s, None, &ids[2], Duration::from_secs(10), |j| {
+        j["status"] == "running"
+    })
+    .await;
+    let (_, m) = get_json(&c, &s, None, "/metrics").await;
+    assert!(
+        m.as_str().unwrap().contains("boneset_jobs_running_here 2"),
+        "{m}"
+    );
+}
+
+#[tokio::test]
+async fn cors_is_an_explicit_allow_list_in_production() {
+    let keys = format!("alpha:{}", key_hash(A));
+    let s = Server::start(
+        &[
+            "--mode",
+            "production",
+            "--cors-origins",
+            "https://planner.example.org",
+        ],
+        &[("BONESET_API_KEYS", &keys)],
+    );
+    let c = client();
+    let pre = |origin: &'static str| {
+        c.request(reqwest::Method::OPTIONS, s.url("/v1/jobs"))
+            .header("Origin", origin)
+            .header("Access-Control-Request-Method", "POST")
+            .header(
+                "Access-Control-Request-Headers",
+                "authorization,content-type",
+            )
+            .send()
+    };
+    let ok = pre("https://planner.example.org").await.unwrap();
+    assert_eq!(
+        ok.headers()["access-control-allow-origin"],
+        "https://planner.example.org"
+    );
+    let other = pre("https://evil.example.com").await.unwrap();
+    assert!(!other.headers().contains_key("access-control-allow-origin"));
+}
