@@ -202,6 +202,52 @@ async fn kill_9_of_the_running_replica_hands_its_job_to_another() {
 }
 
 #[tokio::test]
+async fn sigterm_hands_the_job_back_and_notify_wakes_another_replica_at_once() {
+    let Some(db) = ScratchDatabase::create("sigterm_hands_back").await else {
+        return;
+    };
+    // A long run on the first replica; the second polls only once a minute, so only the
+    // NOTIFY of the hand-back can make it claim quickly (the lease is 30 s).
+    let mut first = Server::start(
+        &pg_args(&db, &["--shutdown-grace-seconds", "1"]),
+        &[("BONESET_FAILPOINT", "delay_engine=60000")],
+    );
+    let c = client();
+    let case = upload_ok(&c, &first, None, &phantom_case(11)).await;
+    let job = job_ok(&c, &first, None, &case).await;
+    let id = job["id"].as_str().unwrap().to_string();
+    wait_job(&c, &first, None, &id, Duration::from_secs(30), |j| {
+        j["status"] == "running"
+    })
+    .await;
+    let second = Server::start(&pg_args(&db, &["--poll-ms", "60000"]), &[]);
+    let t = Instant::now();
+    assert!(
+        first.terminate(Duration::from_secs(30)),
+        "clean exit on SIGTERM:\n{}",
+        first.log_text()
+    );
+    assert!(
+        first.log_text().contains("handed back"),
+        "{}",
+        first.log_text()
+    );
+    let j = wait_job(&c, &second, None, &id, Duration::from_secs(120), terminal).await;
+    let took = t.elapsed();
+    assert_eq!(j["status"], "succeeded", "{j}");
+    assert_eq!(j["attempt"], 2, "{j}");
+    assert_eq!(starts(&[second], &id), vec![1]);
+    assert!(
+        took < Duration::from_secs(20),
+        "claimed on the NOTIFY, not after the lease or a poll: {took:?}"
+    );
+    say(&format!(
+        "replicas: SIGTERM hand-back taken over by the other replica (poll 60 s, lease 30 s) and finished {:.1} s after the signal",
+        took.as_secs_f64()
+    ));
+}
+
+#[tokio::test]
 async fn a_replica_that_runs_nothing_streams_a_job_running_elsewhere() {
     let Some(db) = ScratchDatabase::create("stream_from_any_replica").await else {
         return;
