@@ -1,0 +1,97 @@
+#!/usr/bin/env python3
+"""Write the small seed inputs of the fuzz targets to fuzz/seeds/<target>/ (committed)."""
+import json, os, struct
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+V = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)]
+T = [(0, 2, 1), (0, 3, 2), (4, 5, 6), (4, 6, 7), (0, 1, 5), (0, 5, 4),
+     (1, 2, 6), (1, 6, 5), (2, 3, 7), (2, 7, 6), (3, 0, 4), (3, 4, 7)]
+S = 20.0
+verts = [(x * S, y * S, z * S) for x, y, z in V]
+
+
+def put(target, name, data):
+    d = os.path.join(HERE, "seeds", target)
+    os.makedirs(d, exist_ok=True)
+    with open(os.path.join(d, name), "wb") as f:
+        f.write(data if isinstance(data, bytes) else data.encode())
+
+
+def stl_binary(header=b"boneset seed"):
+    out = header.ljust(80, b"\0") + struct.pack("<I", len(T))
+    for t in T:
+        out += struct.pack("<3f", 0, 0, 0)
+        for i in t:
+            out += struct.pack("<3f", *verts[i])
+        out += b"\0\0"
+    return out
+
+
+def stl_ascii():
+    s = "solid box\n"
+    for t in T:
+        s += " facet normal 0 0 0\n  outer loop\n"
+        for i in t:
+            s += "   vertex %g %g %g\n" % verts[i]
+        s += "  endloop\n endfacet\n"
+    return s + "endsolid box\n"
+
+
+def ply(fmt, quads=False):
+    faces = [(0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)] if quads else T
+    head = "ply\nformat %s 1.0\ncomment seed\nelement vertex %d\nproperty float x\nproperty float y\nproperty float z\n" \
+           "element face %d\nproperty list uchar int vertex_indices\nend_header\n" % (fmt, len(verts), len(faces))
+    if fmt == "ascii":
+        body = "".join("%g %g %g\n" % v for v in verts) + "".join(
+            "%d %s\n" % (len(f), " ".join(map(str, f))) for f in faces)
+        return (head + body).encode()
+    e = "<" if fmt == "binary_little_endian" else ">"
+    body = b"".join(struct.pack(e + "3f", *v) for v in verts)
+    body += b"".join(struct.pack(e + "B", len(f)) + struct.pack(e + "%di" % len(f), *f) for f in faces)
+    return head.encode() + body
+
+
+def obj(negative=False):
+    s = "# seed\no box\n" + "".join("v %g %g %g\n" % v for v in verts) + "vn 0 0 1\nvt 0 0\n"
+    for t in T:
+        if negative:
+            s += "f %s\n" % " ".join(str(i - len(verts)) for i in t)
+        else:
+            s += "f %s\n" % " ".join("%d/1/1" % (i + 1) for i in t)
+    return s
+
+
+def loop(o, n=16):
+    pts = []
+    for i in range(n):
+        t = i / n * 4.0
+        side, f = int(t), (t - int(t)) * S
+        x, y = [(f, 0), (S, f), (S - f, S), (0, S - f)][side]
+        pts.append([o[0] + x, o[1] + y, o[2] + S / 2])
+    return pts
+
+
+def manifest(meshes):
+    frags = [{"id": "f%d" % i, "mesh": m, "fracture_lines": [{"points": loop([0, 0, 0]), "closed": True}]}
+             for i, m in enumerate(meshes)]
+    frags[0]["role"] = "shaft"
+    return json.dumps({"format": "boneset-case/1", "units": "mm", "parameters": {"b_max": 10},
+                       "fragments": frags}, indent=1)
+
+
+put("stl", "binary.stl", stl_binary())
+put("stl", "binary-solid-header.stl", stl_binary(b"solid but binary"))
+put("stl", "ascii.stl", stl_ascii())
+put("ply", "ascii.ply", ply("ascii"))
+put("ply", "ascii-quads.ply", ply("ascii", quads=True))
+put("ply", "le.ply", ply("binary_little_endian"))
+put("ply", "be.ply", ply("binary_big_endian", quads=True))
+put("obj", "plain.obj", obj())
+put("obj", "negative.obj", obj(negative=True))
+put("manifest", "two.json", manifest(["a.stl", "b.ply"]))
+put("manifest", "three.json", manifest(["a.stl", "b.ply", "c.obj"]))
+case = manifest(["a.stl", "b.ply", "c.obj"]).encode()
+case += b"\n--part a.stl\n" + stl_binary() + b"\n--part b.ply\n" + ply("ascii") + b"\n--part c.obj\n" + obj().encode()
+put("case", "three.case", case)
+put("case", "two-ascii.case", manifest(["a.stl", "b.ply"]).encode() + b"\n--part a.stl\n" + stl_ascii().encode()
+    + b"\n--part b.ply\n" + ply("binary_little_endian"))
