@@ -119,11 +119,12 @@ pub struct CaseResult {
 }
 
 impl CaseResult {
-    /// An incompleteness warning fired (the paper's sphere test or the unmatched line).
+    /// The incomplete-reconstruction warning fired (unmatched line, or the paper's sphere
+    /// test when enabled).
     pub fn incomplete_warned(&self) -> bool {
         self.warnings
             .iter()
-            .any(|w| w == "incomplete_reconstruction" || w == "unmatched_fracture_line")
+            .any(|w| w == "incomplete_reconstruction")
     }
     /// The ambiguity warning fired.
     pub fn ambiguity_warned(&self) -> bool {
@@ -145,7 +146,7 @@ pub fn plan(args: &EvalArgs, source_names: &[String], base: &serde_json::Value) 
                    params: &serde_json::Value,
                    seed: u64| {
         let pick = k % n_sources;
-        let kind = if (k / n_sources) % 2 == 0 {
+        let kind = if (k / n_sources).is_multiple_of(2) {
             MeshKind::Shell
         } else {
             MeshKind::Open
@@ -213,6 +214,36 @@ pub fn plan(args: &EvalArgs, source_names: &[String], base: &serde_json::Value) 
                 0.0,
                 true,
                 base,
+                fresh(),
+            );
+        }
+        // The paper's sphere-area warning alone (the unmatched-line test switched off).
+        let mut sphere = base.clone();
+        if let Some(o) = sphere.as_object_mut() {
+            o.insert("sphere_warning".into(), serde_json::json!(true));
+            o.insert("unmatched_warning_fraction".into(), serde_json::json!(1.0));
+        }
+        for k in 0..small * 2 {
+            add(
+                "paper's sphere warning only, complete",
+                2 + k % 4,
+                k,
+                args.noise,
+                0.0,
+                false,
+                &sphere,
+                fresh(),
+            );
+        }
+        for k in 0..small * 2 {
+            add(
+                "paper's sphere warning only, one fragment missing",
+                3 + k % 3,
+                k,
+                args.noise,
+                0.0,
+                true,
+                &sphere,
                 fresh(),
             );
         }

@@ -217,11 +217,27 @@ pub fn prepare(
         .map(|(pts, closed)| orient(pts, closed, &surface, params))
         .collect();
     let spaces = lines.iter().map(|l| ScaleSpace::new(l, params)).collect();
-    let line_points: Vec<Point3<f64>> = lines
+    // Contacts, refinement and frem use the lines resampled WITHOUT smoothing: smoothing
+    // helps the curvature but rounds the corners at triple junctions, a bias that does not
+    // average out (measured with `boneset eval --ablation`), while point noise does.
+    let geometry_lines: Vec<crate::fracture_line::FractureLine> = fragment
+        .fracture_lines
+        .iter()
+        .map(|input| {
+            let raw = dedup(&input.points, input.closed);
+            orient(
+                resample(&raw, input.closed, params.r_fl),
+                input.closed,
+                &surface,
+                params,
+            )
+        })
+        .collect();
+    let line_points: Vec<Point3<f64>> = geometry_lines
         .iter()
         .flat_map(|l| l.points.iter().copied())
         .collect();
-    let line_normals = lines
+    let line_normals = geometry_lines
         .iter()
         .flat_map(|l| l.outer_normal.iter().copied())
         .collect();

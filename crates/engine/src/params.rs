@@ -79,6 +79,12 @@ pub struct Params {
     pub unmatched_distance: f64,
     /// Warn when this fraction of all fracture line is unmatched in the best solution.
     pub unmatched_warning_fraction: f64,
+    /// Also raise the paper's incomplete-reconstruction warning (2.7.1: the head's fitted
+    /// sphere has at least twice the area of all fragments but the shaft). Off by default: on
+    /// the benchmark it fired on every complete 2-fragment case and on 1 of 10 cases with a
+    /// fragment missing, where the unmatched-line test fired on 10 of 10 and on no complete
+    /// case.
+    pub sphere_warning: bool,
 }
 
 impl Default for Params {
@@ -104,6 +110,7 @@ impl Default for Params {
             same_pose_deg: 10.0,
             unmatched_distance: 2.5,
             unmatched_warning_fraction: 0.25,
+            sphere_warning: false,
         }
     }
 }
@@ -120,6 +127,7 @@ impl Params {
             peak_reference_percentile: 1.0,
             refine: false,
             interpenetration_pruning: false,
+            sphere_warning: true,
             ..Params::default()
         }
     }

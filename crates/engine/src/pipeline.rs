@@ -141,8 +141,10 @@ pub(crate) fn run(
 
     // Warnings.
     let mut warnings = selection.warnings.clone();
-    if let Some(w) = sphere_warning(&frags, params) {
-        warnings.push(w);
+    if params.sphere_warning {
+        if let Some(w) = sphere_warning(&frags, params) {
+            warnings.push(w);
+        }
     }
     let best = &distinct[0];
     let unmatched = unmatched_length(
@@ -161,7 +163,7 @@ pub(crate) fn run(
             .copied()
             .unwrap_or((0, 0.0));
         warnings.push(Warning::new(
-            "unmatched_fracture_line",
+            "incomplete_reconstruction",
             format!(
                 "{:.0} % of the fracture line ({unmatched_total:.0} of {total_line:.0} mm) has no \
                  partner on another fragment in the best solution; most of it on `{}` ({len:.0} \

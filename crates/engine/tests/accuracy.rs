@@ -40,7 +40,7 @@ fn suite(counts: &[usize], per_count: usize, seed0: u64) -> Vec<(String, SynthCa
                 seed < seed0 + 1000 * n as u64 + 10 * per_count as u64 + 50,
                 "too many failed generations"
             );
-            let pick = (made % (meshes.len() + 1)) as usize;
+            let pick = made % (meshes.len() + 1);
             let (label, source) = if pick == 0 {
                 ("phantom".to_string(), Source::Phantom)
             } else {
@@ -49,7 +49,7 @@ fn suite(counts: &[usize], per_count: usize, seed0: u64) -> Vec<(String, SynthCa
                     Source::Mesh(meshes[pick - 1].1.clone()),
                 )
             };
-            let kind = if (made / (meshes.len() + 1)) % 2 == 0 {
+            let kind = if (made / (meshes.len() + 1)).is_multiple_of(2) {
                 MeshKind::Shell
             } else {
                 MeshKind::Open
