@@ -153,23 +153,26 @@ impl Drop for PgStore {
     }
 }
 
+/// Whether retrying shortly is expected to work: pool exhausted, database restarting or
+/// unreachable; serialization_failure, deadlock_detected, lock_not_available,
+/// too_many_connections, cannot_connect_now.
+fn is_transient(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Io(_) => true,
+        sqlx::Error::Database(d) => matches!(
+            d.code().as_deref(),
+            Some("40001" | "40P01" | "55P03" | "53300" | "57P03")
+        ),
+        _ => false,
+    }
+}
+
+/// Transient failures are `Busy` (503 with Retry-After), the rest a database error (500).
 fn db_err(e: sqlx::Error) -> StoreError {
-    match &e {
-        // Pool exhausted, database restarting or unreachable: 503 with Retry-After.
-        sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Io(_) => {
-            StoreError::Busy
-        }
-        // serialization_failure, deadlock_detected, lock_not_available, too_many_connections,
-        // cannot_connect_now: retrying shortly is expected to work.
-        sqlx::Error::Database(d)
-            if matches!(
-                d.code().as_deref(),
-                Some("40001" | "40P01" | "55P03" | "53300" | "57P03")
-            ) =>
-        {
-            StoreError::Busy
-        }
-        _ => StoreError::Db(e.to_string()),
+    if is_transient(&e) {
+        StoreError::Busy
+    } else {
+        StoreError::Db(e.to_string())
     }
 }
 
@@ -230,21 +233,29 @@ impl PgStore {
             .max_connections(max_connections.max(2))
             .acquire_timeout(std::time::Duration::from_secs(10))
             .connect_lazy_with(opts.clone());
-        let mut tries = 0;
+        // Wait for the server first (sqlx retries a refused connection within each acquire),
+        // keeping sqlx's own message, never the URL, for the operator.
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
         loop {
-            match migrate(&pool).await {
-                Ok(()) => break,
-                Err(StoreError::Busy) if tries < 15 => {
-                    tries += 1;
-                    tracing::warn!(
-                        attempt = tries,
-                        "PostgreSQL not reachable yet; retrying in 2 s"
-                    );
-                    tokio::time::sleep(std::time::Duration::from_secs(2)).await;
+            match pool.acquire().await {
+                Ok(_) => break,
+                Err(e) if is_transient(&e) && std::time::Instant::now() < deadline => {
+                    tracing::warn!(error = %e, "PostgreSQL not reachable yet; retrying");
+                    tokio::time::sleep(std::time::Duration::from_secs(1)).await;
                 }
-                Err(e) => return Err(e),
+                Err(sqlx::Error::PoolTimedOut) => {
+                    return Err(StoreError::Db(
+                        "cannot connect to PostgreSQL: no connection within 30 s (server down, wrong host or port, or refused)".into(),
+                    ))
+                }
+                Err(e) => {
+                    return Err(StoreError::Db(format!(
+                        "cannot connect to PostgreSQL: {e}"
+                    )))
+                }
             }
         }
+        migrate(&pool).await?;
         let wake = Arc::new(Notify::new());
         let listener = tokio::spawn(listen(opts, wake.clone()));
         Ok(PgStore {
