@@ -104,9 +104,9 @@ pub fn normals_agree(
 /// Minimum cosine between the outer normals of two touching line points.
 pub const NORMAL_AGREEMENT: f64 = 0.3;
 
-/// Contact between the fragments of `a` and those of `b`: line points (both ways, every
-/// `step`-th) weighted by how close their nearest partner on the other side is (within `tau`
-/// mm), times r_fl.
+/// Contact between the fragments of `a` and those of `b`: line points (every `step`-th, of
+/// the side with fewer) weighted by how close their nearest partner on the other side is
+/// (within `tau` mm), times r_fl, counted for both sides.
 pub fn contact_score(
     frags: &[PreparedFragment],
     poses: &[Rigid],
@@ -116,20 +116,29 @@ pub fn contact_score(
     r_fl: f64,
     step: usize,
 ) -> f64 {
+    // A contact is (nearly) symmetric: count it from the side with fewer line points, twice.
+    let points = |m: Members| {
+        members_of(m)
+            .map(|f| frags[f].line_points.len())
+            .sum::<usize>()
+    };
+    let (from, to) = if points(a) <= points(b) {
+        (a, b)
+    } else {
+        (b, a)
+    };
     let mut s = 0.0;
-    for (from, to) in [(a, b), (b, a)] {
-        for f in members_of(from) {
-            for (i, p) in frags[f].line_points.iter().enumerate().step_by(step) {
-                let x = poses[f] * p;
-                if let Some((g, k, _, d)) = nearest_line_point_index(frags, poses, to, &x, tau) {
-                    if normals_agree(frags, poses, f, i, g, k) {
-                        s += soft(d, tau);
-                    }
+    for f in members_of(from) {
+        for (i, p) in frags[f].line_points.iter().enumerate().step_by(step) {
+            let x = poses[f] * p;
+            if let Some((g, k, _, d)) = nearest_line_point_index(frags, poses, to, &x, tau) {
+                if normals_agree(frags, poses, f, i, g, k) {
+                    s += soft(d, tau);
                 }
             }
         }
     }
-    s * r_fl * step as f64
+    2.0 * s * r_fl * step as f64
 }
 
 /// Contact of every member's line points with the nearest line of any other member (soft

@@ -15,7 +15,7 @@ use std::time::Instant;
 /// Complete assemblies refined and ranked at the end (beyond those, the search ranking is
 /// trusted).
 fn final_candidates(params: &Params) -> usize {
-    (params.max_solutions * 2).max(params.subset_beam * 2)
+    (params.max_solutions + 4).max(params.subset_beam + 4)
 }
 
 /// Iterations of the final refinement.
