@@ -154,6 +154,16 @@ impl From<crate::store::StoreError> for Problem {
                 tracing::warn!(error = %e, "store busy");
                 Problem::unavailable("store-busy", "the store is busy; retry shortly", 1)
             }
+            crate::store::StoreError::Full(_) => {
+                tracing::error!(error = %e, "storage full");
+                Problem::new(
+                    StatusCode::INSUFFICIENT_STORAGE,
+                    "insufficient-storage",
+                    "Insufficient storage",
+                    "the service has run out of storage space; nothing was stored. Retry later; the operator has been alerted",
+                )
+                .retry_after(60)
+            }
             other => {
                 tracing::error!(error = %other, "store failure");
                 Problem::internal()

@@ -53,6 +53,10 @@ pub enum StoreError {
     /// The stored data is not what this version expects.
     #[error("corrupt record: {0}")]
     Corrupt(String),
+    /// The disk (or the database's quota) is full: nothing was written, what is stored is
+    /// intact, and retrying after space is freed works (`507`).
+    #[error("storage full: {0}")]
+    Full(String),
 }
 
 /// Result of a store operation.

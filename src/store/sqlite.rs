@@ -96,7 +96,14 @@ pub struct SqliteStore {
     tmp: PathBuf,
     /// Serialises blob writes against blob garbage collection (single process).
     blob_lock: tokio::sync::Mutex<()>,
+    /// Tests only: die inside the transaction that writes a result (see [`STORE_FAILPOINT`]).
+    abort_in_result_write: bool,
 }
+
+/// Hidden test setting: `abort_in_result_write` kills the process (as `kill -9` would) after
+/// a result row is inserted and before its transaction commits, to prove that a half-written
+/// result is never served.
+pub const STORE_FAILPOINT: &str = "BONESET_STORE_FAILPOINT";
 
 fn db_err(e: sqlx::Error) -> StoreError {
     match &e {
@@ -104,12 +111,21 @@ fn db_err(e: sqlx::Error) -> StoreError {
         sqlx::Error::Database(d) if matches!(d.code().as_deref(), Some("5") | Some("6")) => {
             StoreError::Busy
         }
+        // SQLITE_FULL: the disk holding the database or its WAL is full.
+        sqlx::Error::Database(d) if d.code().as_deref() == Some("13") => {
+            StoreError::Full(d.message().to_string())
+        }
         _ => StoreError::Db(e.to_string()),
     }
 }
 
 fn io_err(e: std::io::Error) -> StoreError {
-    StoreError::Io(e.to_string())
+    match e.kind() {
+        std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded => {
+            StoreError::Full(e.to_string())
+        }
+        _ => StoreError::Io(e.to_string()),
+    }
 }
 
 fn json_col(row: &SqliteRow, col: &str) -> StoreResult<Value> {
@@ -190,9 +206,87 @@ impl SqliteStore {
             blobs,
             tmp,
             blob_lock: Default::default(),
+            abort_in_result_write: std::env::var(STORE_FAILPOINT).as_deref()
+                == Ok("abort_in_result_write"),
         };
+        if store.abort_in_result_write {
+            tracing::warn!("store failpoint abort_in_result_write is on (tests only)");
+        }
+        store.check_integrity().await?;
         store.migrate().await?;
+        let swept = store.sweep_orphan_blobs().await?;
+        if swept > 0 {
+            tracing::info!(
+                blobs = swept,
+                "removed blobs of uploads interrupted by a crash"
+            );
+        }
         Ok(store)
+    }
+
+    /// Blobs of an upload that died before its rows were committed (a crash, `kill -9`) are
+    /// referenced by no row, so retention would never delete them: patient data must not
+    /// linger. Run at start-up, before any upload can race it.
+    async fn sweep_orphan_blobs(&self) -> StoreResult<usize> {
+        let used: std::collections::HashSet<String> = sqlx::query_scalar(
+            "SELECT manifest_sha256 FROM cases UNION SELECT sha256 FROM case_files",
+        )
+        .fetch_all(&self.writer)
+        .await
+        .map_err(db_err)?
+        .into_iter()
+        .collect();
+        let mut removed = 0;
+        let mut dirs = tokio::fs::read_dir(&self.blobs).await.map_err(io_err)?;
+        while let Some(d) = dirs.next_entry().await.map_err(io_err)? {
+            let Ok(mut files) = tokio::fs::read_dir(d.path()).await else {
+                continue;
+            };
+            while let Some(f) = files.next_entry().await.map_err(io_err)? {
+                if !used.contains(f.file_name().to_string_lossy().as_ref()) {
+                    tokio::fs::remove_file(f.path()).await.map_err(io_err)?;
+                    removed += 1;
+                }
+            }
+        }
+        Ok(removed)
+    }
+
+    /// Refuse to start on a damaged database (a disk fault, a copy taken mid-write): serving
+    /// from it could lose or mix up patients' cases. A crash or `kill -9` never causes this.
+    async fn check_integrity(&self) -> StoreResult<()> {
+        let problems: Vec<String> = sqlx::query_scalar("PRAGMA integrity_check")
+            .fetch_all(&self.writer)
+            .await
+            .map_err(|e| match db_err(e) {
+                // SQLITE_CORRUPT / SQLITE_NOTADB surface as errors before any row.
+                StoreError::Db(m) => StoreError::Corrupt(format!("integrity check failed: {m}")),
+                other => other,
+            })?;
+        if problems.len() != 1 || problems[0] != "ok" {
+            let head = problems
+                .iter()
+                .take(5)
+                .cloned()
+                .collect::<Vec<_>>()
+                .join("; ");
+            return Err(StoreError::Corrupt(format!(
+                "integrity check failed ({} problems): {head}; restore the data directory from a backup",
+                problems.len()
+            )));
+        }
+        let orphans: Vec<(String, i64, String, i64)> = sqlx::query_as("PRAGMA foreign_key_check")
+            .fetch_all(&self.writer)
+            .await
+            .map_err(db_err)?;
+        if !orphans.is_empty() {
+            return Err(StoreError::Corrupt(format!(
+                "foreign key check failed: {} rows reference missing rows (first in `{}`)",
+                orphans.len(),
+                orphans[0].0
+            )));
+        }
+        Ok(())
     }
 
     async fn migrate(&self) -> StoreResult<()> {
@@ -238,12 +332,20 @@ impl SqliteStore {
             .await
             .map_err(io_err)?;
         let tmp = self.tmp.join(new_id("blob"));
-        let mut f = tokio::fs::File::create(&tmp).await.map_err(io_err)?;
-        use tokio::io::AsyncWriteExt;
-        f.write_all(bytes).await.map_err(io_err)?;
-        f.sync_all().await.map_err(io_err)?;
-        drop(f);
-        tokio::fs::rename(&tmp, &path).await.map_err(io_err)?;
+        let written = async {
+            let mut f = tokio::fs::File::create(&tmp).await?;
+            use tokio::io::AsyncWriteExt;
+            f.write_all(bytes).await?;
+            f.sync_all().await?;
+            drop(f);
+            tokio::fs::rename(&tmp, &path).await
+        }
+        .await;
+        if let Err(e) = written {
+            // A partial file on a full disk would keep it full until the next start.
+            let _ = tokio::fs::remove_file(&tmp).await;
+            return Err(io_err(e));
+        }
         Ok(true)
     }
 
@@ -681,6 +783,9 @@ impl JobStore for SqliteStore {
                 .execute(&mut *tx)
                 .await
                 .map_err(db_err)?;
+            if self.abort_in_result_write {
+                std::process::abort();
+            }
         }
         Self::insert_delivery_if_webhook(&mut tx, job_id).await?;
         tx.commit().await.map_err(db_err)?;
