@@ -135,3 +135,32 @@ async fn full_flow_on_the_shared_k3_example() {
     };
     full_flow(case_dir_parts(&dir)).await;
 }
+
+#[tokio::test]
+async fn sse_reconnect_with_last_event_id_replays_the_missed_steps() {
+    let s = Server::start(&[], &[("BONESET_FAILPOINT", "slow_progress=150")]);
+    let c = client();
+    let case = upload_ok(&c, &s, None, &phantom_case(3)).await;
+    let job = job_ok(&c, &s, None, &case).await;
+    let path = format!("/v1/jobs/{}/events", job["id"].as_str().unwrap());
+    let seen_id = |e: &Sse| e.id.as_deref().and_then(|i| i.parse::<u64>().ok());
+    let first = read_sse_until(&c, &s, None, &path, None, Duration::from_secs(120), |e| {
+        e.event == "progress" && seen_id(e) >= Some(3)
+    })
+    .await;
+    assert_eq!(first.last().unwrap().event, "progress", "{first:?}");
+    // Steps go on while disconnected; the reconnect gets them all, after a snapshot.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let again = read_sse(&c, &s, None, &path, Some("3"), Duration::from_secs(300)).await;
+    assert_eq!(again[0].event, "snapshot");
+    assert_eq!(again[0].data["status"], "running", "{:?}", again[0]);
+    let steps: Vec<u64> = again
+        .iter()
+        .filter(|e| e.event == "progress")
+        .map(|e| seen_id(e).unwrap())
+        .collect();
+    assert!(steps.len() >= 3, "{again:?}");
+    assert_eq!(steps[0], 4, "resumes right after Last-Event-ID: {steps:?}");
+    assert!(steps.windows(2).all(|w| w[1] == w[0] + 1), "{steps:?}");
+    assert_eq!(again.last().unwrap().event, "terminal");
+}

@@ -110,7 +110,7 @@ async fn produce(
     let mut last_progress = job.progress;
     loop {
         // Shutdown ends the streams so the server can drain; clients reconnect elsewhere.
-        if st.rt.is_draining() {
+        if st.rt.is_draining() || tx.is_closed() {
             return;
         }
         // A run that started (or restarted) here since: follow its log from the start.

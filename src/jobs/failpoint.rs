@@ -7,7 +7,9 @@
 //!   is written;
 //! - `panic_in_engine`: the engine's thread panics (the panic must be caught);
 //! - `delay_engine=MS`: the run waits MS ms before the engine, honouring cancellation like
-//!   an engine checkpoint (for cancel and shutdown tests that need a run to last).
+//!   an engine checkpoint (for cancel and shutdown tests that need a run to last);
+//! - `slow_progress=MS`: the engine pauses MS ms after each progress step (for SSE
+//!   reconnection tests that need a run in progress).
 
 /// The configured fault, if any.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -23,6 +25,8 @@ pub enum Failpoint {
     PanicInEngine,
     /// Delay the engine by this many ms.
     DelayEngine(u64),
+    /// Pause this many ms after each progress step.
+    SlowProgress(u64),
 }
 
 impl Failpoint {
@@ -36,6 +40,10 @@ impl Failpoint {
             "abort_after_claim" => Failpoint::AbortAfterClaim,
             "abort_before_finish" => Failpoint::AbortBeforeFinish,
             "panic_in_engine" => Failpoint::PanicInEngine,
+            "slow_progress" => Failpoint::SlowProgress(
+                arg.parse()
+                    .map_err(|_| format!("failpoint slow_progress needs ms, got `{arg}`"))?,
+            ),
             "delay_engine" => Failpoint::DelayEngine(
                 arg.parse()
                     .map_err(|_| format!("failpoint delay_engine needs ms, got `{arg}`"))?,

@@ -182,14 +182,22 @@ impl JobChannel {
 }
 
 /// Adapts a [`JobChannel`] to the engine's [`ProgressSink`].
-pub struct Sink(pub Arc<JobChannel>);
+pub struct Sink {
+    /// Where the steps go.
+    pub channel: Arc<JobChannel>,
+    /// Pause after each step (the `slow_progress` failpoint; zero otherwise).
+    pub pause: Duration,
+}
 
 impl ProgressSink for Sink {
     fn start(&self, total: u64) {
-        self.0.progress(0, total, Stage::ScaleSpace);
+        self.channel.progress(0, total, Stage::ScaleSpace);
     }
     fn advance(&self, done: u64, total: u64, stage: Stage) {
-        self.0.progress(done, total, stage);
+        self.channel.progress(done, total, stage);
+        if !self.pause.is_zero() {
+            std::thread::sleep(self.pause);
+        }
     }
 }
 

@@ -465,7 +465,15 @@ fn engine_run(
         Ok(p) => p,
         Err(e) => return RunEnd::Failed(Problem::invalid("parameters", e)),
     };
-    match boneset_engine::reconstruct(&case, &params, &Sink(ch.clone()), &ch.cancel) {
+    let pause = match fp {
+        Failpoint::SlowProgress(ms) => Duration::from_millis(ms),
+        _ => Duration::ZERO,
+    };
+    let sink = Sink {
+        channel: ch.clone(),
+        pause,
+    };
+    match boneset_engine::reconstruct(&case, &params, &sink, &ch.cancel) {
         Ok(r) => RunEnd::Done(serde_json::to_string(&r).expect("the result serialises")),
         Err(EngineError::Cancelled) => RunEnd::Cancelled,
         Err(e) => RunEnd::Failed(engine_problem(&e)),

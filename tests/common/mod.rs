@@ -418,6 +418,19 @@ pub async fn read_sse(
     last_id: Option<&str>,
     within: Duration,
 ) -> Vec<Sse> {
+    read_sse_until(c, s, key, path, last_id, within, |_| false).await
+}
+
+/// Read an SSE stream until its end or until `stop` holds for an event (then disconnect).
+pub async fn read_sse_until(
+    c: &reqwest::Client,
+    s: &Server,
+    key: Option<&str>,
+    path: &str,
+    last_id: Option<&str>,
+    within: Duration,
+    stop: impl Fn(&Sse) -> bool,
+) -> Vec<Sse> {
     let mut req = c.get(s.url(path)).timeout(within);
     if let Some(k) = key {
         req = req.bearer_auth(k);
@@ -448,11 +461,16 @@ pub async fn read_sse(
                 }
             }
             if !data.is_empty() {
-                out.push(Sse {
+                let e = Sse {
                     event,
                     id,
                     data: serde_json::from_str(&data).unwrap(),
-                });
+                };
+                let done = stop(&e);
+                out.push(e);
+                if done {
+                    return out;
+                }
             }
         }
     }
