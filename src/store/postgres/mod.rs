@@ -167,12 +167,18 @@ fn is_transient(e: &sqlx::Error) -> bool {
     }
 }
 
-/// Transient failures are `Busy` (503 with Retry-After), the rest a database error (500).
+/// Transient failures are `Busy` (503 with Retry-After); a full disk on the server
+/// (`disk_full`, 53100) is `Full` (507: the transaction was rolled back, nothing stored is
+/// harmed); the rest a database error (500).
 fn db_err(e: sqlx::Error) -> StoreError {
     if is_transient(&e) {
-        StoreError::Busy
-    } else {
-        StoreError::Db(e.to_string())
+        return StoreError::Busy;
+    }
+    match &e {
+        sqlx::Error::Database(d) if d.code().as_deref() == Some("53100") => {
+            StoreError::Full(d.message().to_string())
+        }
+        _ => StoreError::Db(e.to_string()),
     }
 }
 

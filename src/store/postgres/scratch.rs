@@ -54,7 +54,8 @@ fn host_port(url: &str) -> String {
         .unwrap_or_else(|_| url.to_string())
 }
 
-async fn admin_connection(admin: &str) -> Result<sqlx::PgConnection, String> {
+/// A connection to the test server's maintenance database.
+pub async fn admin_connection(admin: &str) -> Result<sqlx::PgConnection, String> {
     let opts = PgConnectOptions::from_str(admin).map_err(|e| e.to_string())?;
     match tokio::time::timeout(
         Duration::from_secs(5),
@@ -73,6 +74,11 @@ impl ScratchDatabase {
     /// straight to the terminal) when the server cannot be reached; panics instead when
     /// `BONESET_REQUIRE_POSTGRES=1`.
     pub async fn create(test: &str) -> Option<ScratchDatabase> {
+        Self::create_with(test, "").await
+    }
+
+    /// [`ScratchDatabase::create`] with `CREATE DATABASE` options (e.g. `TABLESPACE small`).
+    pub async fn create_with(test: &str, options: &str) -> Option<ScratchDatabase> {
         let admin = admin_url();
         let mut conn = match admin_connection(&admin).await {
             Ok(c) => c,
@@ -91,7 +97,7 @@ impl ScratchDatabase {
             }
         };
         let name = format!("boneset_test_{}", uuid::Uuid::new_v4().simple());
-        conn.execute(format!("CREATE DATABASE \"{name}\"").as_str())
+        conn.execute(format!("CREATE DATABASE \"{name}\" {options}").as_str())
             .await
             .unwrap_or_else(|e| panic!("CREATE DATABASE {name}: {e}"));
         let _ = conn.close().await;

@@ -2,7 +2,7 @@
 //! what only a shared database can get wrong: concurrent claimers in several stores,
 //! wake-ups across stores, blobs shared between cases, replicas migrating at once.
 
-use super::scratch::ScratchDatabase;
+use super::scratch::{self, ScratchDatabase};
 use super::*;
 use crate::store::contract;
 use crate::util::now_ms;
@@ -255,4 +255,153 @@ async fn unsupported_database_urls_are_refused_without_echoing_them() {
         Ok(_) => panic!("mysql is not a backend"),
     };
     assert!(err.contains("`mysql`") && !err.contains("secret"), "{err}");
+}
+
+/// A tablespace on a small tmpfs (the disk-full test), dropped and unmounted on drop.
+struct TinyTablespace {
+    name: String,
+    dir: std::path::PathBuf,
+    mounted: bool,
+}
+
+fn skip(why: &str) {
+    use std::io::Write;
+    let _ = writeln!(
+        std::io::stderr(),
+        "SKIPPED PostgreSQL full-disk test: {why}"
+    );
+}
+
+impl TinyTablespace {
+    async fn create(size: &str) -> Option<TinyTablespace> {
+        let admin = scratch::admin_url();
+        let host = PgConnectOptions::from_str(&admin)
+            .map(|o| o.get_host().to_string())
+            .unwrap_or_default();
+        // The server must see the directory mounted here: only a server on this machine.
+        if !(host == "127.0.0.1" || host == "localhost" || host.starts_with('/')) {
+            skip(&format!("the server at {host} is not on this machine"));
+            return None;
+        }
+        let name = format!("boneset_test_ts_{}", uuid::Uuid::new_v4().simple());
+        let mut ts = TinyTablespace {
+            dir: std::env::temp_dir().join(&name),
+            name,
+            mounted: false,
+        };
+        std::fs::create_dir_all(&ts.dir).ok()?;
+        let run = |cmd: &mut std::process::Command| {
+            cmd.output()
+                .map_err(|e| e.to_string())
+                .and_then(|o| match o.status.success() {
+                    true => Ok(()),
+                    false => Err(String::from_utf8_lossy(&o.stderr).trim().to_string()),
+                })
+        };
+        if let Err(e) = run(std::process::Command::new("mount")
+            .args([
+                "-t",
+                "tmpfs",
+                "-o",
+                &format!("size={size},mode=0700"),
+                "tmpfs",
+            ])
+            .arg(&ts.dir))
+        {
+            skip(&format!("cannot mount a tmpfs ({e}); run as root"));
+            return None;
+        }
+        ts.mounted = true;
+        if let Err(e) = run(std::process::Command::new("chown")
+            .arg("postgres:postgres")
+            .arg(&ts.dir))
+        {
+            skip(&format!("cannot give the tmpfs to the postgres user ({e})"));
+            return None;
+        }
+        let mut conn = scratch::admin_connection(&admin).await.ok()?;
+        let sql = format!(
+            "CREATE TABLESPACE \"{}\" LOCATION '{}'",
+            ts.name,
+            ts.dir.display()
+        );
+        if let Err(e) = sqlx::Executor::execute(&mut conn, sql.as_str()).await {
+            skip(&format!("CREATE TABLESPACE refused ({e})"));
+            return None;
+        }
+        Some(ts)
+    }
+}
+
+impl Drop for TinyTablespace {
+    fn drop(&mut self) {
+        let name = self.name.clone();
+        let _ = std::thread::spawn(move || {
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .unwrap();
+            rt.block_on(async {
+                if let Ok(mut c) = scratch::admin_connection(&scratch::admin_url()).await {
+                    let sql = format!("DROP TABLESPACE IF EXISTS \"{name}\"");
+                    let _ = sqlx::Executor::execute(&mut c, sql.as_str()).await;
+                }
+            })
+        })
+        .join();
+        if self.mounted {
+            let _ = std::process::Command::new("umount")
+                .arg("-l")
+                .arg(&self.dir)
+                .status();
+        }
+        let _ = std::fs::remove_dir(&self.dir);
+    }
+}
+
+#[tokio::test]
+async fn a_full_disk_is_storage_full_and_harms_nothing_stored() {
+    let Some(probe) = ScratchDatabase::create("full_disk").await else {
+        return;
+    };
+    drop(probe);
+    // template1 (about 8 MB) is copied into the tablespace; a few MB stay free.
+    let Some(ts) = TinyTablespace::create("16m").await else {
+        return;
+    };
+    let db = ScratchDatabase::create_with("full_disk", &format!("TABLESPACE \"{}\"", ts.name))
+        .await
+        .expect("database in the small tablespace");
+    let s = store(&db).await;
+    let (small, small_bytes) = case_with_mesh("t1", b"a small mesh");
+    s.put_case(small.clone(), small_bytes.clone())
+        .await
+        .unwrap();
+    // Incompressible bytes (bytea is compressed), more than the tablespace holds.
+    let mut x: u64 = 0x9e37_79b9_7f4a_7c15;
+    let big: Vec<u8> = (0..32 << 20)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x as u8
+        })
+        .collect();
+    let (rec, bytes) = case_with_mesh("t1", &big);
+    match s.put_case(rec.clone(), bytes).await {
+        Err(StoreError::Full(_)) => {}
+        other => panic!("expected StoreError::Full, got {other:?}"),
+    }
+    assert!(
+        s.get_case("t1", &rec.id).await.unwrap().is_none(),
+        "nothing half-stored"
+    );
+    assert_eq!(
+        s.read_case(&small).await.unwrap(),
+        small_bytes,
+        "what was stored is intact"
+    );
+    drop(s);
+    drop(db);
+    drop(ts);
 }
