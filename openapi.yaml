@@ -79,6 +79,7 @@ paths:
         '413': { $ref: '#/components/responses/Problem' }
         '415': { $ref: '#/components/responses/Problem' }
         '422': { $ref: '#/components/responses/InvalidCase' }
+        '503': { $ref: '#/components/responses/Busy' }
         default: { $ref: '#/components/responses/Problem' }
   /v1/cases/{id}:
     parameters:

@@ -59,6 +59,10 @@ pub struct ServeArgs {
     /// Largest request body, bytes (case uploads); beyond it the answer is 413.
     #[arg(long, env = "BONESET_MAX_BODY_BYTES", default_value_t = 512 * 1024 * 1024)]
     pub max_body_bytes: usize,
+    /// Uploads received at once (each may hold up to the body limit in memory); beyond it
+    /// uploads answer 503. 0: this process takes no uploads.
+    #[arg(long, env = "BONESET_MAX_CONCURRENT_UPLOADS", default_value_t = 4)]
+    pub max_concurrent_uploads: usize,
     /// Fragments per case.
     #[arg(long, env = "BONESET_MAX_FRAGMENTS", default_value_t = 32)]
     pub max_fragments: usize,

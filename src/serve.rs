@@ -91,10 +91,7 @@ pub async fn serve(args: ServeArgs) -> Result<(), String> {
             waker.wake();
         }
     });
-    let app = router(AppState {
-        rt: rt.clone(),
-        cfg: cfg.clone(),
-    });
+    let app = router(AppState::new(rt.clone(), cfg.clone()));
     // Tests and scripts read this line to learn the port when listening on port 0.
     info!(addr = %local, concurrent_jobs = cfg.args.concurrent_jobs, engine_threads, "listening");
     let shutdown_rt = rt.clone();

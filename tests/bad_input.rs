@@ -489,3 +489,14 @@ async fn unknown_routes_and_methods_are_problems() {
     )
     .await;
 }
+
+#[tokio::test]
+async fn uploads_over_the_concurrency_bound_are_503_with_retry_after() {
+    let s = Server::start(&["--max-concurrent-uploads", "0"], &[]);
+    let c = client();
+    let r = upload(&c, &s, None, &tiny_case()).await;
+    assert!(r.headers().contains_key("retry-after"));
+    let p = problem(r, 503).await;
+    assert_eq!(p["type"], "urn:boneset:problem:uploads-busy");
+    assert_eq!(s.blob_count(), 0);
+}

@@ -202,6 +202,16 @@ pub async fn upload(
     caller: Caller,
     req: Request,
 ) -> Result<Response, Problem> {
+    let Ok(_slot) = st.uploads.clone().try_acquire_owned() else {
+        return Err(Problem::unavailable(
+            "uploads-busy",
+            format!(
+                "{} uploads are being received already, the most allowed; retry shortly",
+                st.cfg.args.max_concurrent_uploads
+            ),
+            5,
+        ));
+    };
     let bytes = read_parts(req, &st).await?;
     let limits = st.cfg.limits;
     let (bytes, built) = tokio::task::spawn_blocking(move || {

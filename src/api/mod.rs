@@ -33,6 +33,16 @@ pub struct AppState {
     pub rt: Arc<Runtime>,
     /// The configuration.
     pub cfg: Arc<Config>,
+    /// Uploads being received: each may hold up to the body limit in memory.
+    pub uploads: Arc<tokio::sync::Semaphore>,
+}
+
+impl AppState {
+    /// The state of a server with this runtime and configuration.
+    pub fn new(rt: Arc<Runtime>, cfg: Arc<Config>) -> Self {
+        let uploads = Arc::new(tokio::sync::Semaphore::new(cfg.args.max_concurrent_uploads));
+        AppState { rt, cfg, uploads }
+    }
 }
 
 const REQUEST_ID: HeaderName = HeaderName::from_static("x-request-id");
