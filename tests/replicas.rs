@@ -252,8 +252,12 @@ async fn a_replica_that_runs_nothing_streams_a_job_running_elsewhere() {
     let Some(db) = ScratchDatabase::create("stream_from_any_replica").await else {
         return;
     };
-    // The worker heartbeats every second (lease 3 s), so its progress reaches the row.
-    let worker = Server::start(&pg_args(&db, &["--lease-seconds", "3"]), &[]);
+    // The worker heartbeats every second (lease 3 s), so its progress reaches the row; the
+    // pause after each engine step makes the run last several heartbeats.
+    let worker = Server::start(
+        &pg_args(&db, &["--lease-seconds", "3"]),
+        &[("BONESET_FAILPOINT", "slow_progress=200")],
+    );
     let front = Server::start(&pg_args(&db, &["--concurrent-jobs", "0"]), &[]);
     let c = client();
     let case = upload_ok(&c, &front, None, &phantom_case(12)).await;
@@ -288,6 +292,14 @@ async fn a_replica_that_runs_nothing_streams_a_job_running_elsewhere() {
         progress.windows(2).all(|w| w[0] <= w[1]),
         "progress only grows: {progress:?}"
     );
+    assert!(
+        progress.len() >= 2 && progress.iter().all(|p| (0.0..=1.0).contains(p)),
+        "progress from the other replica reached this stream: {progress:?}"
+    );
+    say(&format!(
+        "replicas: SSE on a replica that runs nothing: snapshot, {} progress events {progress:?}, terminal",
+        progress.len()
+    ));
     assert_eq!(starts(&[front], &id), vec![0], "the front end ran nothing");
     assert_eq!(starts(&[worker], &id), vec![1]);
 }
