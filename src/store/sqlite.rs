@@ -191,6 +191,17 @@ impl SqliteStore {
         let writer = SqlitePoolOptions::new()
             .max_connections(1)
             .acquire_timeout(std::time::Duration::from_secs(10))
+            // A COMMIT that fails with SQLITE_FULL is rolled back by SQLite itself; sqlx's
+            // rollback then fails and leaves its depth at 1, so every later "transaction" is
+            // a savepoint inside one that never commits: acknowledged writes, lost at the
+            // next restart. Never reuse a connection that comes back still in a transaction.
+            .after_release(|conn, _| {
+                Box::pin(async move {
+                    // Ordered after the rollback a dropped transaction queued.
+                    sqlx::query("SELECT 1").execute(&mut *conn).await?;
+                    Ok(!sqlx::Connection::is_in_transaction(conn))
+                })
+            })
             .connect_with(opts.clone())
             .await
             .map_err(db_err)?;
