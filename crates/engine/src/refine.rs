@@ -81,28 +81,28 @@ pub fn refine(
                 used += 1;
                 let r = x - y;
                 let (xt, yt) = (x.coords - c, y.coords - c);
-                // r(δ) ≈ r + J_f δ_f + J_o δ_o; δ = (ω, t).
-                let mut blocks: Vec<(usize, nalgebra::SMatrix<f64, 3, 6>)> = Vec::with_capacity(2);
+                // r(δ) ≈ r + J_f δ_f + J_o δ_o; δ = (ω, t). Two blocks at most, on the stack.
+                let mut blocks: [Option<(usize, nalgebra::SMatrix<f64, 3, 6>)>; 2] = [None, None];
                 if slot[f] != usize::MAX {
                     let mut j = nalgebra::SMatrix::<f64, 3, 6>::zeros();
                     j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-skew(&xt)));
                     j.fixed_view_mut::<3, 3>(0, 3)
                         .copy_from(&Matrix3::identity());
-                    blocks.push((slot[f], j));
+                    blocks[0] = Some((slot[f], j));
                 }
                 if slot[o] != usize::MAX {
                     let mut j = nalgebra::SMatrix::<f64, 3, 6>::zeros();
                     j.fixed_view_mut::<3, 3>(0, 0).copy_from(&skew(&yt));
                     j.fixed_view_mut::<3, 3>(0, 3)
                         .copy_from(&(-Matrix3::identity()));
-                    blocks.push((slot[o], j));
+                    blocks[1] = Some((slot[o], j));
                 }
-                for (a, ja) in &blocks {
+                for (a, ja) in blocks.iter().flatten() {
                     let ga = ja.transpose() * r * w;
                     for k in 0..6 {
                         g[6 * a + k] += ga[k];
                     }
-                    for (b, jb) in &blocks {
+                    for (b, jb) in blocks.iter().flatten() {
                         let hab = ja.transpose() * jb * w;
                         for r_ in 0..6 {
                             for c_ in 0..6 {
