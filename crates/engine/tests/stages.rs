@@ -279,3 +279,33 @@ fn phantom_case_is_pose_invariant() {
     }
     let _ = members_of(0);
 }
+
+#[test]
+fn open_fracture_lines_are_matched_too() {
+    // Annotations that stop short of closing the loop (`closed: false`): every line loses a
+    // tenth of its points at one place.
+    let c = phantom(3, MeshKind::Shell, 4);
+    let mut case = c.case.clone();
+    for f in case.fragments.iter_mut() {
+        for l in f.fracture_lines.iter_mut() {
+            let n = l.points.len();
+            l.points.rotate_left(n / 3);
+            l.points.truncate(n - n / 10);
+            l.closed = false;
+        }
+    }
+    let res = reconstruct(&case, &Params::default(), &NoProgress, &CancelToken::new()).unwrap();
+    let score = boneset_synth::score::Scorer::from_synth(&c)
+        .score(&res.solutions[0].transforms)
+        .unwrap();
+    for f in &score.fragments {
+        eprintln!(
+            "{}: {:.2} mm {:.2}°",
+            f.id, f.displacement_mm, f.rotation_deg
+        );
+    }
+    assert!(
+        score.clinically_acceptable,
+        "open lines: not within 5 mm and 10°"
+    );
+}
