@@ -401,6 +401,30 @@ async fn a_full_disk_is_storage_full_and_harms_nothing_stored() {
         small_bytes,
         "what was stored is intact"
     );
+    // Space added (the tmpfs grown in place), writes on the same pool work again and are
+    // really committed (no connection left inside a transaction that never ends): a fresh
+    // store sees every job just created.
+    let grown = std::process::Command::new("mount")
+        .args(["-o", "remount,size=64m"])
+        .arg(&ts.dir)
+        .status()
+        .unwrap();
+    assert!(grown.success());
+    let mut ids = Vec::new();
+    for _ in 0..8 {
+        match s.create_job(new_job(&small.id), LIMITS).await.unwrap() {
+            CreateJob::Created(j) => ids.push(j.id),
+            other => panic!("{other:?}"),
+        }
+    }
+    let fresh = store(&db).await;
+    for id in &ids {
+        assert!(
+            fresh.get_job("t1", id).await.unwrap().is_some(),
+            "job {id} committed"
+        );
+    }
+    drop(fresh);
     drop(s);
     drop(db);
     drop(ts);
