@@ -309,3 +309,35 @@ fn open_fracture_lines_are_matched_too() {
         "open lines: not within 5 mm and 10°"
     );
 }
+
+#[test]
+fn missing_roles_are_inferred_and_said() {
+    let c = phantom(4, MeshKind::Open, 8);
+    let mut case = c.case.clone();
+    for f in case.fragments.iter_mut() {
+        f.role = None;
+    }
+    let res = reconstruct(&case, &Params::default(), &NoProgress, &CancelToken::new()).unwrap();
+    assert_eq!(
+        res.reference_fragment, "shaft",
+        "the shaft is the most elongated fragment"
+    );
+    let inferred: Vec<&str> = res
+        .warnings
+        .iter()
+        .filter(|w| w.code == "role_inferred")
+        .map(|w| w.message.as_str())
+        .collect();
+    assert!(
+        inferred
+            .iter()
+            .any(|m| m.contains("`shaft`") && m.contains("shaft")),
+        "{inferred:?}"
+    );
+    assert!(
+        inferred
+            .iter()
+            .any(|m| m.contains("`head` was taken as the head")),
+        "{inferred:?}"
+    );
+}
