@@ -212,7 +212,19 @@ pub async fn upload(
             5,
         ));
     };
-    let bytes = read_parts(req, &st).await?;
+    let bytes = match read_parts(req, &st).await {
+        Ok(b) => b,
+        Err(p) => {
+            // The rest of the body may be unread and hyper then closes the connection; say
+            // so, or a client reusing it races the close and its next request fails.
+            let mut res = p.into_response();
+            res.headers_mut().insert(
+                header::CONNECTION,
+                axum::http::HeaderValue::from_static("close"),
+            );
+            return Ok(res);
+        }
+    };
     let limits = st.cfg.limits;
     let (bytes, built) = tokio::task::spawn_blocking(move || {
         let r = build(&bytes, &limits);
