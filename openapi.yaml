@@ -51,6 +51,10 @@ paths:
                   type: string
                   format: binary
                   description: case.json (`boneset-case/1`).
+              # Part names are plain mesh file names (boneset_io::check_mesh_name); others
+              # are refused with 422 `bad_part_name`, control characters with 400.
+              propertyNames:
+                pattern: '^(manifest|[A-Za-z0-9_][A-Za-z0-9_ .-]{0,250}[.]([Ss][Tt][Ll]|[Pp][Ll][Yy]|[Oo][Bb][Jj]))$'
               additionalProperties:
                 type: string
                 format: binary
@@ -80,6 +84,7 @@ paths:
         '415': { $ref: '#/components/responses/Problem' }
         '422': { $ref: '#/components/responses/InvalidCase' }
         '503': { $ref: '#/components/responses/Busy' }
+        '507': { $ref: '#/components/responses/Full' }
         default: { $ref: '#/components/responses/Problem' }
   /v1/cases/{id}:
     parameters:
@@ -154,6 +159,7 @@ paths:
         '422': { $ref: '#/components/responses/Problem' }
         '429': { $ref: '#/components/responses/Busy' }
         '503': { $ref: '#/components/responses/Busy' }
+        '507': { $ref: '#/components/responses/Full' }
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs/{id}:
     parameters:
@@ -370,6 +376,14 @@ components:
           schema: { $ref: '#/components/schemas/CaseProblem' }
     Busy:
       description: Over a bound; retry after `Retry-After` seconds.
+      headers:
+        Retry-After:
+          schema: { type: integer }
+      content:
+        application/problem+json:
+          schema: { $ref: '#/components/schemas/Problem' }
+    Full:
+      description: The storage is full (`urn:boneset:problem:insufficient-storage`); nothing was stored. Retry after `Retry-After` seconds.
       headers:
         Retry-After:
           schema: { type: integer }
