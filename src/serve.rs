@@ -104,6 +104,7 @@ pub async fn serve(args: ServeArgs) -> Result<(), String> {
         .await
         .map_err(|e| format!("server: {e}"))?;
     while background.join_next().await.is_some() {}
+    rt.store.close().await;
     info!("stopped");
     Ok(())
 }

@@ -410,4 +410,8 @@ pub trait JobStore: Send + Sync + 'static {
     async fn work_available(&self) {
         std::future::pending::<()>().await
     }
+
+    /// Close the store at a clean shutdown (SQLite: the last connection checkpoints the WAL
+    /// into the database file). Nothing may use the store afterwards.
+    async fn close(&self) {}
 }

@@ -1030,6 +1030,11 @@ impl JobStore for SqliteStore {
             .map_err(db_err)?;
         Ok(())
     }
+
+    async fn close(&self) {
+        self.reader.close().await;
+        self.writer.close().await;
+    }
 }
 
 #[cfg(test)]
