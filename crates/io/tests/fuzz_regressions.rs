@@ -1,0 +1,168 @@
+//! Regressions of the fuzz targets in `fuzz/`: every seed they start from is accepted (a
+//! seed the readers refuse would leave the fuzzer exploring error paths only), and the
+//! inputs that lie about their size are refused with a code, quickly and without
+//! allocating what they promise. Inputs that crash a fuzz target go here, bytes inline,
+//! with the fix.
+
+use boneset_io::{build_case, parse_manifest, read_mesh, Limits};
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+fn seeds(target: &str) -> Vec<(String, Vec<u8>)> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../fuzz/seeds")
+        .join(target);
+    let mut out: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| {
+            let p = e.unwrap().path();
+            (
+                p.file_name().unwrap().to_string_lossy().to_string(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
+        .collect();
+    out.sort();
+    assert!(!out.is_empty(), "no seeds for {target}");
+    out
+}
+
+/// The case target's split (fuzz/src/lib.rs): the manifest, then `\n--part NAME\n BYTES`.
+fn split(data: &[u8]) -> (Vec<u8>, BTreeMap<String, Vec<u8>>) {
+    let sep = b"\n--part ";
+    let mut chunks = Vec::new();
+    let mut rest = data;
+    while let Some(i) = rest.windows(sep.len()).position(|w| w == sep) {
+        chunks.push(&rest[..i]);
+        rest = &rest[i + sep.len()..];
+    }
+    chunks.push(rest);
+    let files = chunks[1..]
+        .iter()
+        .map(|c| {
+            let nl = c.iter().position(|&b| b == b'\n').unwrap();
+            (
+                String::from_utf8(c[..nl].to_vec()).unwrap(),
+                c[nl + 1..].to_vec(),
+            )
+        })
+        .collect();
+    (chunks[0].to_vec(), files)
+}
+
+#[test]
+fn every_fuzz_seed_is_accepted() {
+    let l = Limits::default();
+    for target in ["stl", "ply", "obj"] {
+        for (name, bytes) in seeds(target) {
+            let m = read_mesh(&name, &bytes, &l).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(m.triangles.len(), 12, "{name}");
+        }
+    }
+    for (name, bytes) in seeds("manifest") {
+        parse_manifest(&bytes, &l).unwrap_or_else(|e| panic!("{name}: {e}"));
+    }
+    for (name, bytes) in seeds("case") {
+        let (manifest, files) = split(&bytes);
+        let c = build_case(&manifest, &files, &l).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(c.case.fragments.len(), files.len(), "{name}");
+    }
+}
+
+/// Headers that promise far more than the bytes hold: refused at once with a code, not read
+/// into a huge allocation.
+#[test]
+fn lying_headers_are_refused_quickly() {
+    let l = Limits::default();
+    let tri = {
+        let mut t = vec![0u8; 12];
+        for v in [[0f32, 0., 0.], [1., 0., 0.], [0., 1., 0.]] {
+            for c in v {
+                t.extend_from_slice(&c.to_le_bytes());
+            }
+        }
+        t.extend_from_slice(&[0, 0]);
+        t
+    };
+    let stl = |count: u32| {
+        let mut b = vec![0u8; 80];
+        b.extend_from_slice(&count.to_le_bytes());
+        b.extend_from_slice(&tri);
+        b
+    };
+    let cases: Vec<(&str, &str, Vec<u8>)> = vec![
+        ("billion-triangle STL header", "a.stl", stl(1_000_000_000)),
+        ("u32::MAX-triangle STL header", "a.stl", stl(u32::MAX)),
+        ("STL header, no triangles", "a.stl", stl(5)[..84].to_vec()),
+        (
+            "PLY of 4e9 vertices",
+            "a.ply",
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 4000000000\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n".to_vec(),
+        ),
+        (
+            "PLY face count past u64",
+            "a.ply",
+            b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement face 99999999999999999999999\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n".to_vec(),
+        ),
+        (
+            "PLY face of 4e9 indices",
+            "a.ply",
+            b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uint int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n4294967295 0 1 2\n".to_vec(),
+        ),
+        (
+            "binary PLY face of 4e9 indices",
+            "a.ply",
+            {
+                let mut b = b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uint int vertex_indices\nend_header\n".to_vec();
+                for v in [[0f32, 0., 0.], [1., 0., 0.], [0., 1., 0.]] {
+                    for c in v {
+                        b.extend_from_slice(&c.to_le_bytes());
+                    }
+                }
+                b.extend_from_slice(&u32::MAX.to_le_bytes());
+                b.extend_from_slice(&[0; 12]);
+                b
+            },
+        ),
+        (
+            "OBJ index past u64",
+            "a.obj",
+            b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 99999999999999999999\n".to_vec(),
+        ),
+        (
+            "OBJ index i64::MIN",
+            "a.obj",
+            b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf -1 -2 -9223372036854775808\n".to_vec(),
+        ),
+        (
+            "OBJ face of a million vertices",
+            "a.obj",
+            {
+                let mut b = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf".to_vec();
+                for _ in 0..1_000_000 {
+                    b.extend_from_slice(b" 1");
+                }
+                b.push(b'\n');
+                b
+            },
+        ),
+    ];
+    for (what, name, bytes) in cases {
+        let t = Instant::now();
+        let e = match read_mesh(name, &bytes, &l) {
+            Ok(m) => panic!("{what}: accepted with {} triangles", m.triangles.len()),
+            Err(e) => e,
+        };
+        assert!(
+            t.elapsed() < Duration::from_secs(2),
+            "{what}: {:?}",
+            t.elapsed()
+        );
+        assert!(
+            !e.kind.code().is_empty() && e.to_string().contains(name),
+            "{what}: {e}"
+        );
+        println!("{what}: {} ({e})", e.kind.code());
+    }
+}
