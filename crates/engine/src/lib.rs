@@ -17,6 +17,8 @@
 //! - beyond the paper, the final refinement over all contacts: [`refine`]
 //! - 3.2 fragment filtering and the reference fragment: [`fragments`]
 
+#![warn(missing_docs)]
+
 pub mod assembly;
 pub mod case;
 pub mod fracture_line;
