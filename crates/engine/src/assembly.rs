@@ -170,24 +170,7 @@ pub fn total_contact(
 /// frem (Eq. 6): mean distance from every line point of every member to the nearest line point
 /// of any other member, mm.
 pub fn frem(frags: &[PreparedFragment], poses: &[Rigid], members: Members) -> f64 {
-    let mut sum = 0.0;
-    let mut count = 0usize;
-    for f in members_of(members) {
-        let others = members & !(1 << f);
-        for p in &frags[f].line_points {
-            if let Some((_, _, d)) =
-                nearest_line_point(frags, poses, others, &(poses[f] * p), f64::INFINITY)
-            {
-                sum += d;
-                count += 1;
-            }
-        }
-    }
-    if count == 0 {
-        f64::INFINITY
-    } else {
-        sum / count as f64
-    }
+    frem_estimate(frags, poses, members, 1, f64::INFINITY)
 }
 
 /// frem estimated on every `step`-th line point with distances capped at `cap` mm: the

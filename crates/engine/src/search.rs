@@ -288,19 +288,7 @@ fn build_subset(
     sort_candidates(&mut candidates);
     // Deduplicate, then refine and prune the most promising ones.
     let keep = params.subset_beam * if complete { 3 } else { 2 };
-    let mut shortlisted: Vec<Candidate> = Vec::new();
-    for c in candidates {
-        if shortlisted.len() >= keep {
-            break;
-        }
-        if shortlisted
-            .iter()
-            .any(|k| same_poses(frags, s, &k.poses, &c.poses, DEDUP_MM, DEDUP_DEG))
-        {
-            continue;
-        }
-        shortlisted.push(c);
-    }
+    let shortlisted = distinct(frags, s, candidates, keep);
     let anchor = low.trailing_zeros() as usize;
     let mut refined: Vec<Candidate> = Vec::new();
     for mut c in shortlisted {
@@ -327,24 +315,12 @@ fn build_subset(
         refined.push(c);
     }
     sort_candidates(&mut refined);
-    let mut kept: Vec<Candidate> = Vec::new();
     let limit = if complete {
         params.subset_beam * 2
     } else {
         params.subset_beam
     };
-    for c in refined {
-        if kept.len() >= limit {
-            break;
-        }
-        if kept
-            .iter()
-            .any(|k| same_poses(frags, s, &k.poses, &c.poses, DEDUP_MM, DEDUP_DEG))
-        {
-            continue;
-        }
-        kept.push(c);
-    }
+    let kept = distinct(frags, s, refined, limit);
     Ok(kept
         .into_iter()
         .map(|c| {
@@ -374,6 +350,28 @@ fn build_subset(
             }
         })
         .collect())
+}
+
+/// The first `limit` candidates (in their order) whose poses differ from every one kept.
+fn distinct(
+    frags: &[PreparedFragment],
+    s: Members,
+    sorted: Vec<Candidate>,
+    limit: usize,
+) -> Vec<Candidate> {
+    let mut kept: Vec<Candidate> = Vec::new();
+    for c in sorted {
+        if kept.len() >= limit {
+            break;
+        }
+        if !kept
+            .iter()
+            .any(|k| same_poses(frags, s, &k.poses, &c.poses, DEDUP_MM, DEDUP_DEG))
+        {
+            kept.push(c);
+        }
+    }
+    kept
 }
 
 fn sort_candidates(c: &mut [Candidate]) {
