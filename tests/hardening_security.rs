@@ -21,17 +21,6 @@ struct Case {
     req: reqwest::RequestBuilder,
 }
 
-fn multipart(parts: &Parts) -> reqwest::multipart::Form {
-    let mut form = reqwest::multipart::Form::new().percent_encode_noop();
-    for (name, bytes) in parts {
-        form = form.part(
-            name.clone(),
-            reqwest::multipart::Part::bytes(bytes.clone()).file_name(name.clone()),
-        );
-    }
-    form
-}
-
 fn with_part(parts: &Parts, name: &str, bytes: Vec<u8>) -> Parts {
     let mut p: Parts = parts.iter().filter(|(n, _)| n != name).cloned().collect();
     p.push((name.to_string(), bytes));

@@ -154,6 +154,18 @@ pub fn tagged_case(tag: &str, copies: usize) -> crate::common::Parts {
     parts
 }
 
+/// A multipart form of parts with their names sent raw (as curl does).
+pub fn multipart(parts: &crate::common::Parts) -> reqwest::multipart::Form {
+    let mut form = reqwest::multipart::Form::new().percent_encode_noop();
+    for (name, bytes) in parts {
+        form = form.part(
+            name.clone(),
+            reqwest::multipart::Part::bytes(bytes.clone()).file_name(name.clone()),
+        );
+    }
+    form
+}
+
 /// p-th percentile (0-100) of sorted samples.
 pub fn percentile(sorted: &[f64], p: f64) -> f64 {
     if sorted.is_empty() {
