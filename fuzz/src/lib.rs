@@ -53,9 +53,12 @@ pub fn check_case(c: &Case, l: &Limits) {
     }
 }
 
+/// Mesh bytes by part name, as the upload handler collects them.
+pub type Parts = std::collections::BTreeMap<String, Vec<u8>>;
+
 /// Split fuzz input like a multipart body: the manifest, then parts `\n--part NAME\n BYTES`.
 /// Names are checked as the upload handler checks them; a name it would refuse ends the input.
-pub fn split_parts(data: &[u8]) -> Option<(Vec<u8>, std::collections::BTreeMap<String, Vec<u8>>)> {
+pub fn split_parts(data: &[u8]) -> Option<(Vec<u8>, Parts)> {
     const SEP: &[u8] = b"\n--part ";
     let mut chunks = Vec::new();
     let mut rest = data;
