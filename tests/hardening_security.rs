@@ -559,3 +559,28 @@ async fn hostile_requests_are_4xx_problems_and_store_nothing() {
         failures.join("\n")
     );
 }
+
+/// A refused multipart body may be unread: the answer closes the connection, so a client
+/// reusing it does not lose its next request to the server's close (it did, now and then).
+#[tokio::test]
+async fn a_refused_upload_closes_its_connection() {
+    let s = Server::start(&["--concurrent-jobs", "0"], &[]);
+    let c = client();
+    let bad =
+        "--x\r\nContent-Disposition: form-data; name=\"a\u{1}.stl\"\r\n\r\nsolid\r\n--x--\r\n";
+    for _ in 0..20 {
+        let r = c
+            .post(s.url("/v1/cases"))
+            .header("content-type", "multipart/form-data; boundary=x")
+            .body(format!("{bad}{}", "y".repeat(256 * 1024)))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(
+            r.headers().get("connection").map(|v| v.as_bytes()),
+            Some(&b"close"[..])
+        );
+        problem(r, 400).await;
+        assert_eq!(get_json(&c, &s, None, "/healthz").await.0, 200);
+    }
+}
