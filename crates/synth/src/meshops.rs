@@ -235,25 +235,14 @@ fn sorted_eigen(cov: Matrix3<f64>, c: Point3<f64>) -> (Point3<f64>, Matrix3<f64>
     (c, axes)
 }
 
-/// The paper's fragment area: product of the two longest sides of the PCA-oriented bounding box.
+/// The paper's fragment area: product of the two longest sides of the PCA-oriented bounding
+/// box — the engine's own measure, so a generated fragment passes its area filter exactly
+/// when the engine's check says so.
 pub fn obb_area(points: &[Point3<f64>]) -> f64 {
     if points.len() < 3 {
         return 0.0;
     }
-    let (c, axes) = principal_axes(points);
-    let mut ext = [0.0f64; 3];
-    for (k, e) in ext.iter_mut().enumerate() {
-        let ax = axes.column(k);
-        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-        for p in points {
-            let t = (p - c).dot(&ax);
-            lo = lo.min(t);
-            hi = hi.max(t);
-        }
-        *e = hi - lo;
-    }
-    ext.sort_by(|a, b| b.total_cmp(a));
-    ext[0] * ext[1]
+    boneset_engine::geometry::Obb::of(points).area()
 }
 
 /// Splits one triangle given optional new vertices on its edges (edge i runs from corner i to
