@@ -118,14 +118,8 @@ pub(crate) fn run(
             continue;
         }
         let dup = distinct.iter().any(|d| {
-            members_of(full).all(|f| {
-                let (mm, deg) = pose_difference(
-                    &frags[f],
-                    &rel(&d.1, reference, f),
-                    &rel(&r.1, reference, f),
-                );
-                mm <= DISTINCT_MM && deg <= DISTINCT_DEG
-            })
+            members_of(full)
+                .all(|f| !apart(&frags, reference, f, &d.1, &r.1, DISTINCT_MM, DISTINCT_DEG))
         });
         if !dup {
             distinct.push(r);
@@ -142,7 +136,7 @@ pub(crate) fn run(
     // Warnings.
     let mut warnings = selection.warnings.clone();
     if params.sphere_warning {
-        if let Some(w) = sphere_warning(&frags, params) {
+        if let Some(w) = sphere_warning(&frags) {
             warnings.push(w);
         }
     }
@@ -180,12 +174,15 @@ pub(crate) fn run(
         .flat_map(|d| {
             members_of(full)
                 .filter(|&f| {
-                    let (mm, deg) = pose_difference(
-                        &frags[f],
-                        &rel(&best.1, reference, f),
-                        &rel(&d.1, reference, f),
-                    );
-                    mm > params.same_pose_mm || deg > params.same_pose_deg
+                    apart(
+                        &frags,
+                        reference,
+                        f,
+                        &best.1,
+                        &d.1,
+                        params.same_pose_mm,
+                        params.same_pose_deg,
+                    )
                 })
                 .map(|f| frags[f].id.clone())
                 .collect::<Vec<_>>()
@@ -218,12 +215,15 @@ pub(crate) fn run(
         .map(|(k, (f, poses, tree))| {
             let next_different = distinct.iter().skip(k + 1).find(|d| {
                 members_of(full).any(|g| {
-                    let (mm, deg) = pose_difference(
-                        &frags[g],
-                        &rel(poses, reference, g),
-                        &rel(&d.1, reference, g),
-                    );
-                    mm > params.same_pose_mm || deg > params.same_pose_deg
+                    apart(
+                        &frags,
+                        reference,
+                        g,
+                        poses,
+                        &d.1,
+                        params.same_pose_mm,
+                        params.same_pose_deg,
+                    )
                 })
             });
             let confidence = match next_different {
@@ -279,6 +279,21 @@ pub(crate) fn run(
     })
 }
 
+/// Whether fragment `f` lies more than `mm` or `deg` apart in two solutions, relative to the
+/// reference fragment.
+fn apart(
+    frags: &[PreparedFragment],
+    reference: usize,
+    f: usize,
+    p: &[Rigid],
+    q: &[Rigid],
+    mm: f64,
+    deg: f64,
+) -> bool {
+    let (d, r) = pose_difference(&frags[f], &rel(p, reference, f), &rel(q, reference, f));
+    d > mm || r > deg
+}
+
 /// Pose of fragment `f` relative to the reference.
 fn rel(poses: &[Rigid], reference: usize, f: usize) -> Rigid {
     poses[reference].inverse() * poses[f]
@@ -286,7 +301,7 @@ fn rel(poses: &[Rigid], reference: usize, f: usize) -> Rigid {
 
 /// The paper's warning (2.7.1): the sphere fitted to the head's surface has an area of at
 /// least twice that of all fragments but the shaft.
-fn sphere_warning(frags: &[PreparedFragment], _params: &Params) -> Option<Warning> {
+fn sphere_warning(frags: &[PreparedFragment]) -> Option<Warning> {
     let head = frags.iter().find(|f| f.role == Role::Head)?;
     let sphere = fit_sphere(&head.surface.outer_points)?;
     let expected = 4.0 * std::f64::consts::PI * sphere.radius * sphere.radius;
