@@ -12,7 +12,6 @@
 
 pub mod api;
 pub mod config;
-pub mod eval;
 pub mod export;
 pub mod jobs;
 pub mod metrics;

@@ -1,9 +1,10 @@
-//! The `boneset` command line: `serve`, `reconstruct`, `synth`. Each subcommand is one
-//! variant of [`Command`] and one function, so new ones (e.g. `eval`) slot in beside them.
+//! The `boneset` command line: `serve`, `reconstruct`, `synth`, `eval`. Each subcommand is one
+//! variant of [`Command`] and one function; `synth` and `eval` live in the `boneset-eval` crate
+//! so that the service library does not carry the generator and the evaluation.
 
 use boneset::config::ServeArgs;
 use boneset_engine::{CancelToken, Params, ProgressSink, Stage};
-use clap::{Parser, Subcommand, ValueEnum};
+use clap::{Parser, Subcommand};
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -28,9 +29,9 @@ enum Command {
     /// Reconstruct a case directory; the result document goes to stdout or --out.
     Reconstruct(ReconstructArgs),
     /// Generate synthetic fractured cases with ground truth.
-    Synth(SynthArgs),
+    Synth(Box<boneset_eval::synth_cmd::SynthArgs>),
     /// Measure accuracy and speed on synthetic cases; prints markdown tables.
-    Eval(Box<boneset::eval::EvalArgs>),
+    Eval(Box<boneset_eval::EvalArgs>),
 }
 
 #[derive(clap::Args)]
@@ -43,51 +44,6 @@ struct ReconstructArgs {
     /// Parameter overrides as a JSON object, applied over the manifest's.
     #[arg(long)]
     params: Option<String>,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum Kind {
-    /// Closed cortical shells.
-    Shell,
-    /// Open outer-surface patches.
-    Open,
-}
-
-#[derive(clap::Args)]
-struct SynthArgs {
-    /// Output directory; case N is written to OUT/case-NNNN/ (case/, truth.json, original.ply).
-    #[arg(long)]
-    out: PathBuf,
-    /// Number of cases.
-    #[arg(long, default_value_t = 1)]
-    count: usize,
-    /// Fragments per case (2-5).
-    #[arg(long, default_value_t = 4)]
-    fragments: usize,
-    /// Mesh kind.
-    #[arg(long, value_enum, default_value = "shell")]
-    kind: Kind,
-    /// Fracture line annotation noise, mm (standard deviation).
-    #[arg(long, default_value_t = 0.3)]
-    line_noise: f64,
-    /// Mesh vertex noise, mm (standard deviation).
-    #[arg(long, default_value_t = 0.1)]
-    mesh_noise: f64,
-    /// Bone lost along the fracture, mm.
-    #[arg(long, default_value_t = 0.0)]
-    bone_loss: f64,
-    /// Leave one non-shaft fragment out of each case.
-    #[arg(long)]
-    drop_fragment: bool,
-    /// Seed of the first case; case N uses seed + N.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Humerus meshes to break (STL/PLY/OBJ, mm), used in turn; default: the phantom.
-    #[arg(long = "source")]
-    sources: Vec<PathBuf>,
-    /// Attribution copied into truth.json (required by CC BY source meshes).
-    #[arg(long)]
-    attribution: Option<String>,
 }
 
 /// Progress on stderr, at most a few lines a second.
@@ -135,43 +91,6 @@ fn reconstruct(a: ReconstructArgs) -> Result<(), String> {
     }
 }
 
-fn synth(a: SynthArgs) -> Result<(), String> {
-    let mut sources = Vec::new();
-    for p in &a.sources {
-        let mesh = boneset_io::read_mesh_file(p, &boneset_io::Limits::default())
-            .map_err(|e| e.to_string())?;
-        // Prepared once per mesh: finding the bone's frame is the slow part.
-        let bone =
-            boneset_synth::prepare_mesh(&mesh, 2.0).map_err(|e| format!("{}: {e}", p.display()))?;
-        sources.push(bone);
-    }
-    for n in 0..a.count {
-        let source = match sources.len() {
-            0 => boneset_synth::Source::Phantom,
-            k => boneset_synth::Source::Bone(Box::new(sources[n % k].clone())),
-        };
-        let spec = boneset_synth::SynthSpec {
-            source,
-            fragments: a.fragments,
-            kind: match a.kind {
-                Kind::Shell => boneset_synth::MeshKind::Shell,
-                Kind::Open => boneset_synth::MeshKind::Open,
-            },
-            line_noise: a.line_noise,
-            mesh_noise: a.mesh_noise,
-            bone_loss: a.bone_loss,
-            drop_fragment: a.drop_fragment,
-            seed: a.seed + n as u64,
-            attribution: a.attribution.clone(),
-        };
-        let case = boneset_synth::generate(&spec).map_err(|e| e.to_string())?;
-        let dir = a.out.join(format!("case-{:04}", n + 1));
-        case.write(&dir).map_err(|e| e.to_string())?;
-        eprintln!("wrote {}", dir.display());
-    }
-    Ok(())
-}
-
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let r = match cli.command {
@@ -183,8 +102,8 @@ fn main() -> ExitCode {
             Err(e) => Err(format!("tokio runtime: {e}")),
         },
         Command::Reconstruct(a) => reconstruct(a),
-        Command::Synth(a) => synth(a),
-        Command::Eval(a) => boneset::eval::run(*a),
+        Command::Synth(a) => boneset_eval::synth_cmd::run(*a),
+        Command::Eval(a) => boneset_eval::run(*a),
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,3 +1,9 @@
+//! # boneset-eval
+//!
+//! The offline tools of the `boneset` binary: [`synth_cmd`] (`boneset synth`) and the
+//! evaluation (`boneset eval`). A crate of its own so that the service library does not carry
+//! the generator, the scorer and the progress bar.
+//!
 //! `boneset eval`: how accurate is the engine, and how long does it take?
 //!
 //! Generates suites of synthetic fractures (the phantom and any given humerus meshes, through
@@ -6,6 +12,7 @@
 //! The same suite for the same seed, so a run can be repeated and compared.
 
 mod report;
+pub mod synth_cmd;
 
 use boneset_engine::{reconstruct, CancelToken, NoProgress, Params};
 use boneset_synth::score::Scorer;
