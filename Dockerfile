@@ -10,9 +10,14 @@
 # there, one replica only); with BONESET_DATABASE_URL=postgres://... the container keeps
 # nothing locally and any number of replicas may run.
 
+# The base images, as build arguments only so that a machine without a registry can give
+# its own (deploy/image-check.sh makes both from Debian's packages); the defaults are the
+# images this is built from. The build stage must keep the runtime's Debian release (glibc).
+ARG BUILD_IMAGE=rust:1.95-slim-bookworm
+ARG RUNTIME_IMAGE=debian:bookworm-slim
+
 # ---- build ------------------------------------------------------------------------------
-# The same toolchain and Debian release as the runtime stage (glibc must match).
-FROM rust:1.95-slim-bookworm AS build
+FROM ${BUILD_IMAGE} AS build
 WORKDIR /src
 # Only what the binary is built from (.dockerignore keeps target/, tests and .git out).
 COPY Cargo.toml Cargo.lock openapi.yaml ./
@@ -30,7 +35,7 @@ RUN --mount=type=cache,target=/usr/local/cargo/registry,sharing=locked \
     && install -m 0755 target/release/boneset /usr/local/bin/boneset
 
 # ---- runtime ----------------------------------------------------------------------------
-FROM debian:bookworm-slim AS runtime
+FROM ${RUNTIME_IMAGE} AS runtime
 # tini as PID 1: forwards SIGTERM to boneset (graceful shutdown: stop claiming, flip
 # readiness, hand running jobs back) and reaps zombies. No CA bundle is needed: TLS (webhooks,
 # PostgreSQL) uses rustls with the roots compiled in.
