@@ -202,7 +202,8 @@ WORK=$(mktemp -d "$STORE/tmp/check.XXXXXX")
 CTR=
 cleanup() {
     local pid
-    for pid in ${UNSHARE_PIDS:-}; do kill -KILL "$pid" 2>/dev/null || true; done
+    # PID 1 of a container: killing it ends everything in its PID namespace.
+    for pid in ${INIT_PIDS:-}; do kill -KILL "$pid" 2>/dev/null || true; done
     if [ -n "$CTR" ]; then
         "${BUILDAH[@]}" umount "$CTR" >/dev/null 2>&1 || true
         "${BUILDAH[@]}" rm "$CTR" >/dev/null 2>&1 || true
@@ -289,7 +290,7 @@ KEY_SHA=$(printf '%s' "$KEY" | sha256sum | cut -d' ' -f1)
 HOME_DIR=$(awk -F: -v u="$IMG_UID" '$3 == u {print $6}' "$R/etc/passwd")
 # What Kubernetes adds to the image's environment here: the key (from the Secret), HOME.
 RUN_ENV=("${IMG_ENV[@]}" "HOME=${HOME_DIR:-/}" "HOSTNAME=boneset-image-check" "BONESET_API_KEYS=imagecheck:$KEY_SHA")
-UNSHARE_PIDS=
+INIT_PIDS=
 
 # The container: own PID, mount and network namespaces (the service listens on the image's
 # 0.0.0.0:8080 in its own loopback-only network), the root filesystem read-only
@@ -319,7 +320,6 @@ start_container() {
     ' container "$R" "$DATA" "$IMG_UID" "$IMG_GID" "$IMG_WORKDIR" "${RUN_ENV[@]}" "$@" "${IMG_ARGV[@]}" \
         >"$log" 2>&1 &
     UNSHARE=$!
-    UNSHARE_PIDS="$UNSHARE_PIDS $UNSHARE"
     # PID 1 of the container, as the host sees it, once it is tini.
     INIT=
     for _ in $(seq 1 100); do
@@ -330,7 +330,8 @@ start_container() {
         INIT=
         sleep 0.1
     done
-    [ -n "$INIT" ] || { cat "$log"; fail "the container did not start tini"; }
+    [ -n "$INIT" ] || { pkill -KILL -P "$UNSHARE" || true; cat "$log"; fail "the container did not start tini"; }
+    INIT_PIDS="$INIT_PIDS $INIT"
 }
 # The image's HEALTHCHECK command as a container runtime runs it: in the running container's
 # namespaces and root, as its user, with its environment (plus the assignments given), under
