@@ -193,7 +193,8 @@ nice -n 19 "${BUILDAH[@]}" build --isolation chroot --network host --format dock
     --build-arg BUILD_IMAGE="$BASE_BUILD" --build-arg RUNTIME_IMAGE="$BASE_RUNTIME" \
     -t "$TAG" -f Dockerfile . >"$STORE/build.log" 2>&1 \
     || { tail -40 "$STORE/build.log"; fail "the image did not build (log: $STORE/build.log)"; }
-grep -E '^(STEP|COMMIT|--> Using cache)|Finished|Compiling boneset ' "$STORE/build.log" | tail -30
+grep -E 'Finished|Compiling boneset' "$STORE/build.log" || true
+echo "$(grep -c -- '--> Using cache' "$STORE/build.log" || true) of $(grep -c '^\[[0-9]/[0-9]\] STEP' "$STORE/build.log") steps from buildah's layer cache"
 echo "built $TAG in $(($(date +%s) - t0)) s"
 
 # ---- 3. what the image is ----------------------------------------------------------------
