@@ -72,6 +72,14 @@ fail() {
     echo "FAILED: image check: $*" >&2
     exit 1
 }
+# Any other failing command (a refused HTTP request, say) names itself and the service's log.
+on_err() {
+    echo "FAILED: image check: line $1: $2 (exit $3)" >&2
+    local log
+    log=$(ls -t "${WORK:-/nonexistent}"/serve-*.log 2>/dev/null | head -1 || true)
+    [ -z "$log" ] || { echo "last lines of $log:" >&2; tail -20 "$log" >&2; }
+}
+trap 'on_err "$LINENO" "$BASH_COMMAND" "$?"' ERR
 
 for tool in buildah debuerreotype-init unshare nsenter setpriv chroot ip pgrep curl python3 tar gzip sha256sum rustup cargo; do
     command -v "$tool" >/dev/null 2>&1 \
@@ -89,6 +97,8 @@ mkdir -p "$STORE/tmp"
 export TMPDIR=$STORE/tmp
 BUILDAH=(buildah --root "$STORE/storage" --runroot "$STORE/run" --storage-driver overlay)
 "${BUILDAH[@]}" images >/dev/null 2>&1 || skip "buildah cannot open its storage in $STORE (overlay)"
+# Working containers an interrupted run left behind (this storage is the check's own).
+"${BUILDAH[@]}" rm --all >/dev/null 2>&1 || true
 
 # The mirror apt here uses (Debian's packages are reachable; nothing else is).
 MIRROR=${BONESET_DEBIAN_MIRROR:-$(cat /etc/apt/sources.list /etc/apt/sources.list.d/*.sources /etc/apt/sources.list.d/*.list 2>/dev/null \
