@@ -81,10 +81,10 @@ on_err() {
 }
 trap 'on_err "$LINENO" "$BASH_COMMAND" "$?"' ERR
 
-for tool in buildah debuerreotype-init unshare nsenter setpriv chroot ip pgrep curl python3 tar gzip sha256sum rustup cargo; do
+for tool in buildah debuerreotype-init debootstrap wget unshare nsenter setpriv chroot ip pgrep curl python3 tar gzip sha256sum rustup cargo; do
     command -v "$tool" >/dev/null 2>&1 \
         || [ -x "/usr/share/debuerreotype/scripts/$tool" ] \
-        || skip "$tool is not installed (Debian: apt-get install buildah debuerreotype iproute2 procps curl)"
+        || skip "$tool is not installed (Debian: apt-get install buildah debuerreotype debootstrap wget iproute2 procps curl)"
 done
 [ "$(id -u)" = 0 ] || skip "needs root (buildah's chroot isolation, mount and PID namespaces)"
 unshare --mount --pid --net --fork true 2>/dev/null || skip "cannot make mount, PID and network namespaces here"
