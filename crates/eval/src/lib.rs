@@ -11,12 +11,14 @@
 //! truth and prints tables by fragment count, noise and condition, beside the paper's figures.
 //! The same suite for the same seed, so a run can be repeated and compared.
 
+pub mod conditions;
+pub mod memory;
 mod report;
 pub mod synth_cmd;
 
 use boneset_engine::{reconstruct, CancelToken, NoProgress, Params};
 use boneset_synth::score::Scorer;
-use boneset_synth::{generate, Bone, MeshKind, Source, SynthSpec};
+use boneset_synth::{generate, AnnotationSpec, Bone, MeshKind, Source, SynthSpec};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -60,6 +62,24 @@ pub struct EvalArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Run the conditions suite (issues 9 and 15) instead of the main table: the clean
+    /// baseline, each imperfection, each mesh kind; success, errors, warnings as a classifier,
+    /// uncertainty coverage, time and memory by fragment count.
+    #[arg(long)]
+    pub conditions: bool,
+    /// Cases per condition of the conditions suite.
+    #[arg(long, default_value_t = 10)]
+    pub per_condition: usize,
+    /// Only the conditions whose key contains one of these (comma separated), e.g.
+    /// `lost,gaps,solid`; the keys are listed by --list-conditions.
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<String>,
+    /// Print the conditions' keys and what each does, then stop.
+    #[arg(long)]
+    pub list_conditions: bool,
+    /// Break only the given --source meshes, not the phantom too.
+    #[arg(long)]
+    pub no_phantom: bool,
 }
 
 /// One case to generate and run.
@@ -79,6 +99,14 @@ pub struct CaseSpec {
     pub bone_loss: f64,
     /// One fragment left out of the upload.
     pub drop_fragment: bool,
+    /// Mesh noise, mm.
+    pub mesh_noise: f64,
+    /// How the lines are annotated.
+    pub annotation: AnnotationSpec,
+    /// Voxel edge of the CT-like kinds, mm.
+    pub voxel_size_mm: f64,
+    /// Point spread of the CT-like kinds, mm.
+    pub point_spread_mm: f64,
     /// Generator seed.
     pub seed: u64,
     /// Engine parameter overrides of this run (ablation variants).
@@ -121,8 +149,19 @@ pub struct CaseResult {
     pub acceptable: bool,
     /// frem of the best solution, mm.
     pub frem: f64,
-    /// Warning codes of the result.
+    /// Warning codes of the result (the result's and the best solution's, each once).
     pub warnings: Vec<String>,
+    /// Why the engine failed, when it did (a generation failure is not the engine's).
+    pub engine_error: bool,
+    /// Fragments given to the engine.
+    pub fragments_given: usize,
+    /// Triangles given to the engine, in all.
+    pub triangles: usize,
+    /// The process's peak resident memory during the engine run, MiB (Linux; None elsewhere).
+    pub peak_rss_mib: Option<f64>,
+    /// Per fragment, the best solution's reported uncertainty bound (rotation degrees,
+    /// displacement mm) when the result carries one.
+    pub bounds: Option<std::collections::BTreeMap<String, conditions::Bound>>,
 }
 
 impl CaseResult {
@@ -170,6 +209,10 @@ pub fn plan(args: &EvalArgs, source_names: &[String], base: &serde_json::Value) 
             line_noise: noise,
             bone_loss: loss,
             drop_fragment: drop,
+            mesh_noise: 0.1,
+            annotation: AnnotationSpec::default(),
+            voxel_size_mm: 0.6,
+            point_spread_mm: 0.0,
             seed,
             params: params.clone(),
             source_index: (pick > 0).then(|| pick - 1),
@@ -317,6 +360,11 @@ pub fn run_case(spec: &CaseSpec, bones: &[Bone]) -> CaseResult {
         acceptable: false,
         frem: f64::NAN,
         warnings: Vec::new(),
+        engine_error: false,
+        fragments_given: 0,
+        triangles: 0,
+        peak_rss_mib: None,
+        bounds: None,
     };
     let source = match spec.source_index {
         None => Source::Phantom,
@@ -329,6 +377,10 @@ pub fn run_case(spec: &CaseSpec, bones: &[Bone]) -> CaseResult {
         line_noise: spec.line_noise,
         bone_loss: spec.bone_loss,
         drop_fragment: spec.drop_fragment,
+        mesh_noise: spec.mesh_noise,
+        annotation: spec.annotation.clone(),
+        voxel_size_mm: spec.voxel_size_mm,
+        point_spread_mm: spec.point_spread_mm,
         seed: spec.seed,
         ..SynthSpec::default()
     };
@@ -346,18 +398,37 @@ pub fn run_case(spec: &CaseSpec, bones: &[Bone]) -> CaseResult {
             return result;
         }
     };
+    result.fragments_given = case.case.fragments.len();
+    result.triangles = case
+        .case
+        .fragments
+        .iter()
+        .map(|f| f.mesh.triangles.len())
+        .sum();
+    memory::reset_peak();
     let t = Instant::now();
     let res = reconstruct(&case.case, &params, &NoProgress, &CancelToken::new());
     result.elapsed_ms = t.elapsed().as_secs_f64() * 1000.0;
+    result.peak_rss_mib = memory::peak_mib();
     let res = match res {
         Ok(r) => r,
         Err(e) => {
             result.error = Some(format!("engine: {e}"));
+            result.engine_error = true;
             return result;
         }
     };
-    result.warnings = res.warnings.iter().map(|w| w.code.clone()).collect();
-    let best = &res.solutions[0];
+    let Some(best) = res.solutions.first() else {
+        result.error = Some("engine: a result without solutions".into());
+        result.engine_error = true;
+        return result;
+    };
+    for w in res.warnings.iter().chain(&best.warnings) {
+        if !result.warnings.contains(&w.code) {
+            result.warnings.push(w.code.clone());
+        }
+    }
+    result.bounds = conditions::bounds_of(best);
     result.frem = best.frem;
     match Scorer::from_synth(&case).score(&best.transforms) {
         Ok(s) => {
@@ -401,7 +472,15 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
             |n| n.to_string_lossy().into_owned(),
         ));
     }
-    let specs = plan(&args, &names, &base);
+    if args.list_conditions {
+        println!("{}", conditions::describe());
+        return Ok(());
+    }
+    let specs = if args.conditions {
+        conditions::plan(&args, &names, &base)?
+    } else {
+        plan(&args, &names, &base)
+    };
     let bar = if args.quiet {
         indicatif::ProgressBar::hidden()
     } else {
@@ -423,8 +502,20 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let summary = report::summarise(&results, started.elapsed().as_secs_f64(), &machine());
-    let md = markdown(&summary, &args_line(&args));
+    let total = started.elapsed().as_secs_f64();
+    let (md, summary) = if args.conditions {
+        let s = conditions::summarise(&results, total, &machine());
+        (
+            conditions::markdown(&s, &args_line(&args)),
+            serde_json::to_value(&s).map_err(|e| e.to_string())?,
+        )
+    } else {
+        let s = report::summarise(&results, total, &machine());
+        (
+            markdown(&s, &args_line(&args)),
+            serde_json::to_value(&s).map_err(|e| e.to_string())?,
+        )
+    };
     println!("{md}");
     if let Some(p) = &args.markdown {
         std::fs::write(p, &md).map_err(|e| format!("{}: {e}", p.display()))?;
@@ -450,6 +541,18 @@ fn args_line(a: &EvalArgs) -> String {
     }
     if a.sweep {
         s.push_str(" --sweep");
+    }
+    if a.conditions {
+        s.push_str(&format!(
+            " --conditions --per-condition {}",
+            a.per_condition
+        ));
+        if !a.only.is_empty() {
+            s.push_str(&format!(" --only {}", a.only.join(",")));
+        }
+    }
+    if a.no_phantom {
+        s.push_str(" --no-phantom");
     }
     if a.ablation {
         s.push_str(" --ablation");

@@ -1,5 +1,6 @@
 //! `boneset synth`: synthetic fractured cases with ground truth, written in the layout of
-//! `shared/examples` (case/, truth.json, original.ply).
+//! `shared/examples` (case/, truth.json, original.ply), with every imperfection of issue 9 and
+//! the CT-like mesh kinds of issue 15 as options.
 
 use clap::ValueEnum;
 use std::path::PathBuf;
@@ -7,10 +8,25 @@ use std::path::PathBuf;
 /// The mesh kind on the command line.
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum Kind {
-    /// Closed cortical shells.
+    /// Closed cortical shells (outer surface offset inward, fracture band).
     Shell,
     /// Open outer-surface patches.
     Open,
+    /// CT-like solid fragments: voxelised, marrow filled, meshed per fragment.
+    Solid,
+    /// CT-like cortical shells: the voxels within the cortical thickness, meshed per fragment.
+    CtShell,
+}
+
+impl From<Kind> for boneset_synth::MeshKind {
+    fn from(k: Kind) -> Self {
+        match k {
+            Kind::Shell => boneset_synth::MeshKind::Shell,
+            Kind::Open => boneset_synth::MeshKind::Open,
+            Kind::Solid => boneset_synth::MeshKind::Solid,
+            Kind::CtShell => boneset_synth::MeshKind::CtShell,
+        }
+    }
 }
 
 /// The `synth` subcommand's arguments.
@@ -22,24 +38,47 @@ pub struct SynthArgs {
     /// Number of cases.
     #[arg(long, default_value_t = 1)]
     pub count: usize,
-    /// Fragments per case (2-5).
+    /// Fragments per case (2-8; 6-8 are comminuted: head split, lesser tuberosity split, a
+    /// third greater tuberosity piece).
     #[arg(long, default_value_t = 4)]
     pub fragments: usize,
     /// Mesh kind.
     #[arg(long, value_enum, default_value = "shell")]
     pub kind: Kind,
-    /// Fracture line annotation noise, mm (standard deviation).
+    /// Voxel edge of the CT-like kinds (solid, ct-shell), mm.
+    #[arg(long, default_value_t = 0.6)]
+    pub voxel_size: f64,
+    /// Gaussian point spread (standard deviation) of the CT-like kinds, mm; 0: none.
+    #[arg(long, default_value_t = 0.0)]
+    pub point_spread: f64,
+    /// Fracture line annotation noise, mm (standard deviation per coordinate of every click).
     #[arg(long, default_value_t = 0.3)]
     pub line_noise: f64,
     /// Mesh vertex noise, mm (standard deviation).
     #[arg(long, default_value_t = 0.1)]
     pub mesh_noise: f64,
-    /// Bone lost along the fracture, mm.
+    /// Bone lost along the fracture on each fragment (crushed cortex), mm.
     #[arg(long, default_value_t = 0.0)]
     pub bone_loss: f64,
-    /// Leave one non-shaft fragment out of each case.
+    /// Leave one non-shaft fragment out of each case (marked `missing` in truth.json).
     #[arg(long)]
     pub drop_fragment: bool,
+    /// Click spacing along the line, mm: `LO,HI` (log-uniform); sparse clicks: `2.5,5`.
+    #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [0.6, 3.0])]
+    pub click_spacing: Vec<f64>,
+    /// Fraction of the loop left unannotated (one stretch, an open line) on the fragments
+    /// chosen by --gap-fragments; e.g. 0.25 for a quarter.
+    #[arg(long, default_value_t = 0.0)]
+    pub gap_fraction: f64,
+    /// Fraction of the fragments that get the --gap-fraction stretch (at least one).
+    #[arg(long, default_value_t = 0.5)]
+    pub gap_fragments: f64,
+    /// Cut every fragment's annotation into 2 to this many open lines (1: one line).
+    #[arg(long, default_value_t = 1)]
+    pub max_lines: usize,
+    /// Give each loop as an open line whose ends stay 0.5-3 mm apart.
+    #[arg(long)]
+    pub unclosed_lines: bool,
     /// Seed of the first case; case N uses seed + N.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -51,8 +90,29 @@ pub struct SynthArgs {
     pub attribution: Option<String>,
 }
 
+impl SynthArgs {
+    /// The annotation the flags ask for.
+    pub fn annotation(&self) -> Result<boneset_synth::AnnotationSpec, String> {
+        let [lo, hi] = self.click_spacing[..] else {
+            return Err("--click-spacing takes two numbers, LO,HI".into());
+        };
+        Ok(boneset_synth::AnnotationSpec {
+            click_spacing_mm: [lo, hi],
+            gap_fragments: if self.gap_fraction > 0.0 {
+                self.gap_fragments
+            } else {
+                0.0
+            },
+            gap_fraction: self.gap_fraction,
+            max_lines_per_fragment: self.max_lines,
+            unclosed: self.unclosed_lines,
+        })
+    }
+}
+
 /// Generates and writes the cases.
 pub fn run(a: SynthArgs) -> Result<(), String> {
+    let annotation = a.annotation()?;
     let mut sources = Vec::new();
     for p in &a.sources {
         let mesh = boneset_io::read_mesh_file(p, &boneset_io::Limits::default())
@@ -70,14 +130,14 @@ pub fn run(a: SynthArgs) -> Result<(), String> {
         let spec = boneset_synth::SynthSpec {
             source,
             fragments: a.fragments,
-            kind: match a.kind {
-                Kind::Shell => boneset_synth::MeshKind::Shell,
-                Kind::Open => boneset_synth::MeshKind::Open,
-            },
+            kind: a.kind.into(),
             line_noise: a.line_noise,
             mesh_noise: a.mesh_noise,
             bone_loss: a.bone_loss,
+            voxel_size_mm: a.voxel_size,
+            point_spread_mm: a.point_spread,
             drop_fragment: a.drop_fragment,
+            annotation: annotation.clone(),
             seed: a.seed + n as u64,
             attribution: a.attribution.clone(),
         };

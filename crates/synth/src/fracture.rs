@@ -18,16 +18,25 @@ pub(crate) const HEAD: u8 = 1;
 pub(crate) const GT: u8 = 2;
 pub(crate) const LT: u8 = 3;
 pub(crate) const GTP: u8 = 4;
+pub(crate) const HEAD2: u8 = 5;
+pub(crate) const LT2: u8 = 6;
+pub(crate) const GT3: u8 = 7;
 /// Between the head and shaft cuts, outside the tuberosity wedges: joins the head at the end.
-const REST: u8 = 5;
+pub(crate) const REST: u8 = 8;
+
+/// The most fragments a plan makes.
+pub(crate) const MAX_FRAGMENTS: usize = 8;
 
 /// Fragment ids, roles and labels in case order.
-pub(crate) const FRAGMENTS: [(&str, Role, u8); 5] = [
+pub(crate) const FRAGMENTS: [(&str, Role, u8); MAX_FRAGMENTS] = [
     ("shaft", Role::Shaft, SHAFT),
     ("head", Role::Head, HEAD),
     ("gt", Role::Other, GT),
     ("lt", Role::Other, LT),
     ("gtp", Role::Other, GTP),
+    ("head2", Role::Other, HEAD2),
+    ("lt2", Role::Other, LT2),
+    ("gt3", Role::Other, GT3),
 ];
 
 /// Smallest accepted fragment, OBB area (mm²): the paper's `min_fragment_area`.
@@ -160,10 +169,30 @@ fn wedge(from: f64, to: f64, waves: Vec<Wave>) -> CutSurface {
     }
 }
 
-struct Step {
+/// One cut of a plan: points labelled in `domain` (a bit mask) on its positive side get
+/// `label`.
+#[derive(Debug, Clone)]
+pub(crate) struct Step {
     domain: u32,
     surface: CutSurface,
     label: u8,
+}
+
+/// The fragment (its index in [`FRAGMENTS`], which is its label) a point of the bone's volume
+/// belongs to under `plan`: the cuts applied in order as on the surface, then the rest of the
+/// metaphysis joined to the head.
+pub(crate) fn label_at(plan: &[Step], p: &Point3<f64>) -> u8 {
+    let mut label = HEAD;
+    for s in plan {
+        if s.domain & (1 << label) != 0 && s.surface.eval(p) > 0.0 {
+            label = s.label;
+        }
+    }
+    if label == REST {
+        HEAD
+    } else {
+        label
+    }
 }
 
 /// One random fracture plan: the cuts in the order they are applied.
@@ -220,8 +249,11 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
     let g = a.groove_angle + rng.random_range(-8.0f64..8.0).to_radians();
     let span_gt = if n == 3 {
         rng.random_range(130.0f64..180.0)
-    } else {
+    } else if n < 8 {
         rng.random_range(110.0f64..160.0)
+    } else {
+        // Three greater tuberosity pieces need the room.
+        rng.random_range(140.0f64..175.0)
     }
     .to_radians();
     steps.push(Step {
@@ -229,10 +261,17 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
         surface: wedge(g, g + dir * span_gt, random_waves(rng, WaveDir::Axial)),
         label: GT,
     });
+    let mut span_lt = 0.0;
     if n >= 4 {
         // The lesser tuberosity on the other side of the groove; its wedge starts inside the
         // greater one (already cut away) so the groove cut is shared.
-        let span_lt = rng.random_range(55.0f64..95.0).to_radians();
+        span_lt = if n < 7 {
+            rng.random_range(55.0f64..95.0)
+        } else {
+            // Two lesser tuberosity pieces need the room.
+            rng.random_range(80.0f64..110.0)
+        }
+        .to_radians();
         steps.push(Step {
             domain: 1 << REST,
             surface: wedge(
@@ -243,8 +282,12 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
             label: LT,
         });
     }
-    if n == 5 {
-        let split = g + dir * span_gt * rng.random_range(0.4..0.6);
+    if n >= 5 {
+        let split = if n < 8 {
+            g + dir * span_gt * rng.random_range(0.4..0.6)
+        } else {
+            g + dir * span_gt * rng.random_range(0.62..0.72)
+        };
         steps.push(Step {
             domain: 1 << GT,
             surface: wedge(
@@ -254,6 +297,57 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
             ),
             label: GTP,
         });
+        if n >= 6 {
+            // Head split: a cut through the articular cap along the head axis, off centre so
+            // that the smaller part (`head2`) is a third to a half of the cap.
+            let u = {
+                let v = unit_vector(rng);
+                let t = v - a.head_axis * v.dot(&a.head_axis);
+                t.try_normalize(1e-6).unwrap_or_else(|| {
+                    a.head_axis
+                        .cross(&Vector3::z())
+                        .try_normalize(1e-6)
+                        .unwrap_or_else(Vector3::x)
+                })
+            };
+            let nu = tilt(rng, &u, 10.0);
+            steps.push(Step {
+                domain: 1 << HEAD,
+                surface: CutSurface {
+                    base: Base::Plane {
+                        p: a.head_centre + nu * (r * rng.random_range(0.1..0.35)),
+                        n: nu,
+                    },
+                    waves: random_waves(rng, WaveDir::Tangent(nu)),
+                },
+                label: HEAD2,
+            });
+        }
+        if n >= 7 {
+            let lt_mid = g - dir * span_lt * rng.random_range(0.45..0.55);
+            steps.push(Step {
+                domain: 1 << LT,
+                surface: wedge(
+                    lt_mid,
+                    g - dir * (span_lt + 10f64.to_radians()),
+                    random_waves(rng, WaveDir::Axial),
+                ),
+                label: LT2,
+            });
+        }
+        if n >= 8 {
+            // The greater tuberosity left between the groove and `split` cut in two again.
+            let mid = g + dir * (split - g).abs() * rng.random_range(0.45..0.55);
+            steps.push(Step {
+                domain: 1 << GT,
+                surface: wedge(
+                    mid,
+                    split + dir * 10f64.to_radians(),
+                    random_waves(rng, WaveDir::Axial),
+                ),
+                label: GT3,
+            });
+        }
     }
     steps
 }
@@ -280,6 +374,8 @@ pub(crate) struct Fractured {
     pub original: Mesh,
     pub pieces: Vec<Piece>,
     pub attempts: usize,
+    /// The plan that made the pieces.
+    pub plan: Vec<Step>,
 }
 
 /// Gives every piece of a label but its largest to the neighbouring label it shares most
@@ -316,7 +412,7 @@ fn absorb_islands(cm: &mut CutMesh, n: usize) {
                 }
             }
             for c in (0..ncomp).filter(|&c| c != keep) {
-                let mut votes = [0usize; 8];
+                let mut votes = [0usize; 16];
                 for (k, &ti) in idx.iter().enumerate() {
                     if comp[k] as usize != c {
                         continue;
@@ -331,7 +427,7 @@ fn absorb_islands(cm: &mut CutMesh, n: usize) {
                         }
                     }
                 }
-                let best = (0..8)
+                let best = (0..16)
                     .max_by_key(|&l| (votes[l], std::cmp::Reverse(l)))
                     .unwrap();
                 if votes[best] == 0 {
@@ -518,6 +614,7 @@ pub(crate) fn fracture<R: Rng>(
             },
             pieces,
             attempts: attempt,
+            plan,
         });
     }
     Err(SynthError::NoValidFracture {

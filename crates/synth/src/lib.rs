@@ -4,9 +4,11 @@
 //! engine can be tested and benchmarked without outside files.
 //!
 //! [`generate`] takes a [`SynthSpec`]: a bone ([`Source::Phantom`], a procedural humerus that
-//! varies with the seed, or any watertight humerus mesh), the number of fragments (2-5), the
-//! mesh kind (closed cortical shells or open outer patches), annotation and mesh noise, bone
-//! loss, and whether to leave a fragment out. It returns a [`SynthCase`]: the engine's
+//! varies with the seed, or any watertight humerus mesh), the number of fragments (2-8), the
+//! mesh kind (closed cortical shells, open outer patches, or CT-like solid fragments and
+//! cortical shells made from voxels, see [`MeshKind`]), annotation and mesh noise, bone
+//! loss, whether to leave a fragment out, and how the lines are clicked
+//! ([`AnnotationSpec`]: click spacing, unannotated stretches, several or open lines). It returns a [`SynthCase`]: the engine's
 //! [`Case`] (every fragment moved by a random rigid transform), the [`Truth`] (those
 //! transforms, `displaced = D · original`), the unbroken surface, and per fragment its
 //! original-frame outer surface points for [`score`]. [`SynthCase::write`] writes the case
@@ -24,14 +26,17 @@
 
 #![warn(missing_docs)]
 
+pub mod annotation;
 pub mod frame;
 pub mod meshops;
 pub mod phantom;
 pub mod score;
 
+mod ct;
 mod cut;
 mod fracture;
 
+pub use annotation::{AnnotationSpec, AnnotationTruth, LineTruth};
 pub use frame::{prepare_mesh, Bone};
 pub use phantom::{Phantom, PhantomParams};
 
@@ -84,12 +89,36 @@ pub enum Source {
 
 /// The kind of fragment mesh written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "snake_case")]
 pub enum MeshKind {
     /// Closed cortical shells: outer surface, inner surface, fracture band.
     Shell,
     /// Open outer-surface patches whose boundary is the fracture.
     Open,
+    /// CT-like solid fragments: the bone voxelised with the marrow filled, labelled by the
+    /// fracture and meshed per fragment (issue 15); a fracture face is a broad surface through
+    /// the bone and the line runs along its edge on the outer surface.
+    Solid,
+    /// CT-like cortical shells: only the voxels within the cortical thickness of the outer
+    /// surface, meshed per fragment; the line runs along the middle of the fracture band.
+    CtShell,
+}
+
+impl MeshKind {
+    /// Made from voxels (the CT-like kinds).
+    pub fn is_ct(self) -> bool {
+        matches!(self, MeshKind::Solid | MeshKind::CtShell)
+    }
+
+    /// The name used in `truth.json` and on the command line.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            MeshKind::Shell => "shell",
+            MeshKind::Open => "open",
+            MeshKind::Solid => "solid",
+            MeshKind::CtShell => "ct_shell",
+        }
+    }
 }
 
 /// What to generate.
@@ -97,8 +126,10 @@ pub enum MeshKind {
 pub struct SynthSpec {
     /// The bone.
     pub source: Source,
-    /// Number of fragments, 2 to 5: shaft + head, then the greater tuberosity, the lesser
-    /// tuberosity, and for 5 the greater tuberosity split in two.
+    /// Number of fragments, 2 to 8: shaft + head, then the greater tuberosity, the lesser
+    /// tuberosity, for 5 the greater tuberosity split in two, and for the comminuted 6 to 8 a
+    /// head split (`head2`), the lesser tuberosity split (`lt2`) and a third greater
+    /// tuberosity piece (`gt3`).
     pub fragments: usize,
     /// Shells or open patches.
     pub kind: MeshKind,
@@ -108,8 +139,16 @@ pub struct SynthSpec {
     pub mesh_noise: f64,
     /// Width (mm) of bone removed from every fragment along its fracture (0: none).
     pub bone_loss: f64,
+    /// Voxel edge of the CT-like kinds, mm (0.4-1.0 for a clinical CT).
+    pub voxel_size_mm: f64,
+    /// Standard deviation of the CT-like kinds' Gaussian point spread, mm (0: none).
+    pub point_spread_mm: f64,
     /// Leave one random non-shaft fragment out of the case (it stays in the truth, `missing`).
     pub drop_fragment: bool,
+    /// How the fracture lines are clicked (sparse clicks, gaps, several or open lines). Its
+    /// random draws come from a stream of their own, so the fracture, the poses and the meshes
+    /// of a seed are the same whatever the annotation.
+    pub annotation: AnnotationSpec,
     /// The seed: everything random comes from it.
     pub seed: u64,
     /// Attribution of the source mesh, copied into `truth.json` (needed for CC BY meshes).
@@ -125,7 +164,10 @@ impl Default for SynthSpec {
             line_noise: 0.3,
             mesh_noise: 0.1,
             bone_loss: 0.0,
+            voxel_size_mm: 0.6,
+            point_spread_mm: 0.0,
             drop_fragment: false,
+            annotation: AnnotationSpec::default(),
             seed: 0,
             attribution: None,
         }
@@ -190,6 +232,9 @@ pub struct FragmentTruth {
     pub missing: bool,
     /// The fragment's faces `[start, end)` in `original.ply` (faces are grouped by fragment).
     pub original_faces: Option<[usize; 2]>,
+    /// How its fracture lines were annotated (absent in older truth files; also kept for a
+    /// missing fragment, whose lines were not uploaded).
+    pub annotation: Option<AnnotationTruth>,
 }
 
 /// How a case was made (informational; kept in `truth.json` under `synth`).
@@ -213,6 +258,18 @@ pub struct GenerationInfo {
     pub cortical_thickness_mm: f64,
     /// Random fracture plans drawn until one was valid.
     pub attempts: usize,
+    /// Voxel edge of a CT-like case, mm.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub voxel_size_mm: Option<f64>,
+    /// Gaussian point spread of a CT-like case, mm.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub point_spread_mm: Option<f64>,
+    /// The fragment left out of the case, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dropped: Option<String>,
+    /// How the lines were annotated.
+    #[serde(default)]
+    pub annotation: AnnotationSpec,
 }
 
 /// The ground truth of a case, as in `truth.json`.
@@ -244,6 +301,8 @@ struct FragmentTruthJson {
     missing: bool,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     original_faces: Option<[usize; 2]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    annotation: Option<AnnotationTruth>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -306,6 +365,7 @@ impl Truth {
                             area_obb_mm2: f.area_obb_mm2,
                             missing: f.missing,
                             original_faces: f.original_faces,
+                            annotation: f.annotation.clone(),
                         },
                     )
                 })
@@ -348,6 +408,7 @@ impl Truth {
                             area_obb_mm2: f.area_obb_mm2,
                             missing: f.missing,
                             original_faces: f.original_faces,
+                            annotation: f.annotation,
                         },
                     )
                 })
@@ -377,14 +438,18 @@ pub struct SynthFragment {
     pub d: Matrix4<f64>,
     /// Left out of the case.
     pub missing: bool,
-    /// Its outer-cortex surface points (mesh vertices), original frame, before noise.
+    /// Its outer-cortex surface points, original frame, before noise: the first vertices of
+    /// its mesh for shells and open patches, the exact outer surface the voxels were made
+    /// from for the CT-like kinds.
     pub outer_points: Vec<Point3<f64>>,
     /// Its fracture line before resampling and noise, original frame (closed loop, running
     /// counter-clockwise around the fragment's outer surface seen from outside).
     pub clean_line: Vec<Point3<f64>>,
-    /// Its mesh before noise and displacement (original frame); the first
-    /// `outer_points.len()` vertices are the outer surface.
+    /// Its mesh before noise and displacement (original frame); for shells and open patches
+    /// the first `outer_points.len()` vertices are the outer surface.
     pub mesh_original: Mesh,
+    /// Voxels of the fragment (CT-like kinds; 0 otherwise).
+    pub voxels: usize,
     /// File name of its mesh in the case directory.
     pub mesh_file: String,
 }
@@ -430,35 +495,13 @@ fn random_in_ball<R: Rng>(rng: &mut R, r: f64) -> Vector3<f64> {
     }
 }
 
-/// Resamples a closed polyline at irregular arc-length steps (log-uniform 0.6-3 mm, like
-/// clicks by hand) and adds Gaussian noise to every point.
-fn annotate<R: Rng>(line: &[Point3<f64>], noise: f64, rng: &mut R) -> Vec<Point3<f64>> {
+/// Length of a polyline, mm (closing segment included when `closed`).
+pub fn polyline_length(line: &[Point3<f64>], closed: bool) -> f64 {
     let n = line.len();
-    let mut cum = vec![0.0; n + 1];
-    for i in 0..n {
-        cum[i + 1] = cum[i] + (line[(i + 1) % n] - line[i]).norm();
-    }
-    let total = cum[n];
-    let at = |s: f64| {
-        let s = s.rem_euclid(total);
-        let k = cum.partition_point(|&x| x <= s).clamp(1, n) - 1;
-        let seg = (cum[k + 1] - cum[k]).max(1e-12);
-        let t = ((s - cum[k]) / seg).clamp(0.0, 1.0);
-        line[k] + (line[(k + 1) % n] - line[k]) * t
-    };
-    let normal = Normal::new(0.0, noise.max(0.0)).expect("finite sigma");
-    let s0 = rng.random_range(0.0..total.min(3.0));
-    let mut s = s0;
-    let mut out = Vec::new();
-    while s < s0 + total - 0.6 {
-        let mut p = at(s);
-        if noise > 0.0 {
-            p += Vector3::new(normal.sample(rng), normal.sample(rng), normal.sample(rng));
-        }
-        out.push(p);
-        s += (rng.random_range(0.6f64.ln()..3.0f64.ln())).exp();
-    }
-    out
+    let segs = if closed { n } else { n.saturating_sub(1) };
+    (0..segs)
+        .map(|i| (line[(i + 1) % n] - line[i]).norm())
+        .sum()
 }
 
 fn round_f32(p: &Point3<f64>) -> Point3<f64> {
@@ -471,16 +514,27 @@ fn round_line(p: &Point3<f64>) -> Point3<f64> {
 
 /// Generates one fractured humerus with its ground truth.
 pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
-    if !(2..=5).contains(&spec.fragments) {
+    if !(2..=fracture::MAX_FRAGMENTS).contains(&spec.fragments) {
         return Err(SynthError::InvalidSpec(format!(
-            "fragments must be 2 to 5, not {}",
+            "fragments must be 2 to {}, not {}",
+            fracture::MAX_FRAGMENTS,
             spec.fragments
+        )));
+    }
+    spec.annotation
+        .validate()
+        .map_err(SynthError::InvalidSpec)?;
+    if spec.kind.is_ct() && !(0.2..=2.0).contains(&spec.voxel_size_mm) {
+        return Err(SynthError::InvalidSpec(format!(
+            "voxel_size_mm must be in [0.2, 2] mm, not {}",
+            spec.voxel_size_mm
         )));
     }
     for (name, v, max) in [
         ("line_noise", spec.line_noise, 5.0),
         ("mesh_noise", spec.mesh_noise, 2.0),
         ("bone_loss", spec.bone_loss, 5.0),
+        ("point_spread_mm", spec.point_spread_mm, 2.0),
     ] {
         if !(v.is_finite() && (0.0..=max).contains(&v)) {
             return Err(SynthError::InvalidSpec(format!(
@@ -489,6 +543,9 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
         }
     }
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+    // The conditions' own stream: the same seed gives the same fracture and poses with or
+    // without them, so conditions are compared on paired cases.
+    let mut cond_rng = ChaCha8Rng::seed_from_u64(spec.seed ^ 0x9e37_79b9_7f4a_7c15);
     let (bone, source_name) = match &spec.source {
         Source::Phantom => {
             let p = phantom::phantom(&PhantomParams::random(&mut rng));
@@ -512,6 +569,34 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
     } else {
         None
     };
+    // The fragments with an unannotated stretch, among those in the case.
+    let present: Vec<usize> = (0..spec.fragments)
+        .filter(|&i| dropped != Some(i))
+        .collect();
+    let mut gapped = vec![false; spec.fragments];
+    if spec.annotation.gap_fragments > 0.0 && spec.annotation.gap_fraction > 0.0 {
+        let k = ((spec.annotation.gap_fragments * present.len() as f64).round() as usize)
+            .clamp(1, present.len());
+        let mut order = present.clone();
+        for i in (1..order.len()).rev() {
+            order.swap(i, cond_rng.random_range(0..=i));
+        }
+        for &i in &order[..k] {
+            gapped[i] = true;
+        }
+    }
+    let ct = if spec.kind.is_ct() {
+        let o = ct::CtOptions {
+            voxel: spec.voxel_size_mm,
+            point_spread: spec.point_spread_mm,
+            solid: spec.kind == MeshKind::Solid,
+            thickness,
+            bone_loss: spec.bone_loss,
+        };
+        ct::ct_fragments(&fr, &o).map_err(SynthError::BadMesh)?
+    } else {
+        Vec::new()
+    };
     let exts = ["stl", "ply", "obj"];
     let ext_offset = (spec.seed % 3) as usize;
     let mesh_normal = Normal::new(0.0, spec.mesh_noise).expect("finite sigma");
@@ -522,11 +607,37 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
         let (mesh0, clean_line) = match spec.kind {
             MeshKind::Shell => fracture::shell(piece, thickness),
             MeshKind::Open => fracture::open_patch(piece),
+            MeshKind::Solid | MeshKind::CtShell => {
+                // The exact fracture edge on the outer surface (solid) or the middle of the
+                // cortex (shell), moved onto the voxel-made mesh as a user clicks on it.
+                let depth = if spec.kind == MeshKind::Solid {
+                    0.0
+                } else {
+                    0.5 * thickness
+                };
+                let index = meshops::SurfaceIndex::new(&ct[i].mesh);
+                let line = piece
+                    .boundary
+                    .iter()
+                    .map(|&b| {
+                        let p =
+                            piece.outer.vertices[b as usize] - piece.normals[b as usize] * depth;
+                        index.closest(&p).0
+                    })
+                    .collect();
+                (ct[i].mesh.clone(), line)
+            }
         };
         // Vertices in order of first use, as an STL reader rebuilds them, so a case read back
         // from its files equals this one. The outer vertices stay first.
         let (mesh0, _) = meshops::submesh(&mesh0.vertices, &mesh0.triangles);
-        let n_outer = piece.outer.vertices.len();
+        // The scorer's points: the exact outer surface (a CT-like mesh's own vertices are
+        // the voxel grid's, off it by up to half a voxel).
+        let outer_points = if spec.kind.is_ct() {
+            piece.outer.vertices.clone()
+        } else {
+            mesh0.vertices[..piece.outer.vertices.len()].to_vec()
+        };
         let n = mesh0.vertices.len() as f64;
         let centre = Point3::from(
             mesh0
@@ -553,9 +664,37 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
             }
             *p = round_f32(&(iso * *p));
         }
-        let line: Vec<Point3<f64>> = annotate(&clean_line, spec.line_noise, &mut rng)
-            .iter()
-            .map(|p| round_line(&(iso * p)))
+        // The default annotation always draws from the main stream (the cases it always gave);
+        // any other draws from the conditions' stream, after the same main-stream draws.
+        let default_line = annotation::annotate_closed(&clean_line, spec.line_noise, &mut rng);
+        let (lines, annotation_truth) = if spec.annotation.is_default() {
+            let n = default_line.len();
+            let lp = annotation::AnnotationTruth {
+                loop_mm: polyline_length(&clean_line, true),
+                lines: vec![annotation::LineTruth {
+                    start_mm: 0.0,
+                    length_mm: polyline_length(&clean_line, true),
+                    closed: true,
+                    points: n,
+                }],
+                gap_mm: 0.0,
+            };
+            (vec![(default_line, true)], lp)
+        } else {
+            annotation::annotate(
+                &clean_line,
+                spec.line_noise,
+                &spec.annotation,
+                gapped[i],
+                &mut cond_rng,
+            )
+        };
+        let fracture_lines: Vec<FractureLineInput> = lines
+            .into_iter()
+            .map(|(pts, closed)| FractureLineInput {
+                points: pts.iter().map(|p| round_line(&(iso * p))).collect(),
+                closed,
+            })
             .collect();
         let missing = dropped == Some(i);
         let mesh_file = format!("{}.{}", piece.id, exts[(i + ext_offset) % 3]);
@@ -567,6 +706,7 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
                 area_obb_mm2: meshops::obb_area(&mesh0.vertices),
                 missing,
                 original_faces: Some(piece.original_faces),
+                annotation: Some(annotation_truth),
             },
         );
         if !missing {
@@ -574,10 +714,7 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
                 id: piece.id.to_string(),
                 role: Some(piece.role),
                 mesh,
-                fracture_lines: vec![FractureLineInput {
-                    points: line,
-                    closed: true,
-                }],
+                fracture_lines,
             });
         }
         fragments.push(SynthFragment {
@@ -585,8 +722,9 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
             role: piece.role,
             d,
             missing,
-            outer_points: mesh0.vertices[..n_outer].to_vec(),
+            outer_points,
             clean_line,
+            voxels: ct.get(i).map_or(0, |c| c.voxels),
             mesh_original: mesh0,
             mesh_file,
         });
@@ -608,6 +746,10 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
             bone_loss: spec.bone_loss,
             cortical_thickness_mm: thickness,
             attempts: fr.attempts,
+            voxel_size_mm: spec.kind.is_ct().then_some(spec.voxel_size_mm),
+            point_spread_mm: spec.kind.is_ct().then_some(spec.point_spread_mm),
+            dropped: dropped.map(|i| fr.pieces[i].id.to_string()),
+            annotation: spec.annotation.clone(),
         }),
     };
     Ok(SynthCase {

@@ -375,6 +375,74 @@ pub fn closest_point_on_triangle(
     a + ab * (vb * denom) + ac * (vc * denom)
 }
 
+/// Closest-point queries on a triangle mesh: a k-d tree of its vertices, then the triangles
+/// around the nearest few. Exact while the mesh's triangles are not much larger than the
+/// distance asked about (the generator's meshes have edges of 2 mm at most).
+pub struct SurfaceIndex {
+    mesh: Mesh,
+    tree: kiddo::ImmutableKdTree<f64, 3>,
+    vertex_faces: Vec<Vec<u32>>,
+}
+
+impl SurfaceIndex {
+    /// Indexes `mesh`.
+    pub fn new(mesh: &Mesh) -> SurfaceIndex {
+        let pts: Vec<[f64; 3]> = mesh.vertices.iter().map(|p| [p.x, p.y, p.z]).collect();
+        let tree = kiddo::ImmutableKdTree::new_from_slice(&pts);
+        let mut vertex_faces = vec![Vec::new(); mesh.vertices.len()];
+        for (i, t) in mesh.triangles.iter().enumerate() {
+            for &v in t {
+                vertex_faces[v as usize].push(i as u32);
+            }
+        }
+        SurfaceIndex {
+            mesh: mesh.clone(),
+            tree,
+            vertex_faces,
+        }
+    }
+
+    /// The indexed mesh.
+    pub fn mesh(&self) -> &Mesh {
+        &self.mesh
+    }
+
+    /// The closest point to `q` on the mesh, its distance and its triangle.
+    pub fn closest(&self, q: &Point3<f64>) -> (Point3<f64>, f64, u32) {
+        let near = self.tree.nearest_n::<kiddo::SquaredEuclidean>(
+            &[q.x, q.y, q.z],
+            std::num::NonZero::new(6).expect("6 > 0"),
+        );
+        let mut best = (*q, f64::INFINITY, u32::MAX);
+        for n in near {
+            for &f in &self.vertex_faces[n.item as usize] {
+                let [a, b, c] =
+                    self.mesh.triangles[f as usize].map(|i| self.mesh.vertices[i as usize]);
+                let p = closest_point_on_triangle(q, &a, &b, &c);
+                let d = (p - q).norm();
+                if d < best.1 {
+                    best = (p, d, f);
+                }
+            }
+        }
+        best
+    }
+
+    /// Distance from `q` to the mesh.
+    pub fn distance(&self, q: &Point3<f64>) -> f64 {
+        self.closest(q).1
+    }
+
+    /// Distance from `q` to the nearest vertex: an upper bound of [`SurfaceIndex::distance`],
+    /// and cheaper.
+    pub fn nearest_vertex_distance(&self, q: &Point3<f64>) -> f64 {
+        self.tree
+            .nearest_one::<kiddo::SquaredEuclidean>(&[q.x, q.y, q.z])
+            .distance
+            .sqrt()
+    }
+}
+
 /// Mean edge length of a mesh (each undirected edge counted from both sides).
 pub fn mean_edge_length(mesh: &Mesh) -> f64 {
     let mut s = 0.0;

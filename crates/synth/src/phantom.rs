@@ -273,7 +273,7 @@ pub fn phantom(params: &PhantomParams) -> Phantom {
 }
 
 /// A function returning its value and gradient at a point.
-type ValueGradient<'a> = dyn Fn(&Point3<f64>) -> (f64, Vector3<f64>) + 'a;
+pub(crate) type ValueGradient<'a> = dyn Fn(&Point3<f64>) -> (f64, Vector3<f64>) + 'a;
 
 /// Surface nets (one vertex per sign-changing cell, one quad per sign-changing grid edge) of
 /// `f < 0` on the box [lo, hi]. Quads are oriented outward (toward `f > 0`) and split along
@@ -319,7 +319,31 @@ fn surface_nets(
             }
         }
     }
-    resolve_ambiguous_faces(&mut val, n);
+    surface_nets_grid(&mut val, n, lo, h, Some(grad))
+}
+
+/// Surface nets of `val < 0` on the grid of `n` points from `lo` at spacing `h` (`val` indexed
+/// `i + n[0] * (j + n[1] * k)`; ambiguous faces are resolved in place). Vertices are the mean
+/// of their cell's edge crossings, then, with `project`, moved onto its zero level by two
+/// Newton steps of at most h/2. Quads lie only between interior cells, so a surface that keeps
+/// one grid point away from the box is closed.
+pub(crate) fn surface_nets_grid(
+    val: &mut [f64],
+    n: [usize; 3],
+    lo: Point3<f64>,
+    h: f64,
+    project: Option<&ValueGradient<'_>>,
+) -> Mesh {
+    let idx = |i: usize, j: usize, k: usize| i + n[0] * (j + n[1] * k);
+    let pos = |i: usize, j: usize, k: usize| {
+        Point3::new(
+            lo.x + i as f64 * h,
+            lo.y + j as f64 * h,
+            lo.z + k as f64 * h,
+        )
+    };
+    resolve_ambiguous_faces(val, n);
+    let val: &[f64] = val;
     let inside = |v: f64| v < 0.0;
     let mut cell_vertex = vec![u32::MAX; n[0] * n[1] * n[2]];
     let mut vertices = Vec::new();
@@ -376,18 +400,20 @@ fn surface_nets(
                     }
                 }
                 let mut p = Point3::from(sum / cnt);
-                for _ in 0..2 {
-                    let (fp, g) = grad(&p);
-                    let g2 = g.norm_squared();
-                    if g2 < 1e-12 {
-                        break;
+                if let Some(grad) = project {
+                    for _ in 0..2 {
+                        let (fp, g) = grad(&p);
+                        let g2 = g.norm_squared();
+                        if g2 < 1e-12 {
+                            break;
+                        }
+                        let mut step = g * (fp / g2);
+                        let l = step.norm();
+                        if l > 0.5 * h {
+                            step *= 0.5 * h / l;
+                        }
+                        p -= step;
                     }
-                    let mut step = g * (fp / g2);
-                    let l = step.norm();
-                    if l > 0.5 * h {
-                        step *= 0.5 * h / l;
-                    }
-                    p -= step;
                 }
                 cell_vertex[idx(i, j, k)] = vertices.len() as u32;
                 vertices.push(p);

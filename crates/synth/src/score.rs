@@ -8,13 +8,11 @@
 //! the unbroken surface. Clinically acceptable (paper 3.3): every fragment within 5 mm mean
 //! displacement and 10°.
 
-use crate::meshops::closest_point_on_triangle;
+use crate::meshops::SurfaceIndex;
 use crate::{SynthCase, SynthError, Truth};
 use boneset_engine::{Mesh, Role};
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Matrix3, Matrix4, Point3};
 use std::collections::BTreeMap;
-use std::num::NonZero;
 
 /// The clinical cut-off on the mean displacement, mm.
 pub const MAX_DISPLACEMENT_MM: f64 = 5.0;
@@ -75,9 +73,7 @@ pub enum ScoreError {
 /// Scores results against one case's truth; holds the k-d tree of the unbroken surface.
 pub struct Scorer {
     truth: Truth,
-    original: Mesh,
-    tree: ImmutableKdTree<f64, 3>,
-    vertex_faces: Vec<Vec<u32>>,
+    surface: SurfaceIndex,
     points: BTreeMap<String, Vec<Point3<f64>>>,
 }
 
@@ -121,19 +117,9 @@ impl Scorer {
         if original.triangles.is_empty() {
             return Err(SynthError::BadMesh("the original surface is empty".into()));
         }
-        let pts: Vec<[f64; 3]> = original.vertices.iter().map(|p| [p.x, p.y, p.z]).collect();
-        let tree = ImmutableKdTree::new_from_slice(&pts);
-        let mut vertex_faces = vec![Vec::new(); original.vertices.len()];
-        for (i, t) in original.triangles.iter().enumerate() {
-            for &v in t {
-                vertex_faces[v as usize].push(i as u32);
-            }
-        }
         Ok(Scorer {
             truth: truth.clone(),
-            original: original.clone(),
-            tree,
-            vertex_faces,
+            surface: SurfaceIndex::new(original),
             points,
         })
     }
@@ -191,18 +177,7 @@ impl Scorer {
     /// Distance from `q` to the unbroken surface (closest point on the triangles around its
     /// nearest vertices).
     pub fn distance_to_original(&self, q: &Point3<f64>) -> f64 {
-        let near = self
-            .tree
-            .nearest_n::<SquaredEuclidean>(&[q.x, q.y, q.z], NonZero::new(6).unwrap());
-        let mut best = f64::INFINITY;
-        for n in near {
-            for &f in &self.vertex_faces[n.item as usize] {
-                let [a, b, c] =
-                    self.original.triangles[f as usize].map(|i| self.original.vertices[i as usize]);
-                best = best.min((closest_point_on_triangle(q, &a, &b, &c) - q).norm());
-            }
-        }
-        best
+        self.surface.distance(q)
     }
 
     /// Scores one result: `transforms` maps fragment ids to row-major 4x4 transforms, as in

@@ -12,10 +12,14 @@ fn shared_humerus() -> Option<PathBuf> {
     if p.is_dir() {
         Some(p)
     } else {
-        eprintln!(
-            "SKIPPED: {} not found; the tests on real humerus meshes did not run",
+        let msg = format!(
+            "{} not found; the tests on real humerus meshes did not run",
             p.display()
         );
+        if std::env::var("BONESET_REQUIRE_SHARED").is_ok_and(|v| v == "1") {
+            panic!("{msg}, and BONESET_REQUIRE_SHARED=1 says they must");
+        }
+        eprintln!("SKIPPED: {msg}");
         None
     }
 }
@@ -60,7 +64,7 @@ fn check_case(c: &SynthCase, s: &SynthSpec) {
     for f in &c.fragments {
         let m = &f.mesh_original;
         match s.kind {
-            MeshKind::Shell => {
+            MeshKind::Shell | MeshKind::Solid | MeshKind::CtShell => {
                 let ch = check_closed(m);
                 assert!(
                     ch.is_closed_and_oriented(),
@@ -75,17 +79,19 @@ fn check_case(c: &SynthCase, s: &SynthSpec) {
                 assert_eq!(edge_components(&m.triangles).0, 1, "{}", f.id);
             }
         }
-        let outer_tris: Vec<[u32; 3]> = m
-            .triangles
-            .iter()
-            .filter(|t| t.iter().all(|&i| (i as usize) < f.outer_points.len()))
-            .copied()
-            .collect();
-        assert_eq!(boundary_loops(&outer_tris).unwrap().len(), 1, "{}", f.id);
+        if !s.kind.is_ct() {
+            let outer_tris: Vec<[u32; 3]> = m
+                .triangles
+                .iter()
+                .filter(|t| t.iter().all(|&i| (i as usize) < f.outer_points.len()))
+                .copied()
+                .collect();
+            assert_eq!(boundary_loops(&outer_tris).unwrap().len(), 1, "{}", f.id);
+        }
         assert!(c.truth.fragments[&f.id].area_obb_mm2 > fracture::MIN_OBB_AREA);
         assert!(f.clean_line.len() >= 20);
     }
-    if s.bone_loss == 0.0 {
+    if s.bone_loss == 0.0 && !s.kind.is_ct() {
         // Neighbours' lines coincide: every clean line point lies on another fragment's line.
         for (i, f) in c.fragments.iter().enumerate() {
             for p in &f.clean_line {
@@ -167,18 +173,31 @@ fn check_case(c: &SynthCase, s: &SynthSpec) {
             let e = (apply(&back, p) - q).norm();
             assert!(e < tol, "{}: vertex off by {e}", f.id);
         }
-        let line = &cf.fracture_lines[0];
-        assert!(line.closed);
-        let mut len = 0.0;
-        for k in 0..line.points.len() {
-            let d = (line.points[(k + 1) % line.points.len()] - line.points[k]).norm();
-            len += d;
-            let p = apply(&back, &line.points[k]);
-            let e = dist_to_polyline(&p, &f.clean_line);
-            assert!(e < ltol, "{}: line point {e:.3} mm off", f.id);
+        let default = s.annotation.is_default();
+        if default {
+            assert_eq!(cf.fracture_lines.len(), 1);
         }
-        let mean_spacing = len / line.points.len() as f64;
-        assert!((0.9..2.5).contains(&mean_spacing), "spacing {mean_spacing}");
+        let truth = c.truth.fragments[&f.id].annotation.as_ref().unwrap();
+        assert_eq!(truth.lines.len(), cf.fracture_lines.len());
+        for (line, lt) in cf.fracture_lines.iter().zip(&truth.lines) {
+            assert_eq!(line.closed, lt.closed);
+            assert_eq!(line.points.len(), lt.points);
+            assert!(!default || line.closed);
+            let mut len = 0.0;
+            let segs = line.points.len() - usize::from(!line.closed);
+            for k in 0..line.points.len() {
+                if k < segs {
+                    len += (line.points[(k + 1) % line.points.len()] - line.points[k]).norm();
+                }
+                let p = apply(&back, &line.points[k]);
+                let e = dist_to_polyline(&p, &f.clean_line);
+                assert!(e < ltol, "{}: line point {e:.3} mm off", f.id);
+            }
+            if default {
+                let mean_spacing = len / line.points.len() as f64;
+                assert!((0.9..2.5).contains(&mean_spacing), "spacing {mean_spacing}");
+            }
+        }
     }
 }
 
@@ -896,4 +915,419 @@ fn many_seeds() {
 fn sample_case() {
     let c = generate(&spec(1, 4, MeshKind::Shell)).unwrap();
     c.write(Path::new("/tmp/boneset-synth-sample")).unwrap();
+}
+
+fn shared_bone(file: &str) -> Option<Bone> {
+    let dir = shared_humerus()?;
+    let mesh = boneset_io::read_mesh_file(&dir.join(file), &boneset_io::Limits::default()).unwrap();
+    Some(prepare_mesh(&mesh, 1.5).unwrap())
+}
+
+/// Arc-length position of `p` on a closed polyline (its nearest segment).
+fn arc_position(p: &Point3<f64>, line: &[Point3<f64>]) -> f64 {
+    let n = line.len();
+    let (mut best, mut at, mut s) = (f64::INFINITY, 0.0, 0.0);
+    for i in 0..n {
+        let (a, b) = (line[i], line[(i + 1) % n]);
+        let ab = b - a;
+        let len = ab.norm();
+        let t = ((p - a).dot(&ab) / (len * len).max(1e-18)).clamp(0.0, 1.0);
+        let d = (p - (a + ab * t)).norm();
+        if d < best {
+            best = d;
+            at = s + t * len;
+        }
+        s += len;
+    }
+    at
+}
+
+/// The case read back through boneset-io after writing equals the generated one.
+fn reads_back(c: &SynthCase, tag: &str) {
+    let dir = std::env::temp_dir().join(format!("boneset-synth-{tag}-{}", std::process::id()));
+    c.write(&dir).unwrap();
+    let loaded =
+        boneset_io::load_case_dir(&dir.join("case"), &boneset_io::Limits::default()).unwrap();
+    assert_eq!(loaded.case, c.case, "{tag}: the written case reads back");
+    assert_eq!(read_truth(&dir.join("truth.json")).unwrap(), c.truth);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_lost_fragment_is_absent_from_the_case_and_marked_in_the_truth() {
+    for (seed, n) in [(21u64, 3usize), (22, 5)] {
+        let s = SynthSpec {
+            drop_fragment: true,
+            fragments: n,
+            seed,
+            ..SynthSpec::default()
+        };
+        let c = generate(&s).unwrap();
+        check_case(&c, &s);
+        let info = c.truth.synth.as_ref().unwrap();
+        let lost = info.dropped.clone().expect("the dropped fragment is named");
+        assert_ne!(lost, "shaft");
+        assert!(c.truth.fragments[&lost].missing);
+        assert!(c.case.fragments.iter().all(|f| f.id != lost));
+        assert_eq!(c.case.fragments.len(), n - 1);
+        assert_eq!(c.truth.fragments.len(), n);
+        reads_back(&c, "lost");
+        let v = c.truth.to_json();
+        assert_eq!(v["synth"]["dropped"], lost.as_str());
+        assert_eq!(v["fragments"][&lost]["missing"], true);
+    }
+}
+
+#[test]
+fn annotation_gaps_leave_the_asked_stretch_unclicked_on_the_asked_fragments() {
+    let s = SynthSpec {
+        fragments: 4,
+        seed: 31,
+        line_noise: 0.0,
+        annotation: AnnotationSpec {
+            gap_fragments: 0.5,
+            gap_fraction: 0.25,
+            ..AnnotationSpec::default()
+        },
+        ..SynthSpec::default()
+    };
+    let c = generate(&s).unwrap();
+    let mut gapped = 0;
+    for cf in &c.case.fragments {
+        let f = c.fragments.iter().find(|f| f.id == cf.id).unwrap();
+        let a = c.truth.fragments[&cf.id].annotation.clone().unwrap();
+        let loop_mm = polyline_length(&f.clean_line, true);
+        assert!((a.loop_mm - loop_mm).abs() < 1e-6);
+        if a.gap_mm == 0.0 {
+            // Ungapped fragments keep one closed loop.
+            assert_eq!(cf.fracture_lines.len(), 1);
+            assert!(cf.fracture_lines[0].closed);
+            continue;
+        }
+        gapped += 1;
+        assert!((a.gap_mm - 0.25 * loop_mm).abs() < 1e-6, "{a:?}");
+        assert!((a.annotated_mm() - 0.75 * loop_mm).abs() < 1e-6, "{a:?}");
+        assert_eq!(cf.fracture_lines.len(), 1);
+        let line = &cf.fracture_lines[0];
+        assert!(!line.closed, "a gapped line is open");
+        // No click falls in the gap: positions along the loop lie in the annotated stretch.
+        let back = inverse(&c.truth.fragments[&cf.id].d);
+        let start = a.lines[0].start_mm;
+        let pts: Vec<f64> = line
+            .points
+            .iter()
+            .map(|p| (arc_position(&apply(&back, p), &f.clean_line) - start).rem_euclid(loop_mm))
+            .collect();
+        for &x in &pts {
+            assert!(
+                x <= a.lines[0].length_mm + 0.01 || x >= loop_mm - 0.01,
+                "{}: click at {x:.2} mm of {loop_mm:.1}, in the gap after {:.1}",
+                cf.id,
+                a.lines[0].length_mm
+            );
+        }
+        // The ends are where the stretch ends: first and last click 0.75 of the loop apart.
+        let ends = (arc_position(&apply(&back, line.points.last().unwrap()), &f.clean_line)
+            - arc_position(&apply(&back, &line.points[0]), &f.clean_line))
+        .rem_euclid(loop_mm);
+        assert!(
+            (ends - 0.75 * loop_mm).abs() < 0.05,
+            "ends {ends} of {loop_mm}"
+        );
+    }
+    assert_eq!(gapped, 2, "half of the 4 fragments");
+    reads_back(&c, "gaps");
+}
+
+#[test]
+fn several_lines_per_fragment_and_unclosed_lines() {
+    let multi = SynthSpec {
+        fragments: 4,
+        seed: 41,
+        annotation: AnnotationSpec {
+            max_lines_per_fragment: 3,
+            ..AnnotationSpec::default()
+        },
+        ..SynthSpec::default()
+    };
+    let c = generate(&multi).unwrap();
+    let mut counts = Vec::new();
+    for cf in &c.case.fragments {
+        let a = c.truth.fragments[&cf.id].annotation.clone().unwrap();
+        assert_eq!(a.lines.len(), cf.fracture_lines.len());
+        assert!((2..=3).contains(&cf.fracture_lines.len()), "{}", cf.id);
+        assert!(cf.fracture_lines.iter().all(|l| !l.closed));
+        // 0.5-3 mm between consecutive lines, and one 0.5-3 mm end gap.
+        let missing = a.loop_mm - a.annotated_mm();
+        let k = a.lines.len() as f64;
+        assert!(
+            missing >= 0.5 * k - 1e-6 && missing <= 3.0 * k + 1e-6,
+            "{missing} mm unannotated"
+        );
+        counts.push(cf.fracture_lines.len());
+    }
+    reads_back(&c, "multi");
+    let open = SynthSpec {
+        annotation: AnnotationSpec {
+            unclosed: true,
+            ..AnnotationSpec::default()
+        },
+        line_noise: 0.0,
+        ..multi.clone()
+    };
+    let c = generate(&open).unwrap();
+    for cf in &c.case.fragments {
+        assert_eq!(cf.fracture_lines.len(), 1);
+        let l = &cf.fracture_lines[0];
+        assert!(!l.closed);
+        let gap = (l.points[0] - l.points[l.points.len() - 1]).norm();
+        assert!((0.3..3.0).contains(&gap), "{}: ends {gap} mm apart", cf.id);
+    }
+}
+
+#[test]
+fn sparse_clicks_are_spaced_as_asked() {
+    let s = SynthSpec {
+        fragments: 3,
+        seed: 51,
+        line_noise: 0.0,
+        annotation: AnnotationSpec {
+            click_spacing_mm: [2.5, 5.0],
+            ..AnnotationSpec::default()
+        },
+        ..SynthSpec::default()
+    };
+    let c = generate(&s).unwrap();
+    for cf in &c.case.fragments {
+        let l = &cf.fracture_lines[0];
+        assert!(l.closed);
+        let steps: Vec<f64> = l.points.windows(2).map(|w| (w[1] - w[0]).norm()).collect();
+        let mean = steps.iter().sum::<f64>() / steps.len() as f64;
+        // Chords are at most the arc steps; on a smooth loop nearly them.
+        assert!((2.3..=5.0).contains(&mean), "{}: mean step {mean}", cf.id);
+        assert!(steps.iter().all(|&d| d <= 5.0 + 1e-6), "{steps:?}");
+    }
+}
+
+#[test]
+fn annotation_conditions_leave_the_fracture_and_poses_unchanged() {
+    let base = spec(61, 4, MeshKind::Shell);
+    let a = generate(&base).unwrap();
+    let b = generate(&SynthSpec {
+        annotation: AnnotationSpec {
+            gap_fragments: 1.0,
+            gap_fraction: 0.2,
+            max_lines_per_fragment: 2,
+            click_spacing_mm: [1.0, 4.0],
+            unclosed: false,
+        },
+        ..base.clone()
+    })
+    .unwrap();
+    assert_eq!(a.original, b.original);
+    for (x, y) in a.case.fragments.iter().zip(&b.case.fragments) {
+        assert_eq!(x.mesh, y.mesh);
+        assert_eq!(a.truth.fragments[&x.id].d, b.truth.fragments[&y.id].d);
+        assert_ne!(x.fracture_lines, y.fracture_lines);
+    }
+}
+
+#[test]
+fn comminuted_cases_of_6_to_8_fragments_are_valid() {
+    for n in 6..=8 {
+        for kind in [MeshKind::Shell, MeshKind::Open] {
+            let s = spec(70 + n as u64, n, kind);
+            let c = generate(&s).unwrap_or_else(|e| panic!("{n} {kind:?}: {e}"));
+            check_case(&c, &s);
+            let ids: Vec<&str> = c.case.fragments.iter().map(|f| f.id.as_str()).collect();
+            assert_eq!(ids.len(), n);
+            assert!(ids.contains(&"head2"));
+            eprintln!(
+                "{n} fragments ({kind:?}): {} attempts, areas {:?}",
+                c.truth.synth.as_ref().unwrap().attempts,
+                c.fragments
+                    .iter()
+                    .map(|f| c.truth.fragments[&f.id].area_obb_mm2.round())
+                    .collect::<Vec<_>>()
+            );
+        }
+    }
+}
+
+/// What every CT-like case must satisfy besides being valid.
+fn check_ct_case(c: &SynthCase, s: &SynthSpec) {
+    let info = c.truth.synth.as_ref().unwrap();
+    assert_eq!(info.kind, s.kind);
+    assert_eq!(info.voxel_size_mm, Some(s.voxel_size_mm));
+    let h = s.voxel_size_mm;
+    let scorer = Scorer::from_synth(c);
+    let t = info.cortical_thickness_mm;
+    for f in &c.fragments {
+        let m = &f.mesh_original;
+        let ch = check_closed(m);
+        assert!(
+            ch.is_closed_and_oriented(),
+            "{}: not watertight: {ch:?}",
+            f.id
+        );
+        assert_eq!(edge_components(&m.triangles).0, 1, "{}", f.id);
+        let vol = signed_volume(m);
+        assert!(vol > 0.0, "{}: inside out", f.id);
+        // Voxel size respected: surface nets' edges are about one voxel.
+        let e = meshops::mean_edge_length(m);
+        assert!(
+            (0.6 * h..1.4 * h).contains(&e),
+            "{}: mean edge {e} at {h} mm voxels",
+            f.id
+        );
+        // The mesh encloses about the fragment's voxels.
+        let vox = f.voxels as f64 * h * h * h;
+        assert!(
+            (vol - vox).abs() < 0.35 * vox,
+            "{}: volume {vol} vs voxels {vox}",
+            f.id
+        );
+        // Near the bone: every vertex within a voxel or two of the outer surface (shells:
+        // within the cortex), and the solid's inside reaches deep.
+        let depth: Vec<f64> = m
+            .vertices
+            .iter()
+            .step_by(5)
+            .map(|p| scorer.distance_to_original(p))
+            .collect();
+        let deepest = depth.iter().copied().fold(0.0, f64::max);
+        match s.kind {
+            MeshKind::CtShell => assert!(
+                deepest < t + 2.0 * h + 0.5,
+                "{}: a CT shell vertex {deepest} mm deep (cortex {t})",
+                f.id
+            ),
+            MeshKind::Solid => assert!(
+                deepest > t + 2.0,
+                "{}: a solid fragment reaches only {deepest} mm deep",
+                f.id
+            ),
+            _ => unreachable!(),
+        }
+        // The clean line lies on the mesh.
+        let index = meshops::SurfaceIndex::new(m);
+        for p in &f.clean_line {
+            assert!(index.distance(p) < 1e-6);
+        }
+        // Near the fracture edge (solid) or the cortex centre (shell).
+        let far = f
+            .clean_line
+            .iter()
+            .filter(|p| {
+                let d = scorer.distance_to_original(p);
+                match s.kind {
+                    MeshKind::Solid => d > 1.5 * h + 0.5,
+                    _ => (d - 0.5 * t).abs() > 1.5 * h + 0.5,
+                }
+            })
+            .count();
+        assert!(
+            far * 20 < f.clean_line.len(),
+            "{}: {far} of {} line points off where they belong",
+            f.id,
+            f.clean_line.len()
+        );
+    }
+}
+
+#[test]
+fn ct_like_solid_and_shell_fragments_are_closed_and_respect_the_voxel_size() {
+    for (kind, h, psf, n, seed) in [
+        (MeshKind::Solid, 0.8, 0.0, 3usize, 81u64),
+        (MeshKind::Solid, 1.0, 0.5, 4, 82),
+        (MeshKind::CtShell, 0.6, 0.3, 3, 83),
+    ] {
+        let s = SynthSpec {
+            kind,
+            voxel_size_mm: h,
+            point_spread_mm: psf,
+            fragments: n,
+            seed,
+            ..SynthSpec::default()
+        };
+        let start = Instant::now();
+        let c = generate(&s).unwrap_or_else(|e| panic!("{kind:?} {h}: {e}"));
+        eprintln!(
+            "{kind:?} at {h} mm, spread {psf}: {:.0} ms, triangles {:?}",
+            start.elapsed().as_secs_f64() * 1e3,
+            c.fragments
+                .iter()
+                .map(|f| f.mesh_original.triangles.len())
+                .collect::<Vec<_>>()
+        );
+        check_ct_case(&c, &s);
+        assert_eq!(c.truth.to_json()["synth"]["kind"], kind.as_str());
+        reads_back(&c, kind.as_str());
+    }
+}
+
+#[test]
+fn ct_like_cases_from_the_real_humeri() {
+    let Some(bone) = shared_bone("U35_F_proximal_humerus.stl") else {
+        return;
+    };
+    for (kind, h, n, seed) in [
+        (MeshKind::Solid, 0.6, 4usize, 91u64),
+        (MeshKind::CtShell, 0.8, 3, 92),
+    ] {
+        let s = SynthSpec {
+            source: Source::Bone(Box::new(bone.clone())),
+            kind,
+            voxel_size_mm: h,
+            point_spread_mm: 0.3,
+            fragments: n,
+            seed,
+            ..SynthSpec::default()
+        };
+        let c = generate(&s).unwrap_or_else(|e| panic!("{kind:?}: {e}"));
+        check_ct_case(&c, &s);
+    }
+}
+
+#[test]
+fn issue_9_conditions_on_the_real_humeri() {
+    let Some(bone) = shared_bone("O35_M_humerus_right.stl") else {
+        return;
+    };
+    let base = SynthSpec {
+        source: Source::Bone(Box::new(bone)),
+        fragments: 4,
+        seed: 95,
+        ..SynthSpec::default()
+    };
+    let lost = SynthSpec {
+        drop_fragment: true,
+        bone_loss: 1.0,
+        ..base.clone()
+    };
+    let c = generate(&lost).unwrap();
+    check_case(&c, &lost);
+    let gaps = SynthSpec {
+        annotation: AnnotationSpec {
+            gap_fragments: 0.5,
+            gap_fraction: 0.25,
+            max_lines_per_fragment: 2,
+            click_spacing_mm: [2.5, 5.0],
+            unclosed: false,
+        },
+        line_noise: 0.8,
+        ..base.clone()
+    };
+    let c = generate(&gaps).unwrap();
+    assert!(c
+        .case
+        .fragments
+        .iter()
+        .all(|f| f.fracture_lines.len() >= 2 || !f.fracture_lines[0].closed));
+    let comminuted = SynthSpec {
+        fragments: 7,
+        ..base
+    };
+    let c = generate(&comminuted).unwrap_or_else(|e| panic!("7 fragments: {e}"));
+    check_case(&c, &comminuted);
 }
