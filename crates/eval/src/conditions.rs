@@ -36,7 +36,11 @@ pub struct Bound {
 /// `angle`) and a displacement figure (a key with `mm`, `trans`, `disp` or `pos`). None when
 /// the solution has none.
 pub fn bounds_of(best: &Solution) -> Option<BTreeMap<String, Bound>> {
-    let v = serde_json::to_value(best).ok()?;
+    bounds_from_value(&serde_json::to_value(best).ok()?)
+}
+
+/// [`bounds_of`] on a solution's JSON.
+pub fn bounds_from_value(v: &serde_json::Value) -> Option<BTreeMap<String, Bound>> {
     let u = v.get("uncertainty").or_else(|| v.get("uncertainties"))?;
     let obj = u.as_object()?;
     let mut out = BTreeMap::new();
@@ -574,7 +578,7 @@ fn row(g: &ConditionSummary) -> String {
         "n/a".to_string()
     } else {
         format!(
-            "{} of {} bounded ({} fragments)",
+            "{}; {} of {} fragments bounded",
             frac(g.covered_fragments, g.bounded_fragments),
             g.bounded_fragments,
             g.scored_fragments
@@ -719,4 +723,157 @@ pub fn markdown(s: &Summary, command: &str) -> String {
         }
     }
     o
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::FragmentResult;
+    use serde_json::json;
+
+    #[test]
+    fn bounds_are_read_whatever_their_field_names_and_absent_when_none() {
+        let v = json!({"rank": 1, "uncertainty": {
+            "head": {"rotation_deg": 4.0, "translation_mm": 2.5},
+            "gt": {"angle_deg": 7.0},
+            "lt": "not an object"
+        }});
+        let b = bounds_from_value(&v).unwrap();
+        assert_eq!(b["head"].rotation_deg, Some(4.0));
+        assert_eq!(b["head"].displacement_mm, Some(2.5));
+        assert_eq!(b["gt"].rotation_deg, Some(7.0));
+        assert_eq!(b["gt"].displacement_mm, None);
+        assert!(!b.contains_key("lt"));
+        assert!(bounds_from_value(&json!({"rank": 1})).is_none());
+        assert!(bounds_from_value(&json!({"uncertainty": {}})).is_none());
+    }
+
+    fn case(acceptable: bool, warnings: &[&str], rot: f64, bound: Option<f64>) -> CaseResult {
+        let spec = CaseSpec {
+            group: "x".into(),
+            fragments: 2,
+            source: "phantom".into(),
+            kind: MeshKind::Shell,
+            line_noise: 0.3,
+            bone_loss: 0.0,
+            drop_fragment: false,
+            mesh_noise: 0.1,
+            annotation: AnnotationSpec::default(),
+            voxel_size_mm: 0.6,
+            point_spread_mm: 0.0,
+            seed: 1,
+            params: json!({}),
+            source_index: None,
+        };
+        let frag = |id: &str, role: &str, r: f64| FragmentResult {
+            id: id.into(),
+            role: role.into(),
+            rotation_deg: r,
+            displacement_mm: 1.0,
+            distance_mean_mm: 0.0,
+            distance_sd_mm: 0.0,
+            acceptable: r < 10.0,
+        };
+        CaseResult {
+            spec,
+            elapsed_ms: 1000.0,
+            error: None,
+            fragments: vec![frag("shaft", "shaft", 0.0), frag("head", "head", rot)],
+            acceptable,
+            frem: 0.5,
+            warnings: warnings.iter().map(|w| w.to_string()).collect(),
+            engine_error: false,
+            fragments_given: 2,
+            triangles: 1000,
+            peak_rss_mib: Some(50.0),
+            bounds: bound.map(|b| {
+                BTreeMap::from([(
+                    "head".to_string(),
+                    Bound {
+                        rotation_deg: Some(b),
+                        displacement_mm: Some(2.0),
+                    },
+                )])
+            }),
+        }
+    }
+
+    #[test]
+    fn warnings_are_scored_as_a_classifier_and_bounds_by_coverage() {
+        let mut err = case(false, &[], 0.0, None);
+        err.error = Some("engine: no match".into());
+        err.engine_error = true;
+        let cases = [
+            case(false, &["ambiguous_solution"], 30.0, Some(40.0)), // true alarm, covered
+            case(true, &["low_margin"], 2.0, Some(1.0)),            // false alarm, not covered
+            case(false, &["role_inferred"], 20.0, None),            // miss (informational)
+            case(true, &[], 1.0, Some(3.0)),                        // quiet, right, covered
+            err,
+        ];
+        let refs: Vec<&CaseResult> = cases.iter().collect();
+        let g = summarise_group("x", "x", &refs);
+        assert_eq!(g.cases, 5);
+        assert_eq!(g.engine_errors, 1);
+        assert_eq!(g.successes, 2);
+        let a = &g.any_warning;
+        assert_eq!(
+            (a.true_alarms, a.false_alarms, a.misses, a.quiet_right),
+            (1, 1, 1, 1)
+        );
+        let amb = &g.per_code["ambiguous_solution"];
+        assert_eq!((amb.true_alarms, amb.false_alarms, amb.misses), (1, 0, 1));
+        assert_eq!(g.per_code["role_inferred"].true_alarms, 1);
+        assert_eq!((g.bounded_fragments, g.covered_fragments), (3, 2));
+        assert_eq!(g.scored_fragments, 4);
+        assert_eq!(g.errors["engine: no match"], 1);
+        assert_eq!(g.rotation_deg.1, 30.0);
+        let md = markdown(
+            &Summary {
+                machine: "m".into(),
+                total_seconds: 1.0,
+                imperfections: vec![g],
+                kinds: vec![],
+                by_size: vec![],
+                memory_per_run: true,
+            },
+            "cmd",
+        );
+        assert!(md.contains("| x | 5 | 2/5 (40 %) | 1 |"), "{md}");
+        assert!(md.contains("2/3 (67 %); 3 of 4 fragments bounded"), "{md}");
+        assert!(md.contains("1 / 1 / 1"), "{md}");
+    }
+
+    #[test]
+    fn every_condition_is_planned_with_paired_seeds_and_selected_by_key() {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Cli {
+            #[command(flatten)]
+            eval: EvalArgs,
+        }
+        let args =
+            Cli::parse_from(["x", "--conditions", "--per-condition", "4", "--seed", "7"]).eval;
+        let p = plan(&args, &["bone.stl".into()], &json!({})).unwrap();
+        assert_eq!(p.len(), 4 * CONDITIONS.len());
+        for c in CONDITIONS {
+            let v: Vec<&CaseSpec> = p.iter().filter(|s| s.group == c.key).collect();
+            assert_eq!(v.len(), 4);
+            assert_eq!(v.iter().map(|s| s.seed).collect::<Vec<_>>(), [7, 8, 9, 10]);
+            assert_eq!(v[1].source, "bone.stl");
+            assert!(v.iter().all(|s| c.counts.contains(&s.fragments)));
+        }
+        let lost: Vec<&CaseSpec> = p.iter().filter(|s| s.group == "lost").collect();
+        assert!(lost.iter().all(|s| s.drop_fragment && s.fragments >= 3));
+        let solid: Vec<&CaseSpec> = p.iter().filter(|s| s.group == "kind_solid").collect();
+        assert!(solid.iter().all(|s| s.kind == MeshKind::Solid));
+        let args = Cli::parse_from(["x", "--conditions", "--only", "gaps,solid"]).eval;
+        let p = plan(&args, &[], &json!({})).unwrap();
+        let mut keys: Vec<&str> = p.iter().map(|s| s.group.as_str()).collect();
+        keys.dedup();
+        assert_eq!(keys, ["gaps", "kind_solid"]);
+        let args = Cli::parse_from(["x", "--conditions", "--only", "nothing"]).eval;
+        assert!(plan(&args, &[], &json!({})).is_err());
+        let args = Cli::parse_from(["x", "--conditions", "--no-phantom"]).eval;
+        assert!(plan(&args, &[], &json!({})).is_err());
+    }
 }
