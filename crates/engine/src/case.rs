@@ -30,13 +30,18 @@ impl Mesh {
 
 /// What a fragment is, anatomically. Absent roles are inferred by the engine.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "snake_case")]
 pub enum Role {
     /// The humeral shaft: the reference fragment when present.
     Shaft,
     /// The humeral head (articular surface); used by the incomplete-reconstruction warning.
     Head,
-    /// Any other fragment (tuberosities, intermediate fragments).
+    /// The greater tuberosity: matched like any other fragment; the clinical measures use it
+    /// for the head's height above the tuberosity.
+    GreaterTuberosity,
+    /// The lesser tuberosity: matched like any other fragment.
+    LesserTuberosity,
+    /// Any other fragment (tuberosities not named as such, intermediate fragments).
     Other,
 }
 

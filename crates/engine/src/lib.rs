@@ -16,11 +16,15 @@
 //! - 2.7 merge-order search, frem (Eq. 6), warnings: [`search`]
 //! - beyond the paper, the final refinement over all contacts: [`refine`]
 //! - 3.2 fragment filtering and the reference fragment: [`fragments`]
+//! - for the front ends: the surgeon's interactive adjustment [`adjust`] and the clinical
+//!   measures of a reduction [`clinical`]
 
 #![warn(missing_docs)]
 
+pub mod adjust;
 pub mod assembly;
 pub mod case;
+pub mod clinical;
 pub mod fracture_line;
 pub mod fragments;
 pub mod geometry;

@@ -255,6 +255,7 @@ pub(crate) fn run(
                 warnings: sw,
                 confidence,
                 unmatched_line_mm: unmatched,
+                origin: None,
             }
         })
         .collect();

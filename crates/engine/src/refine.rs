@@ -39,7 +39,20 @@ pub fn refine(
     iterations: usize,
     start_trim: f64,
 ) -> (f64, usize) {
-    let free: Vec<usize> = members_of(members).filter(|&f| f != fixed).collect();
+    refine_locked(frags, poses, members, 1 << fixed, iterations, start_trim)
+}
+
+/// As [`refine`], with every fragment in `locked` held where it is (the interactive
+/// adjustment locks the fragments the surgeon placed by hand).
+pub fn refine_locked(
+    frags: &[PreparedFragment],
+    poses: &mut [Rigid],
+    members: Members,
+    locked: Members,
+    iterations: usize,
+    start_trim: f64,
+) -> (f64, usize) {
+    let free: Vec<usize> = members_of(members & !locked).collect();
     if free.is_empty() {
         return (0.0, 0);
     }

@@ -74,6 +74,23 @@ pub struct Solution {
     pub confidence: f64,
     /// Length (mm) of fracture line with no partner on another fragment, per fragment.
     pub unmatched_line_mm: BTreeMap<String, f64>,
+    /// Absent for the engine's own solutions; set on a surgeon's adjustment saved as a new
+    /// solution of the job.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub origin: Option<Origin>,
+}
+
+/// Where a saved adjustment came from: the solution it started from and what the surgeon did.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Origin {
+    /// Always `adjustment`.
+    pub kind: String,
+    /// The rank of the solution the adjustment started from.
+    pub from_rank: usize,
+    /// Fragments whose transforms the surgeon edited.
+    pub edited: Vec<String>,
+    /// Fragments held fixed during the refinement (the reference fragment always is).
+    pub locked: Vec<String>,
 }
 
 /// Figures about one run of the engine.

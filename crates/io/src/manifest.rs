@@ -1141,11 +1141,13 @@ fn validate_fragment(
         Some(Leaf::Str(s)) if s == "shaft" => Some(Role::Shaft),
         Some(Leaf::Str(s)) if s == "head" => Some(Role::Head),
         Some(Leaf::Str(s)) if s == "other" => Some(Role::Other),
+        Some(Leaf::Str(s)) if s == "greater_tuberosity" => Some(Role::GreaterTuberosity),
+        Some(Leaf::Str(s)) if s == "lesser_tuberosity" => Some(Role::LesserTuberosity),
         Some(other) => return Err(CaseError::BadValue {
             path: format!("{here}.role"),
             fragment,
             expected:
-                "one of \"shaft\", \"head\", \"other\" (or no `role` to let the engine infer it)"
+                "one of \"shaft\", \"head\", \"greater_tuberosity\", \"lesser_tuberosity\", \"other\" (or no `role` to let the engine infer it)"
                     .into(),
             found: other.describe(),
         }),

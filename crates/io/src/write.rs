@@ -1,4 +1,4 @@
-//! Mesh writers, for the synthetic case generator and tests. Text formats print coordinates
+//! Mesh writers, for the synthetic case generator, the service's model downloads and tests. Text formats print coordinates
 //! with Rust's shortest round-trip formatting, so they read back exactly; binary STL and binary
 //! PLY store `f32`.
 
@@ -70,22 +70,22 @@ fn stl_binary(w: &mut dyn Write, mesh: &Mesh) -> io::Result<()> {
     let mut header = [b' '; 80];
     let text = b"boneset binary STL (mm)";
     header[..text.len()].copy_from_slice(text);
-    let mut out = Vec::with_capacity(84 + 50 * mesh.triangles.len());
-    out.extend_from_slice(&header);
-    out.extend_from_slice(&n.to_le_bytes());
+    // Buffered, not collected: the service streams models of millions of triangles.
+    let mut out = io::BufWriter::with_capacity(64 * 1024, w);
+    out.write_all(&header)?;
+    out.write_all(&n.to_le_bytes())?;
     for t in &mesh.triangles {
         let p = corners(mesh, t);
-        for c in normal(&p) {
-            out.extend_from_slice(&(c as f32).to_le_bytes());
+        let mut rec = [0u8; 50];
+        let values = normal(&p)
+            .into_iter()
+            .chain(p.iter().flat_map(|v| [v.x, v.y, v.z]));
+        for (k, c) in values.enumerate() {
+            rec[4 * k..4 * k + 4].copy_from_slice(&(c as f32).to_le_bytes());
         }
-        for v in &p {
-            for c in [v.x, v.y, v.z] {
-                out.extend_from_slice(&(c as f32).to_le_bytes());
-            }
-        }
-        out.extend_from_slice(&[0, 0]);
+        out.write_all(&rec)?;
     }
-    w.write_all(&out)
+    out.flush()
 }
 
 fn stl_ascii(w: &mut dyn Write, mesh: &Mesh) -> io::Result<()> {
