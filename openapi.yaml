@@ -245,7 +245,7 @@ paths:
         - $ref: '#/components/parameters/IfNoneMatch'
       responses:
         '200':
-          description: The result document (`boneset-result/1`), immutable, with a strong ETag.
+          description: "The result document (`boneset-result/1`) with a strong ETag; it changes only when an adjustment is saved as a new solution, so it is served with `Cache-Control: private, no-cache`."
           headers:
             ETag:
               schema: { type: string }
@@ -288,6 +288,184 @@ paths:
         '401': { $ref: '#/components/responses/Unauthorized' }
         '404': { $ref: '#/components/responses/Problem' }
         '409': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/jobs/{id}/solutions/{rank}/model.stl:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/Rank'
+    get:
+      tags: [artefacts]
+      operationId: getModelStl
+      summary: The whole reduced model of one solution, binary STL
+      description: |
+        Every fragment of the solution moved into its reconstructed pose (the reference
+        fragment's upload frame, millimetres), as one binary STL (`f32`) for 3D printing.
+        Streamed; `Content-Length` is exact. Immutable, with a strong ETag.
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The model.
+          headers:
+            ETag: { schema: { type: string } }
+            Content-Disposition:
+              description: '`attachment; filename="<job>-solution-<rank>-model.stl"`'
+              schema: { type: string }
+          content:
+            model/stl:
+              schema: { type: string, format: binary }
+        '304': { description: Not modified. }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        '409': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/jobs/{id}/solutions/{rank}/model.ply:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/Rank'
+    get:
+      tags: [artefacts]
+      operationId: getModelPly
+      summary: The whole reduced model of one solution, binary PLY
+      description: As `model.stl`, as one binary little-endian PLY (`float` vertices, `int` indices), streamed.
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The model.
+          headers:
+            ETag: { schema: { type: string } }
+            Content-Disposition:
+              description: '`attachment; filename="<job>-solution-<rank>-model.ply"`'
+              schema: { type: string }
+          content:
+            application/octet-stream:
+              schema: { type: string, format: binary }
+        '304': { description: Not modified. }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        '409': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/jobs/{id}/solutions/{rank}/fragments/{fragment}/mesh.stl:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/Rank'
+      - $ref: '#/components/parameters/Fragment'
+    get:
+      tags: [artefacts]
+      operationId: getFragmentStl
+      summary: One fragment's mesh in its reconstructed pose, binary STL
+      description: The fragment as uploaded, moved by the solution's transform. Streamed; `Content-Length` is exact.
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The fragment.
+          headers:
+            ETag: { schema: { type: string } }
+            Content-Disposition:
+              description: '`attachment; filename="<job>-solution-<rank>-<fragment>.stl"`'
+              schema: { type: string }
+          content:
+            model/stl:
+              schema: { type: string, format: binary }
+        '304': { description: Not modified. }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        '409': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/jobs/{id}/solutions/{rank}/fragments/{fragment}/mesh.ply:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/Rank'
+      - $ref: '#/components/parameters/Fragment'
+    get:
+      tags: [artefacts]
+      operationId: getFragmentPly
+      summary: One fragment's mesh in its reconstructed pose, binary PLY
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The fragment.
+          headers:
+            ETag: { schema: { type: string } }
+            Content-Disposition:
+              description: '`attachment; filename="<job>-solution-<rank>-<fragment>.ply"`'
+              schema: { type: string }
+          content:
+            application/octet-stream:
+              schema: { type: string, format: binary }
+        '304': { description: Not modified. }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        '409': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/jobs/{id}/solutions/{rank}/measures:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/Rank'
+    get:
+      tags: [artefacts]
+      operationId: getMeasures
+      summary: Clinical measures of one solution
+      description: |
+        Read off the reconstructed geometry (definitions in the README): head-shaft angle,
+        head retroversion (only when the shaft fragment reaches the elbow), the head's height
+        above the greater tuberosity (only when a fragment has role `greater_tuberosity`), and
+        each fragment's displacement from its uploaded (fractured) position. A measure that is
+        not defined has `value: null` and says why.
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The measures, immutable, with a strong ETag.
+          headers:
+            ETag: { schema: { type: string } }
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Measures' }
+        '304': { description: Not modified. }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        '409': { $ref: '#/components/responses/Problem' }
+        '422': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/jobs/{id}/solutions/{rank}/adjust:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/Rank'
+    post:
+      tags: [artefacts]
+      operationId: adjustSolution
+      summary: Adjust a solution by hand and refine it over its contacts
+      description: |
+        The surgeon's interactive adjustment: the fragments in `transforms` start from the given
+        transforms instead of the solution's, the fragments in `locked` (and always the
+        reference fragment) stay where they are, and every other fragment is refined over all
+        contacts. Answers the refined transforms, frem, every contact's length and residuals,
+        each fragment's uncertainty and the clinical measures. With `save: true` the
+        adjustment becomes a new solution of the job (ranked after the last one, with its
+        `origin`), served by every per-solution endpoint and in the result document;
+        otherwise nothing is stored.
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: { $ref: '#/components/schemas/AdjustRequest' }
+      responses:
+        '200':
+          description: The adjustment (saved or not).
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/Adjustment' }
+        '400': { $ref: '#/components/responses/Problem' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        '409': { $ref: '#/components/responses/Problem' }
+        '415': { $ref: '#/components/responses/Problem' }
+        '422': { $ref: '#/components/responses/Problem' }
+        '503': { $ref: '#/components/responses/Busy' }
         default: { $ref: '#/components/responses/Problem' }
   /healthz:
     get:
@@ -349,6 +527,18 @@ components:
       name: id
       in: path
       required: true
+      schema: { type: string }
+    Rank:
+      name: rank
+      in: path
+      required: true
+      description: 1-based rank of the solution.
+      schema: { type: string }
+    Fragment:
+      name: fragment
+      in: path
+      required: true
+      description: A fragment id of the solution.
       schema: { type: string }
     IfNoneMatch:
       name: If-None-Match
@@ -508,24 +698,108 @@ components:
           items: { $ref: '#/components/schemas/Warning' }
         solutions:
           type: array
-          items:
-            type: object
-            required: [rank, frem, transforms, merge_tree, warnings]
-            properties:
-              rank: { type: integer, minimum: 1 }
-              frem: { type: number }
-              transforms:
-                type: object
-                additionalProperties: { $ref: '#/components/schemas/Matrix4' }
-              merge_tree: { type: string }
-              warnings:
-                type: array
-                items: { $ref: '#/components/schemas/Warning' }
-              confidence: { type: number }
-              unmatched_line_mm:
-                type: object
-                additionalProperties: { type: number }
+          description: The engine's ranked solutions, then the adjustments saved since (with `origin`).
+          items: { $ref: '#/components/schemas/Solution' }
         stats: { type: object }
+    Origin:
+      type: object
+      description: Where a saved adjustment came from (absent on the engine's own solutions).
+      required: [kind, from_rank, edited, locked]
+      properties:
+        kind: { const: adjustment }
+        from_rank: { type: integer, minimum: 1 }
+        edited: { type: array, items: { type: string } }
+        locked: { type: array, items: { type: string } }
+    Solution:
+      type: object
+      required: [rank, frem, transforms, merge_tree, warnings]
+      properties:
+        rank: { type: integer, minimum: 1 }
+        frem: { type: number }
+        transforms:
+          type: object
+          additionalProperties: { $ref: '#/components/schemas/Matrix4' }
+        merge_tree: { type: string }
+        warnings:
+          type: array
+          items: { $ref: '#/components/schemas/Warning' }
+        confidence: { type: number }
+        unmatched_line_mm:
+          type: object
+          additionalProperties: { type: number }
+        origin: { $ref: '#/components/schemas/Origin' }
+    AdjustRequest:
+      type: object
+      additionalProperties: false
+      properties:
+        transforms:
+          type: object
+          description: Edited transforms (fragment input coordinates to the reconstructed frame, row-major, rigid) by fragment id.
+          additionalProperties: { $ref: '#/components/schemas/Matrix4' }
+        locked:
+          type: array
+          description: Fragments held fixed during the refinement.
+          items: { type: string }
+        save: { type: boolean, default: false, description: Keep the adjustment as a new solution of the job. }
+    Contact:
+      type: object
+      required: [fragments, length_mm, rms_mm, max_mm]
+      properties:
+        fragments: { type: array, items: { type: string }, minItems: 2, maxItems: 2 }
+        length_mm: { type: number, description: Fracture line in contact (partner within unmatched_distance), mean of both sides. }
+        rms_mm: { type: number }
+        max_mm: { type: number }
+    Uncertainty:
+      type: object
+      required: [locked, translation_mm, rotation_deg]
+      properties:
+        locked: { type: boolean, description: Held fixed (locked or the reference fragment). }
+        translation_mm: { type: [number, 'null'], description: 'One-sigma translation along the least constrained direction; null when the contacts do not hold the fragment.' }
+        rotation_deg: { type: [number, 'null'] }
+    Adjustment:
+      type: object
+      required: [saved, solution, contacts, uncertainty, measures]
+      properties:
+        saved: { type: boolean }
+        solution: { $ref: '#/components/schemas/Solution' }
+        contacts: { type: array, items: { $ref: '#/components/schemas/Contact' } }
+        uncertainty:
+          type: object
+          additionalProperties: { $ref: '#/components/schemas/Uncertainty' }
+        measures: { $ref: '#/components/schemas/ClinicalMeasures' }
+    Measure:
+      type: object
+      required: [value, undefined_reason]
+      properties:
+        value: { type: [number, 'null'] }
+        undefined_reason: { type: [string, 'null'] }
+    ClinicalMeasures:
+      type: object
+      required: [head_shaft_angle_deg, head_retroversion_deg, head_height_above_greater_tuberosity_mm, head_radius_mm, roles, displacement]
+      properties:
+        head_shaft_angle_deg: { $ref: '#/components/schemas/Measure' }
+        head_retroversion_deg: { $ref: '#/components/schemas/Measure' }
+        head_height_above_greater_tuberosity_mm: { $ref: '#/components/schemas/Measure' }
+        head_radius_mm: { type: [number, 'null'] }
+        roles:
+          type: object
+          additionalProperties: { type: string, enum: [shaft, head, greater_tuberosity, lesser_tuberosity, other] }
+        displacement:
+          type: object
+          additionalProperties:
+            type: object
+            required: [translation_mm, rotation_deg]
+            properties:
+              translation_mm: { type: number }
+              rotation_deg: { type: number }
+    Measures:
+      allOf:
+        - $ref: '#/components/schemas/ClinicalMeasures'
+        - type: object
+          required: [job_id, rank]
+          properties:
+            job_id: { type: string }
+            rank: { type: integer, minimum: 1 }
     Warning:
       type: object
       required: [code, message]

@@ -1,18 +1,23 @@
-//! Immutable artefacts of a succeeded job: the result document and, per ranked solution,
-//! a binary glTF scene. Both carry strong ETags and answer `If-None-Match` with `304`.
+//! Artefacts of a succeeded job: the result document and, per ranked solution, a binary glTF
+//! scene, the reduced model (per fragment and whole, STL and PLY, streamed) and the clinical
+//! measures. All carry strong ETags and answer `If-None-Match` with `304`; everything but the
+//! result is immutable (the result grows when an adjustment is saved as a new solution).
 
 use super::auth::Caller;
 use super::extract::ApiPath;
 use super::jobs::POLL_AFTER_S;
 use super::AppState;
 use crate::export::gltf::{scene_glb, SceneFragment};
+use crate::export::mesh::{merged, posed, stream, ModelFormat};
 use crate::problem::Problem;
-use crate::store::{JobRecord, JobStatus};
+use crate::store::{CaseRecord, JobRecord, JobStatus};
 use crate::util::sha256_hex;
 use axum::extract::State;
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
-use boneset_engine::Reconstruction;
+use boneset_engine::clinical::{measure, ClinicalMeasures};
+use boneset_engine::{Case, Params, Reconstruction, Solution};
+use serde::Serialize;
 
 fn etag_matches(headers: &HeaderMap, etag: &str) -> bool {
     headers
@@ -26,6 +31,20 @@ fn immutable(
     sha: &str,
     content_type: &'static str,
     body: Vec<u8>,
+) -> Response {
+    cached(headers, sha, content_type, body, IMMUTABLE)
+}
+
+const IMMUTABLE: &str = "private, max-age=31536000, immutable";
+/// The result document changes when an adjustment is saved: revalidate (cheap with the ETag).
+const REVALIDATE: &str = "private, no-cache";
+
+fn cached(
+    headers: &HeaderMap,
+    sha: &str,
+    content_type: &'static str,
+    body: Vec<u8>,
+    cache: &'static str,
 ) -> Response {
     let etag = format!("\"{sha}\"");
     let status = if etag_matches(headers, &etag) {
@@ -44,10 +63,7 @@ fn immutable(
         HeaderValue::from_str(&etag).expect("hex is a valid header"),
     );
     h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
-    h.insert(
-        header::CACHE_CONTROL,
-        HeaderValue::from_static("private, max-age=31536000, immutable"),
-    );
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static(cache));
     res
 }
 
@@ -98,29 +114,44 @@ pub async fn result(
             Problem::internal()
         })?;
     tracing::info!(target: "audit", action = "result.read", job_id = %id, tenant = %caller.tenant, "result read");
-    Ok(immutable(
+    Ok(cached(
         &headers,
         &r.sha256,
         "application/json",
         r.body.into_bytes(),
+        REVALIDATE,
     ))
 }
 
-/// `GET /v1/jobs/{id}/solutions/{rank}/scene.glb`.
-pub async fn scene(
-    State(st): State<AppState>,
-    caller: Caller,
-    ApiPath((id, rank)): ApiPath<(String, String)>,
-    headers: HeaderMap,
-) -> Result<Response, Problem> {
-    let job = finished_job(&st, &caller.tenant, &id).await?;
-    let r = st
+/// A succeeded job's solution with everything needed to work on it.
+pub(crate) struct Loaded {
+    /// The job.
+    pub job: JobRecord,
+    /// The stored result (its hash is the expected one when saving an adjustment).
+    pub stored: crate::store::ResultRecord,
+    /// The parsed result document.
+    pub result: Reconstruction,
+    /// The solution asked for.
+    pub solution: Solution,
+    /// The job's case.
+    pub case: CaseRecord,
+}
+
+/// Load solution `rank` of a tenant's succeeded job (`404` for an unknown rank).
+pub(crate) async fn load_solution(
+    st: &AppState,
+    tenant: &str,
+    id: &str,
+    rank: &str,
+) -> Result<Loaded, Problem> {
+    let job = finished_job(st, tenant, id).await?;
+    let stored = st
         .rt
         .store
-        .get_result(&caller.tenant, &id)
+        .get_result(tenant, id)
         .await?
         .ok_or_else(Problem::internal)?;
-    let result: Reconstruction = serde_json::from_str(&r.body).map_err(|e| {
+    let result: Reconstruction = serde_json::from_str(&stored.body).map_err(|e| {
         tracing::error!(error = %e, "stored result does not parse");
         Problem::internal()
     })?;
@@ -142,13 +173,58 @@ pub async fn scene(
     let case = st
         .rt
         .store
-        .get_case(&caller.tenant, &job.case_id)
+        .get_case(tenant, &job.case_id)
         .await?
         .ok_or_else(|| Problem::not_found("case", &job.case_id))?;
-    let bytes = st.rt.store.read_case(&case).await?;
+    Ok(Loaded {
+        job,
+        stored,
+        result,
+        solution,
+        case,
+    })
+}
+
+/// The engine parameters the job ran with: the manifest's, then the job's overrides.
+pub(crate) fn job_params(l: &Loaded) -> Result<Params, Problem> {
+    Params::default()
+        .with_overrides(&l.case.parameters)
+        .and_then(|p| p.with_overrides(&l.job.parameters))
+        .map_err(|e| {
+            tracing::error!(error = %e, "stored parameters no longer valid");
+            Problem::internal()
+        })
+}
+
+/// The case's bytes, parsed and validated on a blocking thread, then `work` on it there.
+pub(crate) async fn with_case<T: Send + 'static>(
+    st: &AppState,
+    case: &CaseRecord,
+    work: impl FnOnce(Case) -> Result<T, Problem> + Send + 'static,
+) -> Result<T, Problem> {
+    let bytes = st.rt.store.read_case(case).await?;
     let limits = st.cfg.limits;
-    let glb = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, Problem> {
-        let case = super::cases::build(&bytes, &limits)?;
+    let id = case.id.clone();
+    tokio::task::spawn_blocking(move || {
+        let mut case = super::cases::build(&bytes, &limits)?;
+        case.id = id;
+        work(case)
+    })
+    .await
+    .map_err(|_| Problem::internal())?
+}
+
+/// `GET /v1/jobs/{id}/solutions/{rank}/scene.glb`.
+pub async fn scene(
+    State(st): State<AppState>,
+    caller: Caller,
+    ApiPath((id, rank)): ApiPath<(String, String)>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    let l = load_solution(&st, &caller.tenant, &id, &rank).await?;
+    let solution = l.solution.clone();
+    let case_id = l.result.case_id.clone();
+    let glb = with_case(&st, &l.case, move |case| {
         let frags: Vec<SceneFragment> = case
             .fragments
             .iter()
@@ -161,16 +237,173 @@ pub async fn scene(
                 })
             })
             .collect();
-        Ok(scene_glb(
-            &frags,
-            &result.case_id,
-            solution.rank,
-            solution.frem,
-        ))
+        Ok(scene_glb(&frags, &case_id, solution.rank, solution.frem))
     })
-    .await
-    .map_err(|_| Problem::internal())??;
-    tracing::info!(target: "audit", action = "scene.read", job_id = %id, tenant = %caller.tenant, rank = solution.rank, "scene read");
+    .await?;
+    tracing::info!(target: "audit", action = "scene.read", job_id = %id, tenant = %caller.tenant, rank = l.solution.rank, "scene read");
     let sha = sha256_hex(&glb);
     Ok(immutable(&headers, &sha, "model/gltf-binary", glb))
+}
+
+/// `GET /v1/jobs/{id}/solutions/{rank}/model.stl`: the whole reduced model.
+pub async fn model_stl(
+    st: State<AppState>,
+    caller: Caller,
+    ApiPath((id, rank)): ApiPath<(String, String)>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    download(st, caller, id, rank, None, ModelFormat::Stl, headers).await
+}
+
+/// `GET /v1/jobs/{id}/solutions/{rank}/model.ply`.
+pub async fn model_ply(
+    st: State<AppState>,
+    caller: Caller,
+    ApiPath((id, rank)): ApiPath<(String, String)>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    download(st, caller, id, rank, None, ModelFormat::Ply, headers).await
+}
+
+/// `GET /v1/jobs/{id}/solutions/{rank}/fragments/{fragment}/mesh.stl`: one fragment, posed.
+pub async fn fragment_stl(
+    st: State<AppState>,
+    caller: Caller,
+    ApiPath((id, rank, fragment)): ApiPath<(String, String, String)>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    download(st, caller, id, rank, Some(fragment), ModelFormat::Stl, headers).await
+}
+
+/// `GET /v1/jobs/{id}/solutions/{rank}/fragments/{fragment}/mesh.ply`.
+pub async fn fragment_ply(
+    st: State<AppState>,
+    caller: Caller,
+    ApiPath((id, rank, fragment)): ApiPath<(String, String, String)>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    download(st, caller, id, rank, Some(fragment), ModelFormat::Ply, headers).await
+}
+
+async fn download(
+    State(st): State<AppState>,
+    caller: Caller,
+    id: String,
+    rank: String,
+    fragment: Option<String>,
+    format: ModelFormat,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    let l = load_solution(&st, &caller.tenant, &id, &rank).await?;
+    if let Some(f) = &fragment {
+        if !l.solution.transforms.contains_key(f) {
+            return Err(Problem::new(
+                StatusCode::NOT_FOUND,
+                "not-found",
+                "Not found",
+                format!(
+                    "solution {} of job `{id}` has no fragment `{f}`; its fragments are {}",
+                    l.solution.rank,
+                    l.solution
+                        .transforms
+                        .keys()
+                        .map(|k| format!("`{k}`"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            ));
+        }
+    }
+    // The bytes depend only on the (immutable) case and the solution's transforms: the ETag
+    // is known before any mesh is read, so a revalidation costs no encoding.
+    let key = format!(
+        "model/1 {} {} {} {}",
+        l.case.manifest.sha256,
+        serde_json::to_string(&l.solution.transforms).map_err(|_| Problem::internal())?,
+        fragment.as_deref().unwrap_or("*"),
+        format.extension()
+    );
+    let etag = format!("\"{}\"", sha256_hex(key.as_bytes()));
+    let name = format!(
+        "{id}-solution-{}-{}.{}",
+        l.solution.rank,
+        fragment.as_deref().unwrap_or("model"),
+        format.extension()
+    );
+    let mut res = if etag_matches(&headers, &etag) {
+        StatusCode::NOT_MODIFIED.into_response()
+    } else {
+        let transforms = l.solution.transforms.clone();
+        let only = fragment.clone();
+        let mesh = with_case(&st, &l.case, move |case| {
+            Ok(merged(case.fragments.iter().filter_map(|f| {
+                let t = transforms.get(&f.id)?;
+                (only.is_none() || only.as_deref() == Some(f.id.as_str()))
+                    .then(|| posed(&f.mesh, t))
+            })))
+        })
+        .await?;
+        let length = format.content_length(&mesh);
+        let mut res = Response::new(stream(mesh, format));
+        if let Some(n) = length {
+            res.headers_mut()
+                .insert(header::CONTENT_LENGTH, HeaderValue::from(n));
+        }
+        tracing::info!(target: "audit", action = "model.read", job_id = %id, tenant = %caller.tenant, rank = l.solution.rank, format = format.extension(), "model read");
+        res
+    };
+    let h = res.headers_mut();
+    h.insert(
+        header::ETAG,
+        HeaderValue::from_str(&etag).expect("hex is a valid header"),
+    );
+    h.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static(format.content_type()),
+    );
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static(IMMUTABLE));
+    // Fragment ids are [A-Za-z0-9_.-] and job ids alike: nothing to escape in the quotes.
+    h.insert(
+        header::CONTENT_DISPOSITION,
+        HeaderValue::from_str(&format!("attachment; filename=\"{name}\""))
+            .map_err(|_| Problem::internal())?,
+    );
+    Ok(res)
+}
+
+/// The document of `GET /v1/jobs/{id}/solutions/{rank}/measures`.
+#[derive(Debug, Serialize)]
+pub struct MeasuresDocument {
+    /// The job.
+    pub job_id: String,
+    /// The solution's rank.
+    pub rank: usize,
+    /// The measures.
+    #[serde(flatten)]
+    pub measures: ClinicalMeasures,
+}
+
+/// `GET /v1/jobs/{id}/solutions/{rank}/measures`: the clinical measures of a solution.
+pub async fn measures(
+    State(st): State<AppState>,
+    caller: Caller,
+    ApiPath((id, rank)): ApiPath<(String, String)>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    let l = load_solution(&st, &caller.tenant, &id, &rank).await?;
+    let params = job_params(&l)?;
+    let transforms = l.solution.transforms.clone();
+    // Sequential and light (a few fits over the meshes): on the blocking thread itself.
+    let measures = with_case(&st, &l.case, move |case| {
+        measure(&case, &params, &transforms).map_err(|e| crate::jobs::engine_problem(&e))
+    })
+    .await?;
+    let doc = MeasuresDocument {
+        job_id: id,
+        rank: l.solution.rank,
+        measures,
+    };
+    let body = serde_json::to_vec(&doc).map_err(|_| Problem::internal())?;
+    let sha = sha256_hex(&body);
+    Ok(immutable(&headers, &sha, "application/json", body))
 }

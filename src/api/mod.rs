@@ -2,6 +2,7 @@
 //! axum's extractor rejections, unmatched routes and middleware refusals, is an
 //! `application/problem+json` document.
 
+pub mod adjust;
 pub mod artifacts;
 pub mod auth;
 pub mod cases;
@@ -70,6 +71,7 @@ pub fn router(state: AppState) -> Router {
                 header::LOCATION,
                 header::ETAG,
                 header::RETRY_AFTER,
+                header::CONTENT_DISPOSITION,
                 REQUEST_ID,
             ]),
     };
@@ -82,6 +84,12 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/jobs/{id}/events", get(events::stream))
         .route("/v1/jobs/{id}/result", get(artifacts::result))
         .route("/v1/jobs/{id}/solutions/{rank}/scene.glb", get(artifacts::scene))
+        .route("/v1/jobs/{id}/solutions/{rank}/model.stl", get(artifacts::model_stl))
+        .route("/v1/jobs/{id}/solutions/{rank}/model.ply", get(artifacts::model_ply))
+        .route("/v1/jobs/{id}/solutions/{rank}/fragments/{fragment}/mesh.stl", get(artifacts::fragment_stl))
+        .route("/v1/jobs/{id}/solutions/{rank}/fragments/{fragment}/mesh.ply", get(artifacts::fragment_ply))
+        .route("/v1/jobs/{id}/solutions/{rank}/measures", get(artifacts::measures))
+        .route("/v1/jobs/{id}/solutions/{rank}/adjust", post(adjust::adjust_solution))
         .route("/healthz", get(ops::healthz))
         .route("/readyz", get(ops::readyz))
         .route("/metrics", get(ops::metrics))

@@ -1,3 +1,4 @@
-//! Exports of results: the binary glTF scene of a solution.
+//! Exports of results: the binary glTF scene of a solution and its reduced model (STL, PLY).
 
 pub mod gltf;
+pub mod mesh;

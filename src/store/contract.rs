@@ -74,6 +74,7 @@ where
     queue_bounds(&make().await).await;
     claims_are_fifo_and_fenced(&make().await).await;
     result_only_with_success(&make().await).await;
+    results_are_replaced_only_if_unchanged(&make().await).await;
     cancel_queued_and_running(&make().await).await;
     expired_leases_requeue_then_fail(&make().await).await;
     release_hands_back(&make().await).await;
@@ -234,6 +235,35 @@ async fn result_only_with_success<S: JobStore>(s: &S) {
     let job = s.get_job("t1", &f.id).await.unwrap().unwrap();
     assert_eq!((job.status, job.error), (JobStatus::Failed, Some(problem)));
     assert!(s.get_result("t1", &f.id).await.unwrap().is_none());
+}
+
+async fn results_are_replaced_only_if_unchanged<S: JobStore>(s: &S) {
+    let c = stored_case(s, "t1").await;
+    let j = created(s, new_job("t1", &c.id)).await;
+    let (v1, v2, v3) = ("{\"v\":1}", "{\"v\":2}", "{\"v\":3}");
+    let old = sha256_hex(v1.as_bytes());
+    assert!(
+        !s.replace_result("t1", &j.id, &old, v2.into()).await.unwrap(),
+        "no result yet"
+    );
+    let claim = s.claim("w", LEASE).await.unwrap().unwrap();
+    assert!(s
+        .finish(&j.id, claim.attempt, Outcome::Succeeded(v1.into()))
+        .await
+        .unwrap());
+    assert!(
+        !s.replace_result("t2", &j.id, &old, v2.into()).await.unwrap(),
+        "another tenant cannot replace it"
+    );
+    assert!(s.replace_result("t1", &j.id, &old, v2.into()).await.unwrap());
+    let r = s.get_result("t1", &j.id).await.unwrap().unwrap();
+    assert_eq!((r.body.as_str(), r.sha256), (v2, sha256_hex(v2.as_bytes())));
+    assert!(
+        !s.replace_result("t1", &j.id, &old, v3.into()).await.unwrap(),
+        "a stale expected hash is refused"
+    );
+    assert_eq!(s.get_result("t1", &j.id).await.unwrap().unwrap().body, v2);
+    assert_eq!(s.delete_job("t1", &j.id).await.unwrap(), Deleted::Yes);
 }
 
 async fn cancel_queued_and_running<S: JobStore>(s: &S) {

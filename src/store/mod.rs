@@ -366,6 +366,16 @@ pub trait JobStore: Send + Sync + 'static {
     async fn delete_job(&self, tenant: &str, id: &str) -> StoreResult<Deleted>;
     /// The result of a tenant's succeeded job.
     async fn get_result(&self, tenant: &str, id: &str) -> StoreResult<Option<ResultRecord>>;
+    /// Replace the result document of a tenant's succeeded job (a saved adjustment appends a
+    /// solution to it), only if it is still the one with `expected_sha256`: false when it
+    /// changed meanwhile (read it again and retry) or the job is gone.
+    async fn replace_result(
+        &self,
+        tenant: &str,
+        id: &str,
+        expected_sha256: &str,
+        body: String,
+    ) -> StoreResult<bool>;
 
     /// Claim the oldest queued job: status `running`, `attempt + 1`, a lease until now + `lease`.
     async fn claim(&self, worker: &str, lease: Duration) -> StoreResult<Option<Claim>>;

@@ -711,6 +711,29 @@ impl JobStore for SqliteStore {
         .transpose()
     }
 
+    async fn replace_result(
+        &self,
+        tenant: &str,
+        id: &str,
+        expected_sha256: &str,
+        body: String,
+    ) -> StoreResult<bool> {
+        let sha = sha256_hex(body.as_bytes());
+        let done = sqlx::query(
+            "UPDATE results SET body = ?, sha256 = ? WHERE job_id = ? AND sha256 = ? \
+             AND job_id IN (SELECT id FROM jobs WHERE tenant = ? AND status = 'succeeded')",
+        )
+        .bind(&body)
+        .bind(&sha)
+        .bind(id)
+        .bind(expected_sha256)
+        .bind(tenant)
+        .execute(&self.writer)
+        .await
+        .map_err(db_err)?;
+        Ok(done.rows_affected() == 1)
+    }
+
     async fn claim(&self, worker: &str, lease: Duration) -> StoreResult<Option<Claim>> {
         let now = now_ms();
         let row = sqlx::query(&format!(

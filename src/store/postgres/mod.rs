@@ -838,6 +838,39 @@ impl JobStore for PgStore {
         })
     }
 
+    async fn replace_result(
+        &self,
+        tenant: &str,
+        id: &str,
+        expected_sha256: &str,
+        body: String,
+    ) -> StoreResult<bool> {
+        let sha = sha256_hex(body.as_bytes());
+        let mut tx = self.pool.begin().await.map_err(db_err)?;
+        let current: Option<String> = sqlx::query_scalar(
+            "SELECT r.sha256 FROM results r JOIN jobs j ON j.id = r.job_id \
+             WHERE j.tenant = $1 AND j.id = $2 AND j.status = 'succeeded' FOR UPDATE OF r",
+        )
+        .bind(tenant)
+        .bind(id)
+        .fetch_optional(&mut *tx)
+        .await
+        .map_err(db_err)?;
+        if current.as_deref() != Some(expected_sha256) {
+            return Ok(false);
+        }
+        put_blob(&mut tx, &sha, body.as_bytes()).await?;
+        sqlx::query("UPDATE results SET sha256 = $1 WHERE job_id = $2")
+            .bind(&sha)
+            .bind(id)
+            .execute(&mut *tx)
+            .await
+            .map_err(db_err)?;
+        gc_blobs(&mut tx, vec![expected_sha256.to_string()]).await?;
+        tx.commit().await.map_err(db_err)?;
+        Ok(true)
+    }
+
     async fn finish(&self, job_id: &str, attempt: i64, outcome: Outcome) -> StoreResult<bool> {
         let (status, error, result) = match &outcome {
             Outcome::Succeeded(body) => ("succeeded", None, Some(body)),
