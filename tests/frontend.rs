@@ -86,7 +86,11 @@ async fn reduced_models_measures_and_adjustments() {
         format!("attachment; filename=\"{id}-solution-1-model.stl\"").as_str()
     );
     let etag = r.headers()["etag"].to_str().unwrap().to_string();
-    let length: u64 = r.headers()["content-length"].to_str().unwrap().parse().unwrap();
+    let length: u64 = r.headers()["content-length"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
     let bytes = r.bytes().await.unwrap();
     assert_eq!(bytes.len() as u64, length);
     let triangles: usize = case
@@ -143,7 +147,13 @@ async fn reduced_models_measures_and_adjustments() {
     let ply = boneset_io::read_mesh("m.ply", &r.bytes().await.unwrap(), &limits).unwrap();
     assert_eq!(ply.triangles.len(), triangles);
     let p = problem(
-        get(&c, &s, A, &format!("/v1/jobs/{id}/solutions/1/fragments/nope/mesh.stl")).await,
+        get(
+            &c,
+            &s,
+            A,
+            &format!("/v1/jobs/{id}/solutions/1/fragments/nope/mesh.stl"),
+        )
+        .await,
         404,
     )
     .await;
@@ -154,25 +164,47 @@ async fn reduced_models_measures_and_adjustments() {
     )
     .await;
 
-    // Clinical measures: the phantom has a head and a shaft; no fragment is named the
-    // greater tuberosity and the shaft stops short of the elbow, and the answer says so.
-    let (st, m) = get_json(&c, &s, Some(A), &format!("/v1/jobs/{id}/solutions/1/measures")).await;
+    // Clinical measures: the phantom has a head and a shaft that stops short of the elbow
+    // (no retroversion, and the answer says why); the tuberosity height needs a fragment
+    // named `greater_tuberosity`.
+    let (st, m) = get_json(
+        &c,
+        &s,
+        Some(A),
+        &format!("/v1/jobs/{id}/solutions/1/measures"),
+    )
+    .await;
     assert_eq!(st, 200, "{m}");
-    let nsa = m["head_shaft_angle_deg"]["value"].as_f64().expect("defined");
+    let nsa = m["head_shaft_angle_deg"]["value"]
+        .as_f64()
+        .expect("defined");
     assert!((90.0..180.0).contains(&nsa), "{m}");
     assert!(m["head_retroversion_deg"]["value"].is_null());
-    assert!(m["head_height_above_greater_tuberosity_mm"]["value"].is_null());
-    assert!(m["head_height_above_greater_tuberosity_mm"]["undefined_reason"]
+    assert!(m["head_retroversion_deg"]["undefined_reason"]
         .as_str()
         .unwrap()
-        .contains("greater_tuberosity"));
+        .contains("elbow"));
+    let named_gt = m["roles"]
+        .as_object()
+        .unwrap()
+        .values()
+        .any(|r| r == "greater_tuberosity");
+    let height = &m["head_height_above_greater_tuberosity_mm"];
+    assert_eq!(height["value"].is_number(), named_gt, "{m}");
     assert_eq!(m["roles"][&reference], "shaft");
     for f in transforms.keys() {
-        assert!(m["displacement"][f]["translation_mm"].as_f64().is_some(), "{m}");
+        assert!(
+            m["displacement"][f]["translation_mm"].as_f64().is_some(),
+            "{m}"
+        );
     }
 
     // Adjust: nudge one fragment 2 mm; discarded, nothing changes.
-    let moved = transforms.keys().find(|k| **k != reference).unwrap().clone();
+    let moved = transforms
+        .keys()
+        .find(|k| **k != reference)
+        .unwrap()
+        .clone();
     let nudge = Translation3::new(2.0, 0.0, 0.0)
         * UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, 0.02));
     let edited = boneset_engine::geometry::to_rows(&(nudge * from_rows(&transforms[&moved])));
@@ -187,18 +219,23 @@ async fn reduced_models_measures_and_adjustments() {
     assert!(!a["contacts"].as_array().unwrap().is_empty(), "{a}");
     assert_eq!(a["uncertainty"][&reference]["locked"], true);
     assert!(a["measures"]["head_shaft_angle_deg"]["value"].is_number());
-    let back = from_rows(&serde_json::from_value(a["solution"]["transforms"][&moved].clone()).unwrap());
+    let back =
+        from_rows(&serde_json::from_value(a["solution"]["transforms"][&moved].clone()).unwrap());
     let orig = from_rows(&transforms[&moved]);
     assert!(
         (back.inverse() * orig).translation.vector.norm() < 1.0,
         "snapped back near the solution"
     );
     let r = get(&c, &s, A, &format!("/v1/jobs/{id}/result")).await;
-    let (_, again) = (r.headers()["etag"].clone(), r.json::<Value>().await.unwrap());
+    let (_, again) = (
+        r.headers()["etag"].clone(),
+        r.json::<Value>().await.unwrap(),
+    );
     assert_eq!(again["solutions"].as_array().unwrap().len(), solutions);
 
     // Saved: a new solution ranked last, with its origin, served like the others.
-    let body = json!({"transforms": {moved.clone(): edited}, "locked": [moved.clone()], "save": true});
+    let body =
+        json!({"transforms": {moved.clone(): edited}, "locked": [moved.clone()], "save": true});
     let r = post(&c, &s, A, &path, &body).await;
     assert_eq!(r.status(), 200);
     let a: Value = r.json().await.unwrap();
@@ -214,7 +251,13 @@ async fn reduced_models_measures_and_adjustments() {
     assert_eq!(saved["origin"]["kind"], "adjustment");
     assert_eq!(saved["origin"]["edited"], json!([moved.clone()]));
     let kept: [[f64; 4]; 4] = serde_json::from_value(saved["transforms"][&moved].clone()).unwrap();
-    assert!((from_rows(&kept).inverse() * from_rows(&edited)).translation.vector.norm() < 1e-9);
+    assert!(
+        (from_rows(&kept).inverse() * from_rows(&edited))
+            .translation
+            .vector
+            .norm()
+            < 1e-9
+    );
     for tail in ["scene.glb", "model.stl", "measures"] {
         let r = get(&c, &s, A, &format!("/v1/jobs/{id}/solutions/{rank}/{tail}")).await;
         assert_eq!(r.status(), 200, "{tail}");
@@ -222,12 +265,23 @@ async fn reduced_models_measures_and_adjustments() {
 
     // Refusals name the fragment.
     let p = problem(
-        post(&c, &s, A, &path, &json!({"transforms": {reference.clone(): edited}})).await,
+        post(
+            &c,
+            &s,
+            A,
+            &path,
+            &json!({"transforms": {reference.clone(): edited}}),
+        )
+        .await,
         422,
     )
     .await;
     assert_eq!(p["fragment"], reference.as_str());
-    problem(post(&c, &s, A, &path, &json!({"locked": ["nope"]})).await, 422).await;
+    problem(
+        post(&c, &s, A, &path, &json!({"locked": ["nope"]})).await,
+        422,
+    )
+    .await;
     problem(post(&c, &s, A, &path, &json!({"rotate": 1})).await, 422).await;
 
     // The other tenant sees none of it, and cannot save into it.
@@ -244,11 +298,7 @@ async fn reduced_models_measures_and_adjustments() {
         )
         .await;
     }
-    problem(
-        post(&c, &s, B, &path, &json!({"save": true})).await,
-        404,
-    )
-    .await;
+    problem(post(&c, &s, B, &path, &json!({"save": true})).await, 404).await;
     let (_, after) = get_json(&c, &s, Some(A), &format!("/v1/jobs/{id}/result")).await;
     assert_eq!(after["solutions"].as_array().unwrap().len(), solutions + 1);
 }

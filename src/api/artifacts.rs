@@ -272,7 +272,16 @@ pub async fn fragment_stl(
     ApiPath((id, rank, fragment)): ApiPath<(String, String, String)>,
     headers: HeaderMap,
 ) -> Result<Response, Problem> {
-    download(st, caller, id, rank, Some(fragment), ModelFormat::Stl, headers).await
+    download(
+        st,
+        caller,
+        id,
+        rank,
+        Some(fragment),
+        ModelFormat::Stl,
+        headers,
+    )
+    .await
 }
 
 /// `GET /v1/jobs/{id}/solutions/{rank}/fragments/{fragment}/mesh.ply`.
@@ -282,7 +291,16 @@ pub async fn fragment_ply(
     ApiPath((id, rank, fragment)): ApiPath<(String, String, String)>,
     headers: HeaderMap,
 ) -> Result<Response, Problem> {
-    download(st, caller, id, rank, Some(fragment), ModelFormat::Ply, headers).await
+    download(
+        st,
+        caller,
+        id,
+        rank,
+        Some(fragment),
+        ModelFormat::Ply,
+        headers,
+    )
+    .await
 }
 
 async fn download(

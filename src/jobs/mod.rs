@@ -361,7 +361,10 @@ impl Runtime {
     /// Run request-side engine work (an interactive adjustment) on the engine pool from a
     /// blocking thread, so requests share the pool's threads with reconstructions rather than
     /// adding threads of their own; a panic is logged and answered `500`.
-    pub fn run_blocking_on_pool<T: Send>(&self, f: impl FnOnce() -> T + Send) -> Result<T, Problem> {
+    pub fn run_blocking_on_pool<T: Send>(
+        &self,
+        f: impl FnOnce() -> T + Send,
+    ) -> Result<T, Problem> {
         self.pool
             .install(|| std::panic::catch_unwind(AssertUnwindSafe(f)))
             .map_err(|_| {

@@ -243,7 +243,9 @@ async fn results_are_replaced_only_if_unchanged<S: JobStore>(s: &S) {
     let (v1, v2, v3) = ("{\"v\":1}", "{\"v\":2}", "{\"v\":3}");
     let old = sha256_hex(v1.as_bytes());
     assert!(
-        !s.replace_result("t1", &j.id, &old, v2.into()).await.unwrap(),
+        !s.replace_result("t1", &j.id, &old, v2.into())
+            .await
+            .unwrap(),
         "no result yet"
     );
     let claim = s.claim("w", LEASE).await.unwrap().unwrap();
@@ -252,14 +254,21 @@ async fn results_are_replaced_only_if_unchanged<S: JobStore>(s: &S) {
         .await
         .unwrap());
     assert!(
-        !s.replace_result("t2", &j.id, &old, v2.into()).await.unwrap(),
+        !s.replace_result("t2", &j.id, &old, v2.into())
+            .await
+            .unwrap(),
         "another tenant cannot replace it"
     );
-    assert!(s.replace_result("t1", &j.id, &old, v2.into()).await.unwrap());
+    assert!(s
+        .replace_result("t1", &j.id, &old, v2.into())
+        .await
+        .unwrap());
     let r = s.get_result("t1", &j.id).await.unwrap().unwrap();
     assert_eq!((r.body.as_str(), r.sha256), (v2, sha256_hex(v2.as_bytes())));
     assert!(
-        !s.replace_result("t1", &j.id, &old, v3.into()).await.unwrap(),
+        !s.replace_result("t1", &j.id, &old, v3.into())
+            .await
+            .unwrap(),
         "a stale expected hash is refused"
     );
     assert_eq!(s.get_result("t1", &j.id).await.unwrap().unwrap().body, v2);

@@ -6,8 +6,8 @@
 //! uncertainty from the contacts' geometry.
 
 use crate::assembly::{
-    frem, members_of, nearest_line_point_index, normals_agree, pose_difference,
-    unmatched_length, Members,
+    frem, members_of, nearest_line_point_index, normals_agree, pose_difference, unmatched_length,
+    Members,
 };
 use crate::fragments::{prepare, select, PreparedFragment};
 use crate::geometry::{from_rows, to_rows, Rigid};
@@ -255,16 +255,11 @@ pub fn adjust(
              or a smaller one; compare them",
         ));
     }
-    let unmatched_line_mm = unmatched_length(
-        &frags,
-        &rel,
-        full,
-        params.unmatched_distance,
-        params.r_fl,
-    )
-    .into_iter()
-    .map(|(g, len)| (frags[g].id.clone(), (len * 10.0).round() / 10.0))
-    .collect();
+    let unmatched_line_mm =
+        unmatched_length(&frags, &rel, full, params.unmatched_distance, params.r_fl)
+            .into_iter()
+            .map(|(g, len)| (frags[g].id.clone(), (len * 10.0).round() / 10.0))
+            .collect();
     let transforms = frags
         .iter()
         .zip(&rel)
@@ -314,7 +309,13 @@ fn partners<'a>(
             .filter_map(move |(i, p)| {
                 let x = poses[f] * p;
                 let (g, k, y, d) = nearest_line_point_index(frags, poses, others, &x, dist)?;
-                (d <= dist && normals_agree(frags, poses, f, i, g, k)).then_some((f, i, g, k, x - y))
+                (d <= dist && normals_agree(frags, poses, f, i, g, k)).then_some((
+                    f,
+                    i,
+                    g,
+                    k,
+                    x - y,
+                ))
             })
     })
 }
@@ -362,8 +363,12 @@ fn tangent(frag: &PreparedFragment, pose: &Rigid, k: usize) -> Vector3<f64> {
     let p = &frag.line_points;
     // Neighbours farther apart than a few r_fl belong to another line (lines are concatenated).
     let near = |a: usize, b: usize| (p[a] - p[b]).norm() < 3.0;
-    let prev = (k > 0 && near(k - 1, k)).then(|| k - 1).unwrap_or(k);
-    let next = (k + 1 < p.len() && near(k + 1, k)).then(|| k + 1).unwrap_or(k);
+    let prev = if k > 0 && near(k - 1, k) { k - 1 } else { k };
+    let next = if k + 1 < p.len() && near(k + 1, k) {
+        k + 1
+    } else {
+        k
+    };
     let t = pose.rotation * (p[next] - p[prev]);
     t.try_normalize(1e-12).unwrap_or_else(Vector3::zeros)
 }
@@ -464,9 +469,7 @@ fn uncertainty(
                         let tr = c.fixed_view::<3, 3>(6 * s + 3, 6 * s + 3).into_owned();
                         (
                             largest(tr).filter(|v| *v < 1000.0),
-                            largest(rot)
-                                .map(f64::to_degrees)
-                                .filter(|v| *v < 180.0),
+                            largest(rot).map(f64::to_degrees).filter(|v| *v < 180.0),
                         )
                     }
                     _ => (None, None),

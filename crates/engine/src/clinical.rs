@@ -5,10 +5,10 @@
 //!
 //! - shaft axis `a`: principal axis of the shaft fragment's surface (area-weighted), pointing
 //!   proximally (towards the head's centre);
-//! - head sphere: a robust least-squares sphere through the head fragment's vertices
-//!   (re-fitted on the vertices near it, so fracture surfaces do not pull it); articular
-//!   surface: the head's triangles on that sphere; head axis `h`: from the sphere's centre to
-//!   the area centroid of the articular surface;
+//! - head sphere: a robust least-squares sphere through the head fragment's outer cortex (as
+//!   the engine finds it, [`crate::surface`]; re-fitted on the faces near it, so what is left
+//!   of fracture surfaces does not pull it); articular surface: the outer faces on that
+//!   sphere; head axis `h`: from the sphere's centre to their area centroid;
 //! - head-shaft (neck-shaft) angle: the angle between `h` and the distal shaft direction `-a`
 //!   (about 135° in a normal humerus, smaller in varus, larger in valgus);
 //! - retroversion: the angle between `h` and the transepicondylar axis, both projected on the
@@ -24,9 +24,11 @@
 //!   rotation angle (degrees). It is a clinical displacement only when the meshes were
 //!   segmented from one scan, in one frame.
 
+use crate::fracture_line::{dedup, resample};
 use crate::fragments::select;
 use crate::geometry::{fit_sphere, from_rows, Rigid};
 use crate::result::Matrix4Rows;
+use crate::surface::Surface;
 use crate::{Case, EngineError, Mesh, Params, Role};
 use nalgebra::{Matrix2, Matrix3, Point3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
@@ -111,7 +113,12 @@ fn area_centroid(mesh: &Mesh) -> Point3<f64> {
         Point3::from(s / w)
     } else {
         let n = mesh.vertices.len().max(1) as f64;
-        Point3::from(mesh.vertices.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n)
+        Point3::from(
+            mesh.vertices
+                .iter()
+                .fold(Vector3::zeros(), |a, p| a + p.coords)
+                / n,
+        )
     }
 }
 
@@ -121,7 +128,10 @@ fn principal_axis(parts: &[(Point3<f64>, f64)]) -> Option<(Point3<f64>, Vector3<
     if w <= 0.0 {
         return None;
     }
-    let m = parts.iter().fold(Vector3::zeros(), |s, p| s + p.0.coords * p.1) / w;
+    let m = parts
+        .iter()
+        .fold(Vector3::zeros(), |s, p| s + p.0.coords * p.1)
+        / w;
     let mut cov = Matrix3::zeros();
     for (p, a) in parts {
         let d = p.coords - m;
@@ -206,10 +216,26 @@ pub fn measure(
     let shafts = with_role(Role::Shaft);
     let gts = with_role(Role::GreaterTuberosity);
 
-    let head_points: Vec<Point3<f64>> = heads
+    // The head's outer cortex only (the engine's own analysis of the surface): a shell's inner
+    // cortex is another, smaller sphere, and its fracture surfaces are no sphere at all.
+    let head_outer: Vec<(Point3<f64>, f64)> = heads
         .iter()
-        .flat_map(|&(i, t)| case.fragments[i].mesh.vertices.iter().map(move |p| t * p))
+        .flat_map(|&(i, t)| {
+            let f = &case.fragments[i];
+            let line: Vec<Point3<f64>> = f
+                .fracture_lines
+                .iter()
+                .flat_map(|l| resample(&dedup(&l.points, l.closed), l.closed, params.r_fl))
+                .collect();
+            let s = Surface::new(&f.mesh, &line);
+            s.outer_points
+                .into_iter()
+                .zip(s.outer_areas)
+                .map(move |(p, a)| (t * p, a))
+                .collect::<Vec<_>>()
+        })
         .collect();
+    let head_points: Vec<Point3<f64>> = head_outer.iter().map(|p| p.0).collect();
     let sphere = robust_sphere(&head_points);
     let shaft_tris: Vec<(Point3<f64>, f64)> = shafts
         .iter()
@@ -233,8 +259,9 @@ pub fn measure(
         displacement,
     };
     let (Some((centre, radius)), Some((shaft_mid, axis))) = (sphere, axis) else {
-        let why = undefined_head
-            .unwrap_or("no fragment of the solution has role `shaft` with a surface: set it in the manifest");
+        let why = undefined_head.unwrap_or(
+            "no fragment of the solution has role `shaft` with a surface: set it in the manifest",
+        );
         out.head_shaft_angle_deg = Measure::undefined(why);
         out.head_retroversion_deg = Measure::undefined(why);
         out.head_height_above_greater_tuberosity_mm = Measure::undefined(why);
@@ -250,12 +277,10 @@ pub fn measure(
     // Articular surface: the head's triangles on its sphere.
     let tol = (0.05 * radius).max(1.0);
     let (mut cap, mut cap_area) = (Vector3::zeros(), 0.0);
-    for &(i, t) in &heads {
-        for (c, ar) in triangles(&case.fragments[i].mesh, &t) {
-            if ((c - centre).norm() - radius).abs() <= tol {
-                cap += c.coords * ar;
-                cap_area += ar;
-            }
+    for (c, ar) in &head_outer {
+        if ((c - centre).norm() - radius).abs() <= tol {
+            cap += c.coords * *ar;
+            cap_area += ar;
         }
     }
     let h = (cap_area > 0.0)
@@ -303,7 +328,8 @@ fn retroversion(shaft: &[(Point3<f64>, f64)], a: &Vector3<f64>, h: &Vector3<f64>
             (l.min(x), h.max(x))
         });
     let length = hi - lo;
-    if !(length >= ELBOW_MIN_LENGTH_MM) {
+    // A NaN length (no surface) is no elbow either.
+    if length.is_nan() || length < ELBOW_MIN_LENGTH_MM {
         return Measure::undefined(format!(
             "the shaft fragment is {length:.0} mm long and does not reach the elbow: \
              retroversion needs the transepicondylar axis"
@@ -328,10 +354,12 @@ fn retroversion(shaft: &[(Point3<f64>, f64)], a: &Vector3<f64>, h: &Vector3<f64>
         }
         let eig = cov.symmetric_eigen();
         let dir = eig.eigenvectors.column(eig.eigenvalues.imax()).into_owned();
-        let (l, h) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| {
-            let x = (p.0 - m).dot(&dir);
-            (l.min(x), h.max(x))
-        });
+        let (l, h) = pts
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| {
+                let x = (p.0 - m).dot(&dir);
+                (l.min(x), h.max(x))
+            });
         Some((h - l, dir))
     };
     let (Some((distal_width, e)), Some((middle_width, _))) = (slab(0.0, 0.1), slab(0.4, 0.6))

@@ -4,10 +4,15 @@
 
 use boneset_engine::adjust::adjust;
 use boneset_engine::geometry::{from_rows, to_rows, Rigid};
-use boneset_engine::{reconstruct, CancelToken, Case, EngineError, NoProgress, Params, Reconstruction};
+use boneset_engine::{
+    reconstruct, CancelToken, Case, EngineError, NoProgress, Params, Reconstruction,
+};
 use boneset_synth::{generate, MeshKind, Source, SynthSpec};
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 use std::collections::{BTreeMap, BTreeSet};
+
+/// Edited transforms by fragment id.
+type Edits = BTreeMap<String, [[f64; 4]; 4]>;
 
 fn solved() -> (Case, Reconstruction) {
     let case = generate(&SynthSpec {
@@ -39,7 +44,9 @@ fn nudged(r: &Reconstruction, id: &str, mm: f64, deg: f64) -> [[f64; 4]; 4] {
     let t = from_rows(&r.solutions[0].transforms[id]);
     let step = Rigid::from_parts(
         Translation3::new(mm, 0.0, 0.0),
-        UnitQuaternion::from_scaled_axis(Vector3::new(0.2, 1.0, 0.3).normalize() * deg.to_radians()),
+        UnitQuaternion::from_scaled_axis(
+            Vector3::new(0.2, 1.0, 0.3).normalize() * deg.to_radians(),
+        ),
     );
     // Rotate about the fragment's own position so the degrees do not swing it far.
     let c = t.translation.vector;
@@ -53,7 +60,13 @@ fn nudged(r: &Reconstruction, id: &str, mm: f64, deg: f64) -> [[f64; 4]; 4] {
 /// mm; rotation, degrees).
 fn apart(case: &Case, id: &str, a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> (f64, f64) {
     let (a, b) = (from_rows(a), from_rows(b));
-    let v = &case.fragments.iter().find(|f| f.id == id).unwrap().mesh.vertices;
+    let v = &case
+        .fragments
+        .iter()
+        .find(|f| f.id == id)
+        .unwrap()
+        .mesh
+        .vertices;
     let d = v.iter().map(|p| (a * p - b * p).norm()).sum::<f64>() / v.len() as f64;
     (d, (a.inverse() * b).rotation.angle().to_degrees())
 }
@@ -64,13 +77,24 @@ fn a_nudged_fragment_snaps_back_onto_its_contacts() {
     let id = free_fragment(&r);
     let edits = BTreeMap::from([(id.clone(), nudged(&r, &id, 2.0, 2.0))]);
     let (t0, deg0) = apart(&case, &id, &edits[&id], &r.solutions[0].transforms[&id]);
-    assert!(t0 > 1.0 && deg0 > 1.5, "the nudge moves it ({t0} mm, {deg0}°)");
+    assert!(
+        t0 > 1.0 && deg0 > 1.5,
+        "the nudge moves it ({t0} mm, {deg0}°)"
+    );
     let a = adjust(&case, &Params::default(), &r, 1, &edits, &BTreeSet::new()).unwrap();
     let s = &a.solution;
-    let (dt, dr) = apart(&case, &id, &s.transforms[&id], &r.solutions[0].transforms[&id]);
+    let (dt, dr) = apart(
+        &case,
+        &id,
+        &s.transforms[&id],
+        &r.solutions[0].transforms[&id],
+    );
     // Back to a small fraction of the nudge: the contacts pin the position more tightly than
     // the rotation (the engine's own rotation errors are about 1° median).
-    eprintln!("nudged {t0:.2} mm {deg0:.2}°, back within {dt:.2} mm {dr:.2}°; uncertainty {:?}", a.uncertainty[&id]);
+    eprintln!(
+        "nudged {t0:.2} mm {deg0:.2}°, back within {dt:.2} mm {dr:.2}°; uncertainty {:?}",
+        a.uncertainty[&id]
+    );
     assert!(dt < 0.5 && dr < 1.0, "back within {dt} mm, {dr}°");
     assert!(
         (s.frem - r.solutions[0].frem).abs() < 0.1 * r.solutions[0].frem,
@@ -80,14 +104,25 @@ fn a_nudged_fragment_snaps_back_onto_its_contacts() {
     );
     // The reference fragment is the identity and held.
     let reference = &s.transforms[&r.reference_fragment];
-    assert!(apart(&case, &r.reference_fragment, reference, &to_rows(&Rigid::identity())).0 < 1e-12);
+    assert!(
+        apart(
+            &case,
+            &r.reference_fragment,
+            reference,
+            &to_rows(&Rigid::identity())
+        )
+        .0 < 1e-12
+    );
     assert!(a.uncertainty[&r.reference_fragment].locked);
     // Every free fragment is held by its contacts, to well under a millimetre.
     for (f, u) in &a.uncertainty {
         if !u.locked {
             let t = u.translation_mm.expect("constrained");
             let d = u.rotation_deg.expect("constrained");
-            assert!(t > 0.0 && t < 1.0 && d > 0.0 && d < 2.0, "{f}: {t} mm, {d}°");
+            assert!(
+                t > 0.0 && t < 1.0 && d > 0.0 && d < 2.0,
+                "{f}: {t} mm, {d}°"
+            );
         }
     }
     // Three fragments, each touching the others along tens of millimetres.
@@ -134,7 +169,7 @@ fn bad_adjustments_name_the_fragment() {
     let none = BTreeSet::new();
     let mut scaled = r.solutions[0].transforms[&free_fragment(&r)];
     scaled[0][0] *= 1.1;
-    let cases: Vec<(BTreeMap<String, [[f64; 4]; 4]>, BTreeSet<String>, &str)> = vec![
+    let cases: Vec<(Edits, BTreeSet<String>, &str)> = vec![
         (
             BTreeMap::from([(r.reference_fragment.clone(), to_rows(&Rigid::identity()))]),
             none.clone(),
@@ -150,7 +185,11 @@ fn bad_adjustments_name_the_fragment() {
             none.clone(),
             "not part of solution",
         ),
-        (BTreeMap::new(), BTreeSet::from(["nope".to_string()]), "cannot be locked"),
+        (
+            BTreeMap::new(),
+            BTreeSet::from(["nope".to_string()]),
+            "cannot be locked",
+        ),
     ];
     for (edits, locked, says) in cases {
         match adjust(&case, &p, &r, 1, &edits, &locked) {

@@ -167,17 +167,35 @@ fn measures_of_a_constructed_humerus_in_any_pose() {
     // The whole reduced bone in an arbitrary pose (the shaft's upload frame), every fragment
     // displaced differently: the measures do not depend on either.
     let d = [
-        rigid(Vector3::new(1.0, 2.0, 3.0), 37.0, Vector3::new(40.0, -25.0, 7.0)),
-        rigid(Vector3::new(-2.0, 1.0, 0.5), 80.0, Vector3::new(-60.0, 10.0, 90.0)),
-        rigid(Vector3::new(0.3, -1.0, 2.0), 150.0, Vector3::new(5.0, 70.0, -20.0)),
+        rigid(
+            Vector3::new(1.0, 2.0, 3.0),
+            37.0,
+            Vector3::new(40.0, -25.0, 7.0),
+        ),
+        rigid(
+            Vector3::new(-2.0, 1.0, 0.5),
+            80.0,
+            Vector3::new(-60.0, 10.0, 90.0),
+        ),
+        rigid(
+            Vector3::new(0.3, -1.0, 2.0),
+            150.0,
+            Vector3::new(5.0, 70.0, -20.0),
+        ),
     ];
     let (case, t) = case_and_solution(bone(true), d);
     let m = measure(&case, &Params::default(), &t).unwrap();
     let nsa = m.head_shaft_angle_deg.value.expect("defined");
-    assert!((nsa - (90.0 + ELEVATION)).abs() < 0.3, "head-shaft angle {nsa}");
+    assert!(
+        (nsa - (90.0 + ELEVATION)).abs() < 0.3,
+        "head-shaft angle {nsa}"
+    );
     let rv = m.head_retroversion_deg.value.expect("defined");
     let expected = HEAD_AZIMUTH - (EPICONDYLE_AZIMUTH + 180.0);
-    assert!((rv - expected.abs()).abs() < 0.5, "retroversion {rv}, expected {expected}");
+    assert!(
+        (rv - expected.abs()).abs() < 0.5,
+        "retroversion {rv}, expected {expected}"
+    );
     let ht = m
         .head_height_above_greater_tuberosity_mm
         .value
@@ -200,11 +218,16 @@ fn displacement_is_the_motion_back_from_the_fractured_position() {
     };
     let spin = Rigid::from_parts(
         Translation3::from(gt_centre),
-        UnitQuaternion::from_scaled_axis(Vector3::new(1.0, 1.0, 0.0).normalize() * 30f64.to_radians()),
+        UnitQuaternion::from_scaled_axis(
+            Vector3::new(1.0, 1.0, 0.0).normalize() * 30f64.to_radians(),
+        ),
     ) * Rigid::from_parts(Translation3::from(-gt_centre), UnitQuaternion::identity());
     let d = [
         Rigid::identity(),
-        Rigid::from_parts(Translation3::new(-10.0, 0.0, 0.0), UnitQuaternion::identity()),
+        Rigid::from_parts(
+            Translation3::new(-10.0, 0.0, 0.0),
+            UnitQuaternion::identity(),
+        ),
         spin,
     ];
     let (case, t) = case_and_solution(b, d);
@@ -212,9 +235,15 @@ fn displacement_is_the_motion_back_from_the_fractured_position() {
     let s = &m.displacement["shaft"];
     assert!(s.translation_mm < 1e-9 && s.rotation_deg < 1e-9);
     let h = &m.displacement["head"];
-    assert!((h.translation_mm - 10.0).abs() < 1e-6 && h.rotation_deg < 1e-6, "{h:?}");
+    assert!(
+        (h.translation_mm - 10.0).abs() < 1e-6 && h.rotation_deg < 1e-6,
+        "{h:?}"
+    );
     let g = &m.displacement["gt"];
-    assert!(g.translation_mm < 1e-6 && (g.rotation_deg - 30.0).abs() < 1e-6, "{g:?}");
+    assert!(
+        g.translation_mm < 1e-6 && (g.rotation_deg - 30.0).abs() < 1e-6,
+        "{g:?}"
+    );
 }
 
 #[test]
