@@ -29,6 +29,7 @@ mod limits;
 mod manifest;
 mod mesh;
 mod result;
+mod study;
 mod write;
 
 pub use case::{
@@ -45,4 +46,5 @@ pub use mesh::{
     detect_format, read_mesh, read_mesh_file, MeshFormat, MAX_COORDINATE_MM, MIN_MESH_AREA_MM2,
 };
 pub use result::{read_result, write_result, ResultError};
+pub use study::{check_uid, StudyContext, STUDY_KEYS};
 pub use write::{encode_mesh, write_mesh};

@@ -7,6 +7,7 @@
 
 use crate::error::{limit_detail, CaseError, LIMIT_ADVICE_CASE};
 use crate::limits::{LimitName, Limits};
+use crate::study::StudyContext;
 use boneset_engine::{Params, Role};
 use serde::de::{self, DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor};
 use serde::{Deserializer, Serialize};
@@ -35,6 +36,7 @@ const TOP_KEYS: &[&str] = &[
     "name",
     "fragments",
     "parameters",
+    "study",
 ];
 const FRAGMENT_KEYS: &[&str] = &["id", "mesh", "role", "fracture_lines"];
 const LINE_KEYS: &[&str] = &["points", "closed"];
@@ -59,6 +61,9 @@ pub struct Manifest {
     /// Parameter overrides, already checked against the engine's parameters.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub parameters: Option<Map<String, Value>>,
+    /// DICOM identifiers of the source CT, when given. Patient data: never log it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub study: Option<StudyContext>,
 }
 
 /// One fragment of a manifest.
@@ -94,6 +99,7 @@ impl Manifest {
             name: None,
             fragments,
             parameters: None,
+            study: None,
         }
     }
 }
@@ -435,6 +441,7 @@ struct RawTop {
     name: Option<Leaf>,
     fragments: Option<Result<Vec<Result<RawFragment, &'static str>>, &'static str>>,
     parameters: Option<Value>,
+    study: Option<Value>,
     keys: KeyNotes,
 }
 
@@ -483,6 +490,10 @@ impl<'de> Visitor<'de> for TopSeed<'_, '_> {
                 "parameters" => {
                     raw.keys.dup(&raw.parameters, &key);
                     raw.parameters = Some(map.next_value::<Value>().map_err(note)?);
+                }
+                "study" => {
+                    raw.keys.dup(&raw.study, &key);
+                    raw.study = Some(map.next_value::<Value>().map_err(note)?);
                 }
                 _ => {
                     if raw.keys.unknown.is_none() {
@@ -1017,6 +1028,7 @@ fn validate(raw: RawTop) -> Result<Manifest, CaseError> {
             })
         }
     };
+    let study = raw.study.map(crate::study::parse_study).transpose()?;
     Ok(Manifest {
         format,
         units,
@@ -1024,6 +1036,7 @@ fn validate(raw: RawTop) -> Result<Manifest, CaseError> {
         name,
         fragments,
         parameters,
+        study,
     })
 }
 
