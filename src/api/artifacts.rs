@@ -424,4 +424,90 @@ pub async fn measures(
     let body = serde_json::to_vec(&doc).map_err(|_| Problem::internal())?;
     let sha = sha256_hex(&body);
     Ok(immutable(&headers, &sha, "application/json", body))
+/// Which body `GET .../dicom` answers with, from `Accept` (PS3.18's convention first).
+fn dicom_flavour(headers: &HeaderMap) -> Result<bool, Problem> {
+    let Some(accept) = headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()) else {
+        return Ok(false);
+    };
+    for range in accept.split(',') {
+        let mut params = range.split(';');
+        let media = params.next().unwrap_or("").trim().to_ascii_lowercase();
+        let refused = params.any(|p| {
+            let p = p.trim().replace(' ', "");
+            p == "q=0" || p == "q=0.0" || p == "q=0.00" || p == "q=0.000"
+        });
+        if refused {
+            continue;
+        }
+        match media.as_str() {
+            "multipart/related" | "multipart/*" | "*/*" => return Ok(false),
+            "application/zip" | "application/*" => return Ok(true),
+            _ => {}
+        }
+    }
+    Err(Problem::new(
+        StatusCode::NOT_ACCEPTABLE,
+        "not-acceptable",
+        "Not acceptable",
+        "the DICOM export is served as `multipart/related; type=\"application/dicom\"` or `application/zip`; ask for one of them in `Accept`",
+    ))
+}
+
+/// `GET /v1/jobs/{id}/solutions/{rank}/dicom`: the solution as DICOM Encapsulated STL
+/// instances, one per fragment in its reduced pose, in a new series of the case's study.
+pub async fn dicom(
+    State(st): State<AppState>,
+    caller: Caller,
+    ApiPath((id, rank)): ApiPath<(String, String)>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    let zip = dicom_flavour(&headers)?;
+    let job = finished_job(&st, &caller.tenant, &id).await?;
+    let series = dicom_series(&st, &job, &rank).await?;
+    let (content_type, body) = if zip {
+        let body = crate::export::dicom::zip(&series).map_err(|e| {
+            tracing::error!(error = %e, "writing the DICOM zip failed");
+            Problem::internal()
+        })?;
+        ("application/zip".to_string(), body)
+    } else {
+        crate::export::dicom::multipart_related(&series)
+    };
+    tracing::info!(target: "audit", action = "dicom.read", job_id = %id, tenant = %caller.tenant, rank = %rank, instances = series.instances.len(), "DICOM export read");
+    let sha = sha256_hex(&body);
+    let mut res = immutable(&headers, &sha, "application/octet-stream", body);
+    res.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_str(&content_type).map_err(|_| Problem::internal())?,
+    );
+    res.headers_mut()
+        .insert(header::VARY, HeaderValue::from_static("accept"));
+    Ok(res)
+}
+
+/// The series of a succeeded job's solution, with the API's problems.
+pub async fn dicom_series(
+    st: &AppState,
+    job: &JobRecord,
+    rank: &str,
+) -> Result<crate::export::dicom::DicomSeries, Problem> {
+    use crate::export::dicom::{load_series, LoadError};
+    match load_series(st.rt.store.as_ref(), &st.cfg.limits, job, rank).await {
+        Ok(s) => Ok(s),
+        Err(LoadError::NoSuchRank(rank, n)) => Err(Problem::new(
+            StatusCode::NOT_FOUND,
+            "not-found",
+            "Not found",
+            format!(
+                "job `{}` has no solution of rank `{rank}`; ranks are 1..={n}",
+                job.id
+            ),
+        )),
+        Err(LoadError::CaseGone) => Err(Problem::not_found("case", &job.case_id)),
+        Err(LoadError::Store(e)) => Err(e.into()),
+        Err(LoadError::Internal(e)) => {
+            tracing::error!(error = %e, job_id = %job.id, "DICOM export failed");
+            Err(Problem::internal())
+        }
+    }
 }

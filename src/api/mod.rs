@@ -90,6 +90,7 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/jobs/{id}/solutions/{rank}/fragments/{fragment}/mesh.ply", get(artifacts::fragment_ply))
         .route("/v1/jobs/{id}/solutions/{rank}/measures", get(artifacts::measures))
         .route("/v1/jobs/{id}/solutions/{rank}/adjust", post(adjust::adjust_solution))
+        .route("/v1/jobs/{id}/solutions/{rank}/dicom", get(artifacts::dicom))
         .route("/healthz", get(ops::healthz))
         .route("/readyz", get(ops::readyz))
         .route("/metrics", get(ops::metrics))
