@@ -50,7 +50,12 @@ paths:
                 manifest:
                   type: string
                   format: binary
-                  description: case.json (`boneset-case/1`).
+                  description: |
+                    case.json (`boneset-case/1`). It may carry an optional `study` object, the
+                    DICOM identifiers of the CT the meshes were segmented from (schema
+                    `StudyContext`): the DICOM export then goes into a new series of that study.
+                    They are stored with the case, deleted with it, returned only to its tenant
+                    (inside its DICOM exports) and never logged.
               # Part names are plain mesh file names (boneset_io::check_mesh_name); others
               # are refused with 422 `bad_part_name`, control characters with 400.
               propertyNames:
@@ -467,6 +472,48 @@ paths:
         '422': { $ref: '#/components/responses/Problem' }
         '503': { $ref: '#/components/responses/Busy' }
         default: { $ref: '#/components/responses/Problem' }
+  /v1/jobs/{id}/solutions/{rank}/dicom:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+      - name: rank
+        in: path
+        required: true
+        description: 1-based rank of the solution.
+        schema: { type: string }
+    get:
+      tags: [artefacts]
+      operationId: getDicom
+      summary: The solution as DICOM (Encapsulated STL, one instance per fragment)
+      description: |
+        One DICOM Encapsulated STL instance (SOP Class 1.2.840.10008.5.1.4.1.1.104.3, modality
+        `M3D`, Manufacturing 3D Model module in mm) per reconstructed fragment, its mesh moved
+        into its reduced pose, in the coordinates of the uploaded meshes (the CT's) and, when
+        the case gave one, the CT's Frame of Reference UID. The instances form a new series
+        (Series Description: rank, frem and warnings) in the case's study (`study` in the
+        manifest), or in a new study with a generated UID and empty patient attributes. The
+        Content Label and Document Title name the fragment. UIDs are derived from the job, so
+        the export is the same every time. `multipart/related; type="application/dicom"` (the
+        DICOMweb convention, the default) or, with `Accept: application/zip`, a zip of
+        `<fragment>.dcm` files.
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The instances, immutable, with a strong ETag.
+          headers:
+            ETag:
+              schema: { type: string }
+          content:
+            multipart/related:
+              schema: { type: string, format: binary }
+            application/zip:
+              schema: { type: string, format: binary }
+        '304': { description: Not modified. }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        '406': { $ref: '#/components/responses/Problem' }
+        '409': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
   /healthz:
     get:
       tags: [operations]
@@ -643,6 +690,12 @@ components:
           properties:
             url: { type: string, format: uri }
             secret: { type: string, minLength: 16, maxLength: 256 }
+        dicom_push:
+          type: boolean
+          description: |
+            When the tenant has a DICOMweb archive configured, the best solution is stored
+            there by STOW-RS once the job succeeds; `false` opts this job out. `true` for a
+            tenant without an archive is an error (422).
     Job:
       type: object
       required: [id, case_id, status, progress, attempt, parameters, created_at, links]
@@ -667,7 +720,40 @@ components:
           type: object
           properties:
             url: { type: string }
+        dicom_delivery: { $ref: '#/components/schemas/DicomDelivery' }
         links: { type: object }
+    DicomDelivery:
+      type: object
+      description: |
+        The push of the best solution into the tenant's DICOMweb archive (present when the
+        tenant has one and the job did not opt out). `pending` until stored (retried with
+        backoff; `answer` is the archive's last answer), `delivered` with the stored UIDs,
+        `failed` with the archive's answer when it refused or every attempt failed,
+        `skipped` when the job did not succeed.
+      required: [state, attempts]
+      properties:
+        state: { type: string, enum: [pending, delivered, failed, skipped] }
+        attempts: { type: integer, minimum: 0 }
+        answer: { type: string }
+        study_instance_uid: { type: string }
+        series_instance_uid: { type: string }
+        sop_instance_uids: { type: array, items: { type: string } }
+        last_attempt_at: { type: string, format: date-time }
+        next_attempt_at: { type: string, format: date-time }
+    StudyContext:
+      type: object
+      description: |
+        The optional `study` object of case.json: DICOM identifiers of the source CT, all
+        optional, each checked against the DICOM value it becomes (a case without it stays
+        valid). Patient data: stored with the case, never logged.
+      additionalProperties: false
+      properties:
+        study_instance_uid: { type: string, maxLength: 64, pattern: '^(0|[1-9][0-9]*)([.](0|[1-9][0-9]*))*$' }
+        frame_of_reference_uid: { type: string, maxLength: 64, pattern: '^(0|[1-9][0-9]*)([.](0|[1-9][0-9]*))*$' }
+        patient_id: { type: string, minLength: 1, maxLength: 64 }
+        patient_name: { type: string, minLength: 1, maxLength: 64, description: 'DICOM person name, e.g. `Doe^Jane`' }
+        accession_number: { type: string, minLength: 1, maxLength: 16 }
+        study_date: { type: string, format: date }
     Matrix4:
       type: array
       minItems: 4

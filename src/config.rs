@@ -97,6 +97,24 @@ pub struct ServeArgs {
     /// First retry delay of a webhook, ms; doubles per attempt (capped at one hour).
     #[arg(long, env = "BONESET_WEBHOOK_BACKOFF_MS", default_value_t = 2000)]
     pub webhook_backoff_ms: u64,
+    /// JSON file of the tenants' DICOMweb archives (a mounted secret: it holds credentials):
+    /// `{"endpoints": [{"tenant": "...", "stow_url": "https://.../dicom-web/studies",
+    /// "bearer_token": "..." | "basic": {"username": "...", "password": "..."}}]}`. A succeeded
+    /// job's best solution is stored there by STOW-RS unless the job opts out.
+    #[arg(long, env = "BONESET_DICOMWEB_FILE")]
+    pub dicomweb_file: Option<PathBuf>,
+    /// Allow DICOMweb archives on loopback and private addresses (refused by default).
+    #[arg(long, env = "BONESET_DICOMWEB_ALLOW_PRIVATE")]
+    pub dicomweb_allow_private: bool,
+    /// Attempts per DICOMweb push before giving up.
+    #[arg(long, env = "BONESET_DICOMWEB_MAX_ATTEMPTS", default_value_t = 10)]
+    pub dicomweb_max_attempts: i64,
+    /// First retry delay of a DICOMweb push, ms; doubles per attempt (capped at one hour).
+    #[arg(long, env = "BONESET_DICOMWEB_BACKOFF_MS", default_value_t = 5000)]
+    pub dicomweb_backoff_ms: u64,
+    /// Time allowed for one STOW-RS request, seconds.
+    #[arg(long, env = "BONESET_DICOMWEB_TIMEOUT_SECONDS", default_value_t = 120)]
+    pub dicomweb_timeout_seconds: u64,
     /// How often idle workers look for work queued by other processes, ms.
     #[arg(long, env = "BONESET_POLL_MS", default_value_t = 1000)]
     pub poll_ms: u64,
@@ -125,6 +143,8 @@ pub struct Config {
     pub keys: HashMap<String, Tenant>,
     /// Limits applied to uploads.
     pub limits: boneset_io::Limits,
+    /// Each tenant's DICOMweb archive (credentials inside: never log this map).
+    pub dicomweb: HashMap<Tenant, crate::jobs::dicomweb::Endpoint>,
 }
 
 #[derive(serde::Deserialize)]
@@ -215,11 +235,16 @@ impl Config {
             ..boneset_io::Limits::default()
         };
         limits.validate().map_err(|e| e.to_string())?;
+        let dicomweb = match &args.dicomweb_file {
+            Some(path) => crate::jobs::dicomweb::load_endpoints(path, args.dicomweb_allow_private)?,
+            None => HashMap::new(),
+        };
         Ok(Config {
             args,
             listen,
             keys,
             limits,
+            dicomweb,
         })
     }
 

@@ -74,6 +74,13 @@ pub async fn serve(args: ServeArgs) -> Result<(), String> {
             max_attempts: cfg.args.webhook_max_attempts.max(1),
             backoff: Duration::from_millis(cfg.args.webhook_backoff_ms),
         },
+        dicomweb: crate::jobs::dicomweb::DicomwebConfig {
+            endpoints: cfg.dicomweb.clone(),
+            allow_private: cfg.args.dicomweb_allow_private,
+            max_attempts: cfg.args.dicomweb_max_attempts.max(1),
+            backoff: Duration::from_millis(cfg.args.dicomweb_backoff_ms),
+            timeout: Duration::from_secs(cfg.args.dicomweb_timeout_seconds.max(1)),
+        },
     };
     let rt = Runtime::new(store, Arc::new(Metrics::default()), wcfg, engine_threads)?;
     let listener = tokio::net::TcpListener::bind(cfg.listen)

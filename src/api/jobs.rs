@@ -3,12 +3,13 @@
 use super::auth::Caller;
 use super::extract::{ApiJson, ApiPath};
 use super::AppState;
-use crate::jobs::doc::job_document;
+use crate::jobs::doc::{add_dicom_delivery, job_document};
 use crate::jobs::hub::StopReason;
 use crate::jobs::webhook::check_url;
 use crate::problem::Problem;
 use crate::store::{
-    CancelOutcome, CreateJob, Deleted, JobRecord, NewJob, QueueLimits, WebhookSpec,
+    CancelOutcome, CreateJob, Deleted, DicomDelivery, JobRecord, NewJob, QueueLimits,
+    WebhookSpec,
 };
 use crate::util::{new_id, sha256_hex};
 use axum::extract::State;
@@ -31,6 +32,10 @@ pub struct CreateJobBody {
     /// Optional completion webhook.
     #[serde(default)]
     pub webhook: Option<WebhookBody>,
+    /// Store the best solution in the tenant's DICOMweb archive when the job succeeds
+    /// (default: yes when the tenant has one; `false` opts out).
+    #[serde(default)]
+    pub dicom_push: Option<bool>,
 }
 
 /// A webhook as requested.
@@ -46,8 +51,15 @@ pub struct WebhookBody {
 /// Seconds a poller should wait before asking again about an unfinished job.
 pub const POLL_AFTER_S: u64 = 1;
 
-fn job_response(status: StatusCode, job: &JobRecord, location: bool) -> Response {
-    let mut res = (status, Json(job_document(job))).into_response();
+fn job_response(
+    status: StatusCode,
+    job: &JobRecord,
+    dicom: Option<&DicomDelivery>,
+    location: bool,
+) -> Response {
+    let mut doc = job_document(job);
+    add_dicom_delivery(&mut doc, job, dicom);
+    let mut res = (status, Json(doc)).into_response();
     let h = res.headers_mut();
     if location {
         h.insert(
@@ -104,6 +116,13 @@ pub async fn create(
             ));
         }
     }
+    let push = st.cfg.dicomweb.contains_key(&caller.tenant) && req.dicom_push != Some(false);
+    if req.dicom_push == Some(true) && !push {
+        return Err(Problem::invalid(
+            "dicom_push",
+            "`dicom_push` is true but no DICOMweb archive is configured for your tenant; ask the operator to add one (BONESET_DICOMWEB_FILE) or leave `dicom_push` out",
+        ));
+    }
     let case = st
         .rt
         .store
@@ -137,14 +156,27 @@ pub async fn create(
         max_queued: st.cfg.args.max_queued,
         max_queued_per_tenant: st.cfg.args.max_queued_per_tenant,
     };
+    // The push is made after the job's insert; a crash in between loses it only for a
+    // request whose client saw no answer, and its retry (same Idempotency-Key) makes it.
+    let store = &st.rt.store;
+    let dicom = |j: JobRecord| async move {
+        if !push {
+            return Ok::<_, Problem>((j, None));
+        }
+        store.add_dicom_delivery(&j.id).await?;
+        let d = store.get_dicom_delivery(&j.tenant, &j.id).await?;
+        Ok((j, d))
+    };
     match st.rt.store.create_job(job, limits).await? {
         CreateJob::Created(j) => {
-            tracing::info!(target: "audit", action = "job.create", job_id = %j.id, case_id = %j.case_id, tenant = %caller.tenant, "job queued");
+            let (j, d) = dicom(j).await?;
+            tracing::info!(target: "audit", action = "job.create", job_id = %j.id, case_id = %j.case_id, tenant = %caller.tenant, dicom_push = push, "job queued");
             st.rt.wake();
-            Ok(job_response(StatusCode::ACCEPTED, &j, true))
+            Ok(job_response(StatusCode::ACCEPTED, &j, d.as_ref(), true))
         }
         CreateJob::Replayed(j) => {
-            let mut res = job_response(StatusCode::ACCEPTED, &j, true);
+            let (j, d) = dicom(j).await?;
+            let mut res = job_response(StatusCode::ACCEPTED, &j, d.as_ref(), true);
             res.headers_mut().insert("idempotent-replayed", HeaderValue::from_static("true"));
             Ok(res)
         }
@@ -192,7 +224,8 @@ pub async fn get(
             job.stage = Some(step.stage.to_string());
         }
     }
-    Ok(job_response(StatusCode::OK, &job, false))
+    let dicom = st.rt.store.get_dicom_delivery(&caller.tenant, &id).await?;
+    Ok(job_response(StatusCode::OK, &job, dicom.as_ref(), false))
 }
 
 /// `POST /v1/jobs/{id}/cancel`: a queued job is canceled at once, a running one at the
@@ -225,7 +258,8 @@ pub async fn cancel(
         }
     };
     tracing::info!(target: "audit", action = "job.cancel", job_id = %id, tenant = %caller.tenant, "job cancel requested");
-    Ok(job_response(StatusCode::ACCEPTED, &job, true))
+    let dicom = st.rt.store.get_dicom_delivery(&caller.tenant, &id).await?;
+    Ok(job_response(StatusCode::ACCEPTED, &job, dicom.as_ref(), true))
 }
 
 /// `DELETE /v1/jobs/{id}`: a finished job and its result; `409` while queued or running.

@@ -1,6 +1,6 @@
 //! The job document served by the API and sent in webhooks.
 
-use crate::store::JobRecord;
+use crate::store::{DicomDelivery, DicomDeliveryState, JobRecord, JobStatus};
 use crate::util::rfc3339;
 use serde_json::{json, Value};
 
@@ -35,4 +35,35 @@ pub fn job_document(j: &JobRecord) -> Value {
         doc["webhook"] = json!({ "url": w.url });
     }
     doc
+}
+
+/// Add the job's DICOMweb push (`dicom_delivery`) to its document, when it has one.
+pub fn add_dicom_delivery(doc: &mut Value, j: &JobRecord, d: Option<&DicomDelivery>) {
+    let Some(d) = d else { return };
+    if j.status.is_terminal() && j.status != JobStatus::Succeeded {
+        doc["dicom_delivery"] = json!({
+            "state": "skipped",
+            "attempts": d.attempts,
+            "answer": format!("the job {}: there is no solution to store", j.status.as_str()),
+        });
+        return;
+    }
+    let mut out = json!({ "state": d.state, "attempts": d.attempts });
+    if let Some(s) = &d.stored {
+        out["study_instance_uid"] = json!(s.study_instance_uid);
+        out["series_instance_uid"] = json!(s.series_instance_uid);
+        out["sop_instance_uids"] = json!(s.sop_instance_uids);
+    }
+    if let Some(a) = &d.answer {
+        out["answer"] = json!(a);
+    }
+    if let Some(t) = d.attempted_at {
+        out["last_attempt_at"] = json!(rfc3339(t));
+    }
+    if let (DicomDeliveryState::Pending, Some(t), true) =
+        (d.state, d.next_at, d.attempts > 0)
+    {
+        out["next_attempt_at"] = json!(rfc3339(t));
+    }
+    doc["dicom_delivery"] = out;
 }

@@ -13,6 +13,7 @@
 //! 6. on shutdown the scheduler stops claiming, running jobs get a grace period, then are
 //!    stopped at the engine's next checkpoint and handed back (`store.release`).
 
+pub mod dicomweb;
 pub mod doc;
 pub mod failpoint;
 pub mod hub;
@@ -54,6 +55,8 @@ pub struct WorkerConfig {
     pub failpoint: Failpoint,
     /// Webhook delivery settings.
     pub webhooks: webhook::WebhookConfig,
+    /// DICOMweb push settings (the tenants' archives).
+    pub dicomweb: dicomweb::DicomwebConfig,
 }
 
 /// Everything the workers share with the API.
@@ -69,6 +72,7 @@ pub struct Runtime {
     pool: rayon::ThreadPool,
     wake: Notify,
     webhook_wake: Notify,
+    dicom_wake: Notify,
     shutdown: watch::Sender<bool>,
     worker_id: String,
     draining: AtomicBool,
@@ -104,6 +108,7 @@ impl Runtime {
             pool,
             wake: Notify::new(),
             webhook_wake: Notify::new(),
+            dicom_wake: Notify::new(),
             shutdown: watch::channel(false).0,
             worker_id: crate::util::new_id("worker"),
             draining: AtomicBool::new(false),
@@ -120,13 +125,14 @@ impl Runtime {
         self.draining.load(Ordering::SeqCst)
     }
 
-    /// Start the scheduler, the maintenance loop and the webhook sender. The returned set
+    /// Start the scheduler, the maintenance loop, the webhook sender and the DICOMweb pusher. The returned set
     /// finishes after [`Runtime::shutdown`] once running jobs are finished or handed back.
     pub fn start(self: &Arc<Self>) -> JoinSet<()> {
         let mut set = JoinSet::new();
         set.spawn(self.clone().scheduler());
         set.spawn(self.clone().maintenance());
         set.spawn(webhook::sender(self.clone()));
+        set.spawn(dicomweb::sender(self.clone()));
         set
     }
 
@@ -233,6 +239,7 @@ impl Runtime {
                     if !expired.is_empty() {
                         self.wake();
                         self.webhook_wake.notify_one();
+                        self.dicom_wake.notify_one();
                     }
                 }
                 Err(e) => warn!(error = %e, "requeue of expired leases failed"),
@@ -307,6 +314,7 @@ impl Runtime {
                 return;
             }
             self.webhook_wake.notify_one();
+            self.dicom_wake.notify_one();
             // Late SSE subscribers still find the log for a while.
             let rt = self.clone();
             let id = job.id.clone();

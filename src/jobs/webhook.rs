@@ -96,12 +96,21 @@ pub fn check_url(url: &str, allow_private: bool) -> Result<(), String> {
     Ok(())
 }
 
-enum Failure {
+/// Why an outbound delivery (webhook or DICOMweb push) failed.
+pub(crate) enum Failure {
+    /// Worth retrying later.
     Retry(String),
+    /// Retrying the same request will not help.
     Permanent(String),
 }
 
-async fn resolve(u: &reqwest::Url, allow_private: bool) -> Result<SocketAddr, Failure> {
+/// Resolve the target once and check every address against the SSRF rules; the request then
+/// connects to the address checked. `switch` names the setting that allows private targets.
+pub(crate) async fn resolve(
+    u: &reqwest::Url,
+    allow_private: bool,
+    switch: &str,
+) -> Result<SocketAddr, Failure> {
     let host = u
         .host_str()
         .ok_or_else(|| Failure::Permanent("no host".into()))?;
@@ -116,7 +125,7 @@ async fn resolve(u: &reqwest::Url, allow_private: bool) -> Result<SocketAddr, Fa
         .ok_or_else(|| Failure::Retry("DNS: no address".into()))?;
     if !allow_private && addrs.iter().any(|a| !is_public(a.ip())) {
         return Err(Failure::Permanent(format!(
-            "target resolves to a non-public address ({}); allowed only with BONESET_WEBHOOK_ALLOW_PRIVATE",
+            "target resolves to a non-public address ({}); allowed only with {switch}",
             addr.ip()
         )));
     }
@@ -131,7 +140,7 @@ async fn deliver(d: &Delivery, allow_private: bool) -> Result<(), Failure> {
     }))
     .expect("JSON serialises");
     let url = reqwest::Url::parse(&d.url).map_err(|e| Failure::Permanent(e.to_string()))?;
-    let addr = resolve(&url, allow_private).await?;
+    let addr = resolve(&url, allow_private, "BONESET_WEBHOOK_ALLOW_PRIVATE").await?;
     let client = reqwest::Client::builder()
         .timeout(Duration::from_secs(10))
         .redirect(reqwest::redirect::Policy::none())

@@ -79,6 +79,7 @@ where
     expired_leases_requeue_then_fail(&make().await).await;
     release_hands_back(&make().await).await;
     deletes_and_purge(&make().await).await;
+    dicom_deliveries(&make().await).await;
     webhook_deliveries(&make().await).await;
 }
 
@@ -435,4 +436,75 @@ async fn webhook_deliveries<S: JobStore>(s: &S) {
     assert_eq!(s.stats().await.unwrap().pending_webhooks, 1);
     s.delivery_attempted(&due[0].id, true, None).await.unwrap();
     assert_eq!(s.stats().await.unwrap().pending_webhooks, 0);
+}
+
+async fn dicom_deliveries<S: JobStore>(s: &S) {
+    let c = stored_case(s, "t1").await;
+    let j = created(s, new_job("t1", &c.id)).await;
+    let other = created(s, new_job("t1", &c.id)).await;
+    s.add_dicom_delivery(&j.id).await.unwrap();
+    s.add_dicom_delivery(&j.id).await.unwrap();
+    let d = s.get_dicom_delivery("t1", &j.id).await.unwrap().unwrap();
+    assert_eq!((d.state, d.attempts), (DicomDeliveryState::Pending, 0));
+    assert!(s.get_dicom_delivery("t2", &j.id).await.unwrap().is_none(), "per tenant");
+    assert!(s.get_dicom_delivery("t1", &other.id).await.unwrap().is_none(), "opted out");
+    s.add_dicom_delivery("job_missing").await.unwrap();
+    assert!(
+        s.due_dicom_deliveries(10, LEASE).await.unwrap().is_empty(),
+        "nothing before success"
+    );
+    let claim = s.claim("w", LEASE).await.unwrap().unwrap();
+    assert_eq!(claim.job.id, j.id);
+    s.finish(&j.id, claim.attempt, Outcome::Succeeded("{}".into()))
+        .await
+        .unwrap();
+    let due = s.due_dicom_deliveries(10, LEASE).await.unwrap();
+    assert_eq!(due.len(), 1);
+    assert_eq!(
+        (due[0].job.id.as_str(), due[0].job.status, due[0].attempts),
+        (j.id.as_str(), JobStatus::Succeeded, 0)
+    );
+    assert!(
+        s.due_dicom_deliveries(10, LEASE).await.unwrap().is_empty(),
+        "claimed: hidden from other senders"
+    );
+    s.dicom_delivery_attempted(
+        &j.id,
+        DicomAttempt::Retry {
+            at_ms: now_ms() - 1,
+            answer: "HTTP 500".into(),
+        },
+    )
+    .await
+    .unwrap();
+    let d = s.get_dicom_delivery("t1", &j.id).await.unwrap().unwrap();
+    assert_eq!(
+        (d.state, d.attempts, d.answer.as_deref()),
+        (DicomDeliveryState::Pending, 1, Some("HTTP 500"))
+    );
+    let due = s.due_dicom_deliveries(10, LEASE).await.unwrap();
+    assert_eq!((due.len(), due[0].attempts), (1, 1));
+    let stored = StoredSeries {
+        study_instance_uid: "1.2.3".into(),
+        series_instance_uid: "1.2.3.4".into(),
+        sop_instance_uids: vec!["1.2.3.4.5".into()],
+    };
+    s.dicom_delivery_attempted(
+        &j.id,
+        DicomAttempt::Delivered {
+            stored: stored.clone(),
+            answer: "HTTP 200 OK".into(),
+        },
+    )
+    .await
+    .unwrap();
+    let d = s.get_dicom_delivery("t1", &j.id).await.unwrap().unwrap();
+    assert_eq!(
+        (d.state, d.attempts, d.stored.as_ref()),
+        (DicomDeliveryState::Delivered, 2, Some(&stored))
+    );
+    assert!(d.attempted_at.is_some());
+    assert!(s.due_dicom_deliveries(10, LEASE).await.unwrap().is_empty());
+    assert_eq!(s.delete_job("t1", &j.id).await.unwrap(), Deleted::Yes);
+    assert!(s.get_dicom_delivery("t1", &j.id).await.unwrap().is_none(), "deleted with the job");
 }

@@ -319,6 +319,97 @@ pub struct Delivery {
     pub attempts: i64,
 }
 
+/// Where the DICOMweb push of a job stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DicomDeliveryState {
+    /// Not stored yet: the job has not succeeded, or attempts failed and more will follow.
+    Pending,
+    /// Stored in the archive.
+    Delivered,
+    /// Given up (the archive refused, or every attempt failed).
+    Failed,
+}
+
+impl DicomDeliveryState {
+    /// The stable lower-case name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            DicomDeliveryState::Pending => "pending",
+            DicomDeliveryState::Delivered => "delivered",
+            DicomDeliveryState::Failed => "failed",
+        }
+    }
+
+    /// Parse the stable name.
+    pub fn parse(s: &str) -> Option<Self> {
+        [Self::Pending, Self::Delivered, Self::Failed]
+            .into_iter()
+            .find(|v| v.as_str() == s)
+    }
+}
+
+/// The DICOMweb push of a job's best solution into its tenant's archive.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DicomDelivery {
+    /// Where it stands.
+    pub state: DicomDeliveryState,
+    /// Attempts made so far.
+    pub attempts: i64,
+    /// What the archive stored (when delivered).
+    pub stored: Option<StoredSeries>,
+    /// The archive's last answer (status and the start of its body) or why it was not reached.
+    pub answer: Option<String>,
+    /// Next attempt, ms since the epoch (pending after a failed attempt).
+    pub next_at: Option<i64>,
+    /// Last attempt, ms since the epoch.
+    pub attempted_at: Option<i64>,
+}
+
+/// The series an archive stored.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StoredSeries {
+    /// Study Instance UID.
+    pub study_instance_uid: String,
+    /// Series Instance UID.
+    pub series_instance_uid: String,
+    /// SOP Instance UIDs, one per fragment.
+    pub sop_instance_uids: Vec<String>,
+}
+
+/// A push that is due: the succeeded job and the attempts so far.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DueDicomDelivery {
+    /// The job (succeeded).
+    pub job: JobRecord,
+    /// Attempts made so far.
+    pub attempts: i64,
+}
+
+/// The outcome of one push attempt.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DicomAttempt {
+    /// Stored: the SOP Instance UIDs and the archive's answer.
+    Delivered {
+        /// What was stored.
+        stored: StoredSeries,
+        /// The archive's answer.
+        answer: String,
+    },
+    /// Failed; try again at `at_ms`.
+    Retry {
+        /// Next attempt, ms since the epoch.
+        at_ms: i64,
+        /// What went wrong.
+        answer: String,
+    },
+    /// Given up.
+    Failed {
+        /// The archive's answer or why it was not reached.
+        answer: String,
+    },
+}
+
 /// Counts for metrics and readiness.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct StoreStats {
@@ -413,6 +504,26 @@ pub trait JobStore: Send + Sync + 'static {
         delivered: bool,
         retry_at_ms: Option<i64>,
     ) -> StoreResult<()>;
+
+    /// Make the DICOMweb push of a job (pending; due once the job succeeds). Idempotent: a
+    /// second call for the same job changes nothing.
+    async fn add_dicom_delivery(&self, job_id: &str) -> StoreResult<()>;
+    /// The DICOMweb push of a tenant's job, if it has one.
+    async fn get_dicom_delivery(
+        &self,
+        tenant: &str,
+        job_id: &str,
+    ) -> StoreResult<Option<DicomDelivery>>;
+    /// Pushes of succeeded jobs due now, oldest first; each returned one is hidden from other
+    /// readers for `claim` (or until [`JobStore::dicom_delivery_attempted`] records it).
+    async fn due_dicom_deliveries(
+        &self,
+        limit: i64,
+        claim: Duration,
+    ) -> StoreResult<Vec<DueDicomDelivery>>;
+    /// Record a push attempt.
+    async fn dicom_delivery_attempted(&self, job_id: &str, attempt: DicomAttempt)
+        -> StoreResult<()>;
 
     /// Resolves when another process may have queued work (PostgreSQL: `LISTEN`/`NOTIFY`),
     /// so idle workers claim at once rather than at their next poll. The default never

@@ -4,6 +4,8 @@
 //! transactions never race each other for SQLite's lock (no `SQLITE_BUSY` on upgrade);
 //! reads use a separate pool and run concurrently thanks to WAL.
 
+mod dicom;
+
 use super::*;
 use crate::util::{new_id, now_ms, sha256_hex};
 use sqlx::sqlite::{
@@ -16,7 +18,8 @@ use std::str::FromStr;
 /// Versioned schema migrations, applied in order inside one transaction each. Hand-rolled
 /// (a `schema_migrations` table) rather than sqlx's `migrate!`, which needs the macros feature
 /// and a compile-time view of the files.
-const MIGRATIONS: &[(i64, &str)] = &[(
+const MIGRATIONS: &[(i64, &str)] = &[
+    (
     1,
     r#"
 CREATE TABLE cases (
@@ -83,7 +86,9 @@ CREATE TABLE deliveries (
 );
 CREATE INDEX deliveries_due ON deliveries(state, next_at);
 "#,
-)];
+    ),
+    (2, dicom::MIGRATION),
+];
 
 const JOB_COLS: &str = "id, tenant, case_id, status, progress, stage, parameters, attempt, \
      cancel_requested, created_at, started_at, finished_at, error, webhook_url, webhook_secret";
@@ -1031,6 +1036,34 @@ impl JobStore for SqliteStore {
                 })
             })
             .collect()
+    }
+
+    async fn add_dicom_delivery(&self, job_id: &str) -> StoreResult<()> {
+        dicom::add(self, job_id).await
+    }
+
+    async fn get_dicom_delivery(
+        &self,
+        tenant: &str,
+        job_id: &str,
+    ) -> StoreResult<Option<DicomDelivery>> {
+        dicom::get(self, tenant, job_id).await
+    }
+
+    async fn due_dicom_deliveries(
+        &self,
+        limit: i64,
+        claim: Duration,
+    ) -> StoreResult<Vec<DueDicomDelivery>> {
+        dicom::due(self, limit, claim).await
+    }
+
+    async fn dicom_delivery_attempted(
+        &self,
+        job_id: &str,
+        attempt: DicomAttempt,
+    ) -> StoreResult<()> {
+        dicom::attempted(self, job_id, attempt).await
     }
 
     async fn delivery_attempted(

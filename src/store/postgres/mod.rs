@@ -16,6 +16,7 @@
 //!   store `LISTEN`s on a dedicated connection and [`JobStore::work_available`] resolves, so
 //!   idle workers of every replica claim at once instead of at their next poll.
 
+mod dicom;
 pub mod scratch;
 
 use super::*;
@@ -48,7 +49,8 @@ const DELIVERY_CLAIM_MS: i64 = 5 * 60 * 1000;
 /// `sqlx::migrate!`, which needs sqlx's macros feature and a compile-time view of the files.
 /// Migrations only ever add (expand first, contract in a later release) so replicas of the
 /// previous version keep working during a rolling update.
-const MIGRATIONS: &[(i64, &str)] = &[(
+const MIGRATIONS: &[(i64, &str)] = &[
+    (
     1,
     r#"
 CREATE FUNCTION boneset_now_ms() RETURNS BIGINT LANGUAGE sql VOLATILE
@@ -129,7 +131,9 @@ CREATE TABLE deliveries (
 CREATE INDEX deliveries_due ON deliveries(state, next_at);
 CREATE INDEX deliveries_job ON deliveries(job_id);
 "#,
-)];
+    ),
+    (2, dicom::MIGRATION),
+];
 
 const JOB_COLS: &str = "id, tenant, case_id, status, progress, stage, parameters, attempt, \
      cancel_requested, created_at, started_at, finished_at, error, webhook_url, webhook_secret";
@@ -1143,6 +1147,34 @@ impl JobStore for PgStore {
                 })
             })
             .collect()
+    }
+
+    async fn add_dicom_delivery(&self, job_id: &str) -> StoreResult<()> {
+        dicom::add(self, job_id).await
+    }
+
+    async fn get_dicom_delivery(
+        &self,
+        tenant: &str,
+        job_id: &str,
+    ) -> StoreResult<Option<DicomDelivery>> {
+        dicom::get(self, tenant, job_id).await
+    }
+
+    async fn due_dicom_deliveries(
+        &self,
+        limit: i64,
+        claim: Duration,
+    ) -> StoreResult<Vec<DueDicomDelivery>> {
+        dicom::due(self, limit, claim).await
+    }
+
+    async fn dicom_delivery_attempted(
+        &self,
+        job_id: &str,
+        attempt: DicomAttempt,
+    ) -> StoreResult<()> {
+        dicom::attempted(self, job_id, attempt).await
     }
 
     async fn delivery_attempted(
