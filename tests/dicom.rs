@@ -55,7 +55,12 @@ fn endpoints_file(dir: &Path, url: &str, password: &str) -> String {
     p.display().to_string()
 }
 
-fn server_env(file: &str, backoff_ms: &str, attempts: &str, timeout_s: &str) -> Vec<(String, String)> {
+fn server_env(
+    file: &str,
+    backoff_ms: &str,
+    attempts: &str,
+    timeout_s: &str,
+) -> Vec<(String, String)> {
     vec![
         ("BONESET_DICOMWEB_FILE".into(), file.into()),
         ("BONESET_DICOMWEB_ALLOW_PRIVATE".into(), "true".into()),
@@ -103,7 +108,12 @@ fn element(bytes: &[u8], tag: dicom_core::Tag) -> Vec<u8> {
 
 fn element_str(bytes: &[u8], tag: dicom_core::Tag) -> String {
     let obj = dicom_object::from_reader(std::io::Cursor::new(&bytes[128..])).unwrap();
-    obj.element(tag).unwrap().to_str().unwrap().trim().to_string()
+    obj.element(tag)
+        .unwrap()
+        .to_str()
+        .unwrap()
+        .trim()
+        .to_string()
 }
 
 /// Triangles of a binary STL.
@@ -114,11 +124,7 @@ fn stl_triangles(stl: &[u8]) -> Vec<[[f32; 3]; 3]> {
         .map(|i| {
             let rec = &stl[84 + 50 * i..84 + 50 * (i + 1)];
             let f = |k: usize| f32::from_le_bytes(rec[12 + 4 * k..16 + 4 * k].try_into().unwrap());
-            [
-                [f(0), f(1), f(2)],
-                [f(3), f(4), f(5)],
-                [f(6), f(7), f(8)],
-            ]
+            [[f(0), f(1), f(2)], [f(3), f(4), f(5)], [f(6), f(7), f(8)]]
         })
         .collect()
 }
@@ -126,9 +132,14 @@ fn stl_triangles(stl: &[u8]) -> Vec<[[f32; 3]; 3]> {
 /// The largest distance (mm) between the STL's corners and the fragment's uploaded mesh
 /// moved by `t`, triangle by triangle.
 fn stl_deviation(stl: &[u8], mesh_name: &str, mesh_bytes: &[u8], t: &[[f64; 4]; 4]) -> f64 {
-    let mesh = boneset_io::read_mesh(mesh_name, mesh_bytes, &boneset_io::Limits::default()).unwrap();
+    let mesh =
+        boneset_io::read_mesh(mesh_name, mesh_bytes, &boneset_io::Limits::default()).unwrap();
     let tris = stl_triangles(stl);
-    assert_eq!(tris.len(), mesh.triangles.len(), "one STL facet per triangle");
+    assert_eq!(
+        tris.len(),
+        mesh.triangles.len(),
+        "one STL facet per triangle"
+    );
     let mut worst = 0f64;
     for (got, idx) in tris.iter().zip(&mesh.triangles) {
         for (g, &i) in got.iter().zip(idx) {
@@ -228,7 +239,10 @@ async fn round_trip_into_orthanc() {
     assert_eq!(studies.len(), 1, "{studies:?}");
     assert_eq!(studies[0]["Type"], "Study");
     let study = pacs
-        .json(&c, &format!("/studies/{}", studies[0]["ID"].as_str().unwrap()))
+        .json(
+            &c,
+            &format!("/studies/{}", studies[0]["ID"].as_str().unwrap()),
+        )
         .await;
     assert_eq!(study["PatientMainDicomTags"]["PatientID"], "BONESET-TEST-7");
     assert_eq!(study["PatientMainDicomTags"]["PatientName"], "Test^Patient");
@@ -239,7 +253,10 @@ async fn round_trip_into_orthanc() {
     let se = pacs
         .json(&c, &format!("/series/{}", series[0].as_str().unwrap()))
         .await;
-    assert_eq!(se["MainDicomTags"]["SeriesInstanceUID"], d["series_instance_uid"]);
+    assert_eq!(
+        se["MainDicomTags"]["SeriesInstanceUID"],
+        d["series_instance_uid"]
+    );
     assert_eq!(se["MainDicomTags"]["Modality"], "M3D");
     let desc = se["MainDicomTags"]["SeriesDescription"].as_str().unwrap();
     assert!(desc.starts_with("boneset rank 1 frem "), "{desc}");
@@ -272,7 +289,10 @@ async fn round_trip_into_orthanc() {
         let mesh = mesh_of(&frag);
         let dev = stl_deviation(&stl, &mesh, &meshes[&mesh], &transforms[&frag]);
         // f32 coordinates of points within a few hundred mm: about 1e-5 mm.
-        assert!(dev < 1e-3, "fragment {frag}: the STL is {dev} mm off the moved mesh");
+        assert!(
+            dev < 1e-3,
+            "fragment {frag}: the STL is {dev} mm off the moved mesh"
+        );
         files.push((format!("pacs-{frag}"), bytes));
     }
 
@@ -284,13 +304,19 @@ async fn round_trip_into_orthanc() {
         .unwrap();
     assert_eq!(r.status(), 200);
     let ct = r.headers()["content-type"].to_str().unwrap().to_string();
-    assert!(ct.starts_with("multipart/related; type=\"application/dicom\""), "{ct}");
+    assert!(
+        ct.starts_with("multipart/related; type=\"application/dicom\""),
+        "{ct}"
+    );
     let body = r.bytes().await.unwrap();
     let api_parts = multipart_parts(&ct, &body);
     assert_eq!(api_parts.len(), uids.len());
     for (i, p) in api_parts.iter().enumerate() {
         let sop = element_str(p, dicom_dictionary_std::tags::SOP_INSTANCE_UID);
-        assert!(uids.contains(&sop), "the API serves the instances that were stored");
+        assert!(
+            uids.contains(&sop),
+            "the API serves the instances that were stored"
+        );
         files.push((format!("api-{i}"), p.clone()));
     }
     let r = c
@@ -321,7 +347,10 @@ async fn round_trip_into_orthanc() {
 
     // A second rank, and a case without study context: a new study, no patient data.
     let (id2, created2) = run_job(&c, &s, &phantom_case(6), json!({"dicom_push": false})).await;
-    assert!(created2.get("dicom_delivery").is_none(), "opted out: {created2}");
+    assert!(
+        created2.get("dicom_delivery").is_none(),
+        "opted out: {created2}"
+    );
     let r = c
         .get(s.url(&format!("/v1/jobs/{id2}/solutions/1/dicom")))
         .send()
@@ -363,7 +392,9 @@ async fn round_trip_into_orthanc() {
 
 #[tokio::test]
 async fn archive_down_across_a_restart_then_up() {
-    let Some(mut pacs) = Orthanc::start() else { return };
+    let Some(mut pacs) = Orthanc::start() else {
+        return;
+    };
     pacs.stop();
     let c = client();
     let file = endpoints_file(pacs.dir(), &pacs.stow_url(), PASSWORD);
@@ -373,7 +404,10 @@ async fn archive_down_across_a_restart_then_up() {
     let d = wait_delivery(&c, &s, &id, |d| d["attempts"].as_i64() >= Some(2)).await;
     assert_eq!(d["state"], "pending", "{d}");
     assert!(
-        d["answer"].as_str().unwrap().contains("refused the connection"),
+        d["answer"]
+            .as_str()
+            .unwrap()
+            .contains("refused the connection"),
         "{d}"
     );
     assert!(d["next_attempt_at"].is_string(), "{d}");
@@ -413,7 +447,13 @@ async fn proxy_handler(
     body: Bytes,
 ) -> Response {
     let n = p.seen.fetch_add(1, Ordering::SeqCst);
-    let step = p.plan.lock().unwrap().get(n).copied().unwrap_or(Step::Forward);
+    let step = p
+        .plan
+        .lock()
+        .unwrap()
+        .get(n)
+        .copied()
+        .unwrap_or(Step::Forward);
     match step {
         Step::Fail500 => {
             return (StatusCode::INTERNAL_SERVER_ERROR, "archive storage is full").into_response()
@@ -445,14 +485,17 @@ async fn start_proxy(target: &str, plan: Vec<Step>) -> (String, Arc<AtomicUsize>
         seen: Arc::new(AtomicUsize::new(0)),
     };
     let seen = p.seen.clone();
-    let app = axum::Router::new().fallback(proxy_handler).with_state(p);
+    let app = axum::Router::new()
+        .fallback(proxy_handler)
+        .layer(axum::extract::DefaultBodyLimit::disable())
+        .with_state(p);
     let l = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = l.local_addr().unwrap();
     tokio::spawn(async move { axum::serve(l, app).await.unwrap() });
     (format!("http://{addr}"), seen)
 }
 
-#[tokio::test]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn archive_answers_500_then_is_slow_then_stores_once() {
     let Some(pacs) = Orthanc::start() else { return };
     let c = client();
@@ -489,7 +532,7 @@ async fn archive_answers_500_then_is_slow_then_stores_once() {
     assert_eq!(pacs.instance_count(&c).await, n, "no duplicates");
 }
 
-#[tokio::test]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn archive_that_keeps_failing_is_given_up_and_nothing_is_lost() {
     let Some(pacs) = Orthanc::start() else { return };
     let c = client();
@@ -502,7 +545,12 @@ async fn archive_that_keeps_failing_is_given_up_and_nothing_is_lost() {
     assert_eq!(d["state"], "failed", "{d}");
     assert_eq!(d["attempts"], 3);
     let a = d["answer"].as_str().unwrap();
-    assert!(a.contains("HTTP 500") && a.contains("archive storage is full") && a.contains("after 3 attempts"), "{a}");
+    assert!(
+        a.contains("HTTP 500")
+            && a.contains("archive storage is full")
+            && a.contains("after 3 attempts"),
+        "{a}"
+    );
     assert_eq!(seen.load(Ordering::SeqCst), 3);
     // The job and its export are intact.
     let r = c
@@ -518,7 +566,11 @@ async fn archive_that_keeps_failing_is_given_up_and_nothing_is_lost() {
     let s2 = Server::start(&[], &as_env(&env));
     let (id, _) = run_job(&c, &s2, &case_with_study(9), json!({})).await;
     let d = wait_delivery(&c, &s2, &id, |d| d["state"] != "pending").await;
-    assert_eq!((d["state"].as_str(), d["attempts"].as_i64()), (Some("failed"), Some(1)), "{d}");
+    assert_eq!(
+        (d["state"].as_str(), d["attempts"].as_i64()),
+        (Some("failed"), Some(1)),
+        "{d}"
+    );
     assert!(d["answer"].as_str().unwrap().contains("401"), "{d}");
     assert_eq!(pacs.instance_count(&c).await, 0);
 }

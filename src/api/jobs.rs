@@ -8,8 +8,7 @@ use crate::jobs::hub::StopReason;
 use crate::jobs::webhook::check_url;
 use crate::problem::Problem;
 use crate::store::{
-    CancelOutcome, CreateJob, Deleted, DicomDelivery, JobRecord, NewJob, QueueLimits,
-    WebhookSpec,
+    CancelOutcome, CreateJob, Deleted, DicomDelivery, JobRecord, NewJob, QueueLimits, WebhookSpec,
 };
 use crate::util::{new_id, sha256_hex};
 use axum::extract::State;
@@ -259,7 +258,12 @@ pub async fn cancel(
     };
     tracing::info!(target: "audit", action = "job.cancel", job_id = %id, tenant = %caller.tenant, "job cancel requested");
     let dicom = st.rt.store.get_dicom_delivery(&caller.tenant, &id).await?;
-    Ok(job_response(StatusCode::ACCEPTED, &job, dicom.as_ref(), true))
+    Ok(job_response(
+        StatusCode::ACCEPTED,
+        &job,
+        dicom.as_ref(),
+        true,
+    ))
 }
 
 /// `DELETE /v1/jobs/{id}`: a finished job and its result; `409` while queued or running.

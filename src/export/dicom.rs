@@ -133,8 +133,7 @@ pub fn series_description(solution: &Solution, result_warnings: &[Warning]) -> S
     }
     let head = format!(
         "boneset rank {} frem {:.2} mm",
-        solution.rank,
-        solution.frem
+        solution.rank, solution.frem
     );
     if codes.is_empty() {
         return format!("{head}, no warnings");
@@ -268,7 +267,12 @@ pub fn solution_series(
         put_str(&mut o, tags::SERIES_DESCRIPTION, VR::LO, &description);
         // General and Enhanced General Equipment.
         put_str(&mut o, tags::MANUFACTURER, VR::LO, "boneset");
-        put_str(&mut o, tags::MANUFACTURER_MODEL_NAME, VR::LO, "boneset fracture reconstruction");
+        put_str(
+            &mut o,
+            tags::MANUFACTURER_MODEL_NAME,
+            VR::LO,
+            "boneset fracture reconstruction",
+        );
         put_str(&mut o, tags::DEVICE_SERIAL_NUMBER, VR::LO, "0");
         put_str(&mut o, tags::SOFTWARE_VERSIONS, VR::LO, version);
         // Frame of Reference: the CT's, since the poses are in its coordinates.
@@ -290,6 +294,8 @@ pub fn solution_series(
         put_str(&mut o, tags::CONTENT_TIME, VR::TM, &time);
         put_empty(&mut o, tags::ACQUISITION_DATE_TIME, VR::DT);
         put_str(&mut o, tags::BURNED_IN_ANNOTATION, VR::CS, "NO");
+        // Content Label is not in the Encapsulated STL IOD (dciodvfy: a Standard Extended
+        // SOP Class); kept because a PACS shows it and it names the fragment in 16 characters.
         put_str(
             &mut o,
             tags::CONTENT_LABEL,
@@ -305,12 +311,14 @@ pub fn solution_series(
                 .take(64)
                 .collect::<String>(),
         );
-        put_empty(&mut o, tags::CONTENT_CREATOR_NAME, VR::PN);
         put_str(
             &mut o,
             tags::DOCUMENT_TITLE,
             VR::ST,
-            &format!("Fragment {} (boneset job {}, rank {rank})", f.id, info.job_id),
+            &format!(
+                "Fragment {} (boneset job {}, rank {rank})",
+                f.id, info.job_id
+            ),
         );
         o.put(DataElement::new(
             tags::CONCEPT_NAME_CODE_SEQUENCE,
@@ -338,7 +346,12 @@ pub fn solution_series(
                 FileMetaTableBuilder::new()
                     .transfer_syntax(uids::EXPLICIT_VR_LITTLE_ENDIAN)
                     .implementation_class_uid(implementation_class_uid())
-                    .implementation_version_name(format!("BONESET_{}", version.replace('.', "_")).chars().take(16).collect::<String>()),
+                    .implementation_version_name(
+                        format!("BONESET_{}", version.replace('.', "_"))
+                            .chars()
+                            .take(16)
+                            .collect::<String>(),
+                    ),
             )
             .map_err(|e| format!("DICOM meta header: {e}"))?;
         let mut bytes = Vec::new();
@@ -367,16 +380,18 @@ pub fn multipart_related(series: &DicomSeries) -> (String, Vec<u8>) {
         h.update(&i.bytes);
     }
     let mut boundary = format!("boneset-{}", hex::encode(&h.finalize()[..16]));
-    while series
-        .instances
-        .iter()
-        .any(|i| i.bytes.windows(boundary.len()).any(|w| w == boundary.as_bytes()))
-    {
+    while series.instances.iter().any(|i| {
+        i.bytes
+            .windows(boundary.len())
+            .any(|w| w == boundary.as_bytes())
+    }) {
         boundary.push('x');
     }
     let mut body = Vec::new();
     for i in &series.instances {
-        body.extend_from_slice(format!("--{boundary}\r\nContent-Type: {APPLICATION_DICOM}\r\n\r\n").as_bytes());
+        body.extend_from_slice(
+            format!("--{boundary}\r\nContent-Type: {APPLICATION_DICOM}\r\n\r\n").as_bytes(),
+        );
         body.extend_from_slice(&i.bytes);
         body.extend_from_slice(b"\r\n");
     }
@@ -510,8 +525,16 @@ mod tests {
     #[test]
     fn series_description_fits_lo() {
         let s = solution(&[]);
-        assert_eq!(series_description(&s, &[]), "boneset rank 1 frem 0.42 mm, no warnings");
-        let many = solution(&["incomplete_reconstruction", "ambiguous_solution", "low_margin", "role_inferred"]);
+        assert_eq!(
+            series_description(&s, &[]),
+            "boneset rank 1 frem 0.42 mm, no warnings"
+        );
+        let many = solution(&[
+            "incomplete_reconstruction",
+            "ambiguous_solution",
+            "low_margin",
+            "role_inferred",
+        ]);
         let d = series_description(&many, &[Warning::new("low_margin", "x")]);
         assert!(d.len() <= 64, "{d}");
         assert!(d.contains("low_margin") && d.contains('+'), "{d}");
@@ -521,7 +544,13 @@ mod tests {
     fn content_labels_are_cs_and_unique() {
         let mut taken = Vec::new();
         assert_eq!(content_label("head", 0, &mut taken), "HEAD");
-        assert_eq!(content_label("tuberosity.major-1", 1, &mut taken), "TUBEROSITY_MAJOR");
-        assert_eq!(content_label("tuberosity.major-2", 2, &mut taken), "TUBEROSITY_MAJ_3");
+        assert_eq!(
+            content_label("tuberosity.major-1", 1, &mut taken),
+            "TUBEROSITY_MAJOR"
+        );
+        assert_eq!(
+            content_label("tuberosity.major-2", 2, &mut taken),
+            "TUBEROSITY_MAJ_3"
+        );
     }
 }

@@ -39,7 +39,10 @@ impl std::fmt::Debug for Credentials {
         match self {
             Credentials::Bearer(_) => f.write_str("Bearer(<redacted>)"),
             Credentials::Basic { username, .. } => {
-                write!(f, "Basic {{ username: {username:?}, password: <redacted> }}")
+                write!(
+                    f,
+                    "Basic {{ username: {username:?}, password: <redacted> }}"
+                )
             }
         }
     }
@@ -148,8 +151,8 @@ pub fn load_endpoints(
 
 /// What an archive's answer says about the instances sent.
 fn stored_instances(body: &[u8]) -> Result<(Vec<String>, Vec<String>), String> {
-    let v: serde_json::Value = serde_json::from_slice(body)
-        .map_err(|e| format!("the answer is not DICOM JSON ({e})"))?;
+    let v: serde_json::Value =
+        serde_json::from_slice(body).map_err(|e| format!("the answer is not DICOM JSON ({e})"))?;
     let uids = |seq: &str| -> Vec<String> {
         v[seq]["Value"]
             .as_array()
@@ -193,7 +196,9 @@ async fn push(rt: &Runtime, d: &DueDicomDelivery) -> Result<(StoredSeries, Strin
             crate::export::dicom::LoadError::CaseGone => {
                 Failure::Permanent("the case was deleted before the push".into())
             }
-            other => Failure::Permanent(format!("the DICOM series could not be written: {other:?}")),
+            other => {
+                Failure::Permanent(format!("the DICOM series could not be written: {other:?}"))
+            }
         })?;
     let expected: Vec<String> = series
         .instances
@@ -237,9 +242,8 @@ async fn push(rt: &Runtime, d: &DueDicomDelivery) -> Result<(StoredSeries, Strin
     let excerpt = answer_excerpt(status, &answer);
     if status.is_success() || status == reqwest::StatusCode::CONFLICT {
         // 200: all stored; 202: some stored with warnings or failures; 409: none stored.
-        let (stored, failed) = stored_instances(&answer).map_err(|why| {
-            Failure::Retry(format!("{why}; {excerpt}"))
-        })?;
+        let (stored, failed) =
+            stored_instances(&answer).map_err(|why| Failure::Retry(format!("{why}; {excerpt}")))?;
         let missing: Vec<&String> = expected.iter().filter(|u| !stored.contains(u)).collect();
         if missing.is_empty() {
             let stored = StoredSeries {
@@ -307,7 +311,10 @@ pub async fn sender(rt: Arc<Runtime>) {
                         .backoff
                         .saturating_mul(1 << shift)
                         .min(Duration::from_secs(3600));
-                    warn!(retry_in_ms = delay.as_millis() as u64, "DICOMweb push failed; will retry");
+                    warn!(
+                        retry_in_ms = delay.as_millis() as u64,
+                        "DICOMweb push failed; will retry"
+                    );
                     DicomAttempt::Retry {
                         at_ms: crate::util::now_ms() + delay.as_millis() as i64,
                         answer: why,
@@ -349,10 +356,16 @@ mod tests {
         let f = dir.path().join("e.json");
         std::fs::write(&f, r#"{"endpoints": [{"tenant": "r", "stow_url": "https://pacs.example.org/dicom-web/studies", "basic": {"username": "u", "password": "pw-secret"}}]}"#).unwrap();
         let e = load_endpoints(&f, false).unwrap();
-        assert!(matches!(e["r"].credentials, Some(Credentials::Basic { .. })));
+        assert!(matches!(
+            e["r"].credentials,
+            Some(Credentials::Basic { .. })
+        ));
         std::fs::write(&f, r#"{"endpoints": [{"tenant": "r", "stow_url": "http://127.0.0.1:8042/dicom-web/studies", "bearer_token": "tok-secret"}]}"#).unwrap();
         let err = load_endpoints(&f, false).unwrap_err();
-        assert!(err.contains("loopback") && !err.contains("tok-secret"), "{err}");
+        assert!(
+            err.contains("loopback") && !err.contains("tok-secret"),
+            "{err}"
+        );
         assert!(load_endpoints(&f, true).is_ok());
     }
 
@@ -362,7 +375,10 @@ mod tests {
             "00081199": {"vr": "SQ", "Value": [{"00081150": {"vr": "UI", "Value": ["1.2.840.10008.5.1.4.1.1.104.3"]}, "00081155": {"vr": "UI", "Value": ["2.25.1"]}}]},
             "00081198": {"vr": "SQ", "Value": [{"00081155": {"vr": "UI", "Value": ["2.25.2"]}}]}}"#;
         let (ok, failed) = stored_instances(body).unwrap();
-        assert_eq!((ok, failed), (vec!["2.25.1".to_string()], vec!["2.25.2".to_string()]));
+        assert_eq!(
+            (ok, failed),
+            (vec!["2.25.1".to_string()], vec!["2.25.2".to_string()])
+        );
         assert!(stored_instances(b"<html>").is_err());
     }
 }

@@ -60,9 +60,7 @@ pub fn add_dicom_delivery(doc: &mut Value, j: &JobRecord, d: Option<&DicomDelive
     if let Some(t) = d.attempted_at {
         out["last_attempt_at"] = json!(rfc3339(t));
     }
-    if let (DicomDeliveryState::Pending, Some(t), true) =
-        (d.state, d.next_at, d.attempts > 0)
-    {
+    if let (DicomDeliveryState::Pending, Some(t), true) = (d.state, d.next_at, d.attempts > 0) {
         out["next_attempt_at"] = json!(rfc3339(t));
     }
     doc["dicom_delivery"] = out;

@@ -446,8 +446,17 @@ async fn dicom_deliveries<S: JobStore>(s: &S) {
     s.add_dicom_delivery(&j.id).await.unwrap();
     let d = s.get_dicom_delivery("t1", &j.id).await.unwrap().unwrap();
     assert_eq!((d.state, d.attempts), (DicomDeliveryState::Pending, 0));
-    assert!(s.get_dicom_delivery("t2", &j.id).await.unwrap().is_none(), "per tenant");
-    assert!(s.get_dicom_delivery("t1", &other.id).await.unwrap().is_none(), "opted out");
+    assert!(
+        s.get_dicom_delivery("t2", &j.id).await.unwrap().is_none(),
+        "per tenant"
+    );
+    assert!(
+        s.get_dicom_delivery("t1", &other.id)
+            .await
+            .unwrap()
+            .is_none(),
+        "opted out"
+    );
     s.add_dicom_delivery("job_missing").await.unwrap();
     assert!(
         s.due_dicom_deliveries(10, LEASE).await.unwrap().is_empty(),
@@ -506,5 +515,8 @@ async fn dicom_deliveries<S: JobStore>(s: &S) {
     assert!(d.attempted_at.is_some());
     assert!(s.due_dicom_deliveries(10, LEASE).await.unwrap().is_empty());
     assert_eq!(s.delete_job("t1", &j.id).await.unwrap(), Deleted::Yes);
-    assert!(s.get_dicom_delivery("t1", &j.id).await.unwrap().is_none(), "deleted with the job");
+    assert!(
+        s.get_dicom_delivery("t1", &j.id).await.unwrap().is_none(),
+        "deleted with the job"
+    );
 }

@@ -522,8 +522,11 @@ pub trait JobStore: Send + Sync + 'static {
         claim: Duration,
     ) -> StoreResult<Vec<DueDicomDelivery>>;
     /// Record a push attempt.
-    async fn dicom_delivery_attempted(&self, job_id: &str, attempt: DicomAttempt)
-        -> StoreResult<()>;
+    async fn dicom_delivery_attempted(
+        &self,
+        job_id: &str,
+        attempt: DicomAttempt,
+    ) -> StoreResult<()>;
 
     /// Resolves when another process may have queued work (PostgreSQL: `LISTEN`/`NOTIFY`),
     /// so idle workers claim at once rather than at their next poll. The default never

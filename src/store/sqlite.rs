@@ -20,8 +20,8 @@ use std::str::FromStr;
 /// and a compile-time view of the files.
 const MIGRATIONS: &[(i64, &str)] = &[
     (
-    1,
-    r#"
+        1,
+        r#"
 CREATE TABLE cases (
   id TEXT PRIMARY KEY,
   tenant TEXT NOT NULL,

@@ -244,7 +244,9 @@ pub fn dciodvfy(file: &Path) -> Option<(Vec<String>, Vec<String>)> {
             if std::env::var("BONESET_REQUIRE_ORTHANC").as_deref() == Ok("1") {
                 panic!("dciodvfy is required (BONESET_REQUIRE_ORTHANC=1): {e}");
             }
-            eprintln!("\n*** SKIPPED: dciodvfy not found ({e}); install Debian's dicom3tools ***\n");
+            eprintln!(
+                "\n*** SKIPPED: dciodvfy not found ({e}); install Debian's dicom3tools ***\n"
+            );
             return None;
         }
     };

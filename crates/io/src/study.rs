@@ -122,7 +122,7 @@ fn check_date(s: &str) -> Result<(), String> {
     let y: u32 = s[0..4].parse().unwrap_or(0);
     let m: u32 = s[5..7].parse().unwrap_or(0);
     let d: u32 = s[8..10].parse().unwrap_or(0);
-    let leap = (y % 4 == 0 && y % 100 != 0) || y % 400 == 0;
+    let leap = (y.is_multiple_of(4) && !y.is_multiple_of(100)) || y.is_multiple_of(400);
     let days = match m {
         1 | 3 | 5 | 7 | 8 | 10 | 12 => 31,
         4 | 6 | 9 | 11 => 30,
@@ -240,9 +240,18 @@ mod tests {
         .unwrap();
         assert_eq!(ok.study_date_da().as_deref(), Some("20240229"));
         for (v, field) in [
-            (json!({"study_instance_uid": "1.02"}), "study.study_instance_uid"),
-            (json!({"patient_name": "Secret\\Name"}), "study.patient_name"),
-            (json!({"accession_number": "SECRET-ACCESSION-1"}), "study.accession_number"),
+            (
+                json!({"study_instance_uid": "1.02"}),
+                "study.study_instance_uid",
+            ),
+            (
+                json!({"patient_name": "Secret\\Name"}),
+                "study.patient_name",
+            ),
+            (
+                json!({"accession_number": "SECRET-ACCESSION-1"}),
+                "study.accession_number",
+            ),
             (json!({"study_date": "2023-02-29"}), "study.study_date"),
             (json!({"patient_id": 7}), "study.patient_id"),
         ] {

@@ -51,8 +51,8 @@ const DELIVERY_CLAIM_MS: i64 = 5 * 60 * 1000;
 /// previous version keep working during a rolling update.
 const MIGRATIONS: &[(i64, &str)] = &[
     (
-    1,
-    r#"
+        1,
+        r#"
 CREATE FUNCTION boneset_now_ms() RETURNS BIGINT LANGUAGE sql VOLATILE
   AS $$ SELECT floor(extract(epoch FROM clock_timestamp()) * 1000)::bigint $$;
 CREATE TABLE blobs (
