@@ -236,15 +236,17 @@ async fn replicas_starting_together_migrate_once() {
         return;
     };
     let (a, b, c) = tokio::join!(store(&db), store(&db), store(&db));
-    let versions: Vec<i64> = sqlx::query_scalar("SELECT version FROM schema_migrations")
-        .fetch_all(a.pool())
-        .await
-        .unwrap();
-    assert_eq!(versions, vec![1]);
+    let versions: Vec<i64> =
+        sqlx::query_scalar("SELECT version FROM schema_migrations ORDER BY version")
+            .fetch_all(a.pool())
+            .await
+            .unwrap();
+    let all: Vec<i64> = super::MIGRATIONS.iter().map(|m| m.0).collect();
+    assert_eq!(versions, all, "each migration applied once");
     // A restart finds the schema current and changes nothing.
     drop((a, b, c));
     let again = store(&db).await;
-    assert_eq!(count(&again, "schema_migrations").await, 1);
+    assert_eq!(count(&again, "schema_migrations").await, all.len() as i64);
 }
 
 #[tokio::test]
