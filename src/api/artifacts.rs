@@ -424,6 +424,8 @@ pub async fn measures(
     let body = serde_json::to_vec(&doc).map_err(|_| Problem::internal())?;
     let sha = sha256_hex(&body);
     Ok(immutable(&headers, &sha, "application/json", body))
+}
+
 /// Which body `GET .../dicom` answers with, from `Accept` (PS3.18's convention first).
 fn dicom_flavour(headers: &HeaderMap) -> Result<bool, Problem> {
     let Some(accept) = headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()) else {

@@ -508,6 +508,7 @@ mod tests {
             warnings: warnings.iter().map(|c| Warning::new(c, "m")).collect(),
             confidence: 1.0,
             unmatched_line_mm: BTreeMap::new(),
+            origin: None,
         }
     }
 
