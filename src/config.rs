@@ -50,6 +50,12 @@ pub struct ServeArgs {
     /// Threads of the engine's Rayon pool [default: the number of cores].
     #[arg(long, env = "BONESET_ENGINE_THREADS")]
     pub engine_threads: Option<usize>,
+    /// How much lower than the HTTP side the engine threads are scheduled: a nice increment
+    /// (0-19) applied to each engine thread on Linux, so that polls and uploads stay fast
+    /// while reconstructions keep every core busy. 0 keeps one priority for all threads.
+    #[arg(long, env = "BONESET_ENGINE_NICE", default_value_t = 10,
+          value_parser = clap::value_parser!(i32).range(0..=19))]
+    pub engine_nice: i32,
     /// Queued jobs over all tenants; beyond it job creation answers 503.
     #[arg(long, env = "BONESET_MAX_QUEUED", default_value_t = 1000)]
     pub max_queued: u64,

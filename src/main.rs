@@ -70,6 +70,7 @@ impl ProgressSink for StderrProgress {
 }
 
 fn reconstruct(a: ReconstructArgs) -> Result<(), String> {
+    let started = Instant::now();
     let loaded = boneset_io::load_case_dir(&a.case_dir, &boneset_io::Limits::default())
         .map_err(|e| e.to_string())?;
     let mut params = Params::default().with_overrides(&loaded.parameters)?;
@@ -82,6 +83,22 @@ fn reconstruct(a: ReconstructArgs) -> Result<(), String> {
     };
     let result = boneset_engine::reconstruct(&loaded.case, &params, &sink, &CancelToken::new())
         .map_err(|e| e.to_string())?;
+    let triangles: usize = loaded
+        .case
+        .fragments
+        .iter()
+        .map(|f| f.mesh.triangles.len())
+        .sum();
+    // Reading included: the whole command's wall time and memory peak, for sizing a server.
+    eprintln!(
+        "done: {} fragments, {triangles} triangles, engine {} ms, wall {} ms, peak memory {}",
+        result.stats.fragments,
+        result.stats.elapsed_ms,
+        started.elapsed().as_millis(),
+        boneset::metrics::memory()
+            .map(|m| format!("{:.0} MiB", m.peak as f64 / (1024.0 * 1024.0)))
+            .unwrap_or_else(|| "unknown".into())
+    );
     let bytes = boneset_io::write_result(&result);
     match &a.out {
         Some(path) => std::fs::write(path, &bytes).map_err(|e| format!("{}: {e}", path.display())),

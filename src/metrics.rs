@@ -125,6 +125,13 @@ impl Metrics {
         out.push_str("# HELP boneset_jobs_running_here Jobs running in this process.\n# TYPE boneset_jobs_running_here gauge\n");
         let _ = writeln!(out, "boneset_jobs_running_here {running_here}");
 
+        if let Some(m) = memory() {
+            out.push_str("# HELP boneset_process_resident_memory_bytes Resident memory of this process now.\n# TYPE boneset_process_resident_memory_bytes gauge\n");
+            let _ = writeln!(out, "boneset_process_resident_memory_bytes {}", m.resident);
+            out.push_str("# HELP boneset_process_peak_resident_memory_bytes Peak resident memory of this process since it started (VmHWM).\n# TYPE boneset_process_peak_resident_memory_bytes gauge\n");
+            let _ = writeln!(out, "boneset_process_peak_resident_memory_bytes {}", m.peak);
+        }
+
         out.push_str("# HELP boneset_http_requests_total HTTP requests by route and status.\n# TYPE boneset_http_requests_total counter\n");
         for ((m, r, s), n) in self.requests.lock().unwrap().iter() {
             let _ = writeln!(
@@ -155,5 +162,44 @@ impl Metrics {
             let _ = writeln!(out, "boneset_webhook_attempts_total{{result=\"{r}\"}} {n}");
         }
         out
+    }
+}
+
+/// Resident memory of this process, bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Memory {
+    /// Resident now (VmRSS).
+    pub resident: u64,
+    /// Peak resident since the process started (VmHWM).
+    pub peak: u64,
+}
+
+/// This process's resident memory from `/proc/self/status` (Linux; `None` elsewhere or when
+/// the file cannot be read).
+pub fn memory() -> Option<Memory> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kib = |key: &str| -> Option<u64> {
+        let line = status.lines().find(|l| l.starts_with(key))?;
+        line[key.len()..]
+            .trim()
+            .strip_suffix("kB")?
+            .trim()
+            .parse()
+            .ok()
+    };
+    Some(Memory {
+        resident: kib("VmRSS:")? * 1024,
+        peak: kib("VmHWM:")? * 1024,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn memory_is_read_on_linux() {
+        if cfg!(target_os = "linux") {
+            let m = super::memory().expect("/proc/self/status has VmRSS and VmHWM");
+            assert!(m.resident > 0 && m.peak >= m.resident);
+        }
     }
 }

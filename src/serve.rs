@@ -62,6 +62,7 @@ pub async fn serve(args: ServeArgs) -> Result<(), String> {
     });
     let wcfg = WorkerConfig {
         concurrent_jobs: cfg.args.concurrent_jobs,
+        engine_nice: cfg.args.engine_nice,
         lease: cfg.lease(),
         max_lost_leases: cfg.args.max_lost_leases,
         poll: Duration::from_millis(cfg.args.poll_ms.max(10)),
@@ -100,7 +101,7 @@ pub async fn serve(args: ServeArgs) -> Result<(), String> {
     });
     let app = router(AppState::new(rt.clone(), cfg.clone()));
     // Tests and scripts read this line to learn the port when listening on port 0.
-    info!(addr = %local, concurrent_jobs = cfg.args.concurrent_jobs, engine_threads, "listening");
+    info!(addr = %local, concurrent_jobs = cfg.args.concurrent_jobs, engine_threads, engine_nice = cfg.args.engine_nice, "listening");
     let shutdown_rt = rt.clone();
     axum::serve(listener, app)
         .with_graceful_shutdown(async move {

@@ -39,6 +39,8 @@ use tracing::{error, info, warn, Instrument};
 pub struct WorkerConfig {
     /// Jobs running at once in this process (0: none).
     pub concurrent_jobs: usize,
+    /// Nice increment of the engine threads (see [`lower_thread_priority`]).
+    pub engine_nice: i32,
     /// Lease of a claim.
     pub lease: Duration,
     /// Leases a job may lose before it fails.
@@ -93,9 +95,13 @@ impl Runtime {
         cfg: WorkerConfig,
         engine_threads: usize,
     ) -> Result<Arc<Runtime>, String> {
+        let nice = cfg.engine_nice;
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(engine_threads.max(1))
             .thread_name(|i| format!("boneset-engine-{i}"))
+            // Each engine thread lowers its own priority as it starts, so the async runtime's
+            // threads (nice 0) win the cores whenever a request is waiting.
+            .start_handler(move |_| lower_thread_priority(nice))
             // A panic that escapes catch_unwind (it should not) is logged, not an abort.
             .panic_handler(|_| error!("panic escaped a job on the engine pool"))
             .build()
@@ -333,7 +339,14 @@ impl Runtime {
             tokio::time::sleep(Duration::from_millis(delay_ms)).await;
             match self.store.finish(job_id, attempt, outcome.clone()).await {
                 Ok(true) => {
-                    info!(status = label, "job finished");
+                    // The process's peak so far: with concurrent jobs it bounds this job's
+                    // share from above (also on /metrics as a gauge).
+                    let peak = crate::metrics::memory().map(|m| m.peak / (1024 * 1024));
+                    info!(
+                        status = label,
+                        process_peak_memory_mib = peak,
+                        "job finished"
+                    );
                     return true;
                 }
                 Ok(false) => {
@@ -451,6 +464,40 @@ impl Runtime {
             }
             Err(_) => RunEnd::Failed(Problem::internal()),
         })
+    }
+}
+
+/// Raise the nice value of the calling thread by `increment` (at most to 19), Linux only.
+///
+/// On Linux the nice value belongs to each thread (`setpriority(PRIO_PROCESS, tid)` with the
+/// thread id), so the engine pool's threads run below the async runtime's without touching
+/// the rest of the process. Raising one's own nice value needs no privilege; the change is
+/// logged once per thread when it fails. Elsewhere this does nothing.
+pub fn lower_thread_priority(increment: i32) {
+    if increment <= 0 {
+        return;
+    }
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: gettid, getpriority and setpriority only read or set the scheduling
+        // attributes of the calling thread; no memory is shared with the kernel.
+        let r = unsafe {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            // getpriority can return -1 legitimately: clear errno to tell it from an error.
+            *libc::__errno_location() = 0;
+            let now = libc::getpriority(libc::PRIO_PROCESS, tid);
+            if now == -1 && *libc::__errno_location() != 0 {
+                -1
+            } else {
+                libc::setpriority(libc::PRIO_PROCESS, tid, (now + increment).min(19))
+            }
+        };
+        if r != 0 {
+            warn!(
+                error = %std::io::Error::last_os_error(),
+                "cannot lower the engine thread's priority; requests may slow down under load"
+            );
+        }
     }
 }
 

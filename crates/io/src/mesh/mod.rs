@@ -374,18 +374,20 @@ pub(crate) fn line_text<'a>(
 
 /// Parse a decimal number token of a text format (Rust's syntax accepts `nan`/`inf`, which
 /// [`check_coord`] then rejects with a clear message).
+/// `what` names the value for the message and is only called on an error (it allocates,
+/// and a text mesh has millions of numbers).
 pub(crate) fn parse_number(
     file: &str,
     line: usize,
     tok: &str,
-    what: &str,
+    what: impl FnOnce() -> String,
 ) -> Result<f64, MeshError> {
     tok.parse::<f64>().map_err(|_| {
         MeshError::new(
             file,
             Place::Line(line),
             MeshErrorKind::Malformed,
-            format!("{what}: `{}` is not a number", shorten(tok)),
+            format!("{}: `{}` is not a number", what(), shorten(tok)),
         )
     })
 }

@@ -53,7 +53,7 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, Me
                             "a `v` line needs 3 numbers x y z".into(),
                         )
                     })?;
-                    *c = parse_number(file, ln, tok, &what())?;
+                    *c = parse_number(file, ln, tok, what)?;
                     check_coord(file, Place::Line(ln), *c, what)?;
                 }
                 // Extra values (w, or per-vertex colour) are allowed and ignored.

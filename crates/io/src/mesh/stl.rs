@@ -146,7 +146,7 @@ pub(super) fn read_ascii(file: &str, bytes: &[u8], limits: &Limits) -> Result<Me
                             "a `vertex` line needs 3 numbers".into(),
                         )
                     })?;
-                    *c = parse_number(file, ln, tok, &what())?;
+                    *c = parse_number(file, ln, tok, what)?;
                     check_coord(file, Place::Line(ln), *c, what)?;
                 }
                 corners.push(welder.index(p));
