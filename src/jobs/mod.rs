@@ -563,6 +563,8 @@ pub fn engine_problem(e: &EngineError) -> Problem {
             .with("fragment", fragment.as_str())
             .with("reason", "bad_fragment"),
         EngineError::TooFewFragments(_) => p.with("reason", "too_few_fragments"),
+        EngineError::TooManyFragments(_) => p.with("reason", "too_many_fragments"),
+        EngineError::NoMatch(_) => p.with("reason", "no_match"),
         // The engine may grow variants; they keep the generic problem.
         _ => p,
     }

@@ -31,6 +31,12 @@ pub struct PreparedFragment {
     pub line_points: Vec<Point3<f64>>,
     /// Outer-cortex normal at each of `line_points`.
     pub line_normals: Vec<nalgebra::Vector3<f64>>,
+    /// Unit direction across the break, away from the fragment, at each of `line_points`
+    /// (v = T x n_o on the oriented line).
+    pub line_conormals: Vec<nalgebra::Vector3<f64>>,
+    /// Per input fracture line, the range of its points in `line_points` and whether it is a
+    /// loop.
+    pub line_ranges: Vec<(std::ops::Range<usize>, bool)>,
     /// Index over `line_points`.
     pub line_index: PointIndex,
     /// Axis-aligned bounds of `line_points` (min, max), for cheap rejection of far queries.
@@ -112,7 +118,7 @@ pub fn select(case: &Case, params: &Params) -> Result<Selection, EngineError> {
             if case.fragments[s].role.is_none() {
                 roles[s] = Role::Shaft;
                 warnings.push(Warning::new(
-                    "role_inferred",
+                    crate::result::WarningCode::RoleInferred,
                     format!(
                         "no fragment has role `shaft`; `{}` was taken as the shaft (most elongated, \
                          {:.1}:1). Set `role` in the manifest if this is wrong",
@@ -139,7 +145,7 @@ pub fn select(case: &Case, params: &Params) -> Result<Selection, EngineError> {
             if rel < 0.08 {
                 roles[h] = Role::Head;
                 warnings.push(Warning::new(
-                    "role_inferred",
+                    crate::result::WarningCode::RoleInferred,
                     format!(
                         "no fragment has role `head`; `{}` was taken as the head (best sphere fit). \
                          Set `role` in the manifest if this is wrong",
@@ -241,6 +247,20 @@ pub fn prepare(
         .iter()
         .flat_map(|l| l.outer_normal.iter().copied())
         .collect();
+    let line_conormals = geometry_lines
+        .iter()
+        .flat_map(|l| {
+            let mut l = l.clone();
+            l.recompute_conormal();
+            l.sign_vector
+        })
+        .collect();
+    let mut line_ranges = Vec::with_capacity(geometry_lines.len());
+    let mut start = 0;
+    for l in &geometry_lines {
+        line_ranges.push((start..start + l.len(), l.closed));
+        start += l.len();
+    }
     let sample_points: Vec<Point3<f64>> = surface.samples.iter().map(|s| s.point).collect();
     let line_bounds = line_points.iter().fold(
         (
@@ -258,6 +278,8 @@ pub fn prepare(
         spaces,
         line_index: PointIndex::new(&line_points),
         line_normals,
+        line_conormals,
+        line_ranges,
         line_bounds,
         line_points,
         sample_index: PointIndex::new(&sample_points),

@@ -25,6 +25,7 @@ pub mod adjust;
 pub mod assembly;
 pub mod case;
 pub mod clinical;
+pub mod contacts;
 pub mod fracture_line;
 pub mod fragments;
 pub mod geometry;
@@ -39,9 +40,13 @@ pub mod search;
 pub mod surface;
 
 pub use case::{Case, FractureLineInput, Fragment, Mesh, Role};
-pub use params::{Orientation, Params, SearchMode, SignVector};
+pub use params::{Orientation, Params, Ranking, SearchMode, SignVector};
 pub use progress::{CancelToken, NoProgress, ProgressSink, Stage};
-pub use result::{Excluded, Reconstruction, Solution, Stats, Warning, RESULT_FORMAT};
+pub use result::{
+    Contact, Excluded, Reconstruction, Solution, Stats, Stretch, Uncertainty, Warning,
+    WarningCode, RESULT_FORMAT,
+};
+pub use surface::MeshKind;
 
 /// Why a reconstruction could not produce a result.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -52,6 +57,12 @@ pub enum EngineError {
     /// Fewer than two fragments remain after filtering by area.
     #[error("{0}")]
     TooFewFragments(String),
+    /// More fragments take part than the search handles.
+    #[error("{0}")]
+    TooManyFragments(String),
+    /// No pairwise reduction matched: nothing could be reconstructed.
+    #[error("{0}")]
+    NoMatch(String),
     /// A fragment's geometry cannot be used (for example a fracture line that collapses).
     #[error("fragment `{fragment}`: {message}")]
     BadFragment {

@@ -34,6 +34,17 @@ pub enum SignVector {
     SurfaceNormal,
 }
 
+/// How complete assemblies are ranked (section 2.7.1 and beyond).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Ranking {
+    /// By contact: mm of fracture line with a partner, weighted by how close it is. A stretch
+    /// with no partner (a lost piece, an annotation gap) costs nothing.
+    Contact,
+    /// The paper: smallest frem (Eq. 6) over every line point.
+    Frem,
+}
+
 /// All parameters of a reconstruction. Unknown keys are rejected when deserialised.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -77,8 +88,11 @@ pub struct Params {
     pub same_pose_deg: f64,
     /// Line points farther than this from any other fragment's line count as unmatched, mm.
     pub unmatched_distance: f64,
-    /// Warn when this fraction of all fracture line is unmatched in the best solution.
-    pub unmatched_warning_fraction: f64,
+    /// Warn that a piece is missing when at least this much fracture line (mm) has neither a
+    /// partner line nor another fragment's surface near it in the best solution.
+    pub incomplete_warning_mm: f64,
+    /// How complete assemblies are ranked.
+    pub ranking: Ranking,
     /// Also raise the paper's incomplete-reconstruction warning (2.7.1: the head's fitted
     /// sphere has at least twice the area of all fragments but the shaft). Off by default: on
     /// the benchmark it fired on every complete 2-fragment case and on 1 of 10 cases with a
@@ -109,7 +123,8 @@ impl Default for Params {
             same_pose_mm: 5.0,
             same_pose_deg: 10.0,
             unmatched_distance: 2.5,
-            unmatched_warning_fraction: 0.25,
+            incomplete_warning_mm: 15.0,
+            ranking: Ranking::Contact,
             sphere_warning: false,
         }
     }
@@ -128,6 +143,7 @@ impl Params {
             refine: false,
             interpenetration_pruning: false,
             sphere_warning: true,
+            ranking: Ranking::Frem,
             ..Params::default()
         }
     }
@@ -201,8 +217,8 @@ impl Params {
                 return bad(k, "must be a positive number");
             }
         }
-        if !(0.0..=1.0).contains(&self.unmatched_warning_fraction) {
-            return bad("unmatched_warning_fraction", "must be in [0, 1]");
+        if !(self.incomplete_warning_mm.is_finite() && self.incomplete_warning_mm >= 0.0) {
+            return bad("incomplete_warning_mm", "must be a non-negative number of mm");
         }
         Ok(())
     }

@@ -1,11 +1,15 @@
 //! The whole reconstruction, stage by stage: select and prepare fragments, search, refine and
 //! rank, then the warnings a surgeon needs.
 
-use crate::assembly::{frem, members_of, pose_difference, unmatched_length, Assembly, Members};
+use crate::assembly::{frem, members_of, pose_difference, total_contact, Assembly, Members};
+use crate::contacts::{contacts_out, stretches_out, summarise, ContactSummary};
 use crate::fragments::{prepare, select, PreparedFragment};
 use crate::geometry::{fit_sphere, to_rows, Rigid};
-use crate::refine::refine;
-use crate::result::{Reconstruction, Solution, Stats, Warning, RESULT_FORMAT};
+use crate::params::Ranking;
+use crate::refine::{pose_sigma, refine};
+use crate::result::{
+    Reconstruction, Solution, Stats, Uncertainty, Warning, WarningCode, RESULT_FORMAT,
+};
 use crate::search::{search, search_units, Tracker};
 use crate::{CancelToken, Case, EngineError, Params, ProgressSink, Role, Stage};
 use rayon::prelude::*;
@@ -20,9 +24,19 @@ fn final_candidates(params: &Params) -> usize {
 
 /// Iterations of the final refinement.
 const FINAL_REFINE_ITERATIONS: usize = 30;
-/// Solutions within this frem ratio of the best count as "the best solutions" for the
-/// ambiguity warning.
-const AMBIGUITY_FREM_RATIO: f64 = 1.25;
+/// Contact tolerance of the ranking score, mm (as in the search).
+const CONTACT_TAU: f64 = 2.0;
+/// Two solutions whose contact scores differ by less than this fraction of the better one
+/// are within the noise of each other (ambiguity warning, uncertainty spread).
+const NOISE_FRACTION: f64 = 0.03;
+/// A solution whose margin over the next different one is below this fraction has a low
+/// margin.
+const LOW_MARGIN: f64 = 0.01;
+/// The uncertainty bound's floor: what fracture lines at CT resolution cannot resolve.
+const UNCERTAINTY_FLOOR_MM: f64 = 1.0;
+const UNCERTAINTY_FLOOR_DEG: f64 = 2.0;
+/// The bound grows with the contacts' RMS residual by this factor.
+const UNCERTAINTY_RMS_FACTOR: f64 = 2.0;
 /// Ranked solutions closer than this (mm, degrees) on every fragment are one solution.
 const DISTINCT_MM: f64 = 1.0;
 const DISTINCT_DEG: f64 = 2.0;
@@ -38,7 +52,7 @@ pub(crate) fn run(
     let selection = select(case, params)?;
     let n = selection.included.len();
     if n > 12 {
-        return Err(EngineError::TooFewFragments(format!(
+        return Err(EngineError::TooManyFragments(format!(
             "{n} fragments take part; the search handles at most 12. Raise min_fragment_area \
              or leave small fragments out"
         )));
@@ -73,191 +87,49 @@ pub(crate) fn run(
     let found = search(&frags, params, &tracker, cancel)?;
     let after_search = tracker.done();
 
-    // Stage 3: refine the best complete assemblies over all contacts, rank by frem.
+    // Stage 3: refine the best complete assemblies over all contacts and rank them.
     let full: Members = (1 << n) - 1;
-    let mut finals: Vec<Assembly> = found
+    let finals: Vec<Assembly> = found
         .complete
         .into_iter()
         .take(final_candidates(params))
         .collect();
-    let scored: Vec<(f64, Vec<Rigid>)> = finals
-        .par_iter_mut()
-        .map(|a| {
-            if cancel.is_cancelled() {
-                return (f64::INFINITY, Vec::new());
-            }
-            let mut poses = std::mem::take(&mut a.poses);
-            if params.refine {
-                refine(
-                    &frags,
-                    &mut poses,
-                    full,
-                    reference,
-                    FINAL_REFINE_ITERATIONS,
-                    4.0,
-                );
-            }
-            tracker.step(Stage::Refine);
-            (frem(&frags, &poses, full), poses)
-        })
-        .collect();
-    if cancel.is_cancelled() {
-        return Err(EngineError::Cancelled);
-    }
+    let ranked = rank_finals(&frags, finals, full, reference, params, &tracker, cancel)?;
     tracker.finish_to(after_search + refine_units, Stage::Refine);
-    let mut ranked: Vec<(f64, Vec<Rigid>, String)> = scored
-        .into_iter()
-        .zip(finals)
-        .map(|((f, poses), a)| (f, poses, a.tree))
-        .collect();
-    ranked.sort_by(|x, y| x.0.total_cmp(&y.0).then_with(|| x.2.cmp(&y.2)));
-    // Distinct solutions only.
-    let mut distinct: Vec<(f64, Vec<Rigid>, String)> = Vec::new();
-    for r in ranked {
-        if !r.0.is_finite() {
-            continue;
-        }
-        let dup = distinct.iter().any(|d| {
-            members_of(full)
-                .all(|f| !apart(&frags, reference, f, &d.1, &r.1, DISTINCT_MM, DISTINCT_DEG))
-        });
-        if !dup {
-            distinct.push(r);
-        }
-    }
+    let distinct = distinct_solutions(&frags, ranked, full, reference);
     if distinct.is_empty() {
-        return Err(EngineError::TooFewFragments(
+        return Err(EngineError::NoMatch(
             "no pairwise reduction matched: the fracture lines share no matching interval. Check \
-             that every fragment's line follows its whole fracture, in millimetres"
+             that every fragment's line follows its fracture, in millimetres, and that each \
+             fragment's mesh is the fragment the line was drawn on"
                 .into(),
         ));
     }
 
-    // Warnings.
+    // Stage 4: what the best solutions leave open, how firmly each fragment is pinned, and the
+    // warnings that follow.
     let mut warnings = selection.warnings.clone();
     if params.sphere_warning {
         if let Some(w) = sphere_warning(&frags) {
             warnings.push(w);
         }
     }
-    let best = &distinct[0];
-    let unmatched = unmatched_length(
-        &frags,
-        &best.1,
-        full,
-        params.unmatched_distance,
-        params.r_fl,
-    );
-    let total_line: f64 = frags.iter().map(|f| f.line_length(params.r_fl)).sum();
-    let unmatched_total: f64 = unmatched.iter().map(|u| u.1).sum();
-    if total_line > 0.0 && unmatched_total / total_line > params.unmatched_warning_fraction {
-        let (worst, len) = unmatched
-            .iter()
-            .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
-            .copied()
-            .unwrap_or((0, 0.0));
-        warnings.push(Warning::new(
-            "incomplete_reconstruction",
-            format!(
-                "{:.0} % of the fracture line ({unmatched_total:.0} of {total_line:.0} mm) has no \
-                 partner on another fragment in the best solution; most of it on `{}` ({len:.0} \
-                 mm). A fragment may be missing from the upload or excluded: inspect the solutions",
-                100.0 * unmatched_total / total_line,
-                frags[worst].id
-            ),
-        ));
+    if let Some(w) = incomplete_warning(&frags, &distinct[0], params) {
+        warnings.push(w);
     }
-    let ambiguous: Vec<String> = distinct
-        .iter()
-        .skip(1)
-        .filter(|d| d.0 <= best.0 * AMBIGUITY_FREM_RATIO)
-        .flat_map(|d| {
-            members_of(full)
-                .filter(|&f| {
-                    apart(
-                        &frags,
-                        reference,
-                        f,
-                        &best.1,
-                        &d.1,
-                        params.same_pose_mm,
-                        params.same_pose_deg,
-                    )
-                })
-                .map(|f| frags[f].id.clone())
-                .collect::<Vec<_>>()
-        })
+    let uncertainties: Vec<Vec<Option<(f64, f64)>>> = (0..distinct.len().min(params.max_solutions))
+        .map(|k| uncertainty(&frags, &distinct, k, reference, full))
         .collect();
-    if !ambiguous.is_empty() {
-        let mut ids = ambiguous.clone();
-        ids.sort();
-        ids.dedup();
-        warnings.push(Warning::new(
-            "ambiguous_solution",
-            format!(
-                "solutions with nearly the same frem (within {:.0} %) disagree by more than {} mm \
-                 or {} degrees on {}: the user must look at the ranked solutions",
-                (AMBIGUITY_FREM_RATIO - 1.0) * 100.0,
-                params.same_pose_mm,
-                params.same_pose_deg,
-                ids.iter()
-                    .map(|i| format!("`{i}`"))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            ),
-        ));
+    warnings.extend(ambiguity_warning(&frags, &distinct, reference, full, params));
+    if let Some(w) = uncertain_pose_warning(&frags, &uncertainties[0], params) {
+        warnings.push(w);
     }
 
     let solutions: Vec<Solution> = distinct
         .iter()
         .take(params.max_solutions)
         .enumerate()
-        .map(|(k, (f, poses, tree))| {
-            let next_different = distinct.iter().skip(k + 1).find(|d| {
-                members_of(full).any(|g| {
-                    apart(
-                        &frags,
-                        reference,
-                        g,
-                        poses,
-                        &d.1,
-                        params.same_pose_mm,
-                        params.same_pose_deg,
-                    )
-                })
-            });
-            let confidence = match next_different {
-                Some(d) if d.0 > 0.0 => ((d.0 - f) / d.0).clamp(0.0, 1.0),
-                Some(_) => 0.0,
-                None => 1.0,
-            };
-            let mut transforms = BTreeMap::new();
-            for g in members_of(full) {
-                transforms.insert(frags[g].id.clone(), to_rows(&rel(poses, reference, g)));
-            }
-            let unmatched =
-                unmatched_length(&frags, poses, full, params.unmatched_distance, params.r_fl)
-                    .into_iter()
-                    .map(|(g, len)| (frags[g].id.clone(), (len * 10.0).round() / 10.0))
-                    .collect();
-            let mut sw = Vec::new();
-            if confidence < 0.05 && next_different.is_some() {
-                sw.push(Warning::new(
-                    "low_margin",
-                    "the next different solution has almost the same frem; compare them",
-                ));
-            }
-            Solution {
-                rank: k + 1,
-                frem: *f,
-                transforms,
-                merge_tree: tree.clone(),
-                warnings: sw,
-                confidence,
-                unmatched_line_mm: unmatched,
-                origin: None,
-            }
-        })
+        .map(|(k, _)| solution(&frags, &distinct, k, &uncertainties[k], reference, full, params))
         .collect();
 
     Ok(Reconstruction {
@@ -277,7 +149,381 @@ pub(crate) fn run(
                 crate::SearchMode::Exhaustive => "exhaustive".into(),
             },
         },
+        mesh_kinds: frags
+            .iter()
+            .map(|f| (f.id.clone(), f.surface.kind))
+            .collect(),
     })
+}
+
+/// A complete assembly after the final refinement, with what ranks it.
+struct Ranked {
+    /// Pose of every prepared fragment in the reference's frame... of the assembly.
+    poses: Vec<Rigid>,
+    /// The merge order that produced it.
+    tree: String,
+    /// Ranking score: soft contact length (mm of line with a partner, weighted by closeness);
+    /// higher is better. With `ranking: frem` it is minus the paper's frem.
+    score: f64,
+    /// The paper's frem over every point.
+    frem_all: f64,
+    /// Partners, matched frem, gaps and unexplained stretches.
+    contacts: ContactSummary,
+}
+
+/// Refine every final candidate over all its contacts and rank them, best first.
+fn rank_finals(
+    frags: &[PreparedFragment],
+    mut finals: Vec<Assembly>,
+    full: Members,
+    reference: usize,
+    params: &Params,
+    tracker: &Tracker,
+    cancel: &CancelToken,
+) -> Result<Vec<Ranked>, EngineError> {
+    let mut ranked: Vec<Ranked> = finals
+        .par_iter_mut()
+        .filter_map(|a| {
+            if cancel.is_cancelled() {
+                return None;
+            }
+            let mut poses = std::mem::take(&mut a.poses);
+            if params.refine {
+                refine(
+                    frags,
+                    &mut poses,
+                    full,
+                    reference,
+                    FINAL_REFINE_ITERATIONS,
+                    4.0,
+                );
+            }
+            tracker.step(Stage::Refine);
+            let frem_all = frem(frags, &poses, full);
+            let contacts = summarise(frags, &poses, full, params.unmatched_distance, params.r_fl);
+            let score = match params.ranking {
+                Ranking::Contact => total_contact(frags, &poses, full, CONTACT_TAU, params.r_fl),
+                Ranking::Frem => -frem_all,
+            };
+            Some(Ranked {
+                poses,
+                tree: std::mem::take(&mut a.tree),
+                score,
+                frem_all,
+                contacts,
+            })
+        })
+        .collect();
+    if cancel.is_cancelled() {
+        return Err(EngineError::Cancelled);
+    }
+    ranked.retain(|r| r.score.is_finite() && r.frem_all.is_finite());
+    ranked.sort_by(|x, y| y.score.total_cmp(&x.score).then_with(|| x.tree.cmp(&y.tree)));
+    Ok(ranked)
+}
+
+/// Ranked solutions with the near-duplicates (every fragment within DISTINCT_MM and
+/// DISTINCT_DEG of a better one) removed.
+fn distinct_solutions(
+    frags: &[PreparedFragment],
+    ranked: Vec<Ranked>,
+    full: Members,
+    reference: usize,
+) -> Vec<Ranked> {
+    let mut distinct: Vec<Ranked> = Vec::new();
+    for r in ranked {
+        let dup = distinct.iter().any(|d| {
+            members_of(full).all(|f| {
+                !apart(
+                    frags,
+                    reference,
+                    f,
+                    &d.poses,
+                    &r.poses,
+                    DISTINCT_MM,
+                    DISTINCT_DEG,
+                )
+            })
+        });
+        if !dup {
+            distinct.push(r);
+        }
+    }
+    distinct
+}
+
+/// The incomplete-reconstruction warning: stretches of line in the best solution that no
+/// other fragment explains (no partner line, no surface near), where a missing piece belongs.
+fn incomplete_warning(
+    frags: &[PreparedFragment],
+    best: &Ranked,
+    params: &Params,
+) -> Option<Warning> {
+    let total = best.contacts.unexplained_mm();
+    if total < params.incomplete_warning_mm {
+        return None;
+    }
+    let stretches = stretches_out(frags, &best.contacts);
+    let mut by_fragment: BTreeMap<&str, f64> = BTreeMap::new();
+    for s in &stretches {
+        *by_fragment.entry(s.fragment.as_str()).or_default() += s.length_mm;
+    }
+    let mut w = Warning::new(
+        WarningCode::IncompleteReconstruction,
+        format!(
+            "{total:.0} mm of fracture line has neither a partner line nor another fragment's \
+             surface near it in the best solution ({}): a piece seems to be missing from the \
+             case (lost, not segmented, or excluded by area). The other fragments are placed by \
+             their remaining contacts; check the stretches listed here",
+            by_fragment
+                .iter()
+                .map(|(id, mm)| format!("`{id}` {mm:.0} mm"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    );
+    w.stretches = stretches;
+    Some(w)
+}
+
+/// Per fragment, the bound on how far its pose in solution `k` may be off (mm, degrees):
+/// the spread among the solutions whose score lies within the noise of this one, the
+/// covariance of its contacts and the gaps across them, over a floor for what the data
+/// cannot resolve.
+fn uncertainty(
+    frags: &[PreparedFragment],
+    distinct: &[Ranked],
+    k: usize,
+    reference: usize,
+    full: Members,
+) -> Vec<Option<(f64, f64)>> {
+    let me = &distinct[k];
+    let sigma = pose_sigma(frags, &me.poses, full, reference, 1.5);
+    let rms = rms_contact(&me.contacts);
+    let mut out = vec![None; frags.len()];
+    for f in members_of(full).filter(|&f| f != reference) {
+        let (s_mm, s_deg) = sigma[f].unwrap_or((0.0, 0.0));
+        let gap = me
+            .contacts
+            .contacts
+            .iter()
+            .filter(|c| c.0 == f || c.1 == f)
+            .map(|c| c.4)
+            .fold(0.0, f64::max);
+        let lever = fragment_radius(&frags[f]);
+        let slack = UNCERTAINTY_RMS_FACTOR * rms + gap;
+        let mut mm = UNCERTAINTY_FLOOR_MM + slack + 3.0 * s_mm;
+        let mut deg = UNCERTAINTY_FLOOR_DEG + (slack / lever).atan().to_degrees() + 3.0 * s_deg;
+        for other in distinct.iter().filter(|d| within_noise(d, me)) {
+            let (d, r) = pose_difference(
+                &frags[f],
+                &rel(&me.poses, reference, f),
+                &rel(&other.poses, reference, f),
+            );
+            mm = mm.max(d);
+            deg = deg.max(r);
+        }
+        out[f] = Some((mm, deg));
+    }
+    out
+}
+
+/// Whether `other` scores within the noise of `me`: its score is at least
+/// (1 - NOISE_FRACTION) of the better one's.
+fn within_noise(other: &Ranked, me: &Ranked) -> bool {
+    let hi = other.score.max(me.score);
+    hi > 0.0 && (other.score - me.score).abs() <= NOISE_FRACTION * hi
+}
+
+/// RMS partner distance over all contacts, mm.
+fn rms_contact(c: &ContactSummary) -> f64 {
+    let (mut sq, mut w) = (0.0, 0.0);
+    for x in &c.contacts {
+        sq += x.3 * x.3 * x.2;
+        w += x.2;
+    }
+    if w > 0.0 {
+        (sq / w).sqrt()
+    } else {
+        0.0
+    }
+}
+
+/// RMS distance of a fragment's line points from their centroid, mm (the lever arm that
+/// turns a displacement at the contact into a rotation).
+fn fragment_radius(f: &PreparedFragment) -> f64 {
+    let n = f.line_points.len().max(1) as f64;
+    let c = f.line_points.iter().map(|p| p.coords).sum::<nalgebra::Vector3<f64>>() / n;
+    (f.line_points
+        .iter()
+        .map(|p| (p.coords - c).norm_squared())
+        .sum::<f64>()
+        / n)
+        .sqrt()
+        .max(5.0)
+}
+
+/// Another solution that differs by more than the clinical cut-off on some fragment and
+/// scores within the noise of the best.
+fn ambiguity_warning(
+    frags: &[PreparedFragment],
+    distinct: &[Ranked],
+    reference: usize,
+    full: Members,
+    params: &Params,
+) -> Option<Warning> {
+    let best = &distinct[0];
+    let mut ids: Vec<String> = distinct
+        .iter()
+        .skip(1)
+        .filter(|d| within_noise(d, best))
+        .flat_map(|d| {
+            members_of(full)
+                .filter(|&f| {
+                    apart(
+                        frags,
+                        reference,
+                        f,
+                        &best.poses,
+                        &d.poses,
+                        params.same_pose_mm,
+                        params.same_pose_deg,
+                    )
+                })
+                .map(|f| frags[f].id.clone())
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    if ids.is_empty() {
+        return None;
+    }
+    ids.sort();
+    ids.dedup();
+    Some(Warning::new(
+        WarningCode::AmbiguousSolution,
+        format!(
+            "another solution explains the fracture lines nearly as well (contact within {:.0} \
+             %) and places {} more than {} mm or {} degrees elsewhere: compare the ranked \
+             solutions before planning",
+            NOISE_FRACTION * 100.0,
+            ids.iter()
+                .map(|i| format!("`{i}`"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            params.same_pose_mm,
+            params.same_pose_deg,
+        ),
+    ))
+}
+
+/// Some fragment of the best solution is not pinned within the clinical cut-off.
+fn uncertain_pose_warning(
+    frags: &[PreparedFragment],
+    bounds: &[Option<(f64, f64)>],
+    params: &Params,
+) -> Option<Warning> {
+    let loose: Vec<String> = bounds
+        .iter()
+        .enumerate()
+        .filter_map(|(f, b)| {
+            let (mm, deg) = (*b)?;
+            (mm > params.same_pose_mm || deg > params.same_pose_deg)
+                .then(|| format!("`{}` ({mm:.1} mm, {deg:.1} degrees)", frags[f].id))
+        })
+        .collect();
+    (!loose.is_empty()).then(|| {
+        Warning::new(
+            WarningCode::UncertainPose,
+            format!(
+                "the contacts do not pin {} within {} mm and {} degrees: check these fragments \
+                 in the viewer",
+                loose.join(", "),
+                params.same_pose_mm,
+                params.same_pose_deg
+            ),
+        )
+    })
+}
+
+/// The result document's view of distinct solution `k`.
+fn solution(
+    frags: &[PreparedFragment],
+    distinct: &[Ranked],
+    k: usize,
+    bounds: &[Option<(f64, f64)>],
+    reference: usize,
+    full: Members,
+    params: &Params,
+) -> Solution {
+    let me = &distinct[k];
+    let next_different = distinct.iter().skip(k + 1).find(|d| {
+        members_of(full).any(|g| {
+            apart(
+                frags,
+                reference,
+                g,
+                &me.poses,
+                &d.poses,
+                params.same_pose_mm,
+                params.same_pose_deg,
+            )
+        })
+    });
+    let confidence = match next_different {
+        Some(d) if me.score > 0.0 => ((me.score - d.score) / me.score).clamp(0.0, 1.0),
+        Some(_) => 0.0,
+        None => 1.0,
+    };
+    let mut transforms = BTreeMap::new();
+    for g in members_of(full) {
+        transforms.insert(frags[g].id.clone(), to_rows(&rel(&me.poses, reference, g)));
+    }
+    let unmatched = me
+        .contacts
+        .unmatched_mm
+        .iter()
+        .map(|&(g, len)| (frags[g].id.clone(), (len * 10.0).round() / 10.0))
+        .collect();
+    let mut sw = Vec::new();
+    if next_different.is_some() && confidence < LOW_MARGIN {
+        sw.push(Warning::new(
+            WarningCode::LowMargin,
+            format!(
+                "the next different solution explains the fracture lines almost as well \
+                 (contact within {:.1} %); compare them",
+                confidence * 100.0
+            ),
+        ));
+    }
+    let uncertainty = bounds
+        .iter()
+        .enumerate()
+        .filter_map(|(f, b)| {
+            let (mm, deg) = (*b)?;
+            Some((
+                frags[f].id.clone(),
+                Uncertainty {
+                    mm: (mm * 10.0).round() / 10.0,
+                    deg: (deg * 10.0).round() / 10.0,
+                },
+            ))
+        })
+        .collect();
+    Solution {
+        rank: k + 1,
+        frem: me.contacts.frem_matched,
+        transforms,
+        merge_tree: me.tree.clone(),
+        warnings: sw,
+        confidence,
+        unmatched_line_mm: unmatched,
+        frem_all: me.frem_all,
+        contact_mm: (me.contacts.contact_mm * 10.0).round() / 10.0,
+        uncertainty,
+        contacts: contacts_out(frags, &me.contacts),
+        unexplained_line: stretches_out(frags, &me.contacts),
+        origin: None,
+    }
 }
 
 /// Whether fragment `f` lies more than `mm` or `deg` apart in two solutions, relative to the
@@ -313,7 +559,7 @@ fn sphere_warning(frags: &[PreparedFragment]) -> Option<Warning> {
         .sum();
     (expected >= 2.0 * fragments).then(|| {
         Warning::new(
-            "incomplete_reconstruction",
+            WarningCode::IncompleteReconstruction,
             format!(
                 "the head's sphere (radius {:.1} mm) has an area of {:.0} mm2, at least twice the \
                  {:.0} mm2 of all fragments but the shaft: relevant fragments may be missing and \

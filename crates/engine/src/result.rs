@@ -27,6 +27,10 @@ pub struct Reconstruction {
     pub solutions: Vec<Solution>,
     /// Figures about the run.
     pub stats: Stats,
+    /// Per fragment id, the kind of mesh detected: `shell` (closed cortical layer), `solid`
+    /// (closed, marrow filled, e.g. a threshold segmentation) or `open` (outer surface patch).
+    #[serde(default)]
+    pub mesh_kinds: BTreeMap<String, crate::MeshKind>,
 }
 
 /// A fragment that did not take part in the reconstruction.
@@ -38,23 +42,113 @@ pub struct Excluded {
     pub reason: String,
 }
 
+/// The stable, machine-readable codes of the warnings (serialised in snake_case).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WarningCode {
+    /// Fracture line is left without a partner where no other fragment is near: a piece is
+    /// missing from the case (lost, not segmented, or excluded by area). Carries the stretches.
+    IncompleteReconstruction,
+    /// Another solution, different by more than the clinical cut-off on some fragment, scores
+    /// within the noise of the best one.
+    AmbiguousSolution,
+    /// This solution barely beats the next different one.
+    LowMargin,
+    /// Some fragment's pose is not pinned within the clinical cut-off by its contacts (its
+    /// uncertainty bound exceeds 5 mm or 10 degrees).
+    UncertainPose,
+    /// A fragment's role was inferred, not given.
+    RoleInferred,
+}
+
+impl WarningCode {
+    /// The code as it appears in the result document.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            WarningCode::IncompleteReconstruction => "incomplete_reconstruction",
+            WarningCode::AmbiguousSolution => "ambiguous_solution",
+            WarningCode::LowMargin => "low_margin",
+            WarningCode::UncertainPose => "uncertain_pose",
+            WarningCode::RoleInferred => "role_inferred",
+        }
+    }
+}
+
+impl std::fmt::Display for WarningCode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl PartialEq<&str> for WarningCode {
+    fn eq(&self, other: &&str) -> bool {
+        self.as_str() == *other
+    }
+}
+
 /// A warning with a stable machine-readable code and a message for people.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Warning {
-    /// Stable code, e.g. `incomplete_reconstruction`, `ambiguous_solution`.
-    pub code: String,
+    /// Stable code.
+    pub code: WarningCode,
     /// What it means and what the user should look at.
     pub message: String,
+    /// Where on the fracture lines the warning applies (the unexplained stretches of an
+    /// incomplete reconstruction), so a front end can highlight them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub stretches: Vec<Stretch>,
 }
 
 impl Warning {
     /// A warning from a code and a message.
-    pub fn new(code: &str, message: impl Into<String>) -> Self {
+    pub fn new(code: WarningCode, message: impl Into<String>) -> Self {
         Warning {
-            code: code.to_string(),
+            code,
             message: message.into(),
+            stretches: Vec::new(),
         }
     }
+}
+
+/// A stretch of one fragment's fracture line that has no partner on any other fragment and
+/// no other fragment's surface near it in a solution: where a missing piece belongs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Stretch {
+    /// The fragment whose line it is.
+    pub fragment: String,
+    /// Which of the fragment's fracture lines (index into the manifest's `fracture_lines`).
+    pub line: usize,
+    /// Length along the line, mm.
+    pub length_mm: f64,
+    /// Its first, middle and last point, in the fragment's input (uploaded) coordinates.
+    pub start: [f64; 3],
+    /// See `start`.
+    pub middle: [f64; 3],
+    /// See `start`.
+    pub end: [f64; 3],
+}
+
+/// How far a fragment's pose may be off in a solution, relative to the reference fragment.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Uncertainty {
+    /// Bound on the mean displacement of the fragment's points, mm.
+    pub mm: f64,
+    /// Bound on its rotation, degrees.
+    pub deg: f64,
+}
+
+/// One contact between two fragments in a solution: how long it is, how well it fits and the
+/// gap across it (bone lost on either side, crushed cortex).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Contact {
+    /// The two fragment ids, in case order.
+    pub fragments: [String; 2],
+    /// Length of fracture line in contact, mm (counted on both sides, halved).
+    pub length_mm: f64,
+    /// RMS distance across the contact, mm.
+    pub rms_mm: f64,
+    /// Estimated gap between the two fracture lines across the break, mm (0 when they touch).
+    pub gap_mm: f64,
 }
 
 /// One complete reconstruction: a pose for every included fragment.
@@ -74,6 +168,22 @@ pub struct Solution {
     pub confidence: f64,
     /// Length (mm) of fracture line with no partner on another fragment, per fragment.
     pub unmatched_line_mm: BTreeMap<String, f64>,
+    /// The paper's frem (Eq. 6) over every line point, partnered or not, mm. `frem` above is
+    /// taken over the partnered points only, so a missing piece is not scored as a bad fit.
+    #[serde(default)]
+    pub frem_all: f64,
+    /// Fracture line with a partner, mm (each contact counted from both sides, halved).
+    #[serde(default)]
+    pub contact_mm: f64,
+    /// Per fragment id (all but the reference), how far its pose may be off.
+    #[serde(default)]
+    pub uncertainty: BTreeMap<String, Uncertainty>,
+    /// The contacts between fragments, with their estimated gaps.
+    #[serde(default)]
+    pub contacts: Vec<Contact>,
+    /// Stretches of fracture line that no other fragment explains (see [`Stretch`]).
+    #[serde(default)]
+    pub unexplained_line: Vec<Stretch>,
     /// Absent for the engine's own solutions; set on a surgeon's adjustment saved as a new
     /// solution of the job.
     #[serde(default, skip_serializing_if = "Option::is_none")]

@@ -23,8 +23,34 @@ const INTERIOR_MARGIN: f64 = 4.0;
 /// Grid cell for thinning surface samples, mm.
 const SAMPLE_CELL: f64 = 2.0;
 
+/// Closed-mesh faces with an opposite wall behind them within this distance belong to a
+/// cortical shell (cortex 0.75-4 mm thick), mm.
+const SHELL_WALL_MM: f64 = 4.5;
+/// A closed mesh is a shell when at least this fraction of its area has such a wall behind it;
+/// a solid (marrow filled) fragment has it only at its thin edges.
+const SHELL_PAIRED_FRACTION: f64 = 0.5;
+/// Components smaller than this fraction of the largest are not candidates for the outer
+/// cortex.
+const OUTER_MIN_AREA_FRACTION: f64 = 0.25;
+
+/// The kind of mesh a fragment came as, detected from its geometry (the client need not say).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MeshKind {
+    /// A closed cortical layer: outer and inner cortex joined by the narrow fracture surface.
+    Shell,
+    /// A closed, marrow-filled fragment (a threshold segmentation meshed by marching cubes):
+    /// its fracture face is a broad surface through the bone, meeting the outer cortex at the
+    /// fracture line.
+    Solid,
+    /// An open outer-surface patch whose boundary runs along the fracture.
+    Open,
+}
+
 /// What the engine knows about a fragment's surface.
 pub struct Surface {
+    /// The kind of mesh.
+    pub kind: MeshKind,
     /// Centroids of the outer-cortex faces (the largest smooth piece away from the line).
     pub outer_points: Vec<Point3<f64>>,
     /// Outward unit normals of those faces.
@@ -88,17 +114,6 @@ impl Surface {
                 *comp_area.entry(comp[t]).or_default() += areas[t];
             }
         }
-        // Largest piece; ties broken by the smallest component id for determinism.
-        let outer = comp_area
-            .iter()
-            .max_by(|a, b| a.1.total_cmp(b.1).then(b.0.cmp(a.0)))
-            .map(|(&c, _)| c);
-        let outer_faces: Vec<usize> = match outer {
-            Some(c) => (0..nt).filter(|&t| !near_line[t] && comp[t] == c).collect(),
-            // Everything is near the line (a tiny fragment): use all faces.
-            None => (0..nt).collect(),
-        };
-
         // Outward: a closed shell's winding is right when its signed volume is positive; an
         // open patch keeps the winding most of its area was uploaded with (meshes are written
         // outward-facing by convention, and the outer cortex alone cannot tell: a patch in the
@@ -122,6 +137,44 @@ impl Surface {
                 *n = -*n;
             }
         }
+        let kind = if !closed {
+            MeshKind::Open
+        } else if paired_fraction(&centroids, &normals, &areas) >= SHELL_PAIRED_FRACTION {
+            MeshKind::Shell
+        } else {
+            MeshKind::Solid
+        };
+
+        // The outer cortex. An open patch: its largest piece. A closed mesh: of the large
+        // pieces, the most convex one; the inner cortex of a shell faces inwards and the
+        // fracture face of a solid is a cut through the bone (flat, wavy or a ridge), while the
+        // outer cortex bulges out. Ties broken by the smallest component id (determinism).
+        let largest = comp_area.values().fold(0.0f64, |m, &a| m.max(a));
+        let mut pieces: Vec<(usize, f64)> = comp_area
+            .iter()
+            .filter(|(_, &a)| a >= OUTER_MIN_AREA_FRACTION * largest)
+            .map(|(&c, &a)| (c, a))
+            .collect();
+        pieces.sort_unstable_by_key(|p| p.0);
+        let outer = if closed {
+            let (near_line, comp) = (&near_line, &comp);
+            let faces_of = |c: usize| (0..nt).filter(move |&t| !near_line[t] && comp[t] == c);
+            pieces
+                .iter()
+                .map(|&(c, _)| (c, convexity(faces_of(c), &centroids, &normals, &areas)))
+                .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
+                .map(|(c, _)| c)
+        } else {
+            pieces
+                .iter()
+                .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
+                .map(|&(c, _)| c)
+        };
+        let outer_faces: Vec<usize> = match outer {
+            Some(c) => (0..nt).filter(|&t| !near_line[t] && comp[t] == c).collect(),
+            // Everything is near the line (a tiny fragment): use all faces.
+            None => (0..nt).collect(),
+        };
 
         let outer_points: Vec<_> = outer_faces.iter().map(|&t| centroids[t]).collect();
         let outer_normals: Vec<_> = outer_faces.iter().map(|&t| normals[t]).collect();
@@ -167,6 +220,7 @@ impl Surface {
         }
 
         Surface {
+            kind,
             outer_index: PointIndex::new(&outer_points),
             outer_points,
             outer_normals,
@@ -219,6 +273,69 @@ impl Surface {
     /// Number of mesh faces analysed (for diagnostics).
     pub fn face_count(&self) -> usize {
         self.all_points.len()
+    }
+}
+
+/// Area-weighted mean of n · (p - c) / |p - c| over the faces, c their area-weighted centroid:
+/// near 1 for a dome, about 0.5 for a tube, 0 for a flat cut, negative for a surface facing
+/// inwards.
+fn convexity(
+    faces: impl Iterator<Item = usize> + Clone,
+    centroids: &[Point3<f64>],
+    normals: &[Vector3<f64>],
+    areas: &[f64],
+) -> f64 {
+    let (mut c, mut w) = (Vector3::zeros(), 0.0);
+    for t in faces.clone() {
+        c += centroids[t].coords * areas[t];
+        w += areas[t];
+    }
+    if w <= 0.0 {
+        return f64::NEG_INFINITY;
+    }
+    let c = c / w;
+    let mut s = 0.0;
+    for t in faces {
+        let d = centroids[t].coords - c;
+        let len = d.norm();
+        if len > 1e-9 {
+            s += areas[t] * normals[t].dot(&d) / len;
+        }
+    }
+    s / w
+}
+
+/// Fraction of a closed mesh's area that has an opposite wall (a face facing the other way)
+/// straight behind it within [`SHELL_WALL_MM`]: most of it for a cortical shell, little for a
+/// solid fragment. Every face is looked at up to about 4000 (the estimate needs no more).
+fn paired_fraction(centroids: &[Point3<f64>], normals: &[Vector3<f64>], areas: &[f64]) -> f64 {
+    let index = PointIndex::new(centroids);
+    let step = (centroids.len() / 4000).max(1);
+    let (mut paired, mut total) = (0.0, 0.0);
+    for t in (0..centroids.len()).step_by(step) {
+        let (p, n) = (centroids[t], normals[t]);
+        total += areas[t];
+        // Look around the point half a wall behind, so the query stays small.
+        let probe = p - n * (SHELL_WALL_MM / 2.0);
+        let found = index
+            .within(&probe, SHELL_WALL_MM / 2.0 + 0.5)
+            .into_iter()
+            .any(|q| {
+                let off = p - centroids[q];
+                let depth = off.dot(&n);
+                normals[q].dot(&n) < -0.7
+                    && depth > 0.3
+                    && depth <= SHELL_WALL_MM
+                    && (off - n * depth).norm() < 2.0
+            });
+        if found {
+            paired += areas[t];
+        }
+    }
+    if total > 0.0 {
+        paired / total
+    } else {
+        0.0
     }
 }
 

@@ -30,10 +30,7 @@ pub struct Bound {
     pub displacement_mm: Option<f64>,
 }
 
-/// The best solution's per-fragment uncertainty bounds, read from its serialised form so this
-/// crate works before and after the engine adds them: `uncertainty` (or `uncertainties`), an
-/// object keyed by fragment id whose values carry a rotation figure (a key with `rot` or
-/// `angle`) and a displacement figure (a key with `mm`, `trans`, `disp` or `pos`). None when
+/// The best solution's per-fragment uncertainty bounds (the engine's `uncertainty`); None when
 /// the solution has none.
 pub fn bounds_of(best: &Solution) -> Option<BTreeMap<String, Bound>> {
     bounds_from_value(&serde_json::to_value(best).ok()?)
@@ -56,18 +53,18 @@ pub fn bounds_from_value(v: &serde_json::Value) -> Option<BTreeMap<String, Bound
                     .flatten()
             })
         };
-        let rotation_deg = pick(&["rot", "angle"]);
-        let displacement_mm = pick(&["disp", "trans", "pos", "_mm"]);
+        let rotation_deg = pick(&["rot", "angle", "deg"]);
+        let displacement_mm = pick(&["disp", "trans", "pos", "mm"]);
         if rotation_deg.is_some() || displacement_mm.is_some() {
             out.insert(
                 id.clone(),
                 Bound {
-                    rotation_deg,
-                    displacement_mm,
+                    rotation_deg: Some(u.deg),
+                    displacement_mm: Some(u.mm),
                 },
-            );
-        }
-    }
+            )
+        })
+        .collect();
     (!out.is_empty()).then_some(out)
 }
 

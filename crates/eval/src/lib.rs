@@ -271,7 +271,7 @@ pub fn plan(args: &EvalArgs, source_names: &[String], base: &serde_json::Value) 
         let mut sphere = base.clone();
         if let Some(o) = sphere.as_object_mut() {
             o.insert("sphere_warning".into(), serde_json::json!(true));
-            o.insert("unmatched_warning_fraction".into(), serde_json::json!(1.0));
+            o.insert("incomplete_warning_mm".into(), serde_json::json!(1e9));
         }
         for k in 0..small * 2 {
             add(
@@ -424,8 +424,9 @@ pub fn run_case(spec: &CaseSpec, bones: &[Bone]) -> CaseResult {
         return result;
     };
     for w in res.warnings.iter().chain(&best.warnings) {
-        if !result.warnings.contains(&w.code) {
-            result.warnings.push(w.code.clone());
+        let code = w.code.to_string();
+        if !result.warnings.contains(&code) {
+            result.warnings.push(code);
         }
     }
     result.bounds = conditions::bounds_of(best);
