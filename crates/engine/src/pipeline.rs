@@ -32,11 +32,13 @@ const NOISE_FRACTION: f64 = 0.03;
 /// A solution whose margin over the next different one is below this fraction has a low
 /// margin.
 const LOW_MARGIN: f64 = 0.01;
-/// The uncertainty bound's floor: what fracture lines at CT resolution cannot resolve.
-const UNCERTAINTY_FLOOR_MM: f64 = 1.0;
-const UNCERTAINTY_FLOOR_DEG: f64 = 2.0;
-/// The bound grows with the contacts' RMS residual by this factor.
-const UNCERTAINTY_RMS_FACTOR: f64 = 2.0;
+/// The uncertainty bound's floor, mm of displacement at the contacts: what fracture lines at
+/// CT resolution and 1 mm spacing cannot resolve. Turned into degrees over the fragment's own
+/// lever arm, so a small fragment gets the wider angular bound it needs.
+const UNCERTAINTY_FLOOR_MM: f64 = 1.5;
+/// RMS contact residual (mm) that annotation noise and 1 mm spacing alone produce; only the
+/// excess widens the bound.
+const UNCERTAINTY_RMS_NOISE: f64 = 1.0;
 /// Ranked solutions closer than this (mm, degrees) on every fragment are one solution.
 const DISTINCT_MM: f64 = 1.0;
 const DISTINCT_DEG: f64 = 2.0;
@@ -311,9 +313,11 @@ fn uncertainty(
             .map(|c| c.4)
             .fold(0.0, f64::max);
         let lever = fragment_radius(&frags[f]);
-        let slack = UNCERTAINTY_RMS_FACTOR * rms + gap;
+        // A contact residual above the annotation noise widens the bound like a gap does.
+        let slack = gap + (rms - UNCERTAINTY_RMS_NOISE).max(0.0);
         let mut mm = UNCERTAINTY_FLOOR_MM + slack + 3.0 * s_mm;
-        let mut deg = UNCERTAINTY_FLOOR_DEG + (slack / lever).atan().to_degrees() + 3.0 * s_deg;
+        let mut deg =
+            ((UNCERTAINTY_FLOOR_MM + slack) / lever).atan().to_degrees() + 3.0 * s_deg;
         for other in distinct.iter().filter(|d| within_noise(d, me)) {
             let (d, r) = pose_difference(
                 &frags[f],
