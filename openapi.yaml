@@ -787,6 +787,10 @@ components:
           description: The engine's ranked solutions, then the adjustments saved since (with `origin`).
           items: { $ref: '#/components/schemas/Solution' }
         stats: { type: object }
+        mesh_kinds:
+          type: object
+          description: Per fragment id, the kind of mesh detected.
+          additionalProperties: { enum: [shell, solid, open] }
     Origin:
       type: object
       description: Where a saved adjustment came from (absent on the engine's own solutions).
@@ -814,6 +818,36 @@ components:
           type: object
           additionalProperties: { type: number }
         origin: { $ref: '#/components/schemas/Origin' }
+        frem_all:
+          type: number
+          description: The paper's frem (Eq. 6) over every line point; `frem` is over the partnered points only.
+        contact_mm:
+          type: number
+          description: Fracture line with a partner, mm (each contact counted once).
+        uncertainty:
+          type: object
+          description: Per fragment id (all but the reference), a bound on how far its pose may be off.
+          additionalProperties:
+            type: object
+            required: [mm, deg]
+            properties:
+              mm: { type: number, minimum: 0 }
+              deg: { type: number, minimum: 0, maximum: 180 }
+        contacts:
+          type: array
+          description: Contacts between fragments, with the estimated gap across each (bone loss).
+          items:
+            type: object
+            required: [fragments, length_mm, rms_mm, gap_mm]
+            properties:
+              fragments: { type: array, items: { type: string }, minItems: 2, maxItems: 2 }
+              length_mm: { type: number }
+              rms_mm: { type: number }
+              gap_mm: { type: number, minimum: 0 }
+        unexplained_line:
+          type: array
+          description: Stretches of fracture line that no other fragment explains (where a missing piece belongs).
+          items: { $ref: '#/components/schemas/Stretch' }
     AdjustRequest:
       type: object
       additionalProperties: false
@@ -890,5 +924,24 @@ components:
       type: object
       required: [code, message]
       properties:
-        code: { type: string }
+        code:
+          type: string
+          description: >-
+            Stable code: `incomplete_reconstruction` (a piece is missing; `stretches` says where),
+            `ambiguous_solution`, `low_margin`, `uncertain_pose`, `role_inferred`. Clients should
+            tolerate codes added later.
         message: { type: string }
+        stretches:
+          type: array
+          items: { $ref: '#/components/schemas/Stretch' }
+    Stretch:
+      type: object
+      description: A stretch of one fragment's fracture line, in the fragment's uploaded coordinates.
+      required: [fragment, line, length_mm, start, middle, end]
+      properties:
+        fragment: { type: string }
+        line: { type: integer, minimum: 0, description: Index into the fragment's fracture_lines. }
+        length_mm: { type: number }
+        start: { type: array, items: { type: number }, minItems: 3, maxItems: 3 }
+        middle: { type: array, items: { type: number }, minItems: 3, maxItems: 3 }
+        end: { type: array, items: { type: number }, minItems: 3, maxItems: 3 }

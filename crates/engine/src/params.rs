@@ -74,6 +74,9 @@ pub struct Params {
     pub peak_reference_percentile: f64,
     /// Candidate assemblies kept per fragment subset in the subset search.
     pub subset_beam: usize,
+    /// From 6 fragments on, the subset search keeps only this many subsets of each size, the
+    /// best by contact (0: 4 per fragment).
+    pub subsets_per_size: usize,
     /// Refine each solution over all its contacts (beyond the paper).
     pub refine: bool,
     /// Reject reductions whose fragments interpenetrate (beyond the paper).
@@ -116,6 +119,7 @@ impl Default for Params {
             peak_fraction: 0.1,
             peak_reference_percentile: 0.95,
             subset_beam: 12,
+            subsets_per_size: 0,
             refine: true,
             interpenetration_pruning: true,
             interpenetration_tolerance: 0.05,
@@ -198,6 +202,9 @@ impl Params {
         }
         if !(self.peak_reference_percentile > 0.0 && self.peak_reference_percentile <= 1.0) {
             return bad("peak_reference_percentile", "must be in (0, 1]");
+        }
+        if self.subsets_per_size > 10_000 {
+            return bad("subsets_per_size", "must be at most 10000 (0: automatic)");
         }
         if !(1..=200).contains(&self.subset_beam) {
             return bad("subset_beam", "must be in 1..=200");

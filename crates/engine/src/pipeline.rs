@@ -35,7 +35,12 @@ const LOW_MARGIN: f64 = 0.01;
 /// The uncertainty bound's floor, mm of displacement at the contacts: what fracture lines at
 /// CT resolution and 1 mm spacing cannot resolve. Turned into degrees over the fragment's own
 /// lever arm, so a small fragment gets the wider angular bound it needs.
-const UNCERTAINTY_FLOOR_MM: f64 = 1.5;
+const UNCERTAINTY_FLOOR_MM: f64 = 2.0;
+/// `uncertain_pose` fires when a bound exceeds the clinical cut-off by this factor: a correct
+/// small fragment's honest bound can reach the cut-off itself.
+const UNCERTAIN_POSE_FACTOR: f64 = 1.5;
+/// Displacement bound reported for a fragment its contacts do not pin at all, mm.
+const UNPINNED_MM: f64 = 1000.0;
 /// RMS contact residual (mm) that annotation noise and 1 mm spacing alone produce; only the
 /// excess widens the bound.
 const UNCERTAINTY_RMS_NOISE: f64 = 1.0;
@@ -327,7 +332,9 @@ fn uncertainty(
             mm = mm.max(d);
             deg = deg.max(r);
         }
-        out[f] = Some((mm, deg));
+        // An unpinned fragment (singular contacts) gets the largest bound there is; JSON has
+        // no infinity.
+        out[f] = Some((mm.min(UNPINNED_MM), deg.min(180.0)));
     }
     out
 }
@@ -431,7 +438,8 @@ fn uncertain_pose_warning(
         .enumerate()
         .filter_map(|(f, b)| {
             let (mm, deg) = (*b)?;
-            (mm > params.same_pose_mm || deg > params.same_pose_deg)
+            (mm > UNCERTAIN_POSE_FACTOR * params.same_pose_mm
+                || deg > UNCERTAIN_POSE_FACTOR * params.same_pose_deg)
                 .then(|| format!("`{}` ({mm:.1} mm, {deg:.1} degrees)", frags[f].id))
         })
         .collect();
@@ -442,8 +450,8 @@ fn uncertain_pose_warning(
                 "the contacts do not pin {} within {} mm and {} degrees: check these fragments \
                  in the viewer",
                 loose.join(", "),
-                params.same_pose_mm,
-                params.same_pose_deg
+                UNCERTAIN_POSE_FACTOR * params.same_pose_mm,
+                UNCERTAIN_POSE_FACTOR * params.same_pose_deg
             ),
         )
     })
@@ -515,7 +523,12 @@ fn solution(
         .collect();
     Solution {
         rank: k + 1,
-        frem: me.contacts.frem_matched,
+        // No point with a partner at all: the paper's frem is all there is.
+        frem: if me.contacts.frem_matched.is_finite() {
+            me.contacts.frem_matched
+        } else {
+            me.frem_all
+        },
         transforms,
         merge_tree: me.tree.clone(),
         warnings: sw,

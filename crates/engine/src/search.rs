@@ -96,6 +96,18 @@ pub fn search_units(n: usize, mode: SearchMode) -> u64 {
     }
 }
 
+/// How many subsets of each size the subset search keeps: all up to 5 fragments (the search
+/// is exact over merge orders there), `subsets_per_size` (or 4n when 0) beyond.
+fn subsets_kept(n: usize, params: &Params) -> usize {
+    if n <= 5 {
+        usize::MAX
+    } else if params.subsets_per_size > 0 {
+        params.subsets_per_size
+    } else {
+        4 * n
+    }
+}
+
 /// What the search found.
 pub struct SearchOutput {
     /// Complete assemblies, best first by the mode's ranking (not yet refined).
@@ -203,10 +215,26 @@ fn search_subsets(
                 Ok((s, out))
             })
             .collect();
+        let mut level: Vec<(Members, Vec<Assembly>)> = Vec::with_capacity(built.len());
         for r in built {
             let (s, v) = r?;
-            best.insert(s, v);
+            if !v.is_empty() {
+                level.push((s, v));
+            }
         }
+        // Comminuted cases: keep only the best-connected subsets of each size (beyond the
+        // paper). A subset of fragments that really touch has far more contact than one whose
+        // members were forced together, so the correct partial assemblies survive, and the
+        // number of subsets (2^n) stops driving the time.
+        let keep = subsets_kept(n, params);
+        if (size as usize) < n && level.len() > keep {
+            level.sort_by(|x, y| {
+                let (sx, sy) = (x.1[0].score, y.1[0].score);
+                sy.total_cmp(&sx).then(x.0.cmp(&y.0))
+            });
+            level.truncate(keep);
+        }
+        best.extend(level);
     }
     Ok(SearchOutput {
         complete: best.remove(&full).unwrap_or_default(),

@@ -1,0 +1,299 @@
+//! Clinical robustness (issue 9): the engine on imperfect cases, 10 per condition, from the
+//! phantom and the real humerus meshes of `shared/data/humerus` (when present), every
+//! fragment moved by a random rigid transform:
+//! - clean (0.3 mm line noise), noisy (0.5 mm line, 0.15 mm mesh noise, 0.5 mm bone loss),
+//!   one fragment lost, a quarter of the loop not annotated on half of the fragments, 1 mm bone
+//!   loss on each side, sparse clicks every 2.5-5 mm with 0.5 mm jitter;
+//! - at least 90 % within 5 mm and 10 degrees for every condition;
+//! - on complete cases with at most 0.5 mm line noise, at most 5 % of correct results carry
+//!   `ambiguous_solution` or `low_margin`;
+//! - `incomplete_reconstruction` fires on at least 90 % of the cases with a piece lost and on
+//!   at most 5 % of the complete ones;
+//! - at least 90 % of the wrong results (any fragment beyond 5 mm or 10 degrees) carry a
+//!   warning;
+//! - the true error lies within the reported per-fragment bound for at least 90 % of fragments.
+
+mod common;
+
+use boneset_engine::{reconstruct, CancelToken, Mesh, NoProgress, Params, WarningCode};
+use boneset_synth::score::Scorer;
+use boneset_synth::{generate, MeshKind, Source, SynthCase, SynthSpec};
+use nalgebra::{Point3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn humerus_meshes() -> Vec<Mesh> {
+    let Some(shared) = common::shared() else {
+        return Vec::new();
+    };
+    ["O35_M_humerus_right.stl", "U35_F_proximal_humerus.stl"]
+        .iter()
+        .map(|f| {
+            boneset_io::read_mesh_file(&shared.join("data/humerus").join(f), &Default::default())
+                .expect("shared humerus mesh reads")
+        })
+        .collect()
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Condition {
+    Clean,
+    Noisy,
+    Lost,
+    AnnotationGaps,
+    BoneLoss,
+    SparseClicks,
+}
+
+/// A quarter of each loop left unannotated on half of the fragments (the lines become open).
+fn annotation_gaps(c: &mut SynthCase, rng: &mut ChaCha8Rng) {
+    let n = c.case.fragments.len();
+    let mut order: Vec<usize> = (0..n).collect();
+    for i in (1..n).rev() {
+        order.swap(i, rng.random_range(0..=i));
+    }
+    for &f in order.iter().take(n.div_ceil(2)) {
+        for line in &mut c.case.fragments[f].fracture_lines {
+            let m = line.points.len();
+            let cut = m / 4;
+            let start = rng.random_range(0..m);
+            line.points = (0..m - cut)
+                .map(|k| line.points[(start + cut + k) % m])
+                .collect();
+            line.closed = false;
+        }
+    }
+}
+
+/// Re-annotate every line by clicks every 2.5-5 mm along it, each off by N(0, 0.5²) mm.
+fn sparse_clicks(c: &mut SynthCase, rng: &mut ChaCha8Rng) {
+    for f in &mut c.case.fragments {
+        for line in &mut f.fracture_lines {
+            let p = &line.points;
+            let m = p.len();
+            let segs = if line.closed { m } else { m - 1 };
+            let mut out: Vec<Point3<f64>> = Vec::new();
+            let mut next = 0.0;
+            let mut walked = 0.0;
+            for k in 0..segs {
+                let (a, b) = (p[k], p[(k + 1) % m]);
+                let len = (b - a).norm();
+                while next <= walked + len {
+                    let t = if len > 0.0 { (next - walked) / len } else { 0.0 };
+                    let jitter = Vector3::from_fn(|_, _| {
+                        let u: f64 = rng.random_range(-1.0..1.0);
+                        let v: f64 = rng.random_range(-1.0..1.0);
+                        // Irwin-Hall-like bell, sd about 0.5 mm.
+                        (u + v) * 0.61
+                    });
+                    out.push(a + (b - a) * t + jitter);
+                    next += rng.random_range(2.5..5.0);
+                }
+                walked += len;
+            }
+            line.points = out;
+        }
+    }
+}
+
+fn suite(cond: Condition, count: usize) -> Vec<(String, SynthCase)> {
+    let meshes = humerus_meshes();
+    let mut out = Vec::new();
+    let mut seed = 9000 + 100 * cond as u64;
+    while out.len() < count {
+        seed += 1;
+        let k = out.len();
+        let fragments = match cond {
+            Condition::Lost => [3, 4, 5][k % 3],
+            _ => [2, 3, 4, 5][k % 4],
+        };
+        let source = match k % (meshes.len() + 1) {
+            0 => Source::Phantom,
+            i => Source::Mesh(meshes[i - 1].clone()),
+        };
+        let kind = if (k / 2) % 2 == 0 {
+            MeshKind::Shell
+        } else {
+            MeshKind::Open
+        };
+        let mut spec = SynthSpec {
+            source,
+            fragments,
+            kind,
+            line_noise: 0.3,
+            seed,
+            ..Default::default()
+        };
+        match cond {
+            Condition::Noisy => {
+                spec.line_noise = 0.5;
+                spec.mesh_noise = 0.15;
+                spec.bone_loss = 0.5;
+            }
+            Condition::Lost => spec.drop_fragment = true,
+            Condition::BoneLoss => spec.bone_loss = 1.0,
+            _ => {}
+        }
+        let Ok(mut c) = generate(&spec) else {
+            continue;
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        match cond {
+            Condition::AnnotationGaps => annotation_gaps(&mut c, &mut rng),
+            Condition::SparseClicks => sparse_clicks(&mut c, &mut rng),
+            _ => {}
+        }
+        out.push((format!("{cond:?} n={fragments} {kind:?} seed {seed}"), c));
+    }
+    out
+}
+
+#[derive(Default, Debug)]
+struct Tally {
+    cases: usize,
+    correct: usize,
+    /// Correct results of complete cases carrying ambiguous_solution or low_margin.
+    ambiguity_false_alarms: usize,
+    incomplete_fired: usize,
+    wrong: usize,
+    wrong_warned: usize,
+    fragments: usize,
+    covered: usize,
+}
+
+fn evaluate(cond: Condition, tally: &mut Tally) -> Tally {
+    let mut mine = Tally::default();
+    for (label, c) in suite(cond, 10) {
+        let res = reconstruct(&c.case, &Params::default(), &NoProgress, &CancelToken::new())
+            .unwrap_or_else(|e| panic!("{label}: {e}"));
+        let best = &res.solutions[0];
+        let score = Scorer::from_synth(&c)
+            .score(&best.transforms)
+            .expect("scores");
+        let codes: Vec<WarningCode> = res
+            .warnings
+            .iter()
+            .chain(&best.warnings)
+            .map(|w| w.code)
+            .collect();
+        let ok = score.clinically_acceptable;
+        mine.cases += 1;
+        if ok {
+            mine.correct += 1;
+            if cond != Condition::Lost
+                && codes
+                    .iter()
+                    .any(|&w| w == WarningCode::AmbiguousSolution || w == WarningCode::LowMargin)
+            {
+                mine.ambiguity_false_alarms += 1;
+            }
+        } else {
+            mine.wrong += 1;
+            if codes.iter().any(|&w| w != WarningCode::RoleInferred) {
+                mine.wrong_warned += 1;
+            }
+        }
+        if codes.contains(&WarningCode::IncompleteReconstruction) {
+            mine.incomplete_fired += 1;
+        }
+        let mut line = String::new();
+        for f in &score.fragments {
+            let Some(u) = best.uncertainty.get(&f.id) else {
+                continue;
+            };
+            mine.fragments += 1;
+            let inside = f.displacement_mm <= u.mm && f.rotation_deg <= u.deg;
+            mine.covered += inside as usize;
+            line.push_str(&format!(
+                " {}:{:.1}mm/{:.1}° (bound {:.1}/{:.1}{})",
+                f.id,
+                f.displacement_mm,
+                f.rotation_deg,
+                u.mm,
+                u.deg,
+                if inside { "" } else { " MISSED" }
+            ));
+        }
+        eprintln!(
+            "{label}: {} {line} warnings {:?}",
+            if ok { "ok " } else { "BAD" },
+            codes
+        );
+    }
+    eprintln!("{cond:?}: {mine:?}");
+    tally.cases += mine.cases;
+    tally.correct += mine.correct;
+    tally.ambiguity_false_alarms += mine.ambiguity_false_alarms;
+    tally.wrong += mine.wrong;
+    tally.wrong_warned += mine.wrong_warned;
+    tally.fragments += mine.fragments;
+    tally.covered += mine.covered;
+    mine
+}
+
+#[test]
+fn imperfect_cases_are_reconstructed_and_their_warnings_are_calibrated() {
+    let mut all = Tally::default();
+    let mut complete_low_noise_correct = 0;
+    let mut complete_low_noise_alarms = 0;
+    let mut complete_incomplete_fired = 0;
+    let mut complete_cases = 0;
+    let mut failures = Vec::new();
+    for cond in [
+        Condition::Clean,
+        Condition::Noisy,
+        Condition::Lost,
+        Condition::AnnotationGaps,
+        Condition::BoneLoss,
+        Condition::SparseClicks,
+    ] {
+        let t = evaluate(cond, &mut all);
+        if (t.correct as f64) < 0.9 * t.cases as f64 {
+            failures.push(format!("{cond:?}: {}/{} within the cut-off", t.correct, t.cases));
+        }
+        match cond {
+            Condition::Lost => {
+                if (t.incomplete_fired as f64) < 0.9 * t.cases as f64 {
+                    failures.push(format!(
+                        "incomplete_reconstruction fired on {}/{} cases with a piece lost",
+                        t.incomplete_fired, t.cases
+                    ));
+                }
+            }
+            _ => {
+                complete_cases += t.cases;
+                complete_incomplete_fired += t.incomplete_fired;
+                if matches!(cond, Condition::Clean | Condition::Noisy) {
+                    complete_low_noise_correct += t.correct;
+                    complete_low_noise_alarms += t.ambiguity_false_alarms;
+                }
+            }
+        }
+    }
+    eprintln!("all conditions: {all:?}");
+    if complete_low_noise_alarms as f64 > 0.05 * complete_low_noise_correct as f64 {
+        failures.push(format!(
+            "ambiguous_solution/low_margin on {complete_low_noise_alarms} of \
+             {complete_low_noise_correct} correct complete results (at most 5 %)"
+        ));
+    }
+    if complete_incomplete_fired as f64 > 0.05 * complete_cases as f64 {
+        failures.push(format!(
+            "incomplete_reconstruction on {complete_incomplete_fired} of {complete_cases} \
+             complete cases (at most 5 %)"
+        ));
+    }
+    if all.wrong > 0 && (all.wrong_warned as f64) < 0.9 * all.wrong as f64 {
+        failures.push(format!(
+            "only {} of {} wrong results carry a warning",
+            all.wrong_warned, all.wrong
+        ));
+    }
+    if (all.covered as f64) < 0.9 * all.fragments as f64 {
+        failures.push(format!(
+            "the bound holds the true error for {} of {} fragments (at least 90 %)",
+            all.covered, all.fragments
+        ));
+    }
+    assert!(failures.is_empty(), "{}", failures.join("; "));
+}
