@@ -225,7 +225,10 @@ impl Params {
             }
         }
         if !(self.incomplete_warning_mm.is_finite() && self.incomplete_warning_mm >= 0.0) {
-            return bad("incomplete_warning_mm", "must be a non-negative number of mm");
+            return bad(
+                "incomplete_warning_mm",
+                "must be a non-negative number of mm",
+            );
         }
         Ok(())
     }

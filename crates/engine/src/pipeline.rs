@@ -127,7 +127,9 @@ pub(crate) fn run(
     let uncertainties: Vec<Vec<Option<(f64, f64)>>> = (0..distinct.len().min(params.max_solutions))
         .map(|k| uncertainty(&frags, &distinct, k, reference, full))
         .collect();
-    warnings.extend(ambiguity_warning(&frags, &distinct, reference, full, params));
+    warnings.extend(ambiguity_warning(
+        &frags, &distinct, reference, full, params,
+    ));
     if let Some(w) = uncertain_pose_warning(&frags, &uncertainties[0], params) {
         warnings.push(w);
     }
@@ -136,7 +138,17 @@ pub(crate) fn run(
         .iter()
         .take(params.max_solutions)
         .enumerate()
-        .map(|(k, _)| solution(&frags, &distinct, k, &uncertainties[k], reference, full, params))
+        .map(|(k, _)| {
+            solution(
+                &frags,
+                &distinct,
+                k,
+                &uncertainties[k],
+                reference,
+                full,
+                params,
+            )
+        })
         .collect();
 
     Ok(Reconstruction {
@@ -225,7 +237,11 @@ fn rank_finals(
         return Err(EngineError::Cancelled);
     }
     ranked.retain(|r| r.score.is_finite() && r.frem_all.is_finite());
-    ranked.sort_by(|x, y| y.score.total_cmp(&x.score).then_with(|| x.tree.cmp(&y.tree)));
+    ranked.sort_by(|x, y| {
+        y.score
+            .total_cmp(&x.score)
+            .then_with(|| x.tree.cmp(&y.tree))
+    });
     Ok(ranked)
 }
 
@@ -321,8 +337,7 @@ fn uncertainty(
         // A contact residual above the annotation noise widens the bound like a gap does.
         let slack = gap + (rms - UNCERTAINTY_RMS_NOISE).max(0.0);
         let mut mm = UNCERTAINTY_FLOOR_MM + slack + 3.0 * s_mm;
-        let mut deg =
-            ((UNCERTAINTY_FLOOR_MM + slack) / lever).atan().to_degrees() + 3.0 * s_deg;
+        let mut deg = ((UNCERTAINTY_FLOOR_MM + slack) / lever).atan().to_degrees() + 3.0 * s_deg;
         for other in distinct.iter().filter(|d| within_noise(d, me)) {
             let (d, r) = pose_difference(
                 &frags[f],
@@ -364,7 +379,12 @@ fn rms_contact(c: &ContactSummary) -> f64 {
 /// turns a displacement at the contact into a rotation).
 fn fragment_radius(f: &PreparedFragment) -> f64 {
     let n = f.line_points.len().max(1) as f64;
-    let c = f.line_points.iter().map(|p| p.coords).sum::<nalgebra::Vector3<f64>>() / n;
+    let c = f
+        .line_points
+        .iter()
+        .map(|p| p.coords)
+        .sum::<nalgebra::Vector3<f64>>()
+        / n;
     (f.line_points
         .iter()
         .map(|p| (p.coords - c).norm_squared())

@@ -141,8 +141,9 @@ pub fn pose_sigma(
         return out;
     }
     let c = centroid(frags, poses, members);
-    let Normal { mut h, sq, used, .. } =
-        normal_equations(frags, poses, members, &slot, dim, &c, trim);
+    let Normal {
+        mut h, sq, used, ..
+    } = normal_equations(frags, poses, members, &slot, dim, &c, trim);
     // Per coordinate variance of a correspondence; neighbouring line points (1 mm apart) are
     // not independent, so the effective count is a fifth of the points.
     let sigma2 = sq / (3.0 * used.max(1) as f64) * CORRELATION;
@@ -158,7 +159,9 @@ pub fn pose_sigma(
     };
     for (k, &f) in free.iter().enumerate() {
         let block = inv.fixed_view::<6, 6>(6 * k, 6 * k).into_owned() * sigma2;
-        let rot = (block[(0, 0)] + block[(1, 1)] + block[(2, 2)]).max(0.0).sqrt();
+        let rot = (block[(0, 0)] + block[(1, 1)] + block[(2, 2)])
+            .max(0.0)
+            .sqrt();
         let pts = &frags[f].line_points;
         let step = (pts.len() / 24).max(1);
         let mut var = 0.0;
@@ -217,12 +220,8 @@ pub fn refine_locked(
     for it in 0..iterations {
         let c = centroid(frags, poses, members);
         let trim = trim_distance(it, start_trim);
-        let Normal {
-            mut h,
-            g,
-            sq,
-            used,
-        } = normal_equations(frags, poses, members, &slot, dim, &c, trim);
+        let Normal { mut h, g, sq, used } =
+            normal_equations(frags, poses, members, &slot, dim, &c, trim);
         last = ((sq / used.max(1) as f64).sqrt(), used);
         if used < 6 {
             break;

@@ -79,7 +79,11 @@ fn sparse_clicks(c: &mut SynthCase, rng: &mut ChaCha8Rng) {
                 let (a, b) = (p[k], p[(k + 1) % m]);
                 let len = (b - a).norm();
                 while next <= walked + len {
-                    let t = if len > 0.0 { (next - walked) / len } else { 0.0 };
+                    let t = if len > 0.0 {
+                        (next - walked) / len
+                    } else {
+                        0.0
+                    };
                     let jitter = Vector3::from_fn(|_, _| {
                         let u: f64 = rng.random_range(-1.0..1.0);
                         let v: f64 = rng.random_range(-1.0..1.0);
@@ -164,8 +168,13 @@ struct Tally {
 fn evaluate(cond: Condition, tally: &mut Tally) -> Tally {
     let mut mine = Tally::default();
     for (label, c) in suite(cond, 10) {
-        let res = reconstruct(&c.case, &Params::default(), &NoProgress, &CancelToken::new())
-            .unwrap_or_else(|e| panic!("{label}: {e}"));
+        let res = reconstruct(
+            &c.case,
+            &Params::default(),
+            &NoProgress,
+            &CancelToken::new(),
+        )
+        .unwrap_or_else(|e| panic!("{label}: {e}"));
         let best = &res.solutions[0];
         let score = Scorer::from_synth(&c)
             .score(&best.transforms)
@@ -249,7 +258,10 @@ fn imperfect_cases_are_reconstructed_and_their_warnings_are_calibrated() {
     ] {
         let t = evaluate(cond, &mut all);
         if (t.correct as f64) < 0.9 * t.cases as f64 {
-            failures.push(format!("{cond:?}: {}/{} within the cut-off", t.correct, t.cases));
+            failures.push(format!(
+                "{cond:?}: {}/{} within the cut-off",
+                t.correct, t.cases
+            ));
         }
         match cond {
             Condition::Lost => {
