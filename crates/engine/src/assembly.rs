@@ -167,6 +167,38 @@ pub fn total_contact(
     s * r_fl
 }
 
+/// As [`total_contact`], each point also weighted by how well the contact is oriented: the
+/// outer normals of the two sides agree (the cortex continues across the break) and their
+/// conormals oppose (each side points away from its own fragment, across the break). A
+/// fragment turned about its line or folded onto its neighbour can keep the line contact
+/// but not both of these, so the final ranking uses this score.
+pub fn oriented_contact(
+    frags: &[PreparedFragment],
+    poses: &[Rigid],
+    members: Members,
+    tau: f64,
+    r_fl: f64,
+) -> f64 {
+    let mut s = 0.0;
+    for f in members_of(members) {
+        let others = members & !(1 << f);
+        for (i, p) in frags[f].line_points.iter().enumerate() {
+            if let Some((g, k, _, d)) =
+                nearest_line_point_index(frags, poses, others, &(poses[f] * p), tau)
+            {
+                if normals_agree(frags, poses, f, i, g, k) {
+                    let n = (poses[f] * frags[f].line_normals[i])
+                        .dot(&(poses[g] * frags[g].line_normals[k]));
+                    let v = (poses[f] * frags[f].line_conormals[i])
+                        .dot(&(poses[g] * frags[g].line_conormals[k]));
+                    s += soft(d, tau) * n.max(0.0) * (-v).max(0.0);
+                }
+            }
+        }
+    }
+    s * r_fl
+}
+
 /// frem (Eq. 6): mean distance from every line point of every member to the nearest line point
 /// of any other member, mm.
 pub fn frem(frags: &[PreparedFragment], poses: &[Rigid], members: Members) -> f64 {

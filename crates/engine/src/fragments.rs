@@ -183,41 +183,46 @@ pub fn prepare(
     obb_area: f64,
     params: &Params,
 ) -> Result<PreparedFragment, EngineError> {
+    // Lines too short to hold a matching interval (several short lines per fragment, open
+    // pieces of an annotation with gaps) still count for contacts and refinement below; only
+    // the matchable ones get a scale space. A fragment needs at least one.
+    let min_len = params.min_interval + 1;
     let mut resampled = Vec::new();
-    for (k, input) in fragment.fracture_lines.iter().enumerate() {
+    let mut barrier: Vec<Point3<f64>> = Vec::new();
+    let mut longest = 0usize;
+    for input in &fragment.fracture_lines {
         let raw = dedup(&input.points, input.closed);
         let pts = resample(
             &smooth(&raw, input.closed, params.line_smoothing),
             input.closed,
             params.r_fl,
         );
-        let min_len = 2 * params.min_interval.max(5);
-        if pts.len() < min_len {
-            return Err(EngineError::BadFragment {
-                fragment: fragment.id.clone(),
-                message: format!(
-                    "fracture line {k} is {:.1} mm long after resampling at r_fl = {} mm; at least \
-                     {} mm are needed to match it. Check the line's units and that it follows the \
-                     whole fracture",
-                    pts.len() as f64 * params.r_fl,
-                    params.r_fl,
-                    min_len as f64 * params.r_fl
-                ),
-            });
+        longest = longest.max(pts.len());
+        barrier.extend_from_slice(&pts);
+        if pts.len() >= min_len {
+            resampled.push((pts, input.closed));
         }
-        resampled.push((pts, input.closed));
     }
-    if resampled.is_empty() {
+    if fragment.fracture_lines.is_empty() {
         return Err(EngineError::BadFragment {
             fragment: fragment.id.clone(),
             message: "the fragment has no fracture line".into(),
         });
     }
-    let all: Vec<Point3<f64>> = resampled
-        .iter()
-        .flat_map(|(p, _)| p.iter().copied())
-        .collect();
-    let surface = Surface::new(&fragment.mesh, &all);
+    if resampled.is_empty() {
+        return Err(EngineError::BadFragment {
+            fragment: fragment.id.clone(),
+            message: format!(
+                "its longest fracture line is {:.1} mm long after resampling at r_fl = {} mm; \
+                 at least {} mm are needed to match it. Check the lines' units and that they \
+                 follow the fracture",
+                longest as f64 * params.r_fl,
+                params.r_fl,
+                min_len as f64 * params.r_fl
+            ),
+        });
+    }
+    let surface = Surface::new(&fragment.mesh, &barrier);
     let lines: Vec<FractureLine> = resampled
         .into_iter()
         .map(|(pts, closed)| orient(pts, closed, &surface, params))

@@ -1,7 +1,7 @@
 //! The whole reconstruction, stage by stage: select and prepare fragments, search, refine and
 //! rank, then the warnings a surgeon needs.
 
-use crate::assembly::{frem, members_of, pose_difference, total_contact, Assembly, Members};
+use crate::assembly::{frem, members_of, oriented_contact, pose_difference, Assembly, Members};
 use crate::contacts::{contacts_out, stretches_out, summarise, ContactSummary};
 use crate::fragments::{prepare, select, PreparedFragment};
 use crate::geometry::{fit_sphere, to_rows, Rigid};
@@ -221,7 +221,7 @@ fn rank_finals(
             let frem_all = frem(frags, &poses, full);
             let contacts = summarise(frags, &poses, full, params.unmatched_distance, params.r_fl);
             let score = match params.ranking {
-                Ranking::Contact => total_contact(frags, &poses, full, CONTACT_TAU, params.r_fl),
+                Ranking::Contact => oriented_contact(frags, &poses, full, CONTACT_TAU, params.r_fl),
                 Ranking::Frem => -frem_all,
             };
             Some(Ranked {
