@@ -250,7 +250,7 @@ pub fn adjust(
     let mut warnings = Vec::new();
     if confidence < 0.05 && different.is_some() {
         warnings.push(Warning::new(
-            "low_margin",
+            crate::result::WarningCode::LowMargin,
             "an existing solution that places some fragment elsewhere has almost the same frem \
              or a smaller one; compare them",
         ));
@@ -276,6 +276,13 @@ pub fn adjust(
             .into_iter()
             .collect(),
     };
+    let summary = crate::contacts::summarise(
+        &frags,
+        &rel,
+        full,
+        params.unmatched_distance,
+        params.r_fl,
+    );
     Ok(Adjustment {
         solution: Solution {
             rank: next_rank,
@@ -286,6 +293,12 @@ pub fn adjust(
             confidence,
             unmatched_line_mm,
             origin: Some(origin),
+            frem_all: crate::assembly::frem(&frags, &rel, full),
+            contact_mm: (summary.contact_mm * 10.0).round() / 10.0,
+            // The adjustment's own per-fragment uncertainty is in `Adjustment::uncertainty`.
+            uncertainty: Default::default(),
+            contacts: crate::contacts::contacts_out(&frags, &summary),
+            unexplained_line: crate::contacts::stretches_out(&frags, &summary),
         },
         contacts,
         uncertainty,
