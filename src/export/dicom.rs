@@ -128,7 +128,7 @@ pub fn series_description(solution: &Solution, result_warnings: &[Warning]) -> S
     let mut codes: Vec<&str> = Vec::new();
     for w in result_warnings.iter().chain(&solution.warnings) {
         if !codes.contains(&w.code.as_str()) {
-            codes.push(&w.code);
+            codes.push(w.code.as_str());
         }
     }
     let head = format!(
@@ -500,16 +500,21 @@ mod tests {
     use std::collections::BTreeMap;
 
     fn solution(warnings: &[&str]) -> Solution {
-        Solution {
-            rank: 1,
-            frem: 0.4242,
-            transforms: BTreeMap::new(),
-            merge_tree: String::new(),
-            warnings: warnings.iter().map(|c| Warning::new(c, "m")).collect(),
-            confidence: 1.0,
-            unmatched_line_mm: BTreeMap::new(),
-            origin: None,
-        }
+        // Through JSON, as a stored result is read: the fields a test does not care about
+        // take their defaults.
+        serde_json::from_value(serde_json::json!({
+            "rank": 1,
+            "frem": 0.4242,
+            "transforms": BTreeMap::<String, [[f64; 4]; 4]>::new(),
+            "merge_tree": "",
+            "warnings": warnings
+                .iter()
+                .map(|c| serde_json::json!({"code": c, "message": "m"}))
+                .collect::<Vec<_>>(),
+            "confidence": 1.0,
+            "unmatched_line_mm": {},
+        }))
+        .expect("a solution")
     }
 
     #[test]
@@ -536,7 +541,10 @@ mod tests {
             "low_margin",
             "role_inferred",
         ]);
-        let d = series_description(&many, &[Warning::new("low_margin", "x")]);
+        let d = series_description(
+            &many,
+            &[Warning::new(boneset_engine::WarningCode::LowMargin, "x")],
+        );
         assert!(d.len() <= 64, "{d}");
         assert!(d.contains("low_margin") && d.contains('+'), "{d}");
     }
