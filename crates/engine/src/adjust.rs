@@ -276,13 +276,8 @@ pub fn adjust(
             .into_iter()
             .collect(),
     };
-    let summary = crate::contacts::summarise(
-        &frags,
-        &rel,
-        full,
-        params.unmatched_distance,
-        params.r_fl,
-    );
+    let summary =
+        crate::contacts::summarise(&frags, &rel, full, params.unmatched_distance, params.r_fl);
     Ok(Adjustment {
         solution: Solution {
             rank: next_rank,

@@ -59,12 +59,12 @@ pub fn bounds_from_value(v: &serde_json::Value) -> Option<BTreeMap<String, Bound
             out.insert(
                 id.clone(),
                 Bound {
-                    rotation_deg: Some(u.deg),
-                    displacement_mm: Some(u.mm),
+                    rotation_deg,
+                    displacement_mm,
                 },
-            )
-        })
-        .collect();
+            );
+        }
+    }
     (!out.is_empty()).then_some(out)
 }
 
