@@ -336,6 +336,7 @@ fn result_document_round_trip() {
         warnings: vec![],
         solutions: vec![],
         stats: Stats::default(),
+        mesh_kinds: Default::default(),
     };
     let bytes = write_result(&r);
     assert_eq!(read_result(&bytes).unwrap(), r);
