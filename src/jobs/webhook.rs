@@ -6,12 +6,13 @@
 
 use super::Runtime;
 use crate::store::Delivery;
+use futures_util::StreamExt;
 use hmac::{Hmac, Mac};
 use sha2::Sha256;
 use std::net::{IpAddr, SocketAddr};
 use std::sync::Arc;
 use std::time::Duration;
-use tracing::{info, warn};
+use tracing::{info, warn, Instrument};
 
 /// Webhook settings.
 #[derive(Debug, Clone)]
@@ -49,6 +50,8 @@ pub fn is_public(ip: IpAddr) -> bool {
                 || v4.is_documentation()
                 || o[0] == 0
                 || (o[0] == 100 && (64..128).contains(&o[1]))
+                // IETF protocol assignments (192.0.0.0/24: DS-Lite, NAT64 discovery, ...).
+                || (o[0] == 192 && o[1] == 0 && o[2] == 0)
                 || (o[0] == 198 && (o[1] == 18 || o[1] == 19))
                 || o[0] >= 240)
         }
@@ -62,7 +65,12 @@ pub fn is_public(ip: IpAddr) -> bool {
                 || v6.is_multicast()
                 || (s[0] & 0xfe00) == 0xfc00
                 || (s[0] & 0xffc0) == 0xfe80
-                || (s[0] == 0x2001 && s[1] == 0x0db8))
+                || (s[0] == 0x2001 && s[1] == 0x0db8)
+                // NAT64 (64:ff9b::/96 and the local-use 64:ff9b:1::/48) and 6to4 (2002::/16)
+                // carry an IPv4 address a gateway would reach, private ones included.
+                || (s[0] == 0x0064 && s[1] == 0xff9b && s[2..6] == [0, 0, 0, 0])
+                || (s[0] == 0x0064 && s[1] == 0xff9b && s[2] == 1)
+                || s[0] == 0x2002)
         }
     }
 }
@@ -165,57 +173,71 @@ async fn deliver(d: &Delivery, allow_private: bool) -> Result<(), Failure> {
     }
 }
 
-/// Send due deliveries until shutdown.
+/// Deliveries read at once.
+const BATCH: usize = 16;
+/// Deliveries of a batch in flight at once: a slow target (up to the 10 s timeout) holds up
+/// one slot, not the whole queue.
+const IN_FLIGHT: usize = 8;
+
+/// Attempt one delivery and record the outcome (retry time, or given up).
+async fn attempt(rt: &Runtime, d: &Delivery) {
+    let cfg = &rt.cfg.webhooks;
+    let (delivered, retry_at, result) = match deliver(d, cfg.allow_private).await {
+        Ok(()) => {
+            info!("webhook delivered");
+            (true, None, "delivered")
+        }
+        Err(Failure::Permanent(why)) => {
+            warn!(reason = %why, "webhook refused; giving up");
+            (false, None, "gave_up")
+        }
+        Err(Failure::Retry(why)) if d.attempts + 1 >= cfg.max_attempts => {
+            warn!(reason = %why, "webhook failed; giving up after the last attempt");
+            (false, None, "gave_up")
+        }
+        Err(Failure::Retry(why)) => {
+            let shift = d.attempts.clamp(0, 20) as u32;
+            let delay = cfg
+                .backoff
+                .saturating_mul(1 << shift)
+                .min(Duration::from_secs(3600));
+            warn!(reason = %why, retry_in_ms = delay.as_millis() as u64, "webhook failed; will retry");
+            (
+                false,
+                Some(crate::util::now_ms() + delay.as_millis() as i64),
+                "retry",
+            )
+        }
+    };
+    rt.metrics.observe_webhook(result);
+    if let Err(e) = rt
+        .store
+        .delivery_attempted(&d.id, delivered, retry_at)
+        .await
+    {
+        warn!(error = %e, "recording the webhook attempt failed");
+    }
+}
+
+/// Send due deliveries until shutdown, up to [`IN_FLIGHT`] at once.
 pub async fn sender(rt: Arc<Runtime>) {
     loop {
-        let due = match rt.store.due_deliveries(16).await {
+        let due = match rt.store.due_deliveries(BATCH as i64).await {
             Ok(d) => d,
             Err(e) => {
                 warn!(error = %e, "reading webhook deliveries failed");
                 Vec::new()
             }
         };
-        for d in &due {
-            let cfg = &rt.cfg.webhooks;
-            let span = tracing::info_span!("webhook", job_id = %d.job.id, delivery_id = %d.id, attempt = d.attempts + 1);
-            let _e = span.enter();
-            let (delivered, retry_at, result) = match deliver(d, cfg.allow_private).await {
-                Ok(()) => {
-                    info!("webhook delivered");
-                    (true, None, "delivered")
-                }
-                Err(Failure::Permanent(why)) => {
-                    warn!(reason = %why, "webhook refused; giving up");
-                    (false, None, "gave_up")
-                }
-                Err(Failure::Retry(why)) if d.attempts + 1 >= cfg.max_attempts => {
-                    warn!(reason = %why, "webhook failed; giving up after the last attempt");
-                    (false, None, "gave_up")
-                }
-                Err(Failure::Retry(why)) => {
-                    let shift = d.attempts.clamp(0, 20) as u32;
-                    let delay = cfg
-                        .backoff
-                        .saturating_mul(1 << shift)
-                        .min(Duration::from_secs(3600));
-                    warn!(reason = %why, retry_in_ms = delay.as_millis() as u64, "webhook failed; will retry");
-                    (
-                        false,
-                        Some(crate::util::now_ms() + delay.as_millis() as i64),
-                        "retry",
-                    )
-                }
-            };
-            rt.metrics.observe_webhook(result);
-            if let Err(e) = rt
-                .store
-                .delivery_attempted(&d.id, delivered, retry_at)
-                .await
-            {
-                warn!(error = %e, "recording the webhook attempt failed");
-            }
-        }
-        if due.len() == 16 {
+        let full = due.len() == BATCH;
+        futures_util::stream::iter(due)
+            .for_each_concurrent(IN_FLIGHT, |d| {
+                let span = tracing::info_span!("webhook", job_id = %d.job.id, delivery_id = %d.id, attempt = d.attempts + 1);
+                let rt = &rt;
+                async move { attempt(rt, &d).await }.instrument(span)
+            })
+            .await;
+        if full {
             continue;
         }
         tokio::select! {
@@ -252,10 +274,23 @@ mod tests {
             "::ffff:10.0.0.1",
             "100.64.0.1",
             "0.0.0.0",
+            "192.0.0.1",
+            "192.0.0.170",
+            "64:ff9b::a00:1",
+            "64:ff9b::7f00:1",
+            "64:ff9b:1::a00:1",
+            "2002:a00:1::1",
+            "2002:7f00:1::",
         ] {
             assert!(!is_public(a.parse().unwrap()), "{a}");
         }
-        for a in ["93.184.216.34", "2606:4700::1111"] {
+        for a in [
+            "93.184.216.34",
+            "2606:4700::1111",
+            "192.0.1.1",
+            "64:ff9c::1",
+            "2001:4860::8888",
+        ] {
             assert!(is_public(a.parse().unwrap()), "{a}");
         }
     }
@@ -268,5 +303,9 @@ mod tests {
         assert!(check_url("http://127.0.0.1:9/x", false).is_err());
         assert!(check_url("http://[::1]:9/x", false).is_err());
         assert!(check_url("http://127.0.0.1:9/x", true).is_ok());
+        // Ranges that reach private IPv4 through a translator, and IETF-reserved ones.
+        assert!(check_url("http://[64:ff9b::a9fe:a9fe]/x", false).is_err());
+        assert!(check_url("http://[2002:c0a8:101::1]/x", false).is_err());
+        assert!(check_url("http://192.0.0.8/x", false).is_err());
     }
 }
