@@ -1,5 +1,6 @@
-//! Geometry shared by every stage: rigid transforms, Horn's absolute orientation, oriented
-//! bounding boxes, sphere fits, vertex normals and a point index for nearest-neighbour search.
+//! Geometry shared by every stage: rigid transforms (with the result document's 4x4 rows and
+//! the rotation angle), Horn's absolute orientation and its RMSE, oriented bounding boxes,
+//! sphere fits, triangle normals, and a point index for nearest-neighbour and radius queries.
 
 use kiddo::immutable::float::kdtree::ImmutableKdTree;
 use kiddo::SquaredEuclidean;
