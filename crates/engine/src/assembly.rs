@@ -151,20 +151,7 @@ pub fn total_contact(
     tau: f64,
     r_fl: f64,
 ) -> f64 {
-    let mut s = 0.0;
-    for f in members_of(members) {
-        let others = members & !(1 << f);
-        for (i, p) in frags[f].line_points.iter().enumerate() {
-            if let Some((g, k, _, d)) =
-                nearest_line_point_index(frags, poses, others, &(poses[f] * p), tau)
-            {
-                if normals_agree(frags, poses, f, i, g, k) {
-                    s += soft(d, tau);
-                }
-            }
-        }
-    }
-    s * r_fl
+    contact_sum(frags, poses, members, tau, r_fl, |_, _, _, _| 1.0)
 }
 
 /// As [`total_contact`], each point also weighted by how well the contact is oriented: the
@@ -179,6 +166,24 @@ pub fn oriented_contact(
     tau: f64,
     r_fl: f64,
 ) -> f64 {
+    contact_sum(frags, poses, members, tau, r_fl, |f, i, g, k| {
+        let n = (poses[f] * frags[f].line_normals[i]).dot(&(poses[g] * frags[g].line_normals[k]));
+        let v =
+            (poses[f] * frags[f].line_conormals[i]).dot(&(poses[g] * frags[g].line_conormals[k]));
+        n.max(0.0) * (-v).max(0.0)
+    })
+}
+
+/// Soft contact of every member's line points with their nearest partner (normals agreeing),
+/// each times `weight(f, i, g, k)` for point i of f and its partner k of g, times r_fl.
+fn contact_sum(
+    frags: &[PreparedFragment],
+    poses: &[Rigid],
+    members: Members,
+    tau: f64,
+    r_fl: f64,
+    weight: impl Fn(usize, usize, usize, usize) -> f64,
+) -> f64 {
     let mut s = 0.0;
     for f in members_of(members) {
         let others = members & !(1 << f);
@@ -187,11 +192,7 @@ pub fn oriented_contact(
                 nearest_line_point_index(frags, poses, others, &(poses[f] * p), tau)
             {
                 if normals_agree(frags, poses, f, i, g, k) {
-                    let n = (poses[f] * frags[f].line_normals[i])
-                        .dot(&(poses[g] * frags[g].line_normals[k]));
-                    let v = (poses[f] * frags[f].line_conormals[i])
-                        .dot(&(poses[g] * frags[g].line_conormals[k]));
-                    s += soft(d, tau) * n.max(0.0) * (-v).max(0.0);
+                    s += soft(d, tau) * weight(f, i, g, k);
                 }
             }
         }
