@@ -9,7 +9,8 @@
 //! 4. the outcome is written with `store.finish`, fenced by the attempt: a worker that lost
 //!    its lease writes nothing. A succeeded status and its result are one transaction;
 //! 5. a lease that expires (crash, `kill -9`) puts the job back in the queue
-//!    ([`maintenance`]); after `--max-lost-leases` losses it fails;
+//!    (the scheduler's maintenance loop, `store.requeue_expired`); after
+//!    `--max-lost-leases` losses it fails;
 //! 6. on shutdown the scheduler stops claiming, running jobs get a grace period, then are
 //!    stopped at the engine's next checkpoint and handed back (`store.release`).
 
@@ -523,8 +524,8 @@ fn engine_run(
             std::thread::sleep(Duration::from_millis(20));
         }
     }
-    let mut case = match crate::api::cases::build(bytes, limits) {
-        Ok(c) => c,
+    let mut case = match crate::cases::build(bytes, limits) {
+        Ok(c) => c.case,
         Err(p) => return RunEnd::Failed(p),
     };
     case.id = case_id.to_string();

@@ -219,7 +219,7 @@ async fn attempt(rt: &Runtime, d: &Delivery) {
     }
 }
 
-/// Send due deliveries until shutdown, up to [`IN_FLIGHT`] at once.
+/// Send due deliveries until shutdown, up to 8 at once (a slow target holds one slot).
 pub async fn sender(rt: Arc<Runtime>) {
     loop {
         let due = match rt.store.due_deliveries(BATCH as i64).await {

@@ -6,7 +6,7 @@ use crate::fracture_line::FractureLine;
 use crate::params::{Params, SignVector};
 use nalgebra::{Matrix4, Vector3, Vector4};
 
-/// The signed curvature of one fracture line at every scale: `k[s][i]` is K(p_i, scales[s]).
+/// The signed curvature of one fracture line at every scale: `k[s][i]` is K(p_i, `scales[s]`).
 #[derive(Debug, Clone)]
 pub struct ScaleSpace {
     /// The scales d.
