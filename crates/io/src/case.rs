@@ -1,6 +1,7 @@
 //! Assembling a validated [`boneset_engine::Case`] from a manifest and its meshes, from memory
 //! (the HTTP upload) or from a case directory (the command line), and writing case directories.
 
+use crate::bounded::{read_bounded, ReadError};
 use crate::error::{limit_detail, CaseError, LIMIT_ADVICE_CASE};
 use crate::limits::{LimitName, Limits};
 use crate::manifest::{parse_manifest, write_manifest, Manifest, MANIFEST_FILE};
@@ -9,7 +10,6 @@ use boneset_engine::{Case, FractureLineInput, Fragment, Mesh};
 use nalgebra::Point3;
 use std::borrow::Cow;
 use std::collections::{BTreeMap, BTreeSet};
-use std::io::Read;
 use std::path::Path;
 
 /// How far (mm) a fracture line point may lie outside its mesh's bounding box. Generous: it
@@ -344,33 +344,4 @@ fn io_error(path: &Path, e: &std::io::Error) -> CaseError {
         path: path.display().to_string(),
         message: e.to_string(),
     }
-}
-
-pub(crate) enum ReadError {
-    Io(std::io::Error),
-    TooLarge(u64),
-}
-
-/// Read a regular file of at most `max` bytes, checking the size before reading (and while
-/// reading, in case the file grows).
-pub(crate) fn read_bounded(path: &Path, max: u64) -> Result<Vec<u8>, ReadError> {
-    let file = std::fs::File::open(path).map_err(ReadError::Io)?;
-    let meta = file.metadata().map_err(ReadError::Io)?;
-    if !meta.is_file() {
-        return Err(ReadError::Io(std::io::Error::new(
-            std::io::ErrorKind::InvalidInput,
-            "not a regular file",
-        )));
-    }
-    if meta.len() > max {
-        return Err(ReadError::TooLarge(meta.len()));
-    }
-    let mut out = Vec::with_capacity(meta.len() as usize);
-    file.take(max.saturating_add(1))
-        .read_to_end(&mut out)
-        .map_err(ReadError::Io)?;
-    if out.len() as u64 > max {
-        return Err(ReadError::TooLarge(out.len() as u64));
-    }
-    Ok(out)
 }

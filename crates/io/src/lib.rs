@@ -23,6 +23,7 @@
 
 #![warn(missing_docs)]
 
+mod bounded;
 mod case;
 mod error;
 mod limits;
@@ -36,15 +37,12 @@ pub use case::{
     build_case, content_case_id, load_case_dir, write_case_dir, LoadedCase, LINE_TOLERANCE_MM,
 };
 pub use error::{CaseError, MeshError, MeshErrorKind, Place};
-pub use limits::{BadLimits, LimitName, Limits};
+pub use limits::{BadLimits, LimitName, Limits, MAX_COORDINATE_MM, MIN_LINE_POINTS};
 pub use manifest::{
     check_id, check_mesh_name, parse_manifest, write_manifest, FractureLineSpec, FragmentSpec,
     Manifest, CASE_FORMAT, CASE_UNITS, MANIFEST_FILE, MAX_NAME_CHARS, MESH_EXTENSIONS,
-    MIN_LINE_POINTS,
 };
-pub use mesh::{
-    detect_format, read_mesh, read_mesh_file, MeshFormat, MAX_COORDINATE_MM, MIN_MESH_AREA_MM2,
-};
+pub use mesh::{detect_format, read_mesh, read_mesh_file, MeshFormat, MIN_MESH_AREA_MM2};
 pub use result::{read_result, write_result, ResultError};
 pub use study::{check_uid, StudyContext, STUDY_KEYS};
 pub use write::{encode_mesh, write_mesh};

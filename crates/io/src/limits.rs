@@ -2,6 +2,13 @@
 
 use serde::{Deserialize, Serialize};
 
+/// Fewest points a fracture line may have.
+pub const MIN_LINE_POINTS: usize = 10;
+
+/// Largest accepted coordinate magnitude, mm (1 km): anything beyond is not a bone in mm,
+/// and such values would overflow the engine's areas and distances.
+pub const MAX_COORDINATE_MM: f64 = 1e6;
+
 /// Upper bounds on a case, checked by the mesh readers and the manifest parser.
 ///
 /// The HTTP service configures them (and turns a violation into a `413`/`422`); the command
@@ -121,13 +128,13 @@ impl Limits {
             (
                 "max_points_per_line",
                 self.max_points_per_line as u64,
-                crate::MIN_LINE_POINTS as u64,
+                MIN_LINE_POINTS as u64,
                 u64::MAX,
             ),
             (
                 "max_total_points",
                 self.max_total_points as u64,
-                crate::MIN_LINE_POINTS as u64,
+                MIN_LINE_POINTS as u64,
                 u64::MAX,
             ),
             ("max_mesh_bytes", self.max_mesh_bytes, 1, u64::MAX),

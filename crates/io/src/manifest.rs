@@ -6,7 +6,7 @@
 //! enforced while streaming, before a huge manifest is held in memory.
 
 use crate::error::{limit_detail, CaseError, LIMIT_ADVICE_CASE};
-use crate::limits::{LimitName, Limits};
+use crate::limits::{LimitName, Limits, MAX_COORDINATE_MM, MIN_LINE_POINTS};
 use crate::study::StudyContext;
 use boneset_engine::{Params, Role};
 use serde::de::{self, DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor};
@@ -22,8 +22,6 @@ pub const CASE_FORMAT: &str = "boneset-case/1";
 pub const CASE_UNITS: &str = "mm";
 /// The manifest's file name in a case directory.
 pub const MANIFEST_FILE: &str = "case.json";
-/// Fewest points a fracture line may have.
-pub const MIN_LINE_POINTS: usize = 10;
 /// Mesh file extensions accepted (compared case-insensitively).
 pub const MESH_EXTENSIONS: [&str; 3] = ["stl", "ply", "obj"];
 /// Longest accepted `name`, in characters.
@@ -886,7 +884,7 @@ impl<'de> Visitor<'de> for PointSeed {
         while let Some(v) = seq.next_element_seed(LeafSeed)? {
             match v {
                 Leaf::Num(x) if n < 3 => {
-                    if !x.is_finite() || x.abs() > crate::mesh::MAX_COORDINATE_MM {
+                    if !x.is_finite() || x.abs() > MAX_COORDINATE_MM {
                         bad.get_or_insert(PointProblem::NonFinite(n, x));
                     }
                     p[n] = x;
@@ -1253,10 +1251,7 @@ fn validate_fragment(
                 PointProblem::NonFinite(a, v) => CaseError::NonFinite {
                     path,
                     fragment,
-                    reason: format!(
-                        "element {a} is {v}, beyond ±{} mm",
-                        crate::mesh::MAX_COORDINATE_MM
-                    ),
+                    reason: format!("element {a} is {v}, beyond ±{} mm", MAX_COORDINATE_MM),
                 },
             });
         }

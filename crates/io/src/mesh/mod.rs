@@ -9,7 +9,7 @@ mod ply;
 mod stl;
 
 use crate::error::{limit_detail, MeshError, MeshErrorKind, Place, LIMIT_ADVICE_MESH};
-use crate::limits::{LimitName, Limits};
+use crate::limits::{LimitName, Limits, MAX_COORDINATE_MM};
 use boneset_engine::Mesh;
 use nalgebra::Point3;
 use std::collections::HashMap;
@@ -60,10 +60,6 @@ impl MeshFormat {
 /// Total triangle area below which a mesh counts as degenerate, mm².
 pub const MIN_MESH_AREA_MM2: f64 = 1e-9;
 
-/// Largest accepted coordinate magnitude, mm (1 km): anything beyond is not a bone in mm,
-/// and such values would overflow the engine's areas and distances.
-pub const MAX_COORDINATE_MM: f64 = 1e6;
-
 /// Read a mesh from its bytes, detecting the format from the content and, where the content is
 /// ambiguous, from the extension of `file` (which is also the name used in errors).
 ///
@@ -105,9 +101,9 @@ pub fn read_mesh_file(path: &Path, limits: &Limits) -> Result<Mesh, MeshError> {
             format!("cannot read the file: {e}"),
         )
     };
-    let bytes = crate::case::read_bounded(path, limits.max_mesh_bytes).map_err(|e| match e {
-        crate::case::ReadError::Io(e) => io(e),
-        crate::case::ReadError::TooLarge(len) => limit_error(
+    let bytes = crate::bounded::read_bounded(path, limits.max_mesh_bytes).map_err(|e| match e {
+        crate::bounded::ReadError::Io(e) => io(e),
+        crate::bounded::ReadError::TooLarge(len) => limit_error(
             &name,
             Place::File,
             format!("a file of {len} bytes"),
