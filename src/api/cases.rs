@@ -13,7 +13,7 @@ use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use boneset_engine::Case;
-use boneset_io::CaseError;
+use boneset_io::{CaseError, LimitName};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 
@@ -28,7 +28,9 @@ pub fn case_problem(e: &CaseError) -> Problem {
         return Problem::internal();
     }
     let status = match e.limit() {
-        Some(("max_mesh_bytes" | "max_manifest_bytes", _)) => StatusCode::PAYLOAD_TOO_LARGE,
+        Some((LimitName::MaxMeshBytes | LimitName::MaxManifestBytes, _)) => {
+            StatusCode::PAYLOAD_TOO_LARGE
+        }
         _ => StatusCode::UNPROCESSABLE_ENTITY,
     };
     let mut p = Problem::new(
@@ -53,7 +55,7 @@ pub fn case_problem(e: &CaseError) -> Problem {
         p = p.with("mesh_fault", m.kind.code());
     }
     if let Some((limit, max)) = e.limit() {
-        p = p.with("limit", json!({ "name": limit, "max": max }));
+        p = p.with("limit", json!({ "name": limit.as_str(), "max": max }));
     }
     p
 }

@@ -497,9 +497,10 @@ pub async fn load_series(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use boneset_engine::WarningCode;
     use std::collections::BTreeMap;
 
-    fn solution(warnings: &[&str]) -> Solution {
+    fn solution(warnings: &[WarningCode]) -> Solution {
         // Through JSON, as a stored result is read: the fields a test does not care about
         // take their defaults.
         serde_json::from_value(serde_json::json!({
@@ -536,15 +537,12 @@ mod tests {
             "boneset rank 1 frem 0.42 mm, no warnings"
         );
         let many = solution(&[
-            "incomplete_reconstruction",
-            "ambiguous_solution",
-            "low_margin",
-            "role_inferred",
+            WarningCode::IncompleteReconstruction,
+            WarningCode::AmbiguousSolution,
+            WarningCode::LowMargin,
+            WarningCode::RoleInferred,
         ]);
-        let d = series_description(
-            &many,
-            &[Warning::new(boneset_engine::WarningCode::LowMargin, "x")],
-        );
+        let d = series_description(&many, &[Warning::new(WarningCode::LowMargin, "x")]);
         assert!(d.len() <= 64, "{d}");
         assert!(d.contains("low_margin") && d.contains('+'), "{d}");
     }

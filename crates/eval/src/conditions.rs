@@ -12,14 +12,14 @@
 //! and the meshes as they are.
 
 use crate::{CaseResult, CaseSpec, EvalArgs};
-use boneset_engine::Solution;
+use boneset_engine::{Role, Solution, WarningCode};
 use boneset_synth::{AnnotationSpec, MeshKind};
 use serde::Serialize;
 use std::collections::BTreeMap;
 
 /// Warning codes that describe the input rather than doubt the result: not counted as alarms
 /// by "any warning" (still listed per code).
-pub const INFORMATIONAL: &[&str] = &["role_inferred"];
+pub const INFORMATIONAL: &[WarningCode] = &[WarningCode::RoleInferred];
 
 /// A fragment's reported uncertainty bound.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -356,7 +356,7 @@ pub struct ConditionSummary {
     /// Any warning (but the informational ones) as a classifier.
     pub any_warning: Alarms,
     /// Per warning code.
-    pub per_code: BTreeMap<String, Alarms>,
+    pub per_code: BTreeMap<WarningCode, Alarms>,
     /// Fragments with a reported bound, and among them those whose true errors lie within it.
     pub bounded_fragments: usize,
     /// See `bounded_fragments`.
@@ -440,7 +440,10 @@ fn summarise_group(key: &str, name: &str, cases: &[&CaseResult]) -> ConditionSum
         errors: BTreeMap::new(),
     };
     let (mut rot, mut disp, mut times) = (Vec::new(), Vec::new(), Vec::new());
-    let mut codes: Vec<String> = cases.iter().flat_map(|c| c.warnings.clone()).collect();
+    let mut codes: Vec<WarningCode> = cases
+        .iter()
+        .flat_map(|c| c.warnings.iter().copied())
+        .collect();
     codes.sort();
     codes.dedup();
     for c in cases {
@@ -466,19 +469,16 @@ fn summarise_group(key: &str, name: &str, cases: &[&CaseResult]) -> ConditionSum
         }
         let right = c.acceptable;
         g.successes += right as usize;
-        let warned = c
-            .warnings
-            .iter()
-            .any(|w| !INFORMATIONAL.contains(&w.as_str()));
+        let warned = c.warnings.iter().any(|w| !INFORMATIONAL.contains(w));
         g.any_warning.add(warned, right);
         for code in &codes {
             g.per_code
-                .entry(code.clone())
+                .entry(*code)
                 .or_default()
                 .add(c.warnings.contains(code), right);
         }
         for f in &c.fragments {
-            if f.role == "shaft" {
+            if f.role == Role::Shaft {
                 continue;
             }
             g.scored_fragments += 1;
@@ -608,7 +608,11 @@ pub fn markdown(s: &Summary, command: &str) -> String {
         "Command: `{command}`  \nMachine: {}; whole run {:.0} s. Errors are of each non-reference fragment relative to the shaft, over the best-ranked solution; a case succeeds when every fragment given is within 5 mm (mean displacement) and 10°. An engine error counts as no success and is left out of the warning columns. Warnings: a true alarm is a warning on a result with any fragment beyond 5 mm or 10°, a false alarm one on a correct result, a miss a wrong result without any warning (informational codes: {}). Bound coverage: the fraction of fragments whose true errors lie within the best solution's reported per-fragment bound (n/a: the results carry none).\n\n",
         s.machine,
         s.total_seconds,
-        INFORMATIONAL.join(", ")
+        INFORMATIONAL
+            .iter()
+            .map(|c| c.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
     );
     if !s.imperfections.is_empty() {
         o.push_str("### By condition\n\n");
@@ -629,8 +633,12 @@ pub fn markdown(s: &Summary, command: &str) -> String {
         .iter()
         .chain(s.kinds.iter().filter(|g| g.key != "clean"))
         .collect();
-    let mut codes: Vec<&String> = all.iter().flat_map(|g| g.per_code.keys()).collect();
-    codes.sort();
+    let mut codes: Vec<WarningCode> = all
+        .iter()
+        .flat_map(|g| g.per_code.keys().copied())
+        .collect();
+    // Columns in the codes' alphabetical order, as they are written.
+    codes.sort_by_key(|c| c.as_str());
     codes.dedup();
     if !codes.is_empty() {
         o.push_str("\n### Warnings by code (true alarms / false alarms / misses per condition)\n\n| condition |");
@@ -646,7 +654,7 @@ pub fn markdown(s: &Summary, command: &str) -> String {
         for g in &all {
             o.push_str(&format!("| {} |", g.name));
             for (i, c) in codes.iter().enumerate() {
-                match g.per_code.get(*c) {
+                match g.per_code.get(c) {
                     Some(a) => {
                         o.push_str(&format!(
                             " {} / {} / {} |",
@@ -745,7 +753,12 @@ mod tests {
         assert!(bounds_from_value(&json!({"uncertainty": {}})).is_none());
     }
 
-    fn case(acceptable: bool, warnings: &[&str], rot: f64, bound: Option<f64>) -> CaseResult {
+    fn case(
+        acceptable: bool,
+        warnings: &[WarningCode],
+        rot: f64,
+        bound: Option<f64>,
+    ) -> CaseResult {
         let spec = CaseSpec {
             group: "x".into(),
             fragments: 2,
@@ -762,9 +775,9 @@ mod tests {
             params: json!({}),
             source_index: None,
         };
-        let frag = |id: &str, role: &str, r: f64| FragmentResult {
+        let frag = |id: &str, role: Role, r: f64| FragmentResult {
             id: id.into(),
-            role: role.into(),
+            role,
             rotation_deg: r,
             displacement_mm: 1.0,
             distance_mean_mm: 0.0,
@@ -775,10 +788,13 @@ mod tests {
             spec,
             elapsed_ms: 1000.0,
             error: None,
-            fragments: vec![frag("shaft", "shaft", 0.0), frag("head", "head", rot)],
+            fragments: vec![
+                frag("shaft", Role::Shaft, 0.0),
+                frag("head", Role::Head, rot),
+            ],
             acceptable,
             frem: 0.5,
-            warnings: warnings.iter().map(|w| w.to_string()).collect(),
+            warnings: warnings.to_vec(),
             engine_error: false,
             fragments_given: 2,
             triangles: 1000,
@@ -801,10 +817,10 @@ mod tests {
         err.error = Some("engine: no match".into());
         err.engine_error = true;
         let cases = [
-            case(false, &["ambiguous_solution"], 30.0, Some(40.0)), // true alarm, covered
-            case(true, &["low_margin"], 2.0, Some(1.0)),            // false alarm, not covered
-            case(false, &["role_inferred"], 20.0, None),            // miss (informational)
-            case(true, &[], 1.0, Some(3.0)),                        // quiet, right, covered
+            case(false, &[WarningCode::AmbiguousSolution], 30.0, Some(40.0)), // true alarm, covered
+            case(true, &[WarningCode::LowMargin], 2.0, Some(1.0)), // false alarm, not covered
+            case(false, &[WarningCode::RoleInferred], 20.0, None), // miss (informational)
+            case(true, &[], 1.0, Some(3.0)),                       // quiet, right, covered
             err,
         ];
         let refs: Vec<&CaseResult> = cases.iter().collect();
@@ -817,9 +833,9 @@ mod tests {
             (a.true_alarms, a.false_alarms, a.misses, a.quiet_right),
             (1, 1, 1, 1)
         );
-        let amb = &g.per_code["ambiguous_solution"];
+        let amb = &g.per_code[&WarningCode::AmbiguousSolution];
         assert_eq!((amb.true_alarms, amb.false_alarms, amb.misses), (1, 0, 1));
-        assert_eq!(g.per_code["role_inferred"].true_alarms, 1);
+        assert_eq!(g.per_code[&WarningCode::RoleInferred].true_alarms, 1);
         assert_eq!((g.bounded_fragments, g.covered_fragments), (3, 2));
         assert_eq!(g.scored_fragments, 4);
         assert_eq!(g.errors["engine: no match"], 1);

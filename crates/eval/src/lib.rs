@@ -16,7 +16,7 @@ pub mod memory;
 mod report;
 pub mod synth_cmd;
 
-use boneset_engine::{reconstruct, CancelToken, NoProgress, Params};
+use boneset_engine::{reconstruct, CancelToken, NoProgress, Params, Role, WarningCode};
 use boneset_synth::score::Scorer;
 use boneset_synth::{generate, AnnotationSpec, Bone, MeshKind, Source, SynthSpec};
 use serde::Serialize;
@@ -120,8 +120,8 @@ pub struct CaseSpec {
 pub struct FragmentResult {
     /// Fragment id.
     pub id: String,
-    /// `head`, `shaft` or `other`.
-    pub role: String,
+    /// Its role in the generated case.
+    pub role: Role,
     /// Rotation error relative to the reference, degrees.
     pub rotation_deg: f64,
     /// Mean displacement of its surface points relative to the reference, mm.
@@ -150,7 +150,7 @@ pub struct CaseResult {
     /// frem of the best solution, mm.
     pub frem: f64,
     /// Warning codes of the result (the result's and the best solution's, each once).
-    pub warnings: Vec<String>,
+    pub warnings: Vec<WarningCode>,
     /// Why the engine failed, when it did (a generation failure is not the engine's).
     pub engine_error: bool,
     /// Fragments given to the engine.
@@ -169,12 +169,11 @@ impl CaseResult {
     /// test when enabled).
     pub fn incomplete_warned(&self) -> bool {
         self.warnings
-            .iter()
-            .any(|w| w == "incomplete_reconstruction")
+            .contains(&WarningCode::IncompleteReconstruction)
     }
     /// The ambiguity warning fired.
     pub fn ambiguity_warned(&self) -> bool {
-        self.warnings.iter().any(|w| w == "ambiguous_solution")
+        self.warnings.contains(&WarningCode::AmbiguousSolution)
     }
 }
 
@@ -424,9 +423,8 @@ pub fn run_case(spec: &CaseSpec, bones: &[Bone]) -> CaseResult {
         return result;
     };
     for w in res.warnings.iter().chain(&best.warnings) {
-        let code = w.code.to_string();
-        if !result.warnings.contains(&code) {
-            result.warnings.push(code);
+        if !result.warnings.contains(&w.code) {
+            result.warnings.push(w.code);
         }
     }
     result.bounds = conditions::bounds_of(best);
@@ -439,7 +437,7 @@ pub fn run_case(spec: &CaseSpec, bones: &[Bone]) -> CaseResult {
                 .iter()
                 .map(|f| FragmentResult {
                     id: f.id.clone(),
-                    role: format!("{:?}", f.role).to_lowercase(),
+                    role: f.role,
                     rotation_deg: f.rotation_deg,
                     displacement_mm: f.displacement_mm,
                     distance_mean_mm: f.distance_mean_mm,

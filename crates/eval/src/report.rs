@@ -1,6 +1,7 @@
 //! Tables of an evaluation run, as data (JSON) and as markdown.
 
 use super::CaseResult;
+use boneset_engine::Role;
 use serde::Serialize;
 
 /// Aggregate figures of a group of cases.
@@ -124,12 +125,12 @@ pub fn group(name: &str, cases: &[&CaseResult]) -> GroupSummary {
         times.push(c.elapsed_ms / 1000.0);
         g.acceptable += c.acceptable as usize;
         for f in &c.fragments {
-            if f.role == "shaft" || (f.rotation_deg == 0.0 && f.displacement_mm == 0.0) {
+            if f.role == Role::Shaft || (f.rotation_deg == 0.0 && f.displacement_mm == 0.0) {
                 continue;
             }
             rot.push(f.rotation_deg);
             disp.push(f.displacement_mm);
-            if f.role == "head" {
+            if f.role == Role::Head {
                 head.push((f.distance_mean_mm, f.distance_sd_mm));
             } else {
                 inter.push((f.distance_mean_mm, f.distance_sd_mm));

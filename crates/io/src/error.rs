@@ -540,9 +540,9 @@ impl CaseError {
     }
 
     /// The exceeded limit and its value, for [`CaseError::LimitExceeded`].
-    pub fn limit(&self) -> Option<(&'static str, u64)> {
+    pub fn limit(&self) -> Option<(LimitName, u64)> {
         match self {
-            CaseError::LimitExceeded { limit, max, .. } => Some((limit.as_str(), *max)),
+            CaseError::LimitExceeded { limit, max, .. } => Some((*limit, *max)),
             _ => None,
         }
     }

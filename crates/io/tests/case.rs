@@ -5,7 +5,7 @@ mod common;
 use boneset_engine::{Mesh, Role};
 use boneset_io::{
     build_case, content_case_id, encode_mesh, load_case_dir, read_mesh, write_case_dir,
-    write_manifest, CaseError, Limits, Manifest, MeshFormat,
+    write_manifest, CaseError, LimitName, Limits, Manifest, MeshFormat,
 };
 use common::{cube, fragment, soup};
 use std::collections::BTreeMap;
@@ -152,7 +152,7 @@ fn mesh_errors_name_fragment_part_and_place() {
     };
     let e = build_case(&write_manifest(&m).unwrap(), &meshes, &small).unwrap_err();
     assert_eq!(e.kind(), "limit_exceeded");
-    assert_eq!(e.limit(), Some(("max_triangles_per_mesh", 11)));
+    assert_eq!(e.limit(), Some((LimitName::MaxTrianglesPerMesh, 11)));
     assert_eq!(e.fragment(), Some("shaft"));
     assert_eq!(e.part(), Some("shaft.stl"));
     assert!(e.to_string().contains("max_triangles_per_mesh = 11"), "{e}");
@@ -162,7 +162,7 @@ fn mesh_errors_name_fragment_part_and_place() {
         ..Limits::default()
     };
     let e = build_case(&write_manifest(&m).unwrap(), &meshes, &total).unwrap_err();
-    assert_eq!(e.limit(), Some(("max_total_triangles", 30)));
+    assert_eq!(e.limit(), Some((LimitName::MaxTotalTriangles, 30)));
     assert_eq!(e.fragment(), Some("gt"));
 
     let bytes = Limits {
@@ -170,7 +170,7 @@ fn mesh_errors_name_fragment_part_and_place() {
         ..Limits::default()
     };
     let e = build_case(&write_manifest(&m).unwrap(), &meshes, &bytes).unwrap_err();
-    assert_eq!(e.limit(), Some(("max_mesh_bytes", 300)));
+    assert_eq!(e.limit(), Some((LimitName::MaxMeshBytes, 300)));
     assert_eq!(e.fragment(), Some("shaft"));
 }
 
@@ -227,7 +227,7 @@ fn case_directory_round_trip() {
     };
     assert_eq!(
         load_case_dir(&dir, &small).unwrap_err().limit(),
-        Some(("max_manifest_bytes", 50))
+        Some((LimitName::MaxManifestBytes, 50))
     );
 
     std::fs::remove_file(dir.join("case.json")).unwrap();

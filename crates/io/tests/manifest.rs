@@ -1,7 +1,7 @@
 //! `case.json` parsing: every rejection, with its kind, path and fragment.
 
 use boneset_engine::Role;
-use boneset_io::{parse_manifest, write_manifest, CaseError, Limits, Manifest};
+use boneset_io::{parse_manifest, write_manifest, CaseError, LimitName, Limits, Manifest};
 use serde_json::{json, Value};
 
 fn line(n: usize) -> Value {
@@ -553,7 +553,7 @@ fn limits() {
     };
     let e = parse_manifest(valid().to_string().as_bytes(), &small).unwrap_err();
     assert_eq!(e.kind(), "limit_exceeded");
-    assert_eq!(e.limit(), Some(("max_fragments", 2)));
+    assert_eq!(e.limit(), Some((LimitName::MaxFragments, 2)));
     assert!(
         e.to_string().contains("max_fragments = 2") && e.to_string().contains("fragments[2]"),
         "{e}"
@@ -570,7 +570,7 @@ fn limits() {
         ..Limits::default()
     };
     let e = parse_manifest(valid().to_string().as_bytes(), &per_line).unwrap_err();
-    assert_eq!(e.limit(), Some(("max_points_per_line", 11)));
+    assert_eq!(e.limit(), Some((LimitName::MaxPointsPerLine, 11)));
     assert!(
         e.to_string()
             .contains("fragments[0].fracture_lines[0].points[11]"),
@@ -582,14 +582,14 @@ fn limits() {
         ..Limits::default()
     };
     let e = parse_manifest(valid().to_string().as_bytes(), &total).unwrap_err();
-    assert_eq!(e.limit(), Some(("max_total_points", 40)));
+    assert_eq!(e.limit(), Some((LimitName::MaxTotalPoints, 40)));
 
     let bytes = Limits {
         max_manifest_bytes: 100,
         ..Limits::default()
     };
     let e = parse_manifest(valid().to_string().as_bytes(), &bytes).unwrap_err();
-    assert_eq!(e.limit(), Some(("max_manifest_bytes", 100)));
+    assert_eq!(e.limit(), Some((LimitName::MaxManifestBytes, 100)));
 
     let degenerate = Limits {
         max_fragments: 0,
