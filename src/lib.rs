@@ -4,13 +4,19 @@
 //! [`boneset_engine::reconstruct`]. Layers, each using only the ones below it:
 //!
 //! - [`api`]: axum routes, problem documents, authentication, SSE;
+//! - [`cases`]: a case assembled and validated from its bytes (the upload and the worker);
 //! - [`jobs`]: the scheduler, the worker on the dedicated Rayon pool, progress, cancel,
 //!   webhooks;
-//! - [`store`]: the [`store::JobStore`] contract and its SQLite implementation;
-//! - [`export`]: the binary glTF scene of a solution.
+//! - [`store`]: the [`store::JobStore`] contract and its SQLite and PostgreSQL
+//!   implementations;
+//! - [`export`]: a solution as a binary glTF scene, reduced STL/PLY models and DICOM
+//!   (Encapsulated STL);
+//! - [`config`], [`metrics`], [`problem`] (RFC 9457 documents), [`serve`] (start-up and
+//!   shutdown), [`util`].
 #![warn(missing_docs)]
 
 pub mod api;
+pub mod cases;
 pub mod config;
 pub mod export;
 pub mod jobs;

@@ -206,7 +206,7 @@ pub(crate) async fn with_case<T: Send + 'static>(
     let limits = st.cfg.limits;
     let id = case.id.clone();
     tokio::task::spawn_blocking(move || {
-        let mut case = super::cases::build(&bytes, &limits)?;
+        let mut case = crate::cases::build(&bytes, &limits)?.case;
         case.id = id;
         work(case)
     })

@@ -1,9 +1,11 @@
 //! `POST /v1/cases` (multipart upload, validated completely before anything is stored),
-//! `GET` and `DELETE /v1/cases/{id}`.
+//! `GET` and `DELETE /v1/cases/{id}`. Validation itself is [`crate::cases`], which the jobs
+//! use too.
 
 use super::auth::Caller;
 use super::extract::ApiPath;
 use super::AppState;
+use crate::cases::{build, MANIFEST_PART};
 use crate::problem::Problem;
 use crate::store::{CaseBytes, CaseFile, CaseRecord, Deleted};
 use crate::util::{new_id, now_ms, rfc3339, sha256_hex};
@@ -12,60 +14,8 @@ use axum::extract::{FromRequest, Multipart, Request, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use boneset_engine::Case;
-use boneset_io::{CaseError, LimitName};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
-
-/// The multipart part that carries `case.json`.
-pub const MANIFEST_PART: &str = "manifest";
-
-/// The problem document of a rejected case: `invalid-case` naming the fault (the stable
-/// code of `boneset-io`), and the fragment, the part and the manifest path when known.
-pub fn case_problem(e: &CaseError) -> Problem {
-    if e.is_server_fault() {
-        tracing::error!(error = %e, "case limits are misconfigured");
-        return Problem::internal();
-    }
-    let status = match e.limit() {
-        Some((LimitName::MaxMeshBytes | LimitName::MaxManifestBytes, _)) => {
-            StatusCode::PAYLOAD_TOO_LARGE
-        }
-        _ => StatusCode::UNPROCESSABLE_ENTITY,
-    };
-    let mut p = Problem::new(
-        status,
-        "invalid-case",
-        "The case is not valid",
-        e.to_string(),
-    )
-    .with("fault", e.kind());
-    if let Some(f) = e.fragment() {
-        p = p.with("fragment", f);
-    }
-    if let Some(part) = e.part() {
-        p = p.with("part", part);
-    } else if e.path().is_some() {
-        p = p.with("part", MANIFEST_PART);
-    }
-    if let Some(path) = e.path().filter(|p| !p.is_empty()) {
-        p = p.with("path", path);
-    }
-    if let Some(m) = e.mesh_error() {
-        p = p.with("mesh_fault", m.kind.code());
-    }
-    if let Some((limit, max)) = e.limit() {
-        p = p.with("limit", json!({ "name": limit.as_str(), "max": max }));
-    }
-    p
-}
-
-/// Parse and validate a case's bytes (CPU work: call it off the async threads).
-pub fn build(bytes: &CaseBytes, limits: &boneset_io::Limits) -> Result<Case, Problem> {
-    boneset_io::build_case(&bytes.manifest, &bytes.files, limits)
-        .map(|l| l.case)
-        .map_err(|e| case_problem(&e))
-}
 
 fn upload_problem(fault: &str, part: Option<&str>, detail: String) -> Problem {
     let mut p = Problem::new(
@@ -237,11 +187,10 @@ pub async fn upload(
         tracing::error!(error = %e, "case validation task failed");
         Problem::internal()
     })?;
-    let case = built.inspect_err(|p| {
+    let loaded = built.inspect_err(|p| {
         let fault = p.extensions.get("fault").and_then(|v| v.as_str());
         tracing::info!(fault = fault.unwrap_or(""), "case rejected");
     })?;
-    let manifest_json: Value = serde_json::from_slice(&bytes.manifest).unwrap_or(Value::Null);
     let file = |name: &str, b: &[u8]| CaseFile {
         name: name.to_string(),
         sha256: sha256_hex(b),
@@ -251,11 +200,8 @@ pub async fn upload(
         id: new_id("case"),
         tenant: caller.tenant.clone(),
         created_at: now_ms(),
-        fragments: case.fragments.iter().map(|f| f.id.clone()).collect(),
-        parameters: manifest_json
-            .get("parameters")
-            .cloned()
-            .unwrap_or_else(|| json!({})),
+        fragments: loaded.case.fragments.iter().map(|f| f.id.clone()).collect(),
+        parameters: loaded.parameters,
         manifest: file(MANIFEST_PART, &bytes.manifest),
         files: bytes.files.iter().map(|(n, b)| file(n, b)).collect(),
     };
