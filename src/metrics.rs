@@ -195,6 +195,116 @@ pub fn memory() -> Option<Memory> {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+    use openmetrics_parser::prometheus::parse_prometheus;
+    use openmetrics_parser::{PrometheusType, PrometheusValue};
+
+    /// The families every exposition has (the memory gauges only where /proc is read).
+    const FAMILIES: [(&str, PrometheusType); 9] = [
+        ("boneset_jobs", PrometheusType::Gauge),
+        ("boneset_queue_depth", PrometheusType::Gauge),
+        ("boneset_cases", PrometheusType::Gauge),
+        ("boneset_webhooks_pending", PrometheusType::Gauge),
+        ("boneset_jobs_running_here", PrometheusType::Gauge),
+        ("boneset_http_requests_total", PrometheusType::Counter),
+        (
+            "boneset_http_request_duration_seconds",
+            PrometheusType::Histogram,
+        ),
+        ("boneset_job_duration_seconds", PrometheusType::Histogram),
+        ("boneset_webhook_attempts_total", PrometheusType::Counter),
+    ];
+
+    /// The exposition, read back by a parser of the text format: every family has HELP and
+    /// TYPE, every value parses, and label values come back unescaped as they went in.
+    #[test]
+    fn exposition_parses_with_help_type_values_and_escaped_labels() {
+        let m = Metrics::default();
+        // Routes are templates, but nothing stops one from holding what must be escaped.
+        let hostile = "/v1/\"odd\"\\route\nnext";
+        m.observe_request("GET", hostile, 200, 0.02);
+        m.observe_request("GET", hostile, 200, 4.0);
+        m.observe_request("POST", "/v1/cases", 201, 0.3);
+        m.observe_job("succeeded", 12.0);
+        m.observe_webhook("delivered");
+        m.observe_webhook("retry");
+        let stats = StoreStats {
+            jobs: BTreeMap::from([("queued", 2), ("running", 1)]),
+            cases: 3,
+            pending_webhooks: 1,
+        };
+        let text = m.render(&stats, 1);
+        let exp = parse_prometheus(&text).unwrap_or_else(|e| panic!("{e:?}:\n{text}"));
+
+        for (name, kind) in FAMILIES {
+            let f = exp
+                .families
+                .get(name)
+                .unwrap_or_else(|| panic!("{name} missing:\n{text}"));
+            assert_eq!(f.family_type, kind, "{name}");
+        }
+        let memory = [
+            "boneset_process_resident_memory_bytes",
+            "boneset_process_peak_resident_memory_bytes",
+        ];
+        assert_eq!(
+            exp.families.len(),
+            FAMILIES.len() + memory.len() * usize::from(super::memory().is_some())
+        );
+        for (name, f) in &exp.families {
+            assert!(!f.help.trim().is_empty(), "{name} has no HELP");
+            assert_ne!(f.family_type, PrometheusType::Unknown, "{name} has no TYPE");
+        }
+
+        let gauge = |family: &str, label: Option<(&str, &str)>| -> f64 {
+            let s = exp.families[family]
+                .iter_samples()
+                .find(|s| {
+                    label.is_none_or(|(k, v)| {
+                        s.get_labelset().unwrap().get_label_value(k) == Some(v)
+                    })
+                })
+                .unwrap_or_else(|| panic!("{family} {label:?}"));
+            match &s.value {
+                PrometheusValue::Gauge(n) => n.as_f64(),
+                PrometheusValue::Counter(c) => c.value.as_f64(),
+                v => panic!("{family}: {v:?}"),
+            }
+        };
+        assert_eq!(gauge("boneset_jobs", Some(("status", "queued"))), 2.0);
+        assert_eq!(gauge("boneset_queue_depth", None), 2.0);
+        assert_eq!(gauge("boneset_cases", None), 3.0);
+        assert_eq!(gauge("boneset_webhooks_pending", None), 1.0);
+        assert_eq!(gauge("boneset_jobs_running_here", None), 1.0);
+        assert_eq!(
+            gauge("boneset_http_requests_total", Some(("route", hostile))),
+            2.0
+        );
+        assert_eq!(
+            gauge("boneset_webhook_attempts_total", Some(("result", "retry"))),
+            1.0
+        );
+
+        let latency = exp.families["boneset_http_request_duration_seconds"]
+            .iter_samples()
+            .find(|s| s.get_labelset().unwrap().get_label_value("route") == Some(hostile))
+            .expect("the hostile route's histogram");
+        let PrometheusValue::Histogram(h) = &latency.value else {
+            panic!("{:?}", latency.value)
+        };
+        assert_eq!(h.count, Some(2));
+        assert_eq!(h.sum.map(|s| s.as_f64()), Some(0.02 + 4.0));
+        let le = |bound: f64| {
+            h.buckets
+                .iter()
+                .find(|b| b.upper_bound == bound)
+                .map(|b| b.count.as_f64())
+        };
+        assert_eq!(le(0.025), Some(1.0));
+        assert_eq!(le(5.0), Some(2.0));
+        assert_eq!(le(f64::INFINITY), Some(2.0));
+    }
+
     #[test]
     fn memory_is_read_on_linux() {
         if cfg!(target_os = "linux") {

@@ -542,6 +542,20 @@ async fn probes_metrics_and_request_ids() {
         assert!(m.contains(needle), "{needle} missing:\n{m}");
     }
     assert!(!m.contains("job_nope"), "raw paths never become labels");
+    // What a scraper reads: the text format parses, every family has HELP and TYPE.
+    let exp = openmetrics_parser::prometheus::parse_prometheus(&m)
+        .unwrap_or_else(|e| panic!("/metrics does not parse: {e:?}\n{m}"));
+    for (name, f) in &exp.families {
+        assert!(!f.help.trim().is_empty(), "{name} has no HELP:\n{m}");
+        assert_ne!(
+            f.family_type,
+            openmetrics_parser::PrometheusType::Unknown,
+            "{name} has no TYPE:\n{m}"
+        );
+    }
+    assert!(exp.families["boneset_http_requests_total"]
+        .iter_samples()
+        .any(|s| s.get_labelset().unwrap().get_label_value("route") == Some("/v1/jobs/{id}")));
     let (st, spec) = get_json(&c, &s, None, "/openapi.yaml").await;
     assert_eq!(st, 200);
     assert!(spec.as_str().unwrap().starts_with("openapi: 3.1"));
