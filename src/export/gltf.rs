@@ -99,22 +99,14 @@ pub fn fragment_colour(i: usize, saturation: f64, value: f64) -> [f64; 3] {
     })
 }
 
+/// The engine's area-weighted vertex normals as glTF wants them (f32, unit; +z where a
+/// vertex has none, since glTF requires unit normals).
 fn vertex_normals(mesh: &Mesh) -> Vec<[f32; 3]> {
-    let mut acc = vec![nalgebra::Vector3::<f64>::zeros(); mesh.vertices.len()];
-    for t in &mesh.triangles {
-        let [a, b, c] = t.map(|i| mesh.vertices[i as usize]);
-        // Area-weighted: the cross product's length is twice the area.
-        let n = (b - a).cross(&(c - a));
-        for &i in t {
-            acc[i as usize] += n;
-        }
-    }
-    acc.iter()
+    boneset_engine::geometry::vertex_normals(&mesh.vertices, &mesh.triangles)
+        .iter()
         .map(|n| {
-            let len = n.norm();
-            if len > 0.0 && len.is_finite() {
-                let u = n / len;
-                [u.x as f32, u.y as f32, u.z as f32]
+            if n.norm_squared() > 0.0 {
+                [n.x as f32, n.y as f32, n.z as f32]
             } else {
                 [0.0, 0.0, 1.0]
             }

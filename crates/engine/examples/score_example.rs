@@ -1,7 +1,8 @@
 //! Run the engine on a case directory with a truth.json beside it and print per-fragment
-//! errors: `cargo run -p boneset-engine --example score_example -- ../shared/examples/k3-shell`.
-use boneset_engine::geometry::{from_rows, Rigid};
+//! errors (the generator's scorer, as `boneset eval` scores): `cargo run -p boneset-engine --example score_example -- ../shared/examples/k3-shell`.
+use boneset_engine::geometry::from_rows;
 use boneset_engine::{reconstruct, CancelToken, NoProgress, Params};
+use boneset_synth::score::Scorer;
 use std::path::Path;
 
 fn main() {
@@ -14,44 +15,23 @@ fn main() {
         .unwrap_or(serde_json::json!({}));
     let loaded =
         boneset_io::load_case_dir(&Path::new(&dir).join("case"), &Default::default()).unwrap();
-    let truth: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(Path::new(&dir).join("truth.json")).unwrap())
-            .unwrap();
     let params = Params::default().with_overrides(&overrides).unwrap();
     let t0 = std::time::Instant::now();
     let res = reconstruct(&loaded.case, &params, &NoProgress, &CancelToken::new()).unwrap();
     println!("elapsed {:?} stats {:?}", t0.elapsed(), res.stats);
     println!("warnings {:?}", res.warnings);
-    let d = |id: &str| -> Rigid {
-        let rows: [[f64; 4]; 4] =
-            serde_json::from_value(truth["fragments"][id]["D"].clone()).unwrap();
-        from_rows(&rows)
-    };
-    let reference = res.reference_fragment.clone();
+    // The generator's scorer (the one `boneset eval` uses) reads truth.json and the
+    // original surface it names.
+    let scorer = Scorer::from_dir(Path::new(&dir)).unwrap();
     for s in res.solutions.iter().take(3) {
-        let ts = from_rows(&s.transforms[&reference]) * d(&reference);
         print!(
             "rank {} frem {:.3} conf {:.2} tree {} |",
             s.rank, s.frem, s.confidence, s.merge_tree
         );
-        for (id, m) in &s.transforms {
-            let tf = from_rows(m) * d(id);
-            let e = ts.inverse() * tf;
-            // Displacement of the fragment's mesh points in the original frame.
-            let frag = loaded.case.fragments.iter().find(|f| &f.id == id).unwrap();
-            let dinv = d(id).inverse();
-            let pts: Vec<_> = frag
-                .mesh
-                .vertices
-                .iter()
-                .step_by(10)
-                .map(|p| dinv * p)
-                .collect();
-            let disp = pts.iter().map(|p| (e * p - p).norm()).sum::<f64>() / pts.len() as f64;
+        for f in scorer.score(&s.transforms).unwrap().fragments {
             print!(
-                " {id}: {:.2}mm {:.2}deg",
-                disp,
-                e.rotation.angle().to_degrees()
+                " {}: {:.2}mm {:.2}deg",
+                f.id, f.displacement_mm, f.rotation_deg
             );
         }
         println!();

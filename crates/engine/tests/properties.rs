@@ -2,7 +2,10 @@
 //! pose-invariant only if each building block is. Public API only.
 
 use boneset_engine::fracture_line::{dedup, resample, FractureLine};
-use boneset_engine::geometry::{fit_sphere, from_rows, horn, rmse, to_rows, Obb, Rigid};
+use boneset_engine::geometry::{
+    fit_sphere, fit_sphere_weighted, from_rows, horn, principal_axes, rmse, to_rows,
+    vertex_normals, Obb, Rigid,
+};
 use boneset_engine::scale_space::ScaleSpace;
 use boneset_engine::{Mesh, Params};
 use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
@@ -149,6 +152,57 @@ proptest! {
         prop_assert!(close(m.radius, s.radius, 1e-8));
     }
 
+    /// The weighted sphere fit: weights of 1 are the unweighted fit bit for bit; a weight of
+    /// zero removes a point (an outlier with no weight does not move the sphere).
+    #[test]
+    fn weighted_sphere_fit(
+        c in point(200.0),
+        r in 5.0f64..80.0,
+        dirs in prop::collection::vec(prop::array::uniform3(-1.0f64..1.0), 12..80),
+    ) {
+        let mut pts: Vec<_> = dirs
+            .iter()
+            .filter_map(|d| Vector3::from(*d).try_normalize(1e-2))
+            .map(|d| c + Vector3::new(d.x, d.y, d.z.abs()) * r)
+            .collect();
+        prop_assume!(pts.len() >= 8 && Obb::of(&pts).sides[2] > r * 0.05);
+        let plain = fit_sphere(&pts).expect("points on a sphere fit");
+        let ones = fit_sphere_weighted(&pts, Some(&vec![1.0; pts.len()])).expect("fits");
+        prop_assert_eq!(plain.center, ones.center);
+        prop_assert_eq!(plain.radius.to_bits(), ones.radius.to_bits());
+        prop_assert_eq!(plain.rms.to_bits(), ones.rms.to_bits());
+        pts.push(c + Vector3::new(3.0 * r, 0.0, 0.0));
+        let mut w = vec![1.0; pts.len()];
+        *w.last_mut().unwrap() = 0.0;
+        let s = fit_sphere_weighted(&pts, Some(&w)).expect("fits");
+        prop_assert!((s.center - c).norm() < 1e-6 * r && close(s.radius, r, 1e-8));
+        prop_assert!(fit_sphere_weighted(&pts, Some(&w[1..])).is_none(), "one weight per point");
+        prop_assert!(fit_sphere_weighted(&pts, Some(&vec![0.0; pts.len()])).is_none());
+    }
+
+    /// Principal axes: unit, orthogonal, by decreasing spread, turning with the points; the
+    /// OBB is built on them.
+    #[test]
+    fn principal_axes_turn_with_the_points(t in rigid(), pts in anisotropic_cloud()) {
+        let (c, axes) = principal_axes(&pts);
+        let n = pts.len() as f64;
+        let mean = pts.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / n;
+        prop_assert!((c.coords - mean).norm() < 1e-9);
+        let spread = |a: &Vector3<f64>| pts.iter().map(|p| (p - c).dot(a).powi(2)).sum::<f64>();
+        prop_assert!(spread(&axes[0]) >= spread(&axes[1]) && spread(&axes[1]) >= spread(&axes[2]));
+        for i in 0..3 {
+            prop_assert!(close(axes[i].norm(), 1.0, 1e-9));
+            for j in i + 1..3 {
+                prop_assert!(axes[i].dot(&axes[j]).abs() < 1e-9);
+            }
+        }
+        let moved: Vec<_> = pts.iter().map(|p| t * p).collect();
+        let (cm, am) = principal_axes(&moved);
+        prop_assert!((cm - t * c).norm() < 1e-6);
+        prop_assert!((am[0].dot(&(t.rotation * axes[0]))).abs() > 1.0 - 1e-6);
+        prop_assert_eq!(Obb::of(&pts).axes, axes);
+    }
+
     /// Resampling gives (nearly) equal spacing close to the one asked for, on loops and
     /// open lines, keeps an open line's ends, and commutes with rigid motion.
     #[test]
@@ -254,4 +308,30 @@ proptest! {
         let b = Mesh { vertices: verts.iter().map(|p| t * p).collect(), triangles }.area();
         prop_assert!(close(a, b, 1e-9), "{a} vs {b}");
     }
+}
+
+/// Vertex normals: area-weighted, unit, pointing out of a closed outward mesh; zero for a
+/// vertex no triangle uses.
+#[test]
+fn vertex_normals_of_a_tetrahedron() {
+    let vertices = vec![
+        Point3::new(0.0, 0.0, 0.0),
+        Point3::new(1.0, 0.0, 0.0),
+        Point3::new(0.0, 1.0, 0.0),
+        Point3::new(0.0, 0.0, 1.0),
+        Point3::new(5.0, 5.0, 5.0),
+    ];
+    let triangles = [[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]];
+    let n = vertex_normals(&vertices, &triangles);
+    assert_eq!(n.len(), 5);
+    let centroid = Point3::new(0.25, 0.25, 0.25);
+    for (v, n) in vertices[..4].iter().zip(&n) {
+        assert!((n.norm() - 1.0).abs() < 1e-12);
+        assert!(n.dot(&(v - centroid)) > 0.0, "outward at {v}");
+    }
+    // The corner at the origin: three unit right triangles of equal area, so the mean of
+    // their normals -x, -y, -z.
+    let want = -Vector3::new(1.0, 1.0, 1.0).normalize();
+    assert!((n[0] - want).norm() < 1e-12, "{:?}", n[0]);
+    assert_eq!(n[4], Vector3::zeros());
 }

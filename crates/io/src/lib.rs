@@ -42,7 +42,9 @@ pub use manifest::{
     check_id, check_mesh_name, parse_manifest, write_manifest, FractureLineSpec, FragmentSpec,
     Manifest, CASE_FORMAT, CASE_UNITS, MANIFEST_FILE, MAX_NAME_CHARS, MESH_EXTENSIONS,
 };
-pub use mesh::{detect_format, read_mesh, read_mesh_file, MeshFormat, MIN_MESH_AREA_MM2};
+pub use mesh::{
+    detect_format, read_mesh, read_mesh_file, weld_exact, MeshFormat, MIN_MESH_AREA_MM2,
+};
 pub use result::{read_result, write_result, ResultError};
 pub use study::{check_uid, StudyContext, STUDY_KEYS};
 pub use write::{encode_mesh, write_mesh};

@@ -51,6 +51,35 @@ fn binary_stl_merges_negative_zero() {
 }
 
 #[test]
+fn weld_exact_merges_like_the_reader_and_drops_collapsed_triangles() {
+    // The soup the generator hands over: one vertex per corner, -0 on one side of the
+    // shared edge, plus a triangle that collapses once its corners are merged.
+    let p = |x: f64, y: f64| nalgebra::Point3::new(x, y, 0.0);
+    let soup = Mesh {
+        vertices: vec![
+            p(0.0, 0.0),
+            p(10.0, 0.0),
+            p(10.0, 10.0),
+            p(-0.0, -0.0),
+            p(10.0, 10.0),
+            p(0.0, 10.0),
+            p(0.0, 10.0),
+            p(-0.0, 10.0),
+            p(10.0, 0.0),
+        ],
+        triangles: vec![[0, 1, 2], [3, 4, 5], [6, 7, 8]],
+    };
+    let m = boneset_io::weld_exact(&soup);
+    assert_eq!(m.vertices.len(), 4, "+0 and -0 are one position");
+    assert_eq!(m.triangles, vec![[0, 1, 2], [0, 2, 3]]);
+    let mut t = SQUARE;
+    t[1][0] = [-0.0, -0.0, 0.0];
+    let read = read("a.stl", &stl_bytes(b"", &t)).unwrap();
+    assert_eq!(read.vertices.len(), m.vertices.len());
+    assert_eq!(read.triangles, m.triangles);
+}
+
+#[test]
 fn binary_stl_with_solid_header_is_binary() {
     let b = stl_bytes(b"solid exported by a CAD tool", &SQUARE);
     assert_eq!(detect_format("a.stl", &b).unwrap(), MeshFormat::StlBinary);

@@ -257,7 +257,7 @@ mod tests {
     #[test]
     fn cut_keeps_mesh_closed_and_shares_boundary() {
         let m = cube_sphere();
-        let n = meshops::vertex_normals(&m.vertices, &m.triangles);
+        let n = boneset_engine::geometry::vertex_normals(&m.vertices, &m.triangles);
         let mut c = CutMesh::new(&m, n, 0);
         let f = |p: &Point3<f64>| p.z - 1.3 + 0.8 * (0.5 * p.x).sin();
         c.cut(1, &f, 1, 0.2);

@@ -5,10 +5,8 @@
 use crate::cut::CutMesh;
 use crate::meshops;
 use crate::{Anatomy, SynthError};
-use boneset_engine::Mesh;
-use nalgebra::{
-    Isometry3, Matrix3, Matrix4, Point3, Rotation3, Translation3, UnitQuaternion, Vector3, Vector4,
-};
+use boneset_engine::{geometry, Mesh};
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 /// A bone ready for the fracture simulator: closed outward surface in the bone frame.
 #[derive(Debug, Clone)]
@@ -35,30 +33,10 @@ pub(crate) struct SphereFit {
     pub rim_offset: f64,
 }
 
+/// The engine's weighted algebraic sphere fit of area-weighted samples: (centre, radius).
 fn algebraic_sphere(pts: &[(Point3<f64>, f64)]) -> Option<(Point3<f64>, f64)> {
-    let wsum: f64 = pts.iter().map(|p| p.1).sum();
-    if pts.len() < 4 || wsum <= 0.0 {
-        return None;
-    }
-    let mean = pts
-        .iter()
-        .fold(Vector3::zeros(), |s, p| s + p.0.coords * p.1)
-        / wsum;
-    let mut ata = Matrix4::<f64>::zeros();
-    let mut atb = Vector4::<f64>::zeros();
-    for (p, w) in pts {
-        let d = p.coords - mean;
-        let row = Vector4::new(2.0 * d.x, 2.0 * d.y, 2.0 * d.z, 1.0);
-        ata += row * row.transpose() * *w;
-        atb += row * (d.norm_squared() * w);
-    }
-    let sol = ata.lu().solve(&atb)?;
-    let c = Vector3::new(sol[0], sol[1], sol[2]);
-    let r2 = sol[3] + c.norm_squared();
-    if r2 <= 0.0 {
-        return None;
-    }
-    Some((Point3::from(c + mean), r2.sqrt()))
+    let (points, weights): (Vec<Point3<f64>>, Vec<f64>) = pts.iter().copied().unzip();
+    geometry::fit_sphere_weighted(&points, Some(&weights)).map(|s| (s.center, s.radius))
 }
 
 /// Robust sphere fit to area-weighted surface samples: fit, keep points near the sphere, refit.
@@ -234,7 +212,7 @@ fn area_samples(mesh: &Mesh) -> Vec<(Point3<f64>, f64)> {
 /// Checks and orients an input mesh: closed, consistently oriented, outward (flipped when its
 /// volume is negative).
 pub(crate) fn closed_outward(mesh: &Mesh) -> Result<Mesh, SynthError> {
-    let mut m = meshops::weld_exact(mesh);
+    let mut m = boneset_io::weld_exact(mesh);
     if m.triangles.len() < 100 {
         return Err(SynthError::BadMesh(format!(
             "the mesh has {} triangles; a humerus needs thousands",
@@ -265,8 +243,7 @@ pub fn prepare_mesh(mesh: &Mesh, max_edge: f64) -> Result<Bone, SynthError> {
     let m = closed_outward(mesh)?;
     let samples = area_samples(&m);
     let pts: Vec<Point3<f64>> = samples.iter().map(|s| s.0).collect();
-    let (centroid, axes) = meshops::principal_axes(&pts);
-    let axis0: Vector3<f64> = axes.column(0).into_owned();
+    let (centroid, [axis0, ..]) = geometry::principal_axes(&pts);
     let proj: Vec<f64> = pts.iter().map(|p| (p - centroid).dot(&axis0)).collect();
     let tmin = proj.iter().copied().fold(f64::INFINITY, f64::min);
     let tmax = proj.iter().copied().fold(f64::NEG_INFINITY, f64::max);
@@ -447,8 +424,7 @@ fn refine_shaft_axis(
         if sl.len() < 5 {
             return z;
         }
-        let (_, axes) = meshops::principal_axes(&sl);
-        let a: Vector3<f64> = axes.column(0).into_owned();
+        let (_, [a, ..]) = geometry::principal_axes(&sl);
         z = if a.dot(&z0) >= 0.0 { a } else { -a };
     }
     z
@@ -472,7 +448,7 @@ fn shaft_axis_point(
 
 /// Cuts the bone at height `z_cut`, keeps the part above and closes the cut with a flat cap.
 pub(crate) fn crop_below(mesh: &Mesh, z_cut: f64) -> Result<Mesh, SynthError> {
-    let normals = meshops::vertex_normals(&mesh.vertices, &mesh.triangles);
+    let normals = geometry::vertex_normals(&mesh.vertices, &mesh.triangles);
     let mut c = CutMesh::new(mesh, normals, 0);
     c.cut(1, &|p: &Point3<f64>| p.z - z_cut, 1, 0.3);
     let kept = c.triangles_of(1);

@@ -2,7 +2,7 @@
 //! boundary loops, OBB area, edge subdivision, triangle splitting templates, closest points.
 
 use boneset_engine::Mesh;
-use nalgebra::{Matrix3, Point3, SymmetricEigen, Vector3};
+use nalgebra::{Point3, Vector3};
 use std::collections::HashMap;
 
 /// What is wrong (if anything) with a mesh that should be closed and consistently oriented.
@@ -58,25 +58,6 @@ pub fn signed_volume(mesh: &Mesh) -> f64 {
         .sum()
 }
 
-/// Area-weighted vertex normals (unit; zero for isolated vertices).
-pub fn vertex_normals(vertices: &[Point3<f64>], triangles: &[[u32; 3]]) -> Vec<Vector3<f64>> {
-    let mut n = vec![Vector3::zeros(); vertices.len()];
-    for t in triangles {
-        let [a, b, c] = t.map(|i| vertices[i as usize]);
-        let fnrm = (b - a).cross(&(c - a));
-        for &i in t {
-            n[i as usize] += fnrm;
-        }
-    }
-    for v in &mut n {
-        let l = v.norm();
-        if l > 0.0 {
-            *v /= l;
-        }
-    }
-    n
-}
-
 /// Vertex normals averaged over the 1-ring `iterations` times: the offset inner cortex then
 /// follows the bone's shape, not its facets.
 pub fn smoothed_normals(
@@ -84,7 +65,7 @@ pub fn smoothed_normals(
     triangles: &[[u32; 3]],
     iterations: usize,
 ) -> Vec<Vector3<f64>> {
-    let mut n = vertex_normals(vertices, triangles);
+    let mut n = boneset_engine::geometry::vertex_normals(vertices, triangles);
     let nb = vertex_neighbours(vertices.len(), triangles);
     for _ in 0..iterations {
         let next: Vec<Vector3<f64>> = (0..n.len())
@@ -208,31 +189,6 @@ pub fn boundary_loops(triangles: &[[u32; 3]]) -> Result<Vec<Vec<u32>>, String> {
         loops.push(lp);
     }
     Ok(loops)
-}
-
-/// Principal axes of a point set: (centroid, axes as columns sorted by decreasing variance).
-pub fn principal_axes(points: &[Point3<f64>]) -> (Point3<f64>, Matrix3<f64>) {
-    let n = points.len().max(1) as f64;
-    let c = points.iter().fold(Vector3::zeros(), |s, p| s + p.coords) / n;
-    let mut cov = Matrix3::zeros();
-    for p in points {
-        let d = p.coords - c;
-        cov += d * d.transpose();
-    }
-    cov /= n;
-    sorted_eigen(cov, Point3::from(c))
-}
-
-fn sorted_eigen(cov: Matrix3<f64>, c: Point3<f64>) -> (Point3<f64>, Matrix3<f64>) {
-    let eig = SymmetricEigen::new(cov);
-    let mut idx = [0usize, 1, 2];
-    idx.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
-    let axes = Matrix3::from_columns(&[
-        eig.eigenvectors.column(idx[0]).into_owned(),
-        eig.eigenvectors.column(idx[1]).into_owned(),
-        eig.eigenvectors.column(idx[2]).into_owned(),
-    ]);
-    (c, axes)
 }
 
 /// The paper's fragment area: product of the two longest sides of the PCA-oriented bounding
@@ -482,32 +438,6 @@ pub fn submesh(vertices: &[Point3<f64>], triangles: &[[u32; 3]]) -> (Mesh, Vec<u
         },
         parent,
     )
-}
-
-/// Merges vertices with bit-identical coordinates (STL triangle soups) and drops triangles
-/// that collapse.
-pub fn weld_exact(mesh: &Mesh) -> Mesh {
-    let mut map: HashMap<[u64; 3], u32> = HashMap::new();
-    let mut verts = Vec::new();
-    let mut remap = Vec::with_capacity(mesh.vertices.len());
-    for p in &mesh.vertices {
-        let key = [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
-        let id = *map.entry(key).or_insert_with(|| {
-            verts.push(*p);
-            (verts.len() - 1) as u32
-        });
-        remap.push(id);
-    }
-    let tris = mesh
-        .triangles
-        .iter()
-        .map(|t| t.map(|i| remap[i as usize]))
-        .filter(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2])
-        .collect();
-    Mesh {
-        vertices: verts,
-        triangles: tris,
-    }
 }
 
 #[cfg(test)]

@@ -10,6 +10,7 @@
 
 use crate::meshops::SurfaceIndex;
 use crate::{SynthCase, SynthError, Truth};
+use boneset_engine::geometry::{self, Rigid};
 use boneset_engine::{Mesh, Role};
 use nalgebra::{Matrix3, Matrix4, Point3};
 use std::collections::BTreeMap;
@@ -77,24 +78,10 @@ pub struct Scorer {
     points: BTreeMap<String, Vec<Point3<f64>>>,
 }
 
-/// Rotation angle (degrees) of a rotation matrix, accurate near 0 and 180.
-pub fn rotation_angle_deg(r: &Matrix3<f64>) -> f64 {
-    let s = 0.5
-        * ((r[(2, 1)] - r[(1, 2)]).powi(2)
-            + (r[(0, 2)] - r[(2, 0)]).powi(2)
-            + (r[(1, 0)] - r[(0, 1)]).powi(2))
-        .sqrt();
-    let c = 0.5 * (r.trace() - 1.0);
-    s.atan2(c).to_degrees()
-}
-
-fn rigid_inverse(m: &Matrix4<f64>) -> Matrix4<f64> {
-    let r = m.fixed_view::<3, 3>(0, 0).transpose();
-    let t = -(r * m.fixed_view::<3, 1>(0, 3));
-    let mut out = Matrix4::identity();
-    out.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-    out.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
-    out
+/// A checked 4x4 matrix as the engine's rigid transform (re-orthonormalised: within the
+/// 1e-3 that [`check_rigid`] allows, only rounding).
+fn rigid(m: &Matrix4<f64>) -> Rigid {
+    geometry::from_rows(&crate::matrix_rows(m))
 }
 
 fn check_rigid(id: &str, m: &Matrix4<f64>) -> Result<(), ScoreError> {
@@ -208,7 +195,7 @@ impl Scorer {
         let ts = transforms
             .get(s)
             .ok_or_else(|| ScoreError::NoReference(s.clone()))?;
-        let ref_inv = rigid_inverse(&(ts * self.truth.fragments[s].d));
+        let ref_inv = (rigid(ts) * rigid(&self.truth.fragments[s].d)).inverse();
         let mut out = CaseScore {
             reference: s.clone(),
             fragments: Vec::new(),
@@ -226,17 +213,15 @@ impl Scorer {
                 out.clinically_acceptable = false;
                 continue;
             };
-            let e = ref_inv * tf * ft.d;
+            let e = ref_inv * rigid(tf) * rigid(&ft.d);
             let pts = self
                 .points
                 .get(id)
                 .filter(|p| !p.is_empty())
                 .ok_or_else(|| ScoreError::NoPoints(id.clone()))?;
-            let r = e.fixed_view::<3, 3>(0, 0).into_owned();
-            let tr = e.fixed_view::<3, 1>(0, 3).into_owned();
             let (mut disp, mut dsum, mut dsq) = (0.0, 0.0, 0.0);
             for p in pts {
-                let q = Point3::from(r * p.coords + tr);
+                let q = e * p;
                 disp += (q - p).norm();
                 let d = self.distance_to_original(&q);
                 dsum += d;
@@ -244,7 +229,7 @@ impl Scorer {
             }
             let n = pts.len() as f64;
             let mean = dsum / n;
-            let rotation_deg = rotation_angle_deg(&r);
+            let rotation_deg = geometry::rotation_deg(&e);
             let displacement_mm = disp / n;
             let acceptable =
                 displacement_mm < MAX_DISPLACEMENT_MM && rotation_deg < MAX_ROTATION_DEG;
@@ -265,12 +250,12 @@ impl Scorer {
     /// The transforms of a perfect reconstruction with the reference fragment as identity:
     /// `T_f = D_s · inv(D_f)`.
     pub fn true_transforms(&self) -> BTreeMap<String, [[f64; 4]; 4]> {
-        let ds = self.truth.fragments[&self.truth.reference].d;
+        let ds = rigid(&self.truth.fragments[&self.truth.reference].d);
         self.truth
             .fragments
             .iter()
             .filter(|(_, f)| !f.missing)
-            .map(|(id, f)| (id.clone(), crate::matrix_rows(&(ds * rigid_inverse(&f.d)))))
+            .map(|(id, f)| (id.clone(), geometry::to_rows(&(ds * rigid(&f.d).inverse()))))
             .collect()
     }
 }

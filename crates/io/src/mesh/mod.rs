@@ -284,6 +284,29 @@ fn area(mesh: &Mesh) -> f64 {
         .sum()
 }
 
+/// Merge vertices with exactly the same coordinates (+0 and -0 are one position: a soup
+/// whose exporter wrote -0 on one side of an edge would otherwise stay cracked there) and
+/// drop the triangles that collapse. What the STL readers do while reading, for a mesh in
+/// memory (the generator's triangle soups).
+pub fn weld_exact(mesh: &Mesh) -> Mesh {
+    let mut welder = Welder::with_capacity(mesh.vertices.len());
+    let remap: Vec<u32> = mesh
+        .vertices
+        .iter()
+        .map(|p| welder.index([p.x, p.y, p.z]))
+        .collect();
+    let triangles = mesh
+        .triangles
+        .iter()
+        .map(|t| t.map(|i| remap[i as usize]))
+        .filter(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2])
+        .collect();
+    Mesh {
+        vertices: welder.vertices,
+        triangles,
+    }
+}
+
 /// Merges vertices of a triangle soup by exact position (+0 and -0 are one position).
 struct Welder {
     map: HashMap<[u64; 3], u32>,
