@@ -29,6 +29,34 @@ tags:
   - name: operations
 paths:
   /v1/cases:
+    get:
+      tags: [cases]
+      operationId: listCases
+      summary: The caller's cases, newest first
+      description: |
+        The tenant's cases, newest first (by creation time, then id), in pages of
+        `page_size`; each item is a summary (fragments, labels) so a list view needs this one
+        request. `next_page_token` fetches the next page (with the same filters); it is
+        `null` on the last page. Pages are stable while cases are uploaded: a new case is
+        newer than every listed one, so no case comes twice and none is skipped. Unknown query
+        parameters are refused (`422`), so a misspelt filter never lists everything.
+      parameters:
+        - $ref: '#/components/parameters/PageSize'
+        - $ref: '#/components/parameters/PageToken'
+        - $ref: '#/components/parameters/LabelFilter'
+        - $ref: '#/components/parameters/CreatedAfter'
+        - $ref: '#/components/parameters/CreatedBefore'
+      responses:
+        '200':
+          description: A page of cases.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/CaseList' }
+        '400': { $ref: '#/components/responses/Problem' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '422': { $ref: '#/components/responses/Problem' }
+        '503': { $ref: '#/components/responses/Busy' }
+        default: { $ref: '#/components/responses/Problem' }
     post:
       tags: [cases]
       operationId: uploadCase
@@ -56,14 +84,19 @@ paths:
                     `StudyContext`): the DICOM export then goes into a new series of that study.
                     They are stored with the case, deleted with it, returned only to its tenant
                     (inside its DICOM exports) and never logged.
+                labels:
+                  $ref: '#/components/schemas/Labels'
               # Part names are plain mesh file names (boneset_io::check_mesh_name); others
               # are refused with 422 `bad_part_name`, control characters with 400.
               propertyNames:
-                pattern: '^(manifest|[A-Za-z0-9_][A-Za-z0-9_ .-]{0,250}[.]([Ss][Tt][Ll]|[Pp][Ll][Yy]|[Oo][Bb][Jj]))$'
+                pattern: '^(manifest|labels|[A-Za-z0-9_][A-Za-z0-9_ .-]{0,250}[.]([Ss][Tt][Ll]|[Pp][Ll][Yy]|[Oo][Bb][Jj]))$'
               additionalProperties:
                 type: string
                 format: binary
                 description: A mesh, the part named by its file name.
+            encoding:
+              labels:
+                contentType: application/json
       responses:
         '201':
           description: The case was stored.
@@ -118,6 +151,50 @@ paths:
         '409': { $ref: '#/components/responses/Problem' }
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs:
+    get:
+      tags: [jobs]
+      operationId: listJobs
+      summary: The caller's jobs, newest first
+      description: |
+        The tenant's jobs, newest first (by creation time, then id), in pages of `page_size`,
+        filtered by status, case, labels and creation time. Each item is a summary: status,
+        progress, times, labels and, for a succeeded job, its best (first-ranked) solution's
+        rank, frem and number of warnings, so a list view needs this one request.
+        `next_page_token` fetches the next page (with the same filters); it is `null` on the
+        last page. Pages are stable while jobs are created. Unknown query parameters are
+        refused (`422`).
+      parameters:
+        - $ref: '#/components/parameters/PageSize'
+        - $ref: '#/components/parameters/PageToken'
+        - $ref: '#/components/parameters/LabelFilter'
+        - $ref: '#/components/parameters/CreatedAfter'
+        - $ref: '#/components/parameters/CreatedBefore'
+        - name: status
+          in: query
+          required: false
+          description: Only jobs in one of these statuses (repeat the parameter for several).
+          style: form
+          explode: true
+          schema:
+            type: array
+            maxItems: 5
+            items: { type: string, enum: [queued, running, succeeded, failed, canceled] }
+        - name: case_id
+          in: query
+          required: false
+          description: Only the jobs of this case.
+          schema: { type: string, minLength: 1 }
+      responses:
+        '200':
+          description: A page of jobs.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/JobList' }
+        '400': { $ref: '#/components/responses/Problem' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '422': { $ref: '#/components/responses/Problem' }
+        '503': { $ref: '#/components/responses/Busy' }
+        default: { $ref: '#/components/responses/Problem' }
     post:
       tags: [jobs]
       operationId: createJob
@@ -235,7 +312,13 @@ paths:
           description: The event stream.
           content:
             text/event-stream:
-              schema: { type: string }
+              schema:
+                type: object
+                description: One event; `data` is the JSON text of the job or of a progress step.
+                properties:
+                  event: { type: string, enum: [snapshot, progress, terminal] }
+                  data: { type: string }
+                  id: { type: string }
         '401': { $ref: '#/components/responses/Unauthorized' }
         '404': { $ref: '#/components/responses/Problem' }
         default: { $ref: '#/components/responses/Problem' }
@@ -587,6 +670,46 @@ components:
       required: true
       description: A fragment id of the solution.
       schema: { type: string }
+    PageSize:
+      name: page_size
+      in: query
+      required: false
+      description: Items per page.
+      schema: { type: integer, minimum: 1, maximum: 100, default: 20 }
+    PageToken:
+      name: page_token
+      in: query
+      required: false
+      description: |
+        The `next_page_token` of the previous page, as it came (opaque). A token that was
+        altered, or is sent with other filters than the page it came from, is `422` (field
+        `page_token`).
+      schema: { type: string }
+    LabelFilter:
+      name: label
+      in: query
+      required: false
+      description: |
+        `key:value` (split at the first `:`): only items with that label. Repeat it for
+        several; all must match.
+      style: form
+      explode: true
+      schema:
+        type: array
+        maxItems: 16
+        items: { type: string, pattern: '^[a-z0-9._/-]{1,63}:[^\x00-\x1f\x7f-\x9f]{0,255}$' }
+    CreatedAfter:
+      name: created_after
+      in: query
+      required: false
+      description: Only items created at or after this RFC 3339 time (encode a `+` offset as `%2B`).
+      schema: { type: string, format: date-time }
+    CreatedBefore:
+      name: created_before
+      in: query
+      required: false
+      description: Only items created before this RFC 3339 time.
+      schema: { type: string, format: date-time }
     IfNoneMatch:
       name: If-None-Match
       in: header
@@ -672,7 +795,72 @@ components:
               name: { type: string }
               size: { type: integer }
               sha256: { type: string }
+        labels: { $ref: '#/components/schemas/Labels' }
         links: { type: object }
+    Labels:
+      type: object
+      description: |
+        Client labels: key/value strings set when the case is uploaded (the multipart part
+        `labels`, a JSON object) or the job created (the field `labels`), returned in the
+        documents and filterable (`label=key:value`). At most 16; a key is 1-63 characters of
+        `a-z`, `0-9`, `.`, `_`, `-` and `/`; a value at most 255 characters, no control
+        characters. Anything else is `422` (field `labels`) saying what to fix.
+      maxProperties: 16
+      propertyNames: { pattern: '^[a-z0-9._/-]{1,63}$' }
+      additionalProperties: { type: string, maxLength: 255, pattern: '^[^\x00-\x1f\x7f-\x9f]*$' }
+    CaseSummary:
+      type: object
+      required: [id, created_at, fragments, fragment_count, labels, links]
+      properties:
+        id: { type: string }
+        created_at: { type: string, format: date-time }
+        fragments: { type: array, items: { type: string }, description: Fragment ids in manifest order. }
+        fragment_count: { type: integer, minimum: 0 }
+        labels: { $ref: '#/components/schemas/Labels' }
+        links:
+          type: object
+          description: '`self` (the case), `jobs` (its jobs: `GET /v1/jobs?case_id=`).'
+    CaseList:
+      type: object
+      required: [items, next_page_token]
+      properties:
+        items: { type: array, items: { $ref: '#/components/schemas/CaseSummary' } }
+        next_page_token: { type: [string, 'null'], description: The next page's `page_token`; `null` on the last page. }
+    BestSolution:
+      type: object
+      description: The best (first-ranked) solution of a succeeded job.
+      required: [rank, frem, warnings]
+      properties:
+        rank: { type: integer, minimum: 1 }
+        frem: { type: [number, 'null'], description: Its frem, mm. }
+        warnings: { type: integer, minimum: 0, description: Warnings on it plus those on the result as a whole. }
+    JobSummary:
+      type: object
+      required: [id, case_id, status, progress, created_at, started_at, finished_at, labels, best, links]
+      properties:
+        id: { type: string }
+        case_id: { type: string }
+        status: { type: string, enum: [queued, running, succeeded, failed, canceled] }
+        progress: { type: number, minimum: 0, maximum: 1 }
+        stage: { type: [string, 'null'] }
+        created_at: { type: string, format: date-time }
+        started_at: { type: [string, 'null'], format: date-time }
+        finished_at: { type: [string, 'null'], format: date-time }
+        labels: { $ref: '#/components/schemas/Labels' }
+        best:
+          description: The best solution when the job succeeded, else `null`.
+          oneOf:
+            - type: 'null'
+            - $ref: '#/components/schemas/BestSolution'
+        links:
+          type: object
+          description: '`self`, `case`, and `result` when it succeeded.'
+    JobList:
+      type: object
+      required: [items, next_page_token]
+      properties:
+        items: { type: array, items: { $ref: '#/components/schemas/JobSummary' } }
+        next_page_token: { type: [string, 'null'], description: The next page's `page_token`; `null` on the last page. }
     CreateJob:
       type: object
       required: [case_id]
@@ -696,6 +884,7 @@ components:
             When the tenant has a DICOMweb archive configured, the best solution is stored
             there by STOW-RS once the job succeeds; `false` opts this job out. `true` for a
             tenant without an archive is an error (422).
+        labels: { $ref: '#/components/schemas/Labels' }
     Job:
       type: object
       required: [id, case_id, status, progress, attempt, parameters, created_at, links]
@@ -721,6 +910,7 @@ components:
           properties:
             url: { type: string }
         dicom_delivery: { $ref: '#/components/schemas/DicomDelivery' }
+        labels: { $ref: '#/components/schemas/Labels' }
         links: { type: object }
     DicomDelivery:
       type: object

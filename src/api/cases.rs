@@ -7,7 +7,7 @@ use super::extract::ApiPath;
 use super::AppState;
 use crate::cases::{build, MANIFEST_PART};
 use crate::problem::Problem;
-use crate::store::{CaseBytes, CaseFile, CaseRecord, Deleted};
+use crate::store::{CaseBytes, CaseFile, CaseRecord, Deleted, Labels};
 use crate::util::{new_id, now_ms, rfc3339, sha256_hex};
 use axum::extract::multipart::MultipartError;
 use axum::extract::{FromRequest, Multipart, Request, State};
@@ -17,6 +17,11 @@ use axum::Json;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 
+/// The optional multipart part that carries the case's labels (a JSON object of strings).
+/// A part rather than a member of `case.json`: the manifest describes the bone (the CLI and
+/// the evaluation read it too, and it refuses unknown members), the labels are the client's
+/// bookkeeping of one upload, and a front end adds them as one more form field.
+pub const LABELS_PART: &str = "labels";
 fn upload_problem(fault: &str, part: Option<&str>, detail: String) -> Problem {
     let mut p = Problem::new(
         StatusCode::UNPROCESSABLE_ENTITY,
@@ -54,8 +59,9 @@ async fn drain(body: axum::body::Body) {
     .await;
 }
 
-/// Read every part into memory (bounded by the body limit), refusing malformed uploads.
-async fn read_parts(req: Request, st: &AppState) -> Result<CaseBytes, Problem> {
+/// Read every part into memory (bounded by the body limit), refusing malformed uploads; the
+/// case's bytes and the `labels` part, if sent.
+async fn read_parts(req: Request, st: &AppState) -> Result<(CaseBytes, Option<Vec<u8>>), Problem> {
     let limit = st.cfg.args.max_body_bytes;
     if let Some(len) = req
         .headers()
@@ -85,6 +91,7 @@ async fn read_parts(req: Request, st: &AppState) -> Result<CaseBytes, Problem> {
         }
     })?;
     let mut manifest = None;
+    let mut labels = None;
     let mut files = BTreeMap::new();
     while let Some(field) = mp
         .next_field()
@@ -112,6 +119,16 @@ async fn read_parts(req: Request, st: &AppState) -> Result<CaseBytes, Problem> {
             }
             continue;
         }
+        if name == LABELS_PART {
+            if labels.replace(data.to_vec()).is_some() {
+                return Err(upload_problem(
+                    "duplicate_part",
+                    Some(&name),
+                    "the part `labels` was sent twice".into(),
+                ));
+            }
+            continue;
+        }
         if let Err(why) = boneset_io::check_mesh_name(&name) {
             return Err(upload_problem(
                 "bad_part_name",
@@ -134,7 +151,22 @@ async fn read_parts(req: Request, st: &AppState) -> Result<CaseBytes, Problem> {
             "no part `manifest`: send case.json in a part named `manifest`".into(),
         )
     })?;
-    Ok(CaseBytes { manifest, files })
+    Ok((CaseBytes { manifest, files }, labels))
+}
+
+/// The labels of an upload: the part `labels`, a JSON object of strings.
+fn upload_labels(part: Option<&[u8]>) -> Result<Labels, Problem> {
+    let Some(bytes) = part else {
+        return Ok(Labels::new());
+    };
+    let value: Value = serde_json::from_slice(bytes).map_err(|e| {
+        Problem::invalid(
+            LABELS_PART,
+            format!("the part `labels` must be a JSON object of strings, such as {{\"patient\": \"p-17\"}}: {e}"),
+        )
+        .with("part", LABELS_PART)
+    })?;
+    super::labels::parse(&value, LABELS_PART).map_err(|p| p.with("part", LABELS_PART))
 }
 
 fn case_document(c: &CaseRecord) -> Value {
@@ -144,6 +176,7 @@ fn case_document(c: &CaseRecord) -> Value {
         "fragments": c.fragments,
         "parameters": c.parameters,
         "files": c.files.iter().map(|f| json!({"name": f.name, "size": f.size, "sha256": f.sha256})).collect::<Vec<_>>(),
+        "labels": c.labels,
         "links": { "self": format!("/v1/cases/{}", c.id), "jobs": "/v1/jobs" },
     })
 }
@@ -164,7 +197,10 @@ pub async fn upload(
             5,
         ));
     };
-    let bytes = match read_parts(req, &st).await {
+    let read = read_parts(req, &st)
+        .await
+        .and_then(|(bytes, labels)| Ok((bytes, upload_labels(labels.as_deref())?)));
+    let (bytes, labels) = match read {
         Ok(b) => b,
         Err(p) => {
             // The rest of the body may be unread and hyper then closes the connection; say
@@ -204,6 +240,7 @@ pub async fn upload(
         parameters: loaded.parameters,
         manifest: file(MANIFEST_PART, &bytes.manifest),
         files: bytes.files.iter().map(|(n, b)| file(n, b)).collect(),
+        labels,
     };
     st.rt.store.put_case(record.clone(), bytes).await?;
     tracing::info!(target: "audit", action = "case.create", case_id = %record.id, tenant = %caller.tenant, fragments = record.fragments.len(), "case stored");

@@ -35,6 +35,15 @@ pub struct CreateJobBody {
     /// (default: yes when the tenant has one; `false` opts out).
     #[serde(default)]
     pub dicom_push: Option<bool>,
+    /// Client labels (see `api::labels`). `null` is kept (and refused): only an absent
+    /// field means no labels.
+    #[serde(default, deserialize_with = "present")]
+    pub labels: Option<Value>,
+}
+
+/// A field that is present, `null` included (serde maps `null` to `None` for an `Option`).
+fn present<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Value>, D::Error> {
+    Value::deserialize(d).map(Some)
 }
 
 /// A webhook as requested.
@@ -115,6 +124,10 @@ pub async fn create(
             ));
         }
     }
+    let labels = match &req.labels {
+        Some(v) => super::labels::parse(v, "labels")?,
+        None => Default::default(),
+    };
     let push = st.cfg.dicomweb.contains_key(&caller.tenant) && req.dicom_push != Some(false);
     if req.dicom_push == Some(true) && !push {
         return Err(Problem::invalid(
@@ -150,6 +163,7 @@ pub async fn create(
             secret: w.secret,
         }),
         idempotency: key.map(|k| (k, request_hash)),
+        labels,
     };
     let limits = QueueLimits {
         max_queued: st.cfg.args.max_queued,

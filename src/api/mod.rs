@@ -9,6 +9,8 @@ pub mod cases;
 pub mod events;
 pub mod extract;
 pub mod jobs;
+pub mod labels;
+pub mod listing;
 pub mod ops;
 
 use crate::config::{Config, Mode};
@@ -76,9 +78,9 @@ pub fn router(state: AppState) -> Router {
             ]),
     };
     Router::new()
-        .route("/v1/cases", post(cases::upload))
+        .route("/v1/cases", post(cases::upload).get(listing::cases))
         .route("/v1/cases/{id}", get(cases::get).delete(cases::delete))
-        .route("/v1/jobs", post(jobs::create))
+        .route("/v1/jobs", post(jobs::create).get(listing::jobs))
         .route("/v1/jobs/{id}", get(jobs::get).delete(jobs::delete))
         .route("/v1/jobs/{id}/cancel", post(jobs::cancel))
         .route("/v1/jobs/{id}/events", get(events::stream))

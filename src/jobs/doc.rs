@@ -29,6 +29,7 @@ pub fn job_document(j: &JobRecord) -> Value {
         "started_at": j.started_at.map(rfc3339),
         "finished_at": j.finished_at.map(rfc3339),
         "error": j.error,
+        "labels": j.labels,
         "links": links,
     });
     if let Some(w) = &j.webhook {

@@ -30,6 +30,7 @@ fn case(tenant: &str) -> (CaseRecord, CaseBytes) {
             sha256: sha256_hex(&mesh),
             size: mesh.len() as u64,
         }],
+        labels: Labels::new(),
     };
     let bytes = CaseBytes {
         manifest,
@@ -46,6 +47,7 @@ fn new_job(tenant: &str, case_id: &str) -> NewJob {
         parameters: serde_json::json!({"b_max": 5}),
         webhook: None,
         idempotency: None,
+        labels: Labels::new(),
     }
 }
 
@@ -81,6 +83,9 @@ where
     deletes_and_purge(&make().await).await;
     dicom_deliveries(&make().await).await;
     webhook_deliveries(&make().await).await;
+    labels_are_stored_and_go_with_their_row(&make().await).await;
+    case_listings_page_and_filter(&make().await).await;
+    job_listings_page_and_filter(&make().await).await;
 }
 
 async fn cases_are_per_tenant<S: JobStore>(s: &S) {
@@ -519,4 +524,342 @@ async fn dicom_deliveries<S: JobStore>(s: &S) {
         s.get_dicom_delivery("t1", &j.id).await.unwrap().is_none(),
         "deleted with the job"
     );
+}
+
+fn labels(pairs: &[(&str, &str)]) -> Labels {
+    pairs
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect()
+}
+
+fn query(tenant: &str, limit: u32) -> ListQuery {
+    ListQuery {
+        tenant: tenant.into(),
+        limit,
+        ..Default::default()
+    }
+}
+
+/// A case of `tenant` created at `created_at` with `labels`.
+async fn case_at<S: JobStore>(s: &S, tenant: &str, created_at: i64, l: Labels) -> CaseRecord {
+    let (mut rec, bytes) = case(tenant);
+    rec.created_at = created_at;
+    rec.labels = l;
+    s.put_case(rec.clone(), bytes).await.unwrap();
+    rec
+}
+
+/// Every page of a listing, following `after` from the last item of each page; `between`
+/// runs after each page (to insert rows while a client pages).
+async fn all_case_pages<S: JobStore>(
+    s: &S,
+    q: ListQuery,
+    mut between: impl AsyncFnMut(),
+) -> Vec<Vec<String>> {
+    let mut q = q;
+    let mut pages = Vec::new();
+    loop {
+        let page = s.list_cases(&q).await.unwrap();
+        if page.is_empty() {
+            return pages;
+        }
+        let last = page.last().unwrap();
+        q.after = Some(PageAfter {
+            created_at: last.created_at,
+            id: last.id.clone(),
+        });
+        pages.push(page.into_iter().map(|c| c.id).collect());
+        between().await;
+    }
+}
+
+async fn labels_are_stored_and_go_with_their_row<S: JobStore>(s: &S) {
+    let l = labels(&[("patient", "p-17"), ("ward/bed", "3: left")]);
+    let c = case_at(s, "t1", now_ms(), l.clone()).await;
+    assert_eq!(s.get_case("t1", &c.id).await.unwrap().unwrap().labels, l);
+    let mut job = new_job("t1", &c.id);
+    job.labels = labels(&[("run", "first")]);
+    let j = created(s, job.clone()).await;
+    assert_eq!(j.labels, job.labels, "returned by create");
+    assert_eq!(
+        s.get_job("t1", &j.id).await.unwrap().unwrap().labels,
+        job.labels
+    );
+    let claim = s.claim("w", LEASE).await.unwrap().unwrap();
+    assert_eq!(claim.job.labels, job.labels, "returned by claim");
+    // A job without labels has none (the column default), not a missing value.
+    let bare = created(s, new_job("t1", &c.id)).await;
+    assert!(s
+        .get_job("t1", &bare.id)
+        .await
+        .unwrap()
+        .unwrap()
+        .labels
+        .is_empty());
+    // Deleted with their case and job: a filter on them finds nothing afterwards.
+    assert!(s
+        .finish(&j.id, claim.attempt, Outcome::Canceled)
+        .await
+        .unwrap());
+    assert!(matches!(
+        s.request_cancel("t1", &bare.id).await.unwrap(),
+        CancelOutcome::Canceled(_)
+    ));
+    assert_eq!(s.delete_case("t1", &c.id).await.unwrap(), Deleted::Yes);
+    let mut q = query("t1", 10);
+    q.labels = vec![("patient".into(), "p-17".into())];
+    assert!(s.list_cases(&q).await.unwrap().is_empty());
+    let mut jq = JobListQuery {
+        list: query("t1", 10),
+        ..Default::default()
+    };
+    jq.list.labels = vec![("run".into(), "first".into())];
+    assert!(s.list_jobs(&jq).await.unwrap().is_empty());
+}
+
+async fn case_listings_page_and_filter<S: JobStore>(s: &S) {
+    let t0 = now_ms() - 100_000;
+    // Five cases share one millisecond: the id orders them, and no page boundary between
+    // them loses or repeats one.
+    let mut mine = Vec::new();
+    for i in 0..9 {
+        let at = if i < 5 { t0 + 1000 } else { t0 + 1000 * i };
+        let l = if i % 2 == 0 {
+            labels(&[("site", "north"), ("study", "s1")])
+        } else {
+            labels(&[("site", "south")])
+        };
+        mine.push(case_at(s, "t1", at, l).await);
+    }
+    let theirs = case_at(s, "t2", t0 + 5000, labels(&[("site", "north")])).await;
+    let mut expected: Vec<(i64, String)> =
+        mine.iter().map(|c| (c.created_at, c.id.clone())).collect();
+    expected.sort();
+    expected.reverse();
+    let expected: Vec<String> = expected.into_iter().map(|e| e.1).collect();
+
+    let first = s.list_cases(&query("t1", 100)).await.unwrap();
+    assert_eq!(
+        first.iter().map(|c| c.id.clone()).collect::<Vec<_>>(),
+        expected,
+        "newest first by (created_at, id), only the tenant's own"
+    );
+    let summary = first.iter().find(|c| c.id == mine[0].id).unwrap();
+    assert_eq!(
+        (summary.created_at, &summary.fragments, &summary.labels),
+        (mine[0].created_at, &mine[0].fragments, &mine[0].labels)
+    );
+    assert_eq!(
+        s.list_cases(&query("t2", 100))
+            .await
+            .unwrap()
+            .iter()
+            .map(|c| c.id.clone())
+            .collect::<Vec<_>>(),
+        vec![theirs.id.clone()]
+    );
+
+    // Pages of 2 while another case is inserted after each page: every case that existed
+    // when paging began comes exactly once, in order; the new ones (newer) come in none.
+    let mut added = Vec::new();
+    let pages = all_case_pages(s, query("t1", 2), async || {
+        added.push(case_at(s, "t1", now_ms(), Labels::new()).await.id);
+    })
+    .await;
+    assert!(pages.iter().all(|p| p.len() <= 2));
+    assert_eq!(pages.concat(), expected);
+    assert_eq!(added.len(), pages.len());
+
+    // Labels: every one given must match.
+    let mut q = query("t1", 100);
+    q.labels = vec![("site".into(), "north".into())];
+    let north: Vec<String> = s
+        .list_cases(&q)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|c| c.id)
+        .collect();
+    let want: Vec<String> = expected
+        .iter()
+        .filter(|id| mine.iter().position(|c| &c.id == *id).unwrap() % 2 == 0)
+        .cloned()
+        .collect();
+    assert_eq!(north, want);
+    q.labels.push(("study".into(), "s1".into()));
+    assert_eq!(s.list_cases(&q).await.unwrap().len(), want.len());
+    q.labels.push(("site".into(), "south".into()));
+    assert!(s.list_cases(&q).await.unwrap().is_empty(), "all must match");
+    q.labels = vec![("site".into(), "nor".into())];
+    assert!(
+        s.list_cases(&q).await.unwrap().is_empty(),
+        "values match exactly"
+    );
+
+    // Creation time: `created_after` inclusive, `created_before` exclusive.
+    let mut q = query("t1", 100);
+    q.created_after = Some(t0 + 1000);
+    q.created_before = Some(t0 + 7000);
+    let got: Vec<i64> = s
+        .list_cases(&q)
+        .await
+        .unwrap()
+        .iter()
+        .map(|c| c.created_at)
+        .collect();
+    assert_eq!(
+        got,
+        vec![
+            t0 + 6000,
+            t0 + 5000,
+            t0 + 1000,
+            t0 + 1000,
+            t0 + 1000,
+            t0 + 1000,
+            t0 + 1000
+        ]
+    );
+    q.created_after = Some(t0 + 1001);
+    assert_eq!(s.list_cases(&q).await.unwrap().len(), 2);
+}
+
+async fn job_listings_page_and_filter<S: JobStore>(s: &S) {
+    let a = stored_case(s, "t1").await;
+    let b = stored_case(s, "t1").await;
+    let other = stored_case(s, "t2").await;
+    // Jobs are claimed in creation order, so each is finished as it is claimed.
+    let mut jobs = Vec::new();
+    for i in 0..6 {
+        let mut job = new_job("t1", if i < 4 { &a.id } else { &b.id });
+        job.labels = labels(&[("batch", if i % 2 == 0 { "even" } else { "odd" })]);
+        jobs.push(created(s, job).await);
+    }
+    let foreign = created(s, new_job("t2", &other.id)).await;
+    let result = serde_json::json!({
+        "format": "boneset-result/1",
+        "warnings": [{"code": "role_inferred", "message": "x"}],
+        "solutions": [
+            {"rank": 1, "frem": 0.42, "warnings": [{"code": "low_margin", "message": "y"}, {"code": "uncertain_pose", "message": "z"}]},
+            {"rank": 2, "frem": 0.9, "warnings": []}
+        ]
+    })
+    .to_string();
+    // jobs[0] succeeds, jobs[1] fails, jobs[2] runs, the rest stay queued.
+    let c = s.claim("w", LEASE).await.unwrap().unwrap();
+    assert_eq!(c.job.id, jobs[0].id);
+    assert!(s
+        .finish(&c.job.id, c.attempt, Outcome::Succeeded(result))
+        .await
+        .unwrap());
+    let c = s.claim("w", LEASE).await.unwrap().unwrap();
+    assert_eq!(c.job.id, jobs[1].id);
+    let problem = serde_json::json!({"type": "urn:boneset:problem:x", "status": 422});
+    assert!(s
+        .finish(&c.job.id, c.attempt, Outcome::Failed(problem))
+        .await
+        .unwrap());
+    let c = s.claim("w", LEASE).await.unwrap().unwrap();
+    assert_eq!(c.job.id, jobs[2].id);
+
+    let jq = |f: &dyn Fn(&mut JobListQuery)| {
+        let mut q = JobListQuery {
+            list: query("t1", 100),
+            ..Default::default()
+        };
+        f(&mut q);
+        q
+    };
+    let ids = |v: Vec<JobSummary>| v.into_iter().map(|j| j.job.id).collect::<Vec<_>>();
+    let mut newest_first: Vec<(i64, String)> =
+        jobs.iter().map(|j| (j.created_at, j.id.clone())).collect();
+    newest_first.sort();
+    newest_first.reverse();
+    let newest_first: Vec<String> = newest_first.into_iter().map(|e| e.1).collect();
+
+    let all = s.list_jobs(&jq(&|_| {})).await.unwrap();
+    assert_eq!(
+        ids(all.clone()),
+        newest_first,
+        "only the tenant's own, newest first"
+    );
+    let by_id = |id: &str| all.iter().find(|j| j.job.id == id).unwrap().clone();
+    assert_eq!(
+        by_id(&jobs[0].id).best,
+        Some(BestSolution {
+            rank: 1,
+            frem: Some(0.42),
+            warnings: 3
+        }),
+        "the first-ranked solution, its warnings and the result's"
+    );
+    assert_eq!(by_id(&jobs[0].id).job.status, JobStatus::Succeeded);
+    assert_eq!(by_id(&jobs[1].id).best, None, "failed: no solution");
+    assert_eq!(by_id(&jobs[2].id).job.status, JobStatus::Running);
+    assert_eq!(by_id(&jobs[3].id).job.labels, labels(&[("batch", "odd")]));
+    assert_eq!(
+        ids(s
+            .list_jobs(&jq(&|q| q.list.tenant = "t2".into()))
+            .await
+            .unwrap()),
+        vec![foreign.id.clone()]
+    );
+
+    // Status (any of), case and label filters, together.
+    let got = ids(s
+        .list_jobs(&jq(&|q| {
+            q.statuses = vec![JobStatus::Succeeded, JobStatus::Running]
+        }))
+        .await
+        .unwrap());
+    let want: Vec<String> = newest_first
+        .iter()
+        .filter(|id| **id == jobs[0].id || **id == jobs[2].id)
+        .cloned()
+        .collect();
+    assert_eq!(got, want);
+    let case_b = b.id.clone();
+    let got = ids(s
+        .list_jobs(&jq(&|q| q.case_id = Some(case_b.clone())))
+        .await
+        .unwrap());
+    let want: Vec<String> = newest_first
+        .iter()
+        .filter(|id| **id == jobs[4].id || **id == jobs[5].id)
+        .cloned()
+        .collect();
+    assert_eq!(got, want);
+    let got = ids(s
+        .list_jobs(&jq(&|q| {
+            q.case_id = Some(case_b.clone());
+            q.list.labels = vec![("batch".into(), "even".into())];
+            q.statuses = vec![JobStatus::Queued];
+        }))
+        .await
+        .unwrap());
+    assert_eq!(got, vec![jobs[4].id.clone()]);
+    let foreign_case = other.id.clone();
+    assert!(
+        s.list_jobs(&jq(&|q| q.case_id = Some(foreign_case.clone())))
+            .await
+            .unwrap()
+            .is_empty(),
+        "another tenant's case lists nothing"
+    );
+
+    // Pages of 4 with a job created after the first page: no job twice, none missed.
+    let mut q = jq(&|q| q.list.limit = 4);
+    let first = s.list_jobs(&q).await.unwrap();
+    assert_eq!(first.len(), 4);
+    let last = &first.last().unwrap().job;
+    q.list.after = Some(PageAfter {
+        created_at: last.created_at,
+        id: last.id.clone(),
+    });
+    let newer = created(s, new_job("t1", &a.id)).await;
+    let second = s.list_jobs(&q).await.unwrap();
+    let mut seen = ids(first);
+    seen.extend(ids(second));
+    assert_eq!(seen, newest_first);
+    assert!(!seen.contains(&newer.id));
 }

@@ -142,7 +142,15 @@ pub struct CaseRecord {
     pub manifest: CaseFile,
     /// The mesh blobs.
     pub files: Vec<CaseFile>,
+    /// The client's labels, set at upload.
+    #[serde(default)]
+    pub labels: Labels,
 }
+
+/// Client labels of a case or a job: key to value, as given at creation (validated by the
+/// API: bounded in number and size). Stored with the row and, for filtering, one row per
+/// label.
+pub type Labels = BTreeMap<String, String>;
 
 /// The bytes of a case, as uploaded.
 #[derive(Debug, Clone, PartialEq)]
@@ -194,6 +202,9 @@ pub struct JobRecord {
     pub error: Option<Value>,
     /// The completion webhook, if any.
     pub webhook: Option<WebhookSpec>,
+    /// The client's labels, set at creation.
+    #[serde(default)]
+    pub labels: Labels,
 }
 
 /// What a client asks for when creating a job.
@@ -211,6 +222,8 @@ pub struct NewJob {
     pub webhook: Option<WebhookSpec>,
     /// `Idempotency-Key` and the SHA-256 of the request it came with.
     pub idempotency: Option<(String, String)>,
+    /// The client's labels (already validated).
+    pub labels: Labels,
 }
 
 /// Bounds checked atomically with the insert.
@@ -410,6 +423,78 @@ pub enum DicomAttempt {
     },
 }
 
+/// A position in a listing: the last item of the page before. Listings are newest first by
+/// `(created_at, id)`, a total order, so the next page starts strictly after this pair and a
+/// row inserted meanwhile (newer than every listed one) never shifts the pages.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PageAfter {
+    /// The item's creation time, ms since the epoch.
+    pub created_at: i64,
+    /// The item's id.
+    pub id: String,
+}
+
+/// What every listing filters on.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ListQuery {
+    /// Only this tenant's items.
+    pub tenant: String,
+    /// Every one of these labels (key, value) must be set on the item.
+    pub labels: Vec<(String, String)>,
+    /// Created at or after this time, ms since the epoch.
+    pub created_after: Option<i64>,
+    /// Created before this time, ms since the epoch.
+    pub created_before: Option<i64>,
+    /// Start after this item (the next page); `None` for the first page.
+    pub after: Option<PageAfter>,
+    /// At most this many items.
+    pub limit: u32,
+}
+
+/// What a listing of jobs filters on besides [`ListQuery`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct JobListQuery {
+    /// The common filters.
+    pub list: ListQuery,
+    /// Only jobs in one of these statuses (empty: any).
+    pub statuses: Vec<JobStatus>,
+    /// Only jobs of this case.
+    pub case_id: Option<String>,
+}
+
+/// A case as a list view shows it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CaseSummary {
+    /// The case id.
+    pub id: String,
+    /// Upload time, ms since the epoch.
+    pub created_at: i64,
+    /// Fragment ids in manifest order.
+    pub fragments: Vec<String>,
+    /// The client's labels.
+    pub labels: Labels,
+}
+
+/// The best (first-ranked) solution of a succeeded job, read from its result document.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BestSolution {
+    /// Its rank (1).
+    pub rank: i64,
+    /// Its frem, mm (`None` if the document has none).
+    pub frem: Option<f64>,
+    /// Warnings on it plus those on the result as a whole.
+    pub warnings: i64,
+}
+
+/// A job as a list view shows it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobSummary {
+    /// The job.
+    pub job: JobRecord,
+    /// The best solution, when the job succeeded.
+    pub best: Option<BestSolution>,
+}
+
 /// Counts for metrics and readiness.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct StoreStats {
@@ -527,6 +612,12 @@ pub trait JobStore: Send + Sync + 'static {
         job_id: &str,
         attempt: DicomAttempt,
     ) -> StoreResult<()>;
+
+    /// A tenant's cases, newest first (by `(created_at, id)`), filtered as `q` says.
+    async fn list_cases(&self, q: &ListQuery) -> StoreResult<Vec<CaseSummary>>;
+    /// A tenant's jobs, newest first (by `(created_at, id)`), filtered as `q` says, each with
+    /// the best solution of its result when it succeeded.
+    async fn list_jobs(&self, q: &JobListQuery) -> StoreResult<Vec<JobSummary>>;
 
     /// Resolves when another process may have queued work (PostgreSQL: `LISTEN`/`NOTIFY`),
     /// so idle workers claim at once rather than at their next poll. The default never

@@ -5,6 +5,7 @@
 //! reads use a separate pool and run concurrently thanks to WAL.
 
 mod dicom;
+mod listing;
 
 use super::*;
 use crate::util::{new_id, now_ms, sha256_hex};
@@ -88,10 +89,11 @@ CREATE INDEX deliveries_due ON deliveries(state, next_at);
 "#,
     ),
     (2, dicom::MIGRATION),
+    (3, listing::MIGRATION),
 ];
 
 const JOB_COLS: &str = "id, tenant, case_id, status, progress, stage, parameters, attempt, \
-     cancel_requested, created_at, started_at, finished_at, error, webhook_url, webhook_secret";
+     cancel_requested, created_at, started_at, finished_at, error, webhook_url, webhook_secret, labels";
 
 /// SQLite rows plus blob files under one data directory.
 pub struct SqliteStore {
@@ -167,6 +169,7 @@ fn job_from_row(row: &SqliteRow) -> StoreResult<JobRecord> {
             (Some(url), Some(secret)) => Some(WebhookSpec { url, secret }),
             _ => None,
         },
+        labels: listing::labels_col(row)?,
     })
 }
 
@@ -475,7 +478,7 @@ impl JobStore for SqliteStore {
             }
             let mut tx = self.writer.begin().await.map_err(db_err)?;
             sqlx::query(
-                "INSERT INTO cases (id, tenant, created_at, fragments, parameters, manifest_sha256, manifest_size) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                "INSERT INTO cases (id, tenant, created_at, fragments, parameters, manifest_sha256, manifest_size, labels) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
             )
             .bind(&case.id)
             .bind(&case.tenant)
@@ -484,9 +487,12 @@ impl JobStore for SqliteStore {
             .bind(case.parameters.to_string())
             .bind(&case.manifest.sha256)
             .bind(case.manifest.size as i64)
+            .bind(listing::labels_json(&case.labels))
             .execute(&mut *tx)
             .await
             .map_err(db_err)?;
+            listing::insert_labels(&mut tx, "case_labels", "case_id", &case.id, &case.labels)
+                .await?;
             for f in &case.files {
                 sqlx::query("INSERT INTO case_files (case_id, name, sha256, size) VALUES (?, ?, ?, ?)")
                     .bind(&case.id)
@@ -509,7 +515,7 @@ impl JobStore for SqliteStore {
 
     async fn get_case(&self, tenant: &str, id: &str) -> StoreResult<Option<CaseRecord>> {
         let Some(row) = sqlx::query(
-            "SELECT id, tenant, created_at, fragments, parameters, manifest_sha256, manifest_size FROM cases WHERE tenant = ? AND id = ?",
+            "SELECT id, tenant, created_at, fragments, parameters, manifest_sha256, manifest_size, labels FROM cases WHERE tenant = ? AND id = ?",
         )
         .bind(tenant)
         .bind(id)
@@ -533,6 +539,7 @@ impl JobStore for SqliteStore {
                 size: row.try_get::<i64, _>("manifest_size").map_err(db_err)? as u64,
             },
             files: self.case_files(id).await?,
+            labels: listing::labels_col(&row)?,
         }))
     }
 
@@ -634,7 +641,7 @@ impl JobStore for SqliteStore {
         }
         let now = now_ms();
         let row = sqlx::query(&format!(
-            "INSERT INTO jobs (id, tenant, case_id, status, parameters, created_at, webhook_url, webhook_secret) VALUES (?, ?, ?, 'queued', ?, ?, ?, ?) RETURNING {JOB_COLS}"
+            "INSERT INTO jobs (id, tenant, case_id, status, parameters, created_at, webhook_url, webhook_secret, labels) VALUES (?, ?, ?, 'queued', ?, ?, ?, ?, ?) RETURNING {JOB_COLS}"
         ))
         .bind(&job.id)
         .bind(&job.tenant)
@@ -643,10 +650,12 @@ impl JobStore for SqliteStore {
         .bind(now)
         .bind(job.webhook.as_ref().map(|w| w.url.clone()))
         .bind(job.webhook.as_ref().map(|w| w.secret.clone()))
+        .bind(listing::labels_json(&job.labels))
         .fetch_one(&mut *tx)
         .await
         .map_err(db_err)?;
         let record = job_from_row(&row)?;
+        listing::insert_labels(&mut tx, "job_labels", "job_id", &job.id, &job.labels).await?;
         if let Some((key, hash)) = &job.idempotency {
             sqlx::query("INSERT INTO idempotency_keys (tenant, key, request_sha256, job_id, created_at) VALUES (?, ?, ?, ?, ?)")
                 .bind(&job.tenant)
@@ -1087,6 +1096,14 @@ impl JobStore for SqliteStore {
         Ok(())
     }
 
+    async fn list_cases(&self, q: &ListQuery) -> StoreResult<Vec<CaseSummary>> {
+        listing::list_cases(self, q).await
+    }
+
+    async fn list_jobs(&self, q: &JobListQuery) -> StoreResult<Vec<JobSummary>> {
+        listing::list_jobs(self, q).await
+    }
+
     async fn close(&self) {
         self.reader.close().await;
         self.writer.close().await;
@@ -1133,6 +1150,7 @@ mod tests {
             manifest: file("manifest", b"{}"),
             // The same part twice violates the primary key after the blobs were written.
             files: vec![file("a.stl", b"mesh"), file("a.stl", b"mesh")],
+            labels: Labels::new(),
         };
         assert!(s.put_case(rec, bytes).await.is_err());
         let mut left = 0;

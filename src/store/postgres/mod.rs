@@ -17,6 +17,7 @@
 //!   idle workers of every replica claim at once instead of at their next poll.
 
 mod dicom;
+mod listing;
 pub mod scratch;
 
 use super::*;
@@ -133,10 +134,11 @@ CREATE INDEX deliveries_job ON deliveries(job_id);
 "#,
     ),
     (2, dicom::MIGRATION),
+    (3, listing::MIGRATION),
 ];
 
 const JOB_COLS: &str = "id, tenant, case_id, status, progress, stage, parameters, attempt, \
-     cancel_requested, created_at, started_at, finished_at, error, webhook_url, webhook_secret";
+     cancel_requested, created_at, started_at, finished_at, error, webhook_url, webhook_secret, labels";
 
 /// Whether a `--database` URL names PostgreSQL.
 pub fn is_postgres_url(url: &str) -> bool {
@@ -224,6 +226,7 @@ fn job_from_row(row: &PgRow) -> StoreResult<JobRecord> {
             (Some(url), Some(secret)) => Some(WebhookSpec { url, secret }),
             _ => None,
         },
+        labels: listing::labels_col(row)?,
     })
 }
 
@@ -501,7 +504,7 @@ impl JobStore for PgStore {
             put_blob(&mut tx, sha, data).await?;
         }
         sqlx::query(
-            "INSERT INTO cases (id, tenant, created_at, fragments, parameters, manifest_sha256, manifest_size) VALUES ($1, $2, $3, $4, $5, $6, $7)",
+            "INSERT INTO cases (id, tenant, created_at, fragments, parameters, manifest_sha256, manifest_size, labels) VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
         )
         .bind(&case.id)
         .bind(&case.tenant)
@@ -510,9 +513,11 @@ impl JobStore for PgStore {
         .bind(case.parameters.to_string())
         .bind(&case.manifest.sha256)
         .bind(case.manifest.size as i64)
+        .bind(listing::labels_json(&case.labels))
         .execute(&mut *tx)
         .await
         .map_err(db_err)?;
+        listing::insert_labels(&mut tx, "case_labels", "case_id", &case.id, &case.labels).await?;
         for f in &case.files {
             sqlx::query(
                 "INSERT INTO case_files (case_id, name, sha256, size) VALUES ($1, $2, $3, $4)",
@@ -530,7 +535,7 @@ impl JobStore for PgStore {
 
     async fn get_case(&self, tenant: &str, id: &str) -> StoreResult<Option<CaseRecord>> {
         let Some(row) = sqlx::query(
-            "SELECT id, tenant, created_at, fragments, parameters, manifest_sha256, manifest_size FROM cases WHERE tenant = $1 AND id = $2",
+            "SELECT id, tenant, created_at, fragments, parameters, manifest_sha256, manifest_size, labels FROM cases WHERE tenant = $1 AND id = $2",
         )
         .bind(tenant)
         .bind(id)
@@ -568,6 +573,7 @@ impl JobStore for PgStore {
                     size: size as u64,
                 })
                 .collect(),
+            labels: listing::labels_col(&row)?,
         }))
     }
 
@@ -690,8 +696,8 @@ impl JobStore for PgStore {
             return Ok(CreateJob::TenantQueueFull);
         }
         let row = sqlx::query(&format!(
-            "INSERT INTO jobs (id, tenant, case_id, status, parameters, created_at, webhook_url, webhook_secret) \
-             VALUES ($1, $2, $3, 'queued', $4, boneset_now_ms(), $5, $6) RETURNING {JOB_COLS}"
+            "INSERT INTO jobs (id, tenant, case_id, status, parameters, created_at, webhook_url, webhook_secret, labels) \
+             VALUES ($1, $2, $3, 'queued', $4, boneset_now_ms(), $5, $6, $7) RETURNING {JOB_COLS}"
         ))
         .bind(&job.id)
         .bind(&job.tenant)
@@ -699,10 +705,12 @@ impl JobStore for PgStore {
         .bind(job.parameters.to_string())
         .bind(job.webhook.as_ref().map(|w| w.url.clone()))
         .bind(job.webhook.as_ref().map(|w| w.secret.clone()))
+        .bind(listing::labels_json(&job.labels))
         .fetch_one(&mut *tx)
         .await
         .map_err(db_err)?;
         let record = job_from_row(&row)?;
+        listing::insert_labels(&mut tx, "job_labels", "job_id", &job.id, &job.labels).await?;
         if let Some((key, hash)) = &job.idempotency {
             sqlx::query(
                 "INSERT INTO idempotency_keys (tenant, key, request_sha256, job_id, created_at) VALUES ($1, $2, $3, $4, $5)",
@@ -1198,6 +1206,14 @@ impl JobStore for PgStore {
         .await
         .map_err(db_err)?;
         Ok(())
+    }
+
+    async fn list_cases(&self, q: &ListQuery) -> StoreResult<Vec<CaseSummary>> {
+        listing::list_cases(self, q).await
+    }
+
+    async fn list_jobs(&self, q: &JobListQuery) -> StoreResult<Vec<JobSummary>> {
+        listing::list_jobs(self, q).await
     }
 
     async fn work_available(&self) {

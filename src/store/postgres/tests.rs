@@ -33,6 +33,7 @@ fn case_with_mesh(tenant: &str, mesh: &[u8]) -> (CaseRecord, CaseBytes) {
         parameters: serde_json::json!({}),
         manifest: file("manifest", &manifest),
         files: vec![file("a.stl", mesh)],
+        labels: Labels::new(),
     };
     let bytes = CaseBytes {
         manifest,
@@ -49,6 +50,7 @@ fn new_job(case_id: &str) -> NewJob {
         parameters: serde_json::json!({}),
         webhook: None,
         idempotency: None,
+        labels: Labels::new(),
     }
 }
 
