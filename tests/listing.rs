@@ -287,6 +287,16 @@ async fn labels_are_validated_with_problems_that_say_what_to_fix() {
             "{labels}: {p}"
         );
     }
+    let case_id = upload_ok(&c, &s, Some(B), &tiny_case()).await;
+    let r = create_job(
+        &c,
+        &s,
+        Some(B),
+        &json!({"case_id": case_id, "labels": null}),
+        None,
+    )
+    .await;
+    assert_eq!(r.status(), 422, "null is not an object of labels");
     let mut parts = tiny_case();
     parts.push(("labels".into(), b"{not json".to_vec()));
     let r = upload(&c, &s, Some(A), &parts).await;

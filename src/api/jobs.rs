@@ -26,24 +26,27 @@ pub struct CreateJobBody {
     /// The case to reconstruct.
     pub case_id: String,
     /// Parameter overrides on top of the manifest's.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "present")]
     pub parameters: Option<Value>,
     /// Optional completion webhook.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "present")]
     pub webhook: Option<WebhookBody>,
     /// Store the best solution in the tenant's DICOMweb archive when the job succeeds
     /// (default: yes when the tenant has one; `false` opts out).
-    #[serde(default)]
+    #[serde(default, deserialize_with = "present")]
     pub dicom_push: Option<bool>,
-    /// Client labels (see `api::labels`). `null` is kept (and refused): only an absent
-    /// field means no labels.
+    /// Client labels (see `api::labels`).
     #[serde(default, deserialize_with = "present")]
     pub labels: Option<Value>,
 }
 
-/// A field that is present, `null` included (serde maps `null` to `None` for an `Option`).
-fn present<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Value>, D::Error> {
-    Value::deserialize(d).map(Some)
+/// An optional field that, when present, must hold its type: `null` is refused like any
+/// other wrong type (serde's default maps `null` to `None`, the same as absent), so a body
+/// the contract calls invalid is not silently accepted.
+fn present<'de, D: serde::Deserializer<'de>, T: Deserialize<'de>>(
+    d: D,
+) -> Result<Option<T>, D::Error> {
+    T::deserialize(d).map(Some)
 }
 
 /// A webhook as requested.
