@@ -18,7 +18,7 @@ pub mod synth_cmd;
 
 use boneset_engine::{reconstruct, CancelToken, NoProgress, Params, Role, WarningCode};
 use boneset_synth::score::Scorer;
-use boneset_synth::{generate, AnnotationSpec, Bone, MeshKind, Source, SynthSpec};
+use boneset_synth::{generate, AnnotationSpec, Bone, MeshKind, Source, SynthCase, SynthSpec};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -349,22 +349,9 @@ pub fn plan(args: &EvalArgs, source_names: &[String], base: &serde_json::Value) 
     out
 }
 
-/// Run one planned case.
-pub fn run_case(spec: &CaseSpec, bones: &[Bone]) -> CaseResult {
-    let mut result = CaseResult {
-        spec: spec.clone(),
-        elapsed_ms: 0.0,
-        error: None,
-        fragments: Vec::new(),
-        acceptable: false,
-        frem: f64::NAN,
-        warnings: Vec::new(),
-        engine_error: false,
-        fragments_given: 0,
-        triangles: 0,
-        peak_rss_mib: None,
-        bounds: None,
-    };
+/// Generate the case of a planned spec (`bones`: the prepared `--source` meshes, see
+/// [`load_sources`]) and its engine parameters; the error says which failed.
+pub fn generate_case(spec: &CaseSpec, bones: &[Bone]) -> Result<(SynthCase, Params), String> {
     let source = match spec.source_index {
         None => Source::Phantom,
         Some(i) => Source::Bone(Box::new(bones[i].clone())),
@@ -383,15 +370,47 @@ pub fn run_case(spec: &CaseSpec, bones: &[Bone]) -> CaseResult {
         seed: spec.seed,
         ..SynthSpec::default()
     };
-    let case = match generate(&synth) {
-        Ok(c) => c,
-        Err(e) => {
-            result.error = Some(format!("generation: {e}"));
-            return result;
-        }
+    let case = generate(&synth).map_err(|e| format!("generation: {e}"))?;
+    let params = Params::default().with_overrides(&spec.params)?;
+    Ok((case, params))
+}
+
+/// Read and prepare the `--source` meshes: the bones to break and their file names.
+pub fn load_sources(paths: &[PathBuf]) -> Result<(Vec<Bone>, Vec<String>), String> {
+    let mut bones = Vec::new();
+    let mut names = Vec::new();
+    for p in paths {
+        let mesh = boneset_io::read_mesh_file(p, &boneset_io::Limits::default())
+            .map_err(|e| e.to_string())?;
+        bones.push(
+            boneset_synth::prepare_mesh(&mesh, 2.0).map_err(|e| format!("{}: {e}", p.display()))?,
+        );
+        names.push(p.file_name().map_or_else(
+            || p.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        ));
+    }
+    Ok((bones, names))
+}
+
+/// Run one planned case.
+pub fn run_case(spec: &CaseSpec, bones: &[Bone]) -> CaseResult {
+    let mut result = CaseResult {
+        spec: spec.clone(),
+        elapsed_ms: 0.0,
+        error: None,
+        fragments: Vec::new(),
+        acceptable: false,
+        frem: f64::NAN,
+        warnings: Vec::new(),
+        engine_error: false,
+        fragments_given: 0,
+        triangles: 0,
+        peak_rss_mib: None,
+        bounds: None,
     };
-    let params = match Params::default().with_overrides(&spec.params) {
-        Ok(p) => p,
+    let (case, params) = match generate_case(spec, bones) {
+        Ok(c) => c,
         Err(e) => {
             result.error = Some(e);
             return result;
@@ -458,19 +477,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         None => serde_json::json!({}),
     };
     Params::default().with_overrides(&base)?;
-    let mut bones = Vec::new();
-    let mut names = Vec::new();
-    for p in &args.sources {
-        let mesh = boneset_io::read_mesh_file(p, &boneset_io::Limits::default())
-            .map_err(|e| e.to_string())?;
-        bones.push(
-            boneset_synth::prepare_mesh(&mesh, 2.0).map_err(|e| format!("{}: {e}", p.display()))?,
-        );
-        names.push(p.file_name().map_or_else(
-            || p.display().to_string(),
-            |n| n.to_string_lossy().into_owned(),
-        ));
-    }
+    let (bones, names) = load_sources(&args.sources)?;
     if args.list_conditions {
         println!("{}", conditions::describe());
         return Ok(());
