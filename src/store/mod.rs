@@ -7,6 +7,8 @@
 //! (`FOR UPDATE SKIP LOCKED` claims, LISTEN/NOTIFY wake-ups) and must pass the same suite,
 //! `contract::run_all`.
 
+use crate::jobs::lifecycle::{Ending, Refused};
+use crate::problem::Problem;
 use async_trait::async_trait;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -421,6 +423,28 @@ pub enum DicomAttempt {
         /// The archive's answer or why it was not reached.
         answer: String,
     },
+}
+
+impl Outcome {
+    /// The lifecycle's name for this ending.
+    pub fn ending(&self) -> Ending {
+        match self {
+            Outcome::Succeeded(_) => Ending::Succeeded,
+            Outcome::Failed(_) => Ending::Failed,
+            Outcome::Canceled => Ending::Canceled,
+        }
+    }
+}
+
+/// An event the lifecycle refuses where the store's own guard (the status it selected or
+/// fenced on) said it applies: the store and the lifecycle disagree, a bug.
+fn refused(r: Refused) -> StoreError {
+    StoreError::Corrupt(format!("the job lifecycle refused a transition: {r:?}"))
+}
+
+/// A problem document as the text stored in a job's `error`.
+fn problem_text(p: &Problem) -> StoreResult<String> {
+    serde_json::to_string(p).map_err(|e| StoreError::Corrupt(e.to_string()))
 }
 
 /// A position in a listing: the last item of the page before. Listings are newest first by

@@ -8,6 +8,7 @@ mod dicom;
 mod listing;
 
 use super::*;
+use crate::jobs::lifecycle::{self, Event, JobState};
 use crate::util::{new_id, now_ms, sha256_hex};
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteRow, SqliteSynchronous,
@@ -429,6 +430,29 @@ impl SqliteStore {
         .map_err(db_err)
     }
 
+    /// What the lifecycle needs of a job that `attempt` still runs; `None` when it lost the
+    /// lease (fenced out) or the job is gone.
+    async fn lease_holder_state(
+        tx: &mut sqlx::SqliteConnection,
+        job_id: &str,
+        attempt: i64,
+    ) -> StoreResult<Option<JobState>> {
+        let row: Option<(i64, i64)> = sqlx::query_as(
+            "SELECT cancel_requested, lost_leases FROM jobs WHERE id = ? AND attempt = ? AND status = ?",
+        )
+        .bind(job_id)
+        .bind(attempt)
+        .bind(JobStatus::Running.as_str())
+        .fetch_optional(&mut *tx)
+        .await
+        .map_err(db_err)?;
+        Ok(row.map(|(cancel, lost)| JobState {
+            status: JobStatus::Running,
+            cancel_requested: cancel != 0,
+            lost_leases: lost,
+        }))
+    }
+
     async fn insert_delivery_if_webhook(
         tx: &mut sqlx::SqliteConnection,
         job_id: &str,
@@ -750,13 +774,16 @@ impl JobStore for SqliteStore {
 
     async fn claim(&self, worker: &str, lease: Duration) -> StoreResult<Option<Claim>> {
         let now = now_ms();
+        let t = lifecycle::next(JobState::QUEUED, Event::Claim).map_err(refused)?;
         let row = sqlx::query(&format!(
-            "UPDATE jobs SET status = 'running', attempt = attempt + 1, lease_owner = ?1, lease_until = ?2, started_at = COALESCE(started_at, ?3) \
-             WHERE seq = (SELECT seq FROM jobs WHERE status = 'queued' ORDER BY seq LIMIT 1) RETURNING {JOB_COLS}"
+            "UPDATE jobs SET status = ?4, attempt = attempt + 1, lease_owner = ?1, lease_until = ?2, started_at = COALESCE(started_at, ?3) \
+             WHERE seq = (SELECT seq FROM jobs WHERE status = ?5 ORDER BY seq LIMIT 1) RETURNING {JOB_COLS}"
         ))
         .bind(worker)
         .bind(now + lease_ms(lease))
         .bind(now)
+        .bind(t.status.as_str())
+        .bind(JobStatus::Queued.as_str())
         .fetch_optional(&self.writer)
         .await
         .map_err(db_err)?;
@@ -780,15 +807,19 @@ impl JobStore for SqliteStore {
         stage: Option<&str>,
         lease: Duration,
     ) -> StoreResult<Heartbeat> {
+        // The lease holder's heartbeat renews a running job's lease and changes nothing else.
+        let t = lifecycle::next(JobState::RUNNING, Event::Heartbeat).map_err(refused)?;
         let row: Option<i64> = sqlx::query_scalar(
-            "UPDATE jobs SET lease_until = ?, progress = MAX(progress, ?), stage = COALESCE(?, stage) \
-             WHERE id = ? AND attempt = ? AND status = 'running' RETURNING cancel_requested",
+            "UPDATE jobs SET status = ?, lease_until = ?, progress = MAX(progress, ?), stage = COALESCE(?, stage) \
+             WHERE id = ? AND attempt = ? AND status = ? RETURNING cancel_requested",
         )
+        .bind(t.status.as_str())
         .bind(now_ms() + lease_ms(lease))
         .bind(progress.clamp(0.0, 1.0))
         .bind(stage)
         .bind(job_id)
         .bind(attempt)
+        .bind(JobStatus::Running.as_str())
         .fetch_optional(&self.writer)
         .await
         .map_err(db_err)?;
@@ -801,22 +832,25 @@ impl JobStore for SqliteStore {
     }
 
     async fn finish(&self, job_id: &str, attempt: i64, outcome: Outcome) -> StoreResult<bool> {
-        let (status, error, result) = match &outcome {
-            Outcome::Succeeded(body) => ("succeeded", None, Some(body)),
-            Outcome::Failed(problem) => ("failed", Some(problem.to_string()), None),
-            Outcome::Canceled => ("canceled", None, None),
+        let t =
+            lifecycle::next(JobState::RUNNING, Event::Finish(outcome.ending())).map_err(refused)?;
+        let (error, result) = match &outcome {
+            Outcome::Succeeded(body) => (None, Some(body)),
+            Outcome::Failed(problem) => (Some(problem.to_string()), None),
+            Outcome::Canceled => (None, None),
         };
         let mut tx = self.writer.begin().await.map_err(db_err)?;
         let updated = sqlx::query(
             "UPDATE jobs SET status = ?, finished_at = ?, error = ?, progress = CASE WHEN ? = 'succeeded' THEN 1.0 ELSE progress END, \
-             lease_owner = NULL, lease_until = NULL WHERE id = ? AND attempt = ? AND status = 'running'",
+             lease_owner = NULL, lease_until = NULL WHERE id = ? AND attempt = ? AND status = ?",
         )
-        .bind(status)
+        .bind(t.status.as_str())
         .bind(now_ms())
         .bind(error)
-        .bind(status)
+        .bind(t.status.as_str())
         .bind(job_id)
         .bind(attempt)
+        .bind(JobStatus::Running.as_str())
         .execute(&mut *tx)
         .await
         .map_err(db_err)?;
@@ -842,22 +876,28 @@ impl JobStore for SqliteStore {
 
     async fn release(&self, job_id: &str, attempt: i64) -> StoreResult<bool> {
         let mut tx = self.writer.begin().await.map_err(db_err)?;
-        let status: Option<String> = sqlx::query_scalar(
-            "UPDATE jobs SET status = CASE WHEN cancel_requested = 1 THEN 'canceled' ELSE 'queued' END, \
-             finished_at = CASE WHEN cancel_requested = 1 THEN ?1 ELSE NULL END, lease_owner = NULL, lease_until = NULL \
-             WHERE id = ?2 AND attempt = ?3 AND status = 'running' RETURNING status",
+        // The one writer connection serialises this read and the update below.
+        let Some(state) = Self::lease_holder_state(&mut tx, job_id, attempt).await? else {
+            return Ok(false);
+        };
+        let t = lifecycle::next(state, Event::HandBack).map_err(refused)?;
+        sqlx::query(
+            "UPDATE jobs SET status = ?1, finished_at = CASE WHEN ?2 THEN ?3 ELSE NULL END, lease_owner = NULL, lease_until = NULL \
+             WHERE id = ?4 AND attempt = ?5",
         )
+        .bind(t.status.as_str())
+        .bind(t.finishes())
         .bind(now_ms())
         .bind(job_id)
         .bind(attempt)
-        .fetch_optional(&mut *tx)
+        .execute(&mut *tx)
         .await
         .map_err(db_err)?;
-        if status.as_deref() == Some("canceled") {
+        if t.finishes() {
             Self::insert_delivery_if_webhook(&mut tx, job_id).await?;
         }
         tx.commit().await.map_err(db_err)?;
-        Ok(status.is_some())
+        Ok(true)
     }
 
     async fn request_cancel(&self, tenant: &str, id: &str) -> StoreResult<CancelOutcome> {
@@ -874,26 +914,36 @@ impl JobStore for SqliteStore {
             return Ok(CancelOutcome::NotFound);
         };
         let job = job_from_row(&row)?;
-        let (sql, make): (&str, fn(JobRecord) -> CancelOutcome) = match job.status {
-            s if s.is_terminal() => return Ok(CancelOutcome::AlreadyFinished(job)),
-            JobStatus::Queued => (
-                "UPDATE jobs SET status = 'canceled', finished_at = ?1 WHERE id = ?2 AND status = 'queued'",
-                CancelOutcome::Canceled,
-            ),
-            _ => (
-                "UPDATE jobs SET cancel_requested = 1 WHERE id = ?2 AND status = 'running' AND ?1 IS NOT NULL",
-                CancelOutcome::Requested,
-            ),
+        let state = JobState {
+            status: job.status,
+            cancel_requested: job.cancel_requested,
+            lost_leases: 0,
         };
-        sqlx::query(sql)
-            .bind(now_ms())
-            .bind(id)
-            .execute(&mut *tx)
-            .await
-            .map_err(db_err)?;
-        if job.status == JobStatus::Queued {
+        let t = match lifecycle::next(state, Event::Cancel) {
+            Ok(t) => t,
+            Err(_) => return Ok(CancelOutcome::AlreadyFinished(job)),
+        };
+        sqlx::query(
+            "UPDATE jobs SET status = ?1, cancel_requested = ?2, finished_at = CASE WHEN ?3 THEN ?4 ELSE finished_at END \
+             WHERE id = ?5 AND status = ?6",
+        )
+        .bind(t.status.as_str())
+        .bind(t.cancel_requested)
+        .bind(t.finishes())
+        .bind(now_ms())
+        .bind(id)
+        .bind(job.status.as_str())
+        .execute(&mut *tx)
+        .await
+        .map_err(db_err)?;
+        if t.finishes() {
             Self::insert_delivery_if_webhook(&mut tx, id).await?;
         }
+        let make = if t.finishes() {
+            CancelOutcome::Canceled
+        } else {
+            CancelOutcome::Requested
+        };
         let row = sqlx::query(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = ?"))
             .bind(id)
             .fetch_one(&mut *tx)
@@ -916,37 +966,32 @@ impl JobStore for SqliteStore {
         .map_err(db_err)?;
         let mut out = Vec::new();
         for (id, lost, cancel) in rows {
-            let (status, error) = if cancel != 0 {
-                (JobStatus::Canceled, None)
-            } else if lost + 1 >= max_lost {
-                let problem = serde_json::json!({
-                    "type": "urn:boneset:problem:worker-lost",
-                    "title": "The job's worker stopped repeatedly",
-                    "status": 500,
-                    "detail": format!("the worker running this job stopped {} times without finishing (crash or restart); the job was given up", lost + 1),
-                });
-                (JobStatus::Failed, Some(problem.to_string()))
-            } else {
-                (JobStatus::Queued, None)
+            let state = JobState {
+                status: JobStatus::Running,
+                cancel_requested: cancel != 0,
+                lost_leases: lost,
             };
+            let t = lifecycle::next(state, Event::LeaseExpired { max_lost }).map_err(refused)?;
+            let error = t.error.as_ref().map(problem_text).transpose()?;
             sqlx::query(
-                "UPDATE jobs SET status = ?, lost_leases = lost_leases + 1, lease_owner = NULL, lease_until = NULL, error = ?, \
+                "UPDATE jobs SET status = ?, lost_leases = ?, lease_owner = NULL, lease_until = NULL, error = ?, \
                  finished_at = CASE WHEN ? THEN ? ELSE NULL END WHERE id = ?",
             )
-            .bind(status.as_str())
+            .bind(t.status.as_str())
+            .bind(t.lost_leases)
             .bind(error)
-            .bind(status.is_terminal())
+            .bind(t.finishes())
             .bind(now)
             .bind(&id)
             .execute(&mut *tx)
             .await
             .map_err(db_err)?;
-            if status.is_terminal() {
+            if t.finishes() {
                 Self::insert_delivery_if_webhook(&mut tx, &id).await?;
             }
             out.push(Expired {
                 job_id: id,
-                now: status,
+                now: t.status,
             });
         }
         tx.commit().await.map_err(db_err)?;

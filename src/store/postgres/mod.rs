@@ -21,6 +21,7 @@ mod listing;
 pub mod scratch;
 
 use super::*;
+use crate::jobs::lifecycle::{self, Event, JobState};
 use crate::util::{new_id, sha256_hex};
 use sqlx::postgres::{PgConnectOptions, PgListener, PgPool, PgPoolOptions, PgRow};
 use sqlx::{Connection, PgConnection, Row};
@@ -798,14 +799,17 @@ impl JobStore for PgStore {
     async fn claim(&self, worker: &str, lease: Duration) -> StoreResult<Option<Claim>> {
         // One statement: the row is locked, skipped by every other claimer, updated and
         // returned in a single short transaction.
+        let t = lifecycle::next(JobState::QUEUED, Event::Claim).map_err(refused)?;
         let row = sqlx::query(&format!(
-            "UPDATE jobs SET status = 'running', attempt = attempt + 1, lease_owner = $1, \
+            "UPDATE jobs SET status = $3, attempt = attempt + 1, lease_owner = $1, \
              lease_until = boneset_now_ms() + $2, started_at = COALESCE(started_at, boneset_now_ms()) \
-             WHERE seq = (SELECT seq FROM jobs WHERE status = 'queued' ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED) \
+             WHERE seq = (SELECT seq FROM jobs WHERE status = $4 ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED) \
              RETURNING {JOB_COLS}"
         ))
         .bind(worker)
         .bind(lease_ms(lease))
+        .bind(t.status.as_str())
+        .bind(JobStatus::Queued.as_str())
         .fetch_optional(&self.pool)
         .await
         .map_err(db_err)?;
@@ -829,9 +833,11 @@ impl JobStore for PgStore {
         stage: Option<&str>,
         lease: Duration,
     ) -> StoreResult<Heartbeat> {
+        // The lease holder's heartbeat renews a running job's lease and changes nothing else.
+        let t = lifecycle::next(JobState::RUNNING, Event::Heartbeat).map_err(refused)?;
         let row: Option<bool> = sqlx::query_scalar(
-            "UPDATE jobs SET lease_until = boneset_now_ms() + $1, progress = GREATEST(progress, $2), \
-             stage = COALESCE($3, stage) WHERE id = $4 AND attempt = $5 AND status = 'running' \
+            "UPDATE jobs SET status = $6, lease_until = boneset_now_ms() + $1, progress = GREATEST(progress, $2), \
+             stage = COALESCE($3, stage) WHERE id = $4 AND attempt = $5 AND status = $7 \
              RETURNING cancel_requested",
         )
         .bind(lease_ms(lease))
@@ -839,6 +845,8 @@ impl JobStore for PgStore {
         .bind(stage)
         .bind(job_id)
         .bind(attempt)
+        .bind(t.status.as_str())
+        .bind(JobStatus::Running.as_str())
         .fetch_optional(&self.pool)
         .await
         .map_err(db_err)?;
@@ -884,22 +892,25 @@ impl JobStore for PgStore {
     }
 
     async fn finish(&self, job_id: &str, attempt: i64, outcome: Outcome) -> StoreResult<bool> {
-        let (status, error, result) = match &outcome {
-            Outcome::Succeeded(body) => ("succeeded", None, Some(body)),
-            Outcome::Failed(problem) => ("failed", Some(problem.to_string()), None),
-            Outcome::Canceled => ("canceled", None, None),
+        let t =
+            lifecycle::next(JobState::RUNNING, Event::Finish(outcome.ending())).map_err(refused)?;
+        let (error, result) = match &outcome {
+            Outcome::Succeeded(body) => (None, Some(body)),
+            Outcome::Failed(problem) => (Some(problem.to_string()), None),
+            Outcome::Canceled => (None, None),
         };
         let mut tx = self.pool.begin().await.map_err(db_err)?;
         // The fence: only the attempt holding the lease moves the job to a terminal status.
         let updated = sqlx::query(
             "UPDATE jobs SET status = $1, finished_at = boneset_now_ms(), error = $2, \
              progress = CASE WHEN $1 = 'succeeded' THEN 1.0 ELSE progress END, lease_owner = NULL, lease_until = NULL \
-             WHERE id = $3 AND attempt = $4 AND status = 'running'",
+             WHERE id = $3 AND attempt = $4 AND status = $5",
         )
-        .bind(status)
+        .bind(t.status.as_str())
         .bind(error)
         .bind(job_id)
         .bind(attempt)
+        .bind(JobStatus::Running.as_str())
         .execute(&mut *tx)
         .await
         .map_err(db_err)?;
@@ -923,25 +934,45 @@ impl JobStore for PgStore {
 
     async fn release(&self, job_id: &str, attempt: i64) -> StoreResult<bool> {
         let mut tx = self.pool.begin().await.map_err(db_err)?;
-        let status: Option<String> = sqlx::query_scalar(
-            "UPDATE jobs SET status = CASE WHEN cancel_requested THEN 'canceled' ELSE 'queued' END, \
-             finished_at = CASE WHEN cancel_requested THEN boneset_now_ms() ELSE NULL END, \
-             lease_owner = NULL, lease_until = NULL \
-             WHERE id = $1 AND attempt = $2 AND status = 'running' RETURNING status",
+        // Locked until the commit: a cancel request cannot slip in between.
+        let row: Option<(bool, i64)> = sqlx::query_as(
+            "SELECT cancel_requested, lost_leases FROM jobs WHERE id = $1 AND attempt = $2 AND status = $3 FOR UPDATE",
         )
         .bind(job_id)
         .bind(attempt)
+        .bind(JobStatus::Running.as_str())
         .fetch_optional(&mut *tx)
         .await
         .map_err(db_err)?;
-        match status.as_deref() {
-            Some("canceled") => insert_delivery_if_webhook(&mut tx, job_id).await?,
+        let Some((cancel_requested, lost_leases)) = row else {
+            return Ok(false);
+        };
+        let state = JobState {
+            status: JobStatus::Running,
+            cancel_requested,
+            lost_leases,
+        };
+        let t = lifecycle::next(state, Event::HandBack).map_err(refused)?;
+        sqlx::query(
+            "UPDATE jobs SET status = $1, finished_at = CASE WHEN $2 THEN boneset_now_ms() ELSE NULL END, \
+             lease_owner = NULL, lease_until = NULL WHERE id = $3 AND attempt = $4",
+        )
+        .bind(t.status.as_str())
+        .bind(t.finishes())
+        .bind(job_id)
+        .bind(attempt)
+        .execute(&mut *tx)
+        .await
+        .map_err(db_err)?;
+        if t.finishes() {
+            insert_delivery_if_webhook(&mut tx, job_id).await?;
+        }
+        if t.requeues(state.status) {
             // Handed back by a replica that is shutting down: another one should take it now.
-            Some(_) => notify_work(&mut tx).await?,
-            None => {}
+            notify_work(&mut tx).await?;
         }
         tx.commit().await.map_err(db_err)?;
-        Ok(status.is_some())
+        Ok(true)
     }
 
     async fn request_cancel(&self, tenant: &str, id: &str) -> StoreResult<CancelOutcome> {
@@ -958,25 +989,35 @@ impl JobStore for PgStore {
             return Ok(CancelOutcome::NotFound);
         };
         let job = job_from_row(&row)?;
-        let (sql, make): (&str, fn(JobRecord) -> CancelOutcome) = match job.status {
-            s if s.is_terminal() => return Ok(CancelOutcome::AlreadyFinished(job)),
-            JobStatus::Queued => (
-                "UPDATE jobs SET status = 'canceled', finished_at = boneset_now_ms() WHERE id = $1 AND status = 'queued'",
-                CancelOutcome::Canceled,
-            ),
-            _ => (
-                "UPDATE jobs SET cancel_requested = true WHERE id = $1 AND status = 'running'",
-                CancelOutcome::Requested,
-            ),
+        let state = JobState {
+            status: job.status,
+            cancel_requested: job.cancel_requested,
+            lost_leases: 0,
         };
-        sqlx::query(sql)
-            .bind(id)
-            .execute(&mut *tx)
-            .await
-            .map_err(db_err)?;
-        if job.status == JobStatus::Queued {
+        let t = match lifecycle::next(state, Event::Cancel) {
+            Ok(t) => t,
+            Err(_) => return Ok(CancelOutcome::AlreadyFinished(job)),
+        };
+        sqlx::query(
+            "UPDATE jobs SET status = $1, cancel_requested = $2, \
+             finished_at = CASE WHEN $3 THEN boneset_now_ms() ELSE finished_at END WHERE id = $4 AND status = $5",
+        )
+        .bind(t.status.as_str())
+        .bind(t.cancel_requested)
+        .bind(t.finishes())
+        .bind(id)
+        .bind(job.status.as_str())
+        .execute(&mut *tx)
+        .await
+        .map_err(db_err)?;
+        if t.finishes() {
             insert_delivery_if_webhook(&mut tx, id).await?;
         }
+        let make = if t.finishes() {
+            CancelOutcome::Canceled
+        } else {
+            CancelOutcome::Requested
+        };
         let row = sqlx::query(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = $1"))
             .bind(id)
             .fetch_one(&mut *tx)
@@ -1000,36 +1041,31 @@ impl JobStore for PgStore {
         .map_err(db_err)?;
         let mut out = Vec::new();
         for (id, lost, cancel) in rows {
-            let (status, error) = if cancel {
-                (JobStatus::Canceled, None)
-            } else if lost + 1 >= max_lost {
-                let problem = serde_json::json!({
-                    "type": "urn:boneset:problem:worker-lost",
-                    "title": "The job's worker stopped repeatedly",
-                    "status": 500,
-                    "detail": format!("the worker running this job stopped {} times without finishing (crash or restart); the job was given up", lost + 1),
-                });
-                (JobStatus::Failed, Some(problem.to_string()))
-            } else {
-                (JobStatus::Queued, None)
+            let state = JobState {
+                status: JobStatus::Running,
+                cancel_requested: cancel,
+                lost_leases: lost,
             };
+            let t = lifecycle::next(state, Event::LeaseExpired { max_lost }).map_err(refused)?;
+            let error = t.error.as_ref().map(problem_text).transpose()?;
             sqlx::query(
-                "UPDATE jobs SET status = $1, lost_leases = lost_leases + 1, lease_owner = NULL, lease_until = NULL, \
-                 error = $2, finished_at = CASE WHEN $3 THEN boneset_now_ms() ELSE NULL END WHERE id = $4",
+                "UPDATE jobs SET status = $1, lost_leases = $2, lease_owner = NULL, lease_until = NULL, \
+                 error = $3, finished_at = CASE WHEN $4 THEN boneset_now_ms() ELSE NULL END WHERE id = $5",
             )
-            .bind(status.as_str())
+            .bind(t.status.as_str())
+            .bind(t.lost_leases)
             .bind(error)
-            .bind(status.is_terminal())
+            .bind(t.finishes())
             .bind(&id)
             .execute(&mut *tx)
             .await
             .map_err(db_err)?;
-            if status.is_terminal() {
+            if t.finishes() {
                 insert_delivery_if_webhook(&mut tx, &id).await?;
             }
             out.push(Expired {
                 job_id: id,
-                now: status,
+                now: t.status,
             });
         }
         if out.iter().any(|e| e.now == JobStatus::Queued) {
