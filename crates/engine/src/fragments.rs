@@ -198,7 +198,10 @@ pub fn prepare(
             params.r_fl,
         );
         longest = longest.max(pts.len());
-        barrier.extend_from_slice(&pts);
+        // The barrier that cuts the mesh into outer cortex and fracture face follows the line
+        // as clicked: smoothing cuts the corners at triple junctions by up to a few mm, and a
+        // solid fragment's outer cortex then leaks into its fracture face there.
+        barrier.extend(resample(&raw, input.closed, params.r_fl));
         if pts.len() >= min_len {
             resampled.push((pts, input.closed));
         }

@@ -7,7 +7,7 @@
 //! fracture. Following method-notes.md, the outer surface of a shell is the largest piece left
 //! after dropping faces near the fracture line and cutting at sharp (> 60°) edges.
 
-use crate::geometry::{triangle_normal, PointIndex};
+use crate::geometry::{fit_sphere, triangle_normal, PointIndex};
 use crate::Mesh;
 use nalgebra::{Point3, Vector3};
 use std::collections::HashMap;
@@ -15,6 +15,9 @@ use std::collections::HashMap;
 /// Faces whose centroid lies closer than this to the fracture line belong to the fracture
 /// surface (or its rim) and are dropped before looking for the outer cortex, mm.
 const RIM_RADIUS: f64 = 2.5;
+/// Faces closer than this to the fracture line do not join pieces: the outer cortex is found
+/// beyond it, then grown back to [`RIM_RADIUS`], mm.
+const SEPARATION_RADIUS: f64 = 4.0;
 /// Dihedral angle above which an edge separates two surface pieces, degrees.
 const SHARP_EDGE_DEG: f64 = 60.0;
 /// Surface samples closer than this to the fragment's own fracture line are "rim" samples,
@@ -26,12 +29,18 @@ const SAMPLE_CELL: f64 = 2.0;
 /// Closed-mesh faces with an opposite wall behind them within this distance belong to a
 /// cortical shell (cortex 0.75-4 mm thick), mm.
 const SHELL_WALL_MM: f64 = 4.5;
+/// An opposite wall nearer than this is the same surface folded by a voxel mesh's steps
+/// (surface nets at 0.4 mm made solids look like shells with 0.3 mm), not a cortex, mm.
+const PAIRED_MIN_DEPTH: f64 = 0.6;
 /// A closed mesh is a shell when at least this fraction of its area has such a wall behind it;
-/// a solid (marrow filled) fragment has it only at its thin edges.
-const SHELL_PAIRED_FRACTION: f64 = 0.5;
+/// a solid (marrow filled) fragment has it only at its thin edges. Measured: shells (synthetic
+/// and CT-made, 0.4-1.0 mm voxels) 0.99-1.0; solids 0.04-0.23 at 0.6-1.0 mm voxels but up to
+/// 0.58 at 0.4 mm, where the voxel steps fold the surface.
+const SHELL_PAIRED_FRACTION: f64 = 0.8;
 /// Components smaller than this fraction of the largest are not candidates for the outer
-/// cortex.
-const OUTER_MIN_AREA_FRACTION: f64 = 0.25;
+/// cortex (a lesser tuberosity's outer cortex beyond the separation band can be a fifth of
+/// its fracture face).
+const OUTER_MIN_AREA_FRACTION: f64 = 0.1;
 
 /// The kind of mesh a fragment came as, detected from its geometry (the client need not say).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -100,20 +109,10 @@ impl Surface {
         }
 
         let line_index = PointIndex::new(line_points);
-        let near_line: Vec<bool> = centroids
+        let line_distance: Vec<f64> = centroids
             .iter()
-            .map(|c| line_index.nearest(c).is_some_and(|(_, d)| d < RIM_RADIUS))
+            .map(|c| line_index.nearest(c).map_or(f64::INFINITY, |(_, d)| d))
             .collect();
-        let cos_sharp = SHARP_EDGE_DEG.to_radians().cos();
-        let comp = components(nt, &adjacency, |a, b| {
-            !near_line[a] && !near_line[b] && normals[a].dot(&normals[b]) > cos_sharp
-        });
-        let mut comp_area: HashMap<usize, f64> = HashMap::new();
-        for t in 0..nt {
-            if !near_line[t] {
-                *comp_area.entry(comp[t]).or_default() += areas[t];
-            }
-        }
         // Outward: a closed shell's winding is right when its signed volume is positive; an
         // open patch keeps the winding most of its area was uploaded with (meshes are written
         // outward-facing by convention, and the outer cortex alone cannot tell: a patch in the
@@ -145,35 +144,18 @@ impl Surface {
             MeshKind::Solid
         };
 
-        // The outer cortex. An open patch: its largest piece. A closed mesh: of the large
-        // pieces, the most convex one; the inner cortex of a shell faces inwards and the
-        // fracture face of a solid is a cut through the bone (flat, wavy or a ridge), while the
-        // outer cortex bulges out. Ties broken by the smallest component id (determinism).
-        let largest = comp_area.values().fold(0.0f64, |m, &a| m.max(a));
-        let mut pieces: Vec<(usize, f64)> = comp_area
-            .iter()
-            .filter(|(_, &a)| a >= OUTER_MIN_AREA_FRACTION * largest)
-            .map(|(&c, &a)| (c, a))
-            .collect();
-        pieces.sort_unstable_by_key(|p| p.0);
-        let outer = if closed {
-            let (near_line, comp) = (&near_line, &comp);
-            let faces_of = |c: usize| (0..nt).filter(move |&t| !near_line[t] && comp[t] == c);
-            pieces
-                .iter()
-                .map(|&(c, _)| (c, convexity(faces_of(c), &centroids, &normals, &areas)))
-                .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
-                .map(|(c, _)| c)
+        let outer_faces = outer_cortex(
+            &adjacency,
+            &line_distance,
+            &centroids,
+            &normals,
+            &areas,
+            closed,
+        );
+        let outer_faces = if closed {
+            without_inward_faces(outer_faces, &centroids, &normals, &areas)
         } else {
-            pieces
-                .iter()
-                .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
-                .map(|&(c, _)| c)
-        };
-        let outer_faces: Vec<usize> = match outer {
-            Some(c) => (0..nt).filter(|&t| !near_line[t] && comp[t] == c).collect(),
-            // Everything is near the line (a tiny fragment): use all faces.
-            None => (0..nt).collect(),
+            outer_faces
         };
 
         let outer_points: Vec<_> = outer_faces.iter().map(|&t| centroids[t]).collect();
@@ -276,34 +258,153 @@ impl Surface {
     }
 }
 
-/// Area-weighted mean of n · (p - c) / |p - c| over the faces, c their area-weighted centroid:
-/// near 1 for a dome, about 0.5 for a tube, 0 for a flat cut, negative for a surface facing
-/// inwards.
-fn convexity(
-    faces: impl Iterator<Item = usize> + Clone,
+/// The faces of the outer cortex. An open patch: its largest piece beyond [`RIM_RADIUS`] of
+/// the line. A closed mesh: of the large pieces, the one that bulges out most like a piece of
+/// a dome ([`bulge`]); the inner cortex of a shell faces inwards and the fracture face of a
+/// solid is a cut through the bone (flat, wavy, or the ridged back of a wedge-shaped piece),
+/// while the outer cortex is smoothly convex. The pieces of a closed mesh are cut out at two
+/// widths of the band around the line: [`RIM_RADIUS`], and [`SEPARATION_RADIUS`] where a line
+/// clicked a few mm off a solid's edge (noise, sparse clicks, a CT's rounded edge) lets the
+/// outer cortex leak into the fracture face; a piece of the wider cut grows back into the
+/// ring between them. Ties go to the narrower cut, then the smallest component id.
+fn outer_cortex(
+    adjacency: &[Vec<(usize, bool)>],
+    line_distance: &[f64],
+    centroids: &[Point3<f64>],
+    normals: &[Vector3<f64>],
+    areas: &[f64],
+    closed: bool,
+) -> Vec<usize> {
+    let nt = centroids.len();
+    let cos_sharp = SHARP_EDGE_DEG.to_radians().cos();
+    let radii: &[f64] = if closed {
+        &[RIM_RADIUS, SEPARATION_RADIUS]
+    } else {
+        &[RIM_RADIUS]
+    };
+    // (score, radius index, faces); the score is the area for open patches.
+    let mut best: Option<(f64, Vec<usize>)> = None;
+    for (ri, &radius) in radii.iter().enumerate() {
+        let away: Vec<bool> = line_distance.iter().map(|&d| d >= radius).collect();
+        let comp = components(nt, adjacency, |a, b| {
+            away[a] && away[b] && normals[a].dot(&normals[b]) > cos_sharp
+        });
+        let mut comp_area: HashMap<usize, f64> = HashMap::new();
+        for t in (0..nt).filter(|&t| away[t]) {
+            *comp_area.entry(comp[t]).or_default() += areas[t];
+        }
+        let largest = comp_area.values().fold(0.0f64, |m, &a| m.max(a));
+        let mut pieces: Vec<(usize, f64)> = comp_area
+            .into_iter()
+            .filter(|&(_, a)| a >= OUTER_MIN_AREA_FRACTION * largest)
+            .collect();
+        pieces.sort_unstable_by_key(|p| p.0);
+        for (c, area) in pieces {
+            let faces = (0..nt).filter(|&t| away[t] && comp[t] == c);
+            let score = if closed {
+                bulge(faces, centroids, normals, areas)
+            } else {
+                area
+            };
+            if best.as_ref().is_none_or(|b| score > b.0) {
+                let mut member: Vec<bool> = (0..nt).map(|t| away[t] && comp[t] == c).collect();
+                if ri > 0 {
+                    let mut stack: Vec<usize> = (0..nt).filter(|&t| member[t]).collect();
+                    while let Some(t) = stack.pop() {
+                        for &(u, _) in &adjacency[t] {
+                            if !member[u]
+                                && (RIM_RADIUS..radius).contains(&line_distance[u])
+                                && normals[t].dot(&normals[u]) > cos_sharp
+                            {
+                                member[u] = true;
+                                stack.push(u);
+                            }
+                        }
+                    }
+                }
+                best = Some((score, (0..nt).filter(|&t| member[t]).collect()));
+            }
+        }
+    }
+    // Everything is near the line (a tiny fragment): use all faces.
+    best.map_or_else(|| (0..nt).collect(), |b| b.1)
+}
+
+/// Fitted spheres or circles wider than this are taken as flat: no bulge, mm.
+const BULGE_MAX_RADIUS_MM: f64 = 60.0;
+
+/// How much a piece looks like the outside of a dome: the area-weighted mean of
+/// n · (p - c)/|p - c|, c the centre of the least-squares sphere through its faces. Near 1
+/// for the outer cortex of the head and the tuberosities, about 0.5 for the shaft's tube, 0
+/// for a flat cut (its sphere is wider than [`BULGE_MAX_RADIUS_MM`]), low for the ridged back
+/// of a wedge-shaped solid piece (no one centre explains its normals) and negative for the
+/// inner cortex of a shell, which faces inwards. Checked against the true outer surface of
+/// CT-made solid cases: the convexity about the piece's own centroid, used before, took the
+/// back of 3 of 18 lesser tuberosities and 1 greater tuberosity. (A sphere fitted to the
+/// positions and the normals together was tried: it explains a convex ridge as a dome and
+/// took the back of 2 more greater tuberosities.)
+fn bulge(
+    faces: impl Iterator<Item = usize>,
     centroids: &[Point3<f64>],
     normals: &[Vector3<f64>],
     areas: &[f64],
 ) -> f64 {
-    let (mut c, mut w) = (Vector3::zeros(), 0.0);
-    for t in faces.clone() {
-        c += centroids[t].coords * areas[t];
-        w += areas[t];
-    }
-    if w <= 0.0 {
+    let faces: Vec<usize> = faces.collect();
+    // A few thousand faces pin a sphere; dense CT meshes would only cost time.
+    let step = (faces.len() / 3000).max(1);
+    let faces: Vec<usize> = faces.into_iter().step_by(step).collect();
+    let w: f64 = faces.iter().map(|&t| areas[t]).sum();
+    if faces.len() < 8 || w <= 0.0 {
         return f64::NEG_INFINITY;
     }
-    let c = c / w;
-    let mut s = 0.0;
-    for t in faces {
-        let d = centroids[t].coords - c;
-        let len = d.norm();
-        if len > 1e-9 {
-            s += areas[t] * normals[t].dot(&d) / len;
-        }
+    let pts: Vec<Point3<f64>> = faces.iter().map(|&t| centroids[t]).collect();
+    let Some(sphere) = fit_sphere(&pts) else {
+        return f64::NEG_INFINITY;
+    };
+    if sphere.radius > BULGE_MAX_RADIUS_MM {
+        return 0.0;
     }
-    s / w
+    faces
+        .iter()
+        .filter_map(|&t| {
+            let radial = (centroids[t] - sphere.center).try_normalize(1e-9)?;
+            Some(areas[t] * normals[t].dot(&radial))
+        })
+        .sum::<f64>()
+        / w
 }
+
+/// A shell's fracture line that does not close (an annotation gap) leaves its outer and inner
+/// cortex one piece. The inner cortex faces the piece's sphere centre, the outer cortex away
+/// from it: when more than [`INWARD_MERGED_FRACTION`] of the area faces inwards, those faces
+/// are dropped (a genuinely concave stretch of outer cortex, such as the bicipital groove, is
+/// far less).
+fn without_inward_faces(
+    faces: Vec<usize>,
+    centroids: &[Point3<f64>],
+    normals: &[Vector3<f64>],
+    areas: &[f64],
+) -> Vec<usize> {
+    let step = (faces.len() / 3000).max(1);
+    let pts: Vec<Point3<f64>> = faces.iter().step_by(step).map(|&t| centroids[t]).collect();
+    let Some(sphere) = fit_sphere(&pts) else {
+        return faces;
+    };
+    let inward = |t: usize| normals[t].dot(&(centroids[t] - sphere.center)) < 0.0;
+    let total: f64 = faces.iter().map(|&t| areas[t]).sum();
+    let facing_in: f64 = faces
+        .iter()
+        .filter(|&&t| inward(t))
+        .map(|&t| areas[t])
+        .sum();
+    if facing_in <= INWARD_MERGED_FRACTION * total || facing_in >= total {
+        return faces;
+    }
+    faces.into_iter().filter(|&t| !inward(t)).collect()
+}
+
+/// See [`without_inward_faces`].
+const INWARD_MERGED_FRACTION: f64 = 0.2;
 
 /// Fraction of a closed mesh's area that has an opposite wall (a face facing the other way)
 /// straight behind it within [`SHELL_WALL_MM`]: most of it for a cortical shell, little for a
@@ -324,7 +425,7 @@ fn paired_fraction(centroids: &[Point3<f64>], normals: &[Vector3<f64>], areas: &
                 let off = p - centroids[q];
                 let depth = off.dot(&n);
                 normals[q].dot(&n) < -0.7
-                    && depth > 0.3
+                    && depth > PAIRED_MIN_DEPTH
                     && depth <= SHELL_WALL_MM
                     && (off - n * depth).norm() < 2.0
             });
