@@ -10,12 +10,67 @@ use crate::problem::Problem;
 use axum::extract::State;
 use axum::http::StatusCode;
 use axum::Json;
-use boneset_engine::adjust::{adjust, Adjustment};
+use boneset_engine::adjust::{adjust_prepared, Adjustment, PreparedCase};
 use boneset_engine::clinical::{measure, ClinicalMeasures};
 use boneset_engine::result::Matrix4Rows;
-use boneset_engine::EngineError;
+use boneset_engine::{Case, EngineError};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Cases kept prepared for adjustment, at most: each holds its meshes and their analysis in
+/// memory.
+const SESSIONS: usize = 4;
+/// A prepared case not adjusted for this long is dropped (patient data does not linger in
+/// memory after the surgeon has moved on).
+const SESSION_IDLE: Duration = Duration::from_secs(600);
+
+/// A case parsed and prepared for adjustment ([`PreparedCase`]): the surgeon's next nudges
+/// of the same job skip reading the meshes and the per-fragment analysis, most of an
+/// adjustment's time (benchmark `adjust`: 272 ms cold, 12.8 ms prepared, 5 fragments).
+struct Session {
+    case: Case,
+    prepared: PreparedCase,
+}
+
+/// The prepared cases of this process, most recently used last; bounded in number and idle
+/// time, dropped when their case is deleted here. Another replica prepares its own.
+#[derive(Default)]
+pub struct Sessions {
+    inner: Mutex<Vec<Entry>>,
+}
+
+/// A session's key, its case id, when it was last used, and the session.
+type Entry = (String, String, Instant, Arc<Session>);
+
+impl Sessions {
+    fn get(&self, key: &str) -> Option<Arc<Session>> {
+        let mut v = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+        v.retain(|e| e.2.elapsed() < SESSION_IDLE);
+        let i = v.iter().position(|e| e.0 == key)?;
+        let mut e = v.remove(i);
+        e.2 = Instant::now();
+        let s = e.3.clone();
+        v.push(e);
+        Some(s)
+    }
+
+    fn put(&self, key: String, case_id: String, s: Arc<Session>) {
+        let mut v = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+        v.retain(|e| e.0 != key && e.2.elapsed() < SESSION_IDLE);
+        if v.len() >= SESSIONS {
+            v.remove(0);
+        }
+        v.push((key, case_id, Instant::now(), s));
+    }
+
+    /// Drop the prepared copies of a deleted case.
+    pub fn forget_case(&self, case_id: &str) {
+        let mut v = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+        v.retain(|e| e.1 != case_id);
+    }
+}
 
 /// Saving retries when another save of the same job came first.
 const SAVE_ATTEMPTS: usize = 5;
@@ -87,15 +142,46 @@ pub async fn adjust_solution(
         locked,
         save,
     } = body;
-    let (mut adjustment, measures) = with_case(&st, &l.case, move |case| {
+    // The case and the parameters decide the preparation (the tenant keeps tenants apart
+    // even where ids could meet).
+    let key =
+        serde_json::json!([caller.tenant, l.case.id, l.case.manifest.sha256, params]).to_string();
+    let session = match st.adjust_sessions.get(&key) {
+        Some(s) => s,
+        None => {
+            let (rt, params, result) = (rt.clone(), params.clone(), result.clone());
+            let s = with_case(&st, &l.case, move |case| {
+                let prepared = rt
+                    .run_blocking_on_pool(|| PreparedCase::new(&case, &params, &result))?
+                    .map_err(|e| adjust_problem(&e))?;
+                Ok(Arc::new(Session { case, prepared }))
+            })
+            .await?;
+            st.adjust_sessions.put(key, l.case.id.clone(), s.clone());
+            s
+        }
+    };
+    let (mut adjustment, measures) = tokio::task::spawn_blocking(move || {
+        let s = &*session;
         let a = rt
-            .run_blocking_on_pool(|| adjust(&case, &params, &result, from, &transforms, &locked))?
+            .run_blocking_on_pool(|| {
+                adjust_prepared(
+                    &s.prepared,
+                    &s.case,
+                    &params,
+                    &result,
+                    from,
+                    &transforms,
+                    &locked,
+                )
+            })?
             .map_err(|e| adjust_problem(&e))?;
-        let m = measure(&case, &params, &a.solution.transforms)
+        let m = measure(&s.case, &params, &a.solution.transforms)
             .map_err(|e| crate::jobs::engine_problem(&e))?;
-        Ok((a, m))
+        Ok::<_, Problem>((a, m))
     })
-    .await?;
+    .await
+    .map_err(|_| Problem::internal())??;
     if save {
         let mut stored = l.stored.clone();
         let mut doc = l.result.clone();

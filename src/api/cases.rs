@@ -277,6 +277,7 @@ pub async fn delete(
 ) -> Result<StatusCode, Problem> {
     match st.rt.store.delete_case(&caller.tenant, &id).await? {
         Deleted::Yes => {
+            st.adjust_sessions.forget_case(&id);
             tracing::info!(target: "audit", action = "case.delete", case_id = %id, tenant = %caller.tenant, "case deleted");
             Ok(StatusCode::NO_CONTENT)
         }

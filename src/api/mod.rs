@@ -38,13 +38,20 @@ pub struct AppState {
     pub cfg: Arc<Config>,
     /// Uploads being received: each may hold up to the body limit in memory.
     pub uploads: Arc<tokio::sync::Semaphore>,
+    /// Cases prepared for interactive adjustment, kept between a surgeon's nudges.
+    pub adjust_sessions: Arc<adjust::Sessions>,
 }
 
 impl AppState {
     /// The state of a server with this runtime and configuration.
     pub fn new(rt: Arc<Runtime>, cfg: Arc<Config>) -> Self {
         let uploads = Arc::new(tokio::sync::Semaphore::new(cfg.args.max_concurrent_uploads));
-        AppState { rt, cfg, uploads }
+        AppState {
+            rt,
+            cfg,
+            uploads,
+            adjust_sessions: Default::default(),
+        }
     }
 }
 

@@ -1,8 +1,10 @@
 //! Criterion benchmark of the interactive adjustment (target: 200 ms for 5 fragments, the
 //! time a viewer can wait after the surgeon lets go of a fragment): a 5-fragment phantom
-//! case, one fragment nudged by 2 mm and 2°, one locked. `cargo bench -p boneset-engine --bench adjust`
+//! case, one fragment nudged by 2 mm and 2°, one locked; cold (the fragments prepared in the
+//! call) and in a session (prepared once per job, `PreparedCase`).
+//! `cargo bench -p boneset-engine --bench adjust`
 
-use boneset_engine::adjust::adjust;
+use boneset_engine::adjust::{adjust, adjust_prepared, PreparedCase};
 use boneset_engine::geometry::{from_rows, to_rows, Rigid};
 use boneset_engine::{reconstruct, CancelToken, NoProgress, Params};
 use boneset_synth::{generate, MeshKind, Source, SynthSpec};
@@ -40,6 +42,10 @@ fn bench(c: &mut Criterion) {
     g.sample_size(20).measurement_time(Duration::from_secs(10));
     g.bench_function("5 fragments, one nudged, one locked", |b| {
         b.iter(|| adjust(&case, &params, &r, 1, &edits, &locked).unwrap())
+    });
+    let prepared = PreparedCase::new(&case, &params, &r).unwrap();
+    g.bench_function("5 fragments, one nudged, one locked, prepared once", |b| {
+        b.iter(|| adjust_prepared(&prepared, &case, &params, &r, 1, &edits, &locked).unwrap())
     });
     g.finish();
 }

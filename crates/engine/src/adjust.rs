@@ -102,13 +102,100 @@ fn check_rigid(rows: &Matrix4Rows) -> Result<(), String> {
     Ok(())
 }
 
+/// The fragments of a reconstruction analysed once for a session of adjustments: the
+/// per-fragment surface analysis (outer cortex, normals, line geometry) is most of the cost
+/// of an adjustment (about 95 % on the 5-fragment benchmark: 272 ms cold, 12.8 ms prepared),
+/// and it depends only on the case and the parameters, not on the poses a surgeon tries.
+/// Build it with [`PreparedCase::new`] and pass it to [`adjust_prepared`] for every nudge.
+pub struct PreparedCase {
+    /// The parameters it was prepared with.
+    params: Params,
+    /// Fragments in case order: every fragment that some solution of the result places.
+    frags: Vec<PreparedFragment>,
+}
+
+impl PreparedCase {
+    /// Prepare the fragments of `case` that the solutions of `result` (a reconstruction of it
+    /// with `params`) place.
+    pub fn new(
+        case: &Case,
+        params: &Params,
+        result: &Reconstruction,
+    ) -> Result<PreparedCase, EngineError> {
+        params.validate().map_err(EngineError::BadParameters)?;
+        let placed: BTreeSet<&str> = result
+            .solutions
+            .iter()
+            .flat_map(|s| s.transforms.keys().map(String::as_str))
+            .collect();
+        let members: Vec<usize> = (0..case.fragments.len())
+            .filter(|&i| placed.contains(case.fragments[i].id.as_str()))
+            .collect();
+        Ok(PreparedCase {
+            params: params.clone(),
+            frags: prepare_members(case, params, &members)?,
+        })
+    }
+}
+
+fn prepare_members(
+    case: &Case,
+    params: &Params,
+    members: &[usize],
+) -> Result<Vec<PreparedFragment>, EngineError> {
+    let selection = select(case, params)?;
+    members
+        .par_iter()
+        .map(|&ci| {
+            prepare(
+                ci,
+                &case.fragments[ci],
+                selection.roles[ci],
+                selection.areas[ci],
+                params,
+            )
+        })
+        .collect()
+}
+
 /// Adjust solution `rank` of `result` (a reconstruction of `case` with `params`): fragments in
 /// `edits` start from the given transforms instead of the solution's, fragments in `locked`
 /// (and the reference fragment) stay where they are, the others are refined over all contacts.
 ///
 /// Errors name the fragment and what to send instead: an unknown fragment, a transform that is
 /// not rigid, an edit of the reference fragment (it defines the frame).
+///
+/// It prepares the case's fragments each time; a session of adjustments of one job prepares
+/// them once ([`PreparedCase`]) and calls [`adjust_prepared`].
 pub fn adjust(
+    case: &Case,
+    params: &Params,
+    result: &Reconstruction,
+    rank: usize,
+    edits: &BTreeMap<String, Matrix4Rows>,
+    locked: &BTreeSet<String>,
+) -> Result<Adjustment, EngineError> {
+    adjust_with(None, case, params, result, rank, edits, locked)
+}
+
+/// [`adjust`] with the fragments prepared beforehand by [`PreparedCase::new`] for the same
+/// case, parameters and result; the same answer, without the per-fragment analysis. A
+/// `prepared` made with other parameters, or not holding exactly the solution's fragments
+/// (a case changed since), is not used: the fragments are then prepared here.
+pub fn adjust_prepared(
+    prepared: &PreparedCase,
+    case: &Case,
+    params: &Params,
+    result: &Reconstruction,
+    rank: usize,
+    edits: &BTreeMap<String, Matrix4Rows>,
+    locked: &BTreeSet<String>,
+) -> Result<Adjustment, EngineError> {
+    adjust_with(Some(prepared), case, params, result, rank, edits, locked)
+}
+
+fn adjust_with(
+    prepared: Option<&PreparedCase>,
     case: &Case,
     params: &Params,
     result: &Reconstruction,
@@ -180,19 +267,22 @@ pub fn adjust(
         }
     }
 
-    let selection = select(case, params)?;
-    let frags: Vec<PreparedFragment> = members
-        .par_iter()
-        .map(|&ci| {
-            prepare(
-                ci,
-                &case.fragments[ci],
-                selection.roles[ci],
-                selection.areas[ci],
-                params,
-            )
-        })
-        .collect::<Result<_, _>>()?;
+    let reusable = prepared.filter(|p| {
+        p.params == *params
+            && p.frags.len() == members.len()
+            && p.frags
+                .iter()
+                .zip(&members)
+                .all(|(f, &ci)| f.case_index == ci && f.id == case.fragments[ci].id)
+    });
+    let fresh;
+    let frags: &[PreparedFragment] = match reusable {
+        Some(p) => &p.frags,
+        None => {
+            fresh = prepare_members(case, params, &members)?;
+            &fresh
+        }
+    };
     let mut poses: Vec<Rigid> = frags
         .iter()
         .map(|f| from_rows(edits.get(&f.id).unwrap_or(&base.transforms[&f.id])))
@@ -206,7 +296,7 @@ pub fn adjust(
         }
     }
     refine_locked(
-        &frags,
+        frags,
         &mut poses,
         full,
         locked_mask,
@@ -218,15 +308,15 @@ pub fn adjust(
     let to_ref = poses[reference].inverse();
     let rel: Vec<Rigid> = poses.iter().map(|p| to_ref * p).collect();
 
-    let frem_mm = frem(&frags, &rel, full);
+    let frem_mm = frem(frags, &rel, full);
     if !frem_mm.is_finite() {
         return Err(EngineError::BadParameters(
             "the adjusted fragments are too far apart to measure; move them near their contacts"
                 .into(),
         ));
     }
-    let contacts = contacts(&frags, &rel, full, params.unmatched_distance, params.r_fl);
-    let uncertainty = uncertainty(&frags, &rel, full, locked_mask, params.unmatched_distance);
+    let contacts = contacts(frags, &rel, full, params.unmatched_distance, params.r_fl);
+    let uncertainty = uncertainty(frags, &rel, full, locked_mask, params.unmatched_distance);
 
     // Confidence as for the engine's solutions: the margin of frem to the best existing
     // solution that puts some fragment elsewhere.
@@ -256,7 +346,7 @@ pub fn adjust(
         ));
     }
     let unmatched_line_mm =
-        unmatched_length(&frags, &rel, full, params.unmatched_distance, params.r_fl)
+        unmatched_length(frags, &rel, full, params.unmatched_distance, params.r_fl)
             .into_iter()
             .map(|(g, len)| (frags[g].id.clone(), (len * 10.0).round() / 10.0))
             .collect();
@@ -277,7 +367,7 @@ pub fn adjust(
             .collect(),
     };
     let summary =
-        crate::contacts::summarise(&frags, &rel, full, params.unmatched_distance, params.r_fl);
+        crate::contacts::summarise(frags, &rel, full, params.unmatched_distance, params.r_fl);
     Ok(Adjustment {
         solution: Solution {
             rank: next_rank,
@@ -288,12 +378,12 @@ pub fn adjust(
             confidence,
             unmatched_line_mm,
             origin: Some(origin),
-            frem_all: crate::assembly::frem(&frags, &rel, full),
+            frem_all: crate::assembly::frem(frags, &rel, full),
             contact_mm: (summary.contact_mm * 10.0).round() / 10.0,
             // The adjustment's own per-fragment uncertainty is in `Adjustment::uncertainty`.
             uncertainty: Default::default(),
-            contacts: crate::contacts::contacts_out(&frags, &summary),
-            unexplained_line: crate::contacts::stretches_out(&frags, &summary),
+            contacts: crate::contacts::contacts_out(frags, &summary),
+            unexplained_line: crate::contacts::stretches_out(frags, &summary),
         },
         contacts,
         uncertainty,

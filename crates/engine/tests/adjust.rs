@@ -2,7 +2,7 @@
 //! back onto its contacts, a locked one stays where the surgeon put it, and bad requests are
 //! refused with the fragment named.
 
-use boneset_engine::adjust::adjust;
+use boneset_engine::adjust::{adjust, adjust_prepared, PreparedCase};
 use boneset_engine::geometry::{from_rows, to_rows, Rigid};
 use boneset_engine::{
     reconstruct, CancelToken, Case, EngineError, NoProgress, Params, Reconstruction,
@@ -203,4 +203,31 @@ fn bad_adjustments_name_the_fragment() {
         adjust(&case, &p, &r, 99, &BTreeMap::new(), &none),
         Err(EngineError::BadParameters(_))
     ));
+}
+
+#[test]
+fn a_prepared_case_gives_the_same_adjustment_bit_for_bit() {
+    let (case, r) = solved();
+    let id = free_fragment(&r);
+    let params = Params::default();
+    let prepared = PreparedCase::new(&case, &params, &r).unwrap();
+    for (mm, deg) in [(2.0, 2.0), (-1.5, 4.0)] {
+        let edits = BTreeMap::from([(id.clone(), nudged(&r, &id, mm, deg))]);
+        let fresh = adjust(&case, &params, &r, 1, &edits, &BTreeSet::new()).unwrap();
+        let again =
+            adjust_prepared(&prepared, &case, &params, &r, 1, &edits, &BTreeSet::new()).unwrap();
+        assert_eq!(fresh, again, "nudge {mm} mm, {deg} deg");
+    }
+    // Prepared with other parameters: not used, the answer is that of those parameters.
+    let other = Params {
+        r_fl: params.r_fl * 1.5,
+        ..Params::default()
+    };
+    let edits = BTreeMap::from([(id.clone(), nudged(&r, &id, 2.0, 2.0))]);
+    assert_eq!(
+        adjust_prepared(&prepared, &case, &other, &r, 1, &edits, &BTreeSet::new()).unwrap(),
+        adjust(&case, &other, &r, 1, &edits, &BTreeSet::new()).unwrap()
+    );
+    // Errors are the same as without preparation.
+    assert!(adjust_prepared(&prepared, &case, &params, &r, 99, &edits, &BTreeSet::new()).is_err());
 }
