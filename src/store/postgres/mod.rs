@@ -18,6 +18,7 @@
 
 mod dicom;
 mod listing;
+#[cfg(any(test, feature = "test-support"))]
 pub mod scratch;
 
 use super::*;

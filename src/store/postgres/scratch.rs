@@ -7,7 +7,9 @@
 //! the terminal; with `BONESET_REQUIRE_POSTGRES=1` (CI, which starts the server) a missing
 //! server is a failure instead, so a broken CI setup cannot pass by skipping.
 //!
-//! Public (not `cfg(test)`) because the integration tests under `tests/` use it too.
+//! Compiled for the unit tests and, with the `test-support` feature (which the crate's
+//! dev-dependency on itself turns on), for the integration tests under `tests/`; never into
+//! the service.
 
 use sqlx::postgres::PgConnectOptions;
 use sqlx::{Connection, Executor};
