@@ -733,7 +733,7 @@ pub fn markdown(s: &Summary, command: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::FragmentResult;
+    use boneset_synth::score::FragmentScore;
     use serde_json::json;
 
     #[test]
@@ -775,7 +775,7 @@ mod tests {
             params: json!({}),
             source_index: None,
         };
-        let frag = |id: &str, role: Role, r: f64| FragmentResult {
+        let frag = |id: &str, role: Role, r: f64| FragmentScore {
             id: id.into(),
             role,
             rotation_deg: r,

@@ -16,8 +16,8 @@ pub mod memory;
 mod report;
 pub mod synth_cmd;
 
-use boneset_engine::{reconstruct, CancelToken, NoProgress, Params, Role, WarningCode};
-use boneset_synth::score::Scorer;
+use boneset_engine::{reconstruct, CancelToken, NoProgress, Params, WarningCode};
+use boneset_synth::score::{FragmentScore, Scorer};
 use boneset_synth::{generate, AnnotationSpec, Bone, MeshKind, Source, SynthCase, SynthSpec};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -115,25 +115,6 @@ pub struct CaseSpec {
     source_index: Option<usize>,
 }
 
-/// Figures of one fragment of one case.
-#[derive(Debug, Clone, Serialize)]
-pub struct FragmentResult {
-    /// Fragment id.
-    pub id: String,
-    /// Its role in the generated case.
-    pub role: Role,
-    /// Rotation error relative to the reference, degrees.
-    pub rotation_deg: f64,
-    /// Mean displacement of its surface points relative to the reference, mm.
-    pub displacement_mm: f64,
-    /// The paper's measure: mean distance of its outer cortex points to the original bone, mm.
-    pub distance_mean_mm: f64,
-    /// Standard deviation of that distance, mm.
-    pub distance_sd_mm: f64,
-    /// Within 5 mm and 10 degrees.
-    pub acceptable: bool,
-}
-
 /// The outcome of one case.
 #[derive(Debug, Clone, Serialize)]
 pub struct CaseResult {
@@ -144,7 +125,7 @@ pub struct CaseResult {
     /// Why it failed (generation or engine), if it did.
     pub error: Option<String>,
     /// Per fragment figures (the reference included, at zero error).
-    pub fragments: Vec<FragmentResult>,
+    pub fragments: Vec<FragmentScore>,
     /// Every present fragment within the clinical cut-off.
     pub acceptable: bool,
     /// frem of the best solution, mm.
@@ -451,19 +432,7 @@ pub fn run_case(spec: &CaseSpec, bones: &[Bone]) -> CaseResult {
     match Scorer::from_synth(&case).score(&best.transforms) {
         Ok(s) => {
             result.acceptable = s.clinically_acceptable;
-            result.fragments = s
-                .fragments
-                .iter()
-                .map(|f| FragmentResult {
-                    id: f.id.clone(),
-                    role: f.role,
-                    rotation_deg: f.rotation_deg,
-                    displacement_mm: f.displacement_mm,
-                    distance_mean_mm: f.distance_mean_mm,
-                    distance_sd_mm: f.distance_sd_mm,
-                    acceptable: f.acceptable,
-                })
-                .collect();
+            result.fragments = s.fragments;
         }
         Err(e) => result.error = Some(format!("scoring: {e}")),
     }
