@@ -3,9 +3,10 @@
 //! lookup is filtered by tenant) and webhook deliveries.
 //!
 //! [`sqlite::SqliteStore`] implements it for one process (SQLite in WAL mode plus
-//! content-addressed files). A PostgreSQL implementation goes behind the same trait
-//! (`FOR UPDATE SKIP LOCKED` claims, LISTEN/NOTIFY wake-ups) and must pass the same suite,
-//! `contract::run_all`.
+//! content-addressed files), [`postgres::PgStore`] for several replicas (rows and bytea
+//! blobs, `FOR UPDATE SKIP LOCKED` claims, LISTEN/NOTIFY wake-ups); both pass the same suite,
+//! `contract.rs`. Which state a job goes to is decided by [`crate::jobs::lifecycle`]; the
+//! stores persist it.
 
 use crate::jobs::lifecycle::{Ending, Refused};
 use crate::problem::Problem;
