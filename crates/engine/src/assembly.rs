@@ -75,7 +75,9 @@ pub fn nearest_line_point_index(
         if outside {
             continue;
         }
-        if let Some((k, d)) = frags[g].line_index.nearest(&local) {
+        // Only a point within `limit` can be the answer: a bounded query (most find nothing
+        // and cost a few grid cells).
+        if let Some((k, d)) = frags[g].line_index.nearest_within(&local, limit) {
             if best.is_none_or(|b| d < b.3) {
                 best = Some((g, k, poses[g] * frags[g].line_points[k], d));
             }
@@ -279,12 +281,9 @@ pub fn interpenetration(
                 for s in samples.iter().filter(|s| s.interior) {
                     total += 1;
                     let x = rel * s.point;
-                    let Some((k, d)) = frags[f].sample_index.nearest(&x) else {
+                    let Some((k, _)) = frags[f].sample_index.nearest_within(&x, 15.0) else {
                         continue;
                     };
-                    if d > 15.0 {
-                        continue;
-                    }
                     let t = &frags[f].surface.samples[k];
                     if !t.interior {
                         continue;

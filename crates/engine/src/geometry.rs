@@ -101,6 +101,97 @@ pub fn horn(src: &[Point3<f64>], dst: &[Point3<f64>], weights: Option<&[f64]>) -
     Isometry3::from_parts(Translation3::from(t), quat)
 }
 
+/// The RMSE that [`horn`] followed by [`rmse`] gives for `src` onto `dst` (unweighted),
+/// without the transform: RMSE² = (Σ|s - s̄|² + Σ|d - d̄|² - 2 λ_max) / n, with λ_max the largest
+/// eigenvalue of Horn's 4x4 matrix, found by Newton's method on its characteristic polynomial
+/// from an upper bound (Theobald's QCP, Acta Cryst. A 2005). The matching stage ranks every
+/// interval by this and computes the rotation only for the few it keeps; a full symmetric
+/// eigen-decomposition per interval was a fifth of a 5-fragment search.
+pub fn aligned_rmse(src: &[Point3<f64>], dst: &[Point3<f64>]) -> f64 {
+    let n = src.len().min(dst.len());
+    if n == 0 {
+        return 0.0;
+    }
+    let inv = 1.0 / n as f64;
+    let cs = src[..n].iter().fold(Vector3::zeros(), |a, p| a + p.coords) * inv;
+    let cd = dst[..n].iter().fold(Vector3::zeros(), |a, p| a + p.coords) * inv;
+    let mut m = Matrix3::zeros();
+    let (mut gs, mut gd) = (0.0, 0.0);
+    for i in 0..n {
+        let a = src[i].coords - cs;
+        let b = dst[i].coords - cd;
+        gs += a.norm_squared();
+        gd += b.norm_squared();
+        m += a * b.transpose();
+    }
+    let (sxx, sxy, sxz) = (m[(0, 0)], m[(0, 1)], m[(0, 2)]);
+    let (syx, syy, syz) = (m[(1, 0)], m[(1, 1)], m[(1, 2)]);
+    let (szx, szy, szz) = (m[(2, 0)], m[(2, 1)], m[(2, 2)]);
+    let nmat = Matrix4::new(
+        sxx + syy + szz,
+        syz - szy,
+        szx - sxz,
+        sxy - syx,
+        syz - szy,
+        sxx - syy - szz,
+        sxy + syx,
+        szx + sxz,
+        szx - sxz,
+        sxy + syx,
+        -sxx + syy - szz,
+        syz + szy,
+        sxy - syx,
+        szx + sxz,
+        syz + szy,
+        -sxx - syy + szz,
+    );
+    // P(λ) = λ⁴ + c2 λ² + c1 λ + c0 (Horn's matrix is traceless).
+    let c2 = -2.0 * m.norm_squared();
+    let c1 = -8.0 * m.determinant();
+    let c0 = det4(&nmat);
+    // λ_max <= (gs + gd) / 2; Newton from there descends monotonically onto the largest root.
+    let mut lambda = (gs + gd) / 2.0;
+    let mut converged = false;
+    for _ in 0..60 {
+        let l2 = lambda * lambda;
+        let p = (l2 + c2) * l2 + c1 * lambda + c0;
+        let dp = (4.0 * l2 + 2.0 * c2) * lambda + c1;
+        if dp.abs() < f64::MIN_POSITIVE {
+            break;
+        }
+        let next = lambda - p / dp;
+        if (next - lambda).abs() <= 1e-13 * lambda.abs().max(1e-300) {
+            lambda = next;
+            converged = true;
+            break;
+        }
+        lambda = next;
+    }
+    if !converged || !lambda.is_finite() {
+        // A (near) double root: Newton crawls. The eigen-decomposition is exact there.
+        let eig = nmat.symmetric_eigen();
+        lambda = eig.eigenvalues.max();
+    }
+    ((gs + gd - 2.0 * lambda).max(0.0) * inv).sqrt()
+}
+
+/// Determinant of a 4x4 matrix by cofactors of its first two rows.
+fn det4(a: &Matrix4<f64>) -> f64 {
+    let s0 = a[(0, 0)] * a[(1, 1)] - a[(1, 0)] * a[(0, 1)];
+    let s1 = a[(0, 0)] * a[(1, 2)] - a[(1, 0)] * a[(0, 2)];
+    let s2 = a[(0, 0)] * a[(1, 3)] - a[(1, 0)] * a[(0, 3)];
+    let s3 = a[(0, 1)] * a[(1, 2)] - a[(1, 1)] * a[(0, 2)];
+    let s4 = a[(0, 1)] * a[(1, 3)] - a[(1, 1)] * a[(0, 3)];
+    let s5 = a[(0, 2)] * a[(1, 3)] - a[(1, 2)] * a[(0, 3)];
+    let c5 = a[(2, 2)] * a[(3, 3)] - a[(3, 2)] * a[(2, 3)];
+    let c4 = a[(2, 1)] * a[(3, 3)] - a[(3, 1)] * a[(2, 3)];
+    let c3 = a[(2, 1)] * a[(3, 2)] - a[(3, 1)] * a[(2, 2)];
+    let c2 = a[(2, 0)] * a[(3, 3)] - a[(3, 0)] * a[(2, 3)];
+    let c1 = a[(2, 0)] * a[(3, 2)] - a[(3, 0)] * a[(2, 2)];
+    let c0 = a[(2, 0)] * a[(3, 1)] - a[(3, 0)] * a[(2, 1)];
+    s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
+}
+
 /// Root mean square distance between corresponding points after applying `t` to `src`.
 pub fn rmse(t: &Rigid, src: &[Point3<f64>], dst: &[Point3<f64>]) -> f64 {
     let n = src.len().min(dst.len());
@@ -285,41 +376,235 @@ pub fn triangle_normal(vertices: &[Point3<f64>], t: &[u32; 3]) -> (Vector3<f64>,
     }
 }
 
-/// A static nearest-neighbour index over points (a k-d tree from the `kiddo` crate).
+/// A static nearest-neighbour index over points: a uniform grid for queries bounded by a
+/// radius of a few cells (the contact and refinement queries, which look only a few mm
+/// around a point and mostly find nothing), and a k-d tree from the `kiddo` crate, built on
+/// the first query the grid cannot answer (an unbounded nearest neighbour far away).
 pub struct PointIndex {
-    tree: Option<ImmutableKdTree<f64, u32, 3, 32>>,
+    points: Vec<[f64; 3]>,
+    grid: Grid,
+    tree: std::sync::OnceLock<Option<ImmutableKdTree<f64, u32, 3, 32>>>,
+}
+
+/// Cells the grid may have per indexed point: few enough that building it stays linear and
+/// small, enough that an occupied cell holds a handful of points.
+const GRID_CELLS_PER_POINT: usize = 2;
+/// A bounded query that would visit more cells than this goes to the k-d tree instead.
+const GRID_MAX_VISIT: usize = 125;
+
+/// Points bucketed by cube cells (counting sort: each cell's points are contiguous).
+struct Grid {
+    lo: [f64; 3],
+    inv_cell: f64,
+    dims: [usize; 3],
+    /// Start of each cell's points in `pts`; one entry more than there are cells.
+    starts: Vec<u32>,
+    pts: Vec<[f64; 3]>,
+    ids: Vec<u32>,
+}
+
+impl Grid {
+    fn new(points: &[[f64; 3]]) -> Grid {
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for p in points {
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        if points.is_empty() {
+            lo = [0.0; 3];
+            hi = [0.0; 3];
+        }
+        let ext = [0, 1, 2].map(|k| (hi[k] - lo[k]).max(0.0));
+        let budget = (GRID_CELLS_PER_POINT * points.len()).max(1);
+        let count = |c: f64| -> [usize; 3] { ext.map(|e| (e / c).floor() as usize + 1) };
+        // Start from the cell of a uniformly filled box, grow until the budget holds (flat or
+        // thin sets fill far less than their box).
+        let vol = ext.iter().map(|e| e.max(1e-3)).product::<f64>();
+        let mut cell = (vol / budget as f64).cbrt().max(1e-6);
+        let mut dims = count(cell);
+        while dims.iter().product::<usize>() > budget {
+            cell *= 1.25;
+            dims = count(cell);
+        }
+        let inv_cell = 1.0 / cell;
+        let n_cells = dims.iter().product::<usize>();
+        let cell_of = |p: &[f64; 3]| -> usize {
+            let c = [0, 1, 2].map(|k| (((p[k] - lo[k]) * inv_cell) as usize).min(dims[k] - 1));
+            (c[2] * dims[1] + c[1]) * dims[0] + c[0]
+        };
+        let mut starts = vec![0u32; n_cells + 1];
+        let cells: Vec<usize> = points.iter().map(cell_of).collect();
+        for &c in &cells {
+            starts[c + 1] += 1;
+        }
+        for c in 0..n_cells {
+            starts[c + 1] += starts[c];
+        }
+        let mut fill: Vec<u32> = starts[..n_cells].to_vec();
+        let mut pts = vec![[0.0; 3]; points.len()];
+        let mut ids = vec![0u32; points.len()];
+        for (i, &c) in cells.iter().enumerate() {
+            let slot = fill[c] as usize;
+            fill[c] += 1;
+            pts[slot] = points[i];
+            ids[slot] = i as u32;
+        }
+        Grid {
+            lo,
+            inv_cell,
+            dims,
+            starts,
+            pts,
+            ids,
+        }
+    }
+
+    /// Inclusive cell ranges per axis covering the ball (p, r), clipped to the grid; `None`
+    /// when the ball misses the grid.
+    #[inline]
+    fn range(&self, p: &[f64; 3], r: f64) -> Option<[(usize, usize); 3]> {
+        let mut out = [(0, 0); 3];
+        for k in 0..3 {
+            let a = (p[k] - r - self.lo[k]) * self.inv_cell;
+            let b = (p[k] + r - self.lo[k]) * self.inv_cell;
+            if b < 0.0 || a >= self.dims[k] as f64 || a.is_nan() || b.is_nan() {
+                return None;
+            }
+            out[k] = (
+                (a.max(0.0) as usize).min(self.dims[k] - 1),
+                (b as usize).min(self.dims[k] - 1),
+            );
+        }
+        Some(out)
+    }
+
+    fn cells_in(range: &[(usize, usize); 3]) -> usize {
+        range.iter().map(|(a, b)| b - a + 1).product()
+    }
+
+    /// Calls `f(id, squared distance)` for every point within `r` of `p` until it returns
+    /// true; returns whether it did.
+    #[inline]
+    fn visit(
+        &self,
+        p: &[f64; 3],
+        range: &[(usize, usize); 3],
+        r: f64,
+        mut f: impl FnMut(u32, f64) -> bool,
+    ) -> bool {
+        let r2 = r * r;
+        let [(x0, x1), (y0, y1), (z0, z1)] = *range;
+        for z in z0..=z1 {
+            for y in y0..=y1 {
+                let row = (z * self.dims[1] + y) * self.dims[0];
+                let (s, e) = (
+                    self.starts[row + x0] as usize,
+                    self.starts[row + x1 + 1] as usize,
+                );
+                for j in s..e {
+                    let q = &self.pts[j];
+                    let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2);
+                    if d2 <= r2 && f(self.ids[j], d2) {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
 }
 
 impl PointIndex {
     /// Index `points`; item `i` of a query answer is `points[i]`.
     pub fn new(points: &[Point3<f64>]) -> Self {
-        if points.is_empty() {
-            return PointIndex { tree: None };
-        }
         let arr: Vec<[f64; 3]> = points.iter().map(|p| [p.x, p.y, p.z]).collect();
         PointIndex {
-            tree: Some(ImmutableKdTree::new_from_slice(&arr)),
+            grid: Grid::new(&arr),
+            points: arr,
+            tree: std::sync::OnceLock::new(),
         }
+    }
+
+    fn tree(&self) -> Option<&ImmutableKdTree<f64, u32, 3, 32>> {
+        self.tree
+            .get_or_init(|| {
+                (!self.points.is_empty()).then(|| ImmutableKdTree::new_from_slice(&self.points))
+            })
+            .as_ref()
     }
 
     /// The nearest indexed point: (index, distance). `None` when the index is empty.
     #[inline]
     pub fn nearest(&self, p: &Point3<f64>) -> Option<(usize, f64)> {
-        let t = self.tree.as_ref()?;
+        if self.points.is_empty() {
+            return None;
+        }
+        // Most queries lie near the points: try the grid's neighbourhood of the query first;
+        // a point found within that radius is the nearest of all.
+        let r = 1.0 / self.grid.inv_cell;
+        if let Some(found) = self.nearest_within(p, r) {
+            return Some(found);
+        }
+        let t = self.tree()?;
         let nn = t.nearest_one::<SquaredEuclidean>(&[p.x, p.y, p.z]);
         Some((nn.item as usize, nn.distance.sqrt()))
     }
 
+    /// The nearest indexed point within `r` of `p` (distance at most `r`): (index, distance).
+    /// Ties go to the smaller index.
+    #[inline]
+    pub fn nearest_within(&self, p: &Point3<f64>, r: f64) -> Option<(usize, f64)> {
+        if self.points.is_empty() || r.is_nan() || r < 0.0 {
+            return None;
+        }
+        let q = [p.x, p.y, p.z];
+        let range = if r.is_finite() {
+            self.grid.range(&q, r)
+        } else {
+            None
+        };
+        match range {
+            None if r.is_finite() => None,
+            Some(range) if Grid::cells_in(&range) <= GRID_MAX_VISIT => {
+                let mut best: Option<(u32, f64)> = None;
+                self.grid.visit(&q, &range, r, |id, d2| {
+                    if best.is_none_or(|(b, bd)| d2 < bd || (d2 == bd && id < b)) {
+                        best = Some((id, d2));
+                    }
+                    false
+                });
+                best.map(|(id, d2)| (id as usize, d2.sqrt()))
+            }
+            _ => {
+                let t = self.tree()?;
+                let nn = t.nearest_one::<SquaredEuclidean>(&q);
+                let d = nn.distance.sqrt();
+                (d <= r).then_some((nn.item as usize, d))
+            }
+        }
+    }
+
+    /// Whether some indexed point within `r` of `p` satisfies `pred` (given its index);
+    /// stops at the first one.
+    pub fn any_within(&self, p: &Point3<f64>, r: f64, mut pred: impl FnMut(usize) -> bool) -> bool {
+        let q = [p.x, p.y, p.z];
+        match self.grid.range(&q, r) {
+            None => false,
+            Some(range) => self.grid.visit(&q, &range, r, |id, _| pred(id as usize)),
+        }
+    }
+
     /// Indices of all points within `r` of `p`, in no particular order.
     pub fn within(&self, p: &Point3<f64>, r: f64) -> Vec<usize> {
-        match &self.tree {
-            None => Vec::new(),
-            Some(t) => t
-                .within_unsorted::<SquaredEuclidean>(&[p.x, p.y, p.z], r * r)
-                .into_iter()
-                .map(|n| n.item as usize)
-                .collect(),
-        }
+        let mut out = Vec::new();
+        self.any_within(p, r, |i| {
+            out.push(i);
+            false
+        });
+        out
     }
 }
 
@@ -374,6 +659,52 @@ mod tests {
             assert!(d.translation.vector.norm() < 1e-6);
             assert!(est.rotation.to_rotation_matrix().matrix().determinant() > 0.999);
             assert!(rmse(&est, &src, &dst) < 1e-6);
+        }
+    }
+
+    #[test]
+    fn aligned_rmse_equals_horn_then_rmse() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for case in 0..400 {
+            let truth = random_rigid(&mut rng, 300.0);
+            let n = rng.random_range(3..80);
+            let noise = [0.0, 0.05, 0.5, 3.0][case % 4];
+            // Curves like fracture lines (near collinear at times), and blobs.
+            let src: Vec<Point3<f64>> = (0..n)
+                .map(|i| {
+                    let t = i as f64;
+                    if case % 3 == 0 {
+                        Point3::new(t, 0.01 * t * t, 0.0)
+                    } else {
+                        Point3::new(
+                            rng.random::<f64>() * 40.0,
+                            rng.random::<f64>() * 20.0,
+                            rng.random::<f64>() * 5.0,
+                        )
+                    }
+                })
+                .collect();
+            let dst: Vec<Point3<f64>> = src
+                .iter()
+                .map(|p| {
+                    truth * p
+                        + Vector3::new(
+                            rng.random::<f64>() - 0.5,
+                            rng.random::<f64>() - 0.5,
+                            rng.random::<f64>() - 0.5,
+                        ) * noise
+                })
+                .collect();
+            let want = rmse(&horn(&src, &dst, None), &src, &dst);
+            let got = aligned_rmse(&src, &dst);
+            // RMSE² comes from a difference of sums of order n·extent², so a perfect fit
+            // reads as up to ~1e-5 mm (the square root of the rounding); a residual of the
+            // size the matching ranks (0.01 mm and up) agrees to 1e-8 relative.
+            let tolerance = if want > 0.01 { 1e-8 * want } else { 1e-5 };
+            assert!(
+                (got - want).abs() <= tolerance,
+                "case {case}: {got} vs {want}"
+            );
         }
     }
 
@@ -453,6 +784,24 @@ mod tests {
                 .filter(|&k| (pts[k] - q).norm() <= 2.0)
                 .collect();
             assert_eq!(w, brute);
+            // Bounded queries: the nearest within r, or nothing; also from far outside.
+            for r in [0.3, 1.0, 2.5, 40.0, f64::INFINITY] {
+                for far in [0.0, 15.0] {
+                    let q = q + Vector3::new(far, -far, far);
+                    let best = (0..pts.len())
+                        .map(|k| (k, (pts[k] - q).norm()))
+                        .filter(|&(_, d)| d <= r)
+                        .min_by(|a, b| a.1.total_cmp(&b.1));
+                    let got = idx.nearest_within(&q, r);
+                    assert_eq!(got.map(|g| g.0), best.map(|b| b.0), "r {r} far {far}");
+                    let found = idx.any_within(&q, r, |_| true);
+                    assert_eq!(found, best.is_some());
+                }
+            }
         }
+        let empty = PointIndex::new(&[]);
+        assert!(empty.nearest(&Point3::origin()).is_none());
+        assert!(empty.nearest_within(&Point3::origin(), 1.0).is_none());
+        assert!(empty.within(&Point3::origin(), 1.0).is_empty());
     }
 }

@@ -4,11 +4,11 @@
 //! `b_max` best overall.
 
 use crate::fracture_line::FractureLine;
-use crate::geometry::{horn, rmse, Rigid};
+use crate::geometry::{aligned_rmse, horn, rmse, Rigid};
 use crate::params::{Orientation, Params, SignVector};
 use crate::scale_space::ScaleSpace;
+use foldhash::{HashSet, HashSetExt};
 use nalgebra::Point3;
-use std::collections::HashSet;
 
 /// A matching interval between line `a` (of one side) and line `b` (of the other), and the
 /// rigid transform that carries b's points onto a's.
@@ -141,8 +141,8 @@ pub fn pairwise_reduction(
                                 dst.push(la.points[la.wrap(a_start + t)]);
                                 src.push(lb.points[lb.wrap(b_start + dir * t)]);
                             }
-                            let tr = horn(&src, &dst, None);
-                            let e = rmse(&tr, &src, &dst);
+                            // The transform only for the intervals kept (below).
+                            let e = aligned_rmse(&src, &dst);
                             *counter += 1;
                             bucket.push(MatchingInterval {
                                 line_a: ia,
@@ -152,7 +152,7 @@ pub fn pairwise_reduction(
                                 b_start,
                                 len,
                                 reversed: dir == -1,
-                                transform: tr,
+                                transform: Rigid::identity(),
                                 prem: e / len as f64,
                                 rmse: e,
                             });
@@ -195,6 +195,22 @@ pub fn pairwise_reduction(
         ))
     });
     all.truncate(params.b_max);
+    // The kept intervals get their transform, and their error exactly as Horn's transform
+    // gives it (the ranking above agrees to ~1e-12 mm).
+    for c in &mut all {
+        let (la, lb) = (lines_a[c.line_a].0, lines_b[c.line_b].0);
+        let dir: isize = if c.reversed { -1 } else { 1 };
+        src.clear();
+        dst.clear();
+        for t in 0..=c.len as isize {
+            dst.push(la.points[la.wrap(c.a_start + t)]);
+            src.push(lb.points[lb.wrap(c.b_start + dir * t)]);
+        }
+        c.transform = horn(&src, &dst, None);
+        c.rmse = rmse(&c.transform, &src, &dst);
+        c.prem = c.rmse / c.len as f64;
+    }
+    all.sort_by(order);
     all
 }
 

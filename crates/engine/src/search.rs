@@ -152,6 +152,15 @@ fn same_poses(
     deg: f64,
 ) -> bool {
     members_of(members).all(|f| {
+        // The rotation first: it is one quaternion product, the displacement a pass over the
+        // line points, and most pairs already differ in rotation.
+        if (p[f].rotation.inverse() * q[f].rotation)
+            .angle()
+            .to_degrees()
+            > deg
+        {
+            return false;
+        }
         let (d, r) = pose_difference(&frags[f], &p[f], &q[f]);
         d <= mm && r <= deg
     })
@@ -256,7 +265,6 @@ fn build_subset(
     merges: &AtomicU64,
 ) -> Result<Vec<Assembly>, EngineError> {
     let low = s & s.wrapping_neg();
-    let mut candidates: Vec<Candidate> = Vec::new();
     // Splits s = A ∪ B with A holding the lowest member: each unordered split once.
     let mut a_set = (s - 1) & s;
     let mut splits = Vec::new();
@@ -267,81 +275,93 @@ fn build_subset(
         a_set = (a_set - 1) & s;
     }
     splits.sort_unstable();
-    for (am, bm) in splits {
-        if cancel.is_cancelled() {
-            return Err(EngineError::Cancelled);
-        }
-        let (Some(av), Some(bv)) = (best.get(&am), best.get(&bm)) else {
-            tracker.step(Stage::Search);
-            continue;
-        };
-        let product = am.count_ones() > 1 && bm.count_ones() > 1;
-        let (ka, kb) = if product {
-            (av.len().min(PRODUCT_BEAM), bv.len().min(PRODUCT_BEAM))
-        } else {
-            (av.len(), bv.len())
-        };
-        for (ia, a) in av.iter().enumerate().take(ka) {
-            for (ib, b) in bv.iter().enumerate().take(kb) {
-                let mut count = 0u64;
-                let cands = pairwise_reduction(&lines_of(a), &lines_of(b), params, &mut count);
-                reductions.fetch_add(count, Ordering::Relaxed);
-                for c in cands {
-                    let poses = combined_poses(a, b, &c.transform);
-                    let score = a.score
-                        + b.score
-                        + contact_score(
-                            frags,
-                            &poses,
-                            am,
-                            bm,
-                            CONTACT_TAU,
-                            params.r_fl,
-                            PRESCORE_STEP,
-                        );
-                    candidates.push(Candidate {
-                        poses,
-                        score,
-                        tree: format!("({},{})", a.tree, b.tree),
-                        a: ia,
-                        b: ib,
-                        split: (am, bm),
-                        interval: c,
-                    });
+    // Splits, and below the refinement of the shortlist, run in parallel: the complete set
+    // is one subset of its level, and it would otherwise hold one core while the other
+    // idles. Results are collected in split order, so the candidates are the same.
+    let per_split: Vec<Vec<Candidate>> = splits
+        .par_iter()
+        .map(|&(am, bm)| {
+            if cancel.is_cancelled() {
+                return Err(EngineError::Cancelled);
+            }
+            let mut candidates: Vec<Candidate> = Vec::new();
+            let (Some(av), Some(bv)) = (best.get(&am), best.get(&bm)) else {
+                tracker.step(Stage::Search);
+                return Ok(candidates);
+            };
+            let product = am.count_ones() > 1 && bm.count_ones() > 1;
+            let (ka, kb) = if product {
+                (av.len().min(PRODUCT_BEAM), bv.len().min(PRODUCT_BEAM))
+            } else {
+                (av.len(), bv.len())
+            };
+            for (ia, a) in av.iter().enumerate().take(ka) {
+                for (ib, b) in bv.iter().enumerate().take(kb) {
+                    let mut count = 0u64;
+                    let cands = pairwise_reduction(&lines_of(a), &lines_of(b), params, &mut count);
+                    reductions.fetch_add(count, Ordering::Relaxed);
+                    for c in cands {
+                        let poses = combined_poses(a, b, &c.transform);
+                        let score = a.score
+                            + b.score
+                            + contact_score(
+                                frags,
+                                &poses,
+                                am,
+                                bm,
+                                CONTACT_TAU,
+                                params.r_fl,
+                                PRESCORE_STEP,
+                            );
+                        candidates.push(Candidate {
+                            poses,
+                            score,
+                            tree: format!("({},{})", a.tree, b.tree),
+                            a: ia,
+                            b: ib,
+                            split: (am, bm),
+                            interval: c,
+                        });
+                    }
                 }
             }
-        }
-        tracker.step(Stage::Search);
-    }
+            tracker.step(Stage::Search);
+            Ok(candidates)
+        })
+        .collect::<Result<_, EngineError>>()?;
+    let mut candidates: Vec<Candidate> = per_split.into_iter().flatten().collect();
     sort_candidates(&mut candidates);
     // Deduplicate, then refine and prune the most promising ones.
     let keep = params.subset_beam * if complete { 3 } else { 2 };
     let shortlisted = distinct(frags, s, candidates, keep);
     let anchor = low.trailing_zeros() as usize;
-    let mut refined: Vec<Candidate> = Vec::new();
-    for mut c in shortlisted {
-        if cancel.is_cancelled() {
-            return Err(EngineError::Cancelled);
-        }
-        if params.refine {
-            refine(
-                frags,
-                &mut c.poses,
-                s,
-                anchor,
-                PARTIAL_REFINE_ITERATIONS,
-                4.0,
-            );
-        }
-        if params.interpenetration_pruning
-            && interpenetration(frags, &c.poses, c.split.0, c.split.1)
-                > params.interpenetration_tolerance
-        {
-            continue;
-        }
-        c.score = total_contact(frags, &c.poses, s, CONTACT_TAU, params.r_fl);
-        refined.push(c);
-    }
+    let refined: Vec<Option<Candidate>> = shortlisted
+        .into_par_iter()
+        .map(|mut c| {
+            if cancel.is_cancelled() {
+                return Err(EngineError::Cancelled);
+            }
+            if params.refine {
+                refine(
+                    frags,
+                    &mut c.poses,
+                    s,
+                    anchor,
+                    PARTIAL_REFINE_ITERATIONS,
+                    4.0,
+                );
+            }
+            if params.interpenetration_pruning
+                && interpenetration(frags, &c.poses, c.split.0, c.split.1)
+                    > params.interpenetration_tolerance
+            {
+                return Ok(None);
+            }
+            c.score = total_contact(frags, &c.poses, s, CONTACT_TAU, params.r_fl);
+            Ok(Some(c))
+        })
+        .collect::<Result<_, EngineError>>()?;
+    let mut refined: Vec<Candidate> = refined.into_iter().flatten().collect();
     sort_candidates(&mut refined);
     let limit = if complete {
         params.subset_beam * 2
@@ -350,7 +370,7 @@ fn build_subset(
     };
     let kept = distinct(frags, s, refined, limit);
     Ok(kept
-        .into_iter()
+        .into_par_iter()
         .map(|c| {
             let (am, bm) = c.split;
             let (lines, spaces) = if complete {

@@ -9,8 +9,8 @@
 
 use crate::geometry::{fit_sphere, triangle_normal, PointIndex};
 use crate::Mesh;
+use foldhash::{HashMap, HashMapExt};
 use nalgebra::{Point3, Vector3};
-use std::collections::HashMap;
 
 /// Faces whose centroid lies closer than this to the fracture line belong to the fracture
 /// surface (or its rim) and are dropped before looking for the outer cortex, mm.
@@ -101,7 +101,7 @@ impl Surface {
             centroids.push(Point3::from((a + b + c) / 3.0));
         }
         let adjacency = edge_adjacency(mesh);
-        let flip = consistent_orientation(mesh, &adjacency);
+        let flip = consistent_orientation(&adjacency);
         for (n, f) in normals.iter_mut().zip(&flip) {
             if *f {
                 *n = -*n;
@@ -109,9 +109,15 @@ impl Surface {
         }
 
         let line_index = PointIndex::new(line_points);
+        // Only distances below the widest band are ever compared (outer_cortex): a bounded
+        // query, infinity beyond it.
         let line_distance: Vec<f64> = centroids
             .iter()
-            .map(|c| line_index.nearest(c).map_or(f64::INFINITY, |(_, d)| d))
+            .map(|c| {
+                line_index
+                    .nearest_within(c, SEPARATION_RADIUS)
+                    .map_or(f64::INFINITY, |(_, d)| d)
+            })
             .collect();
         // Outward: a closed shell's winding is right when its signed volume is positive; an
         // open patch keeps the winding most of its area was uploaded with (meshes are written
@@ -120,6 +126,7 @@ impl Surface {
         let flipped_area: f64 = (0..nt).filter(|&t| flip[t]).map(|t| areas[t]).sum();
         let total_area: f64 = areas.iter().sum();
         let closed = adjacency.iter().all(|a| a.len() == 3);
+        let all_index = PointIndex::new(&centroids);
         let invert = if closed {
             let mut vol = 0.0;
             for (t, tri) in mesh.triangles.iter().enumerate() {
@@ -138,7 +145,8 @@ impl Surface {
         }
         let kind = if !closed {
             MeshKind::Open
-        } else if paired_fraction(&centroids, &normals, &areas) >= SHELL_PAIRED_FRACTION {
+        } else if paired_fraction(&all_index, &centroids, &normals, &areas) >= SHELL_PAIRED_FRACTION
+        {
             MeshKind::Shell
         } else {
             MeshKind::Solid
@@ -192,7 +200,7 @@ impl Surface {
             }
             cells.entry((cx, cy, cz)).or_default().push(samples.len());
             let interior = line_index
-                .nearest(p)
+                .nearest_within(p, INTERIOR_MARGIN)
                 .is_none_or(|(_, d)| d > INTERIOR_MARGIN);
             samples.push(SurfaceSample {
                 point: *p,
@@ -207,7 +215,7 @@ impl Surface {
             outer_points,
             outer_normals,
             outer_areas,
-            all_index: PointIndex::new(&centroids),
+            all_index,
             all_points: centroids,
             all_normals: normals,
             samples,
@@ -268,7 +276,7 @@ impl Surface {
 /// outer cortex leak into the fracture face; a piece of the wider cut grows back into the
 /// ring between them. Ties go to the narrower cut, then the smallest component id.
 fn outer_cortex(
-    adjacency: &[Vec<(usize, bool)>],
+    adjacency: &[Neighbours],
     line_distance: &[f64],
     centroids: &[Point3<f64>],
     normals: &[Vector3<f64>],
@@ -289,16 +297,18 @@ fn outer_cortex(
         let comp = components(nt, adjacency, |a, b| {
             away[a] && away[b] && normals[a].dot(&normals[b]) > cos_sharp
         });
-        let mut comp_area: HashMap<usize, f64> = HashMap::new();
+        // Component ids are triangle indices: areas by id, in id order.
+        let mut comp_area: Vec<Option<f64>> = vec![None; nt];
         for t in (0..nt).filter(|&t| away[t]) {
-            *comp_area.entry(comp[t]).or_default() += areas[t];
+            *comp_area[comp[t]].get_or_insert(0.0) += areas[t];
         }
-        let largest = comp_area.values().fold(0.0f64, |m, &a| m.max(a));
-        let mut pieces: Vec<(usize, f64)> = comp_area
-            .into_iter()
+        let largest = comp_area.iter().flatten().fold(0.0f64, |m, &a| m.max(a));
+        let pieces: Vec<(usize, f64)> = comp_area
+            .iter()
+            .enumerate()
+            .filter_map(|(c, a)| a.map(|a| (c, a)))
             .filter(|&(_, a)| a >= OUTER_MIN_AREA_FRACTION * largest)
             .collect();
-        pieces.sort_unstable_by_key(|p| p.0);
         for (c, area) in pieces {
             let faces = (0..nt).filter(|&t| away[t] && comp[t] == c);
             let score = if closed {
@@ -311,7 +321,7 @@ fn outer_cortex(
                 if ri > 0 {
                     let mut stack: Vec<usize> = (0..nt).filter(|&t| member[t]).collect();
                     while let Some(t) = stack.pop() {
-                        for &(u, _) in &adjacency[t] {
+                        for (u, _) in adjacency[t].iter() {
                             if !member[u]
                                 && (RIM_RADIUS..radius).contains(&line_distance[u])
                                 && normals[t].dot(&normals[u]) > cos_sharp
@@ -409,8 +419,12 @@ const INWARD_MERGED_FRACTION: f64 = 0.2;
 /// Fraction of a closed mesh's area that has an opposite wall (a face facing the other way)
 /// straight behind it within [`SHELL_WALL_MM`]: most of it for a cortical shell, little for a
 /// solid fragment. Every face is looked at up to about 4000 (the estimate needs no more).
-fn paired_fraction(centroids: &[Point3<f64>], normals: &[Vector3<f64>], areas: &[f64]) -> f64 {
-    let index = PointIndex::new(centroids);
+fn paired_fraction(
+    index: &PointIndex,
+    centroids: &[Point3<f64>],
+    normals: &[Vector3<f64>],
+    areas: &[f64],
+) -> f64 {
     let step = (centroids.len() / 4000).max(1);
     let (mut paired, mut total) = (0.0, 0.0);
     for t in (0..centroids.len()).step_by(step) {
@@ -418,17 +432,14 @@ fn paired_fraction(centroids: &[Point3<f64>], normals: &[Vector3<f64>], areas: &
         total += areas[t];
         // Look around the point half a wall behind, so the query stays small.
         let probe = p - n * (SHELL_WALL_MM / 2.0);
-        let found = index
-            .within(&probe, SHELL_WALL_MM / 2.0 + 0.5)
-            .into_iter()
-            .any(|q| {
-                let off = p - centroids[q];
-                let depth = off.dot(&n);
-                normals[q].dot(&n) < -0.7
-                    && depth > PAIRED_MIN_DEPTH
-                    && depth <= SHELL_WALL_MM
-                    && (off - n * depth).norm() < 2.0
-            });
+        let found = index.any_within(&probe, SHELL_WALL_MM / 2.0 + 0.5, |q| {
+            let off = p - centroids[q];
+            let depth = off.dot(&n);
+            normals[q].dot(&n) < -0.7
+                && depth > PAIRED_MIN_DEPTH
+                && depth <= SHELL_WALL_MM
+                && (off - n * depth).norm() < 2.0
+        });
         if found {
             paired += areas[t];
         }
@@ -440,39 +451,97 @@ fn paired_fraction(centroids: &[Point3<f64>], normals: &[Vector3<f64>], areas: &
     }
 }
 
+/// A triangle's neighbours across manifold edges (at most one per edge, so three), with
+/// whether the shared edge runs the same way in both (an orientation flip).
+#[derive(Clone, Copy, Default)]
+struct Neighbours {
+    len: u8,
+    tri: [u32; 3],
+    same_dir: [bool; 3],
+}
+
+impl Neighbours {
+    fn len(&self) -> usize {
+        self.len as usize
+    }
+    fn push(&mut self, t: usize, same_dir: bool) {
+        let k = self.len as usize;
+        self.tri[k] = t as u32;
+        self.same_dir[k] = same_dir;
+        self.len += 1;
+    }
+    fn iter(&self) -> impl Iterator<Item = (usize, bool)> + '_ {
+        (0..self.len()).map(|k| (self.tri[k] as usize, self.same_dir[k]))
+    }
+}
+
 /// For each triangle, its neighbours across manifold edges (edges shared by exactly two
-/// triangles), with whether the shared edge runs the same way in both (an orientation flip).
-fn edge_adjacency(mesh: &Mesh) -> Vec<Vec<(usize, bool)>> {
-    let mut edges: HashMap<(u32, u32), Vec<(usize, bool)>> = HashMap::new();
-    for (t, tri) in mesh.triangles.iter().enumerate() {
+/// triangles), in the order of the edges' (smaller, larger) vertex pairs.
+///
+/// Edges are bucketed by their smaller vertex (a counting sort) instead of hashed: linear,
+/// no per-edge allocation, and each bucket holds the few edges of one vertex.
+fn edge_adjacency(mesh: &Mesh) -> Vec<Neighbours> {
+    let nt = mesh.triangles.len();
+    let nv = mesh.vertices.len();
+    let edge = |t: usize, k: usize| {
+        let tri = &mesh.triangles[t];
+        (tri[k], tri[(k + 1) % 3])
+    };
+    let mut starts = vec![0u32; nv + 1];
+    for t in 0..nt {
         for k in 0..3 {
-            let (a, b) = (tri[k], tri[(k + 1) % 3]);
-            if a == b {
-                continue;
+            let (a, b) = edge(t, k);
+            if a != b {
+                starts[a.min(b) as usize + 1] += 1;
             }
-            let key = (a.min(b), a.max(b));
-            edges.entry(key).or_default().push((t, a < b));
         }
     }
-    let mut adj = vec![Vec::new(); mesh.triangles.len()];
-    let mut keys: Vec<_> = edges.into_iter().collect();
-    keys.sort_unstable_by_key(|(k, _)| *k);
-    for (_, users) in keys {
-        if let [(t1, d1), (t2, d2)] = users[..] {
-            if t1 != t2 {
-                // Consistently oriented neighbours traverse the shared edge in opposite directions.
-                let same_dir = d1 == d2;
-                adj[t1].push((t2, same_dir));
-                adj[t2].push((t1, same_dir));
+    for v in 0..nv {
+        starts[v + 1] += starts[v];
+    }
+    // (larger vertex, triangle, runs from smaller to larger), in triangle order per bucket.
+    let mut fill: Vec<u32> = starts[..nv].to_vec();
+    let mut entries = vec![(0u32, 0u32, false); starts[nv] as usize];
+    for t in 0..nt {
+        for k in 0..3 {
+            let (a, b) = edge(t, k);
+            if a != b {
+                let lo = a.min(b) as usize;
+                entries[fill[lo] as usize] = (a.max(b), t as u32, a < b);
+                fill[lo] += 1;
             }
+        }
+    }
+    let mut adj = vec![Neighbours::default(); nt];
+    for v in 0..nv {
+        let bucket = &mut entries[starts[v] as usize..starts[v + 1] as usize];
+        // Stable: the users of one edge stay in triangle order.
+        bucket.sort_by_key(|e| e.0);
+        let mut i = 0;
+        while i < bucket.len() {
+            let mut j = i + 1;
+            while j < bucket.len() && bucket[j].0 == bucket[i].0 {
+                j += 1;
+            }
+            if j - i == 2 {
+                let ((_, t1, d1), (_, t2, d2)) = (bucket[i], bucket[i + 1]);
+                if t1 != t2 {
+                    // Consistently oriented neighbours traverse the shared edge in opposite
+                    // directions.
+                    let same_dir = d1 == d2;
+                    adj[t1 as usize].push(t2 as usize, same_dir);
+                    adj[t2 as usize].push(t1 as usize, same_dir);
+                }
+            }
+            i = j;
         }
     }
     adj
 }
 
 /// Per-triangle flip flags that make the winding consistent within each connected piece.
-fn consistent_orientation(mesh: &Mesh, adj: &[Vec<(usize, bool)>]) -> Vec<bool> {
-    let n = mesh.triangles.len();
+fn consistent_orientation(adj: &[Neighbours]) -> Vec<bool> {
+    let n = adj.len();
     let mut flip = vec![false; n];
     let mut seen = vec![false; n];
     let mut stack = Vec::new();
@@ -483,7 +552,7 @@ fn consistent_orientation(mesh: &Mesh, adj: &[Vec<(usize, bool)>]) -> Vec<bool> 
         seen[s] = true;
         stack.push(s);
         while let Some(t) = stack.pop() {
-            for &(u, same_dir) in &adj[t] {
+            for (u, same_dir) in adj[t].iter() {
                 if !seen[u] {
                     seen[u] = true;
                     flip[u] = flip[t] ^ same_dir;
@@ -496,11 +565,7 @@ fn consistent_orientation(mesh: &Mesh, adj: &[Vec<(usize, bool)>]) -> Vec<bool> 
 }
 
 /// Connected components of triangles over adjacency edges accepted by `joins`.
-fn components(
-    n: usize,
-    adj: &[Vec<(usize, bool)>],
-    joins: impl Fn(usize, usize) -> bool,
-) -> Vec<usize> {
+fn components(n: usize, adj: &[Neighbours], joins: impl Fn(usize, usize) -> bool) -> Vec<usize> {
     let mut comp = vec![usize::MAX; n];
     let mut stack = Vec::new();
     for s in 0..n {
@@ -510,7 +575,7 @@ fn components(
         comp[s] = s;
         stack.push(s);
         while let Some(t) = stack.pop() {
-            for &(u, _) in &adj[t] {
+            for (u, _) in adj[t].iter() {
                 if comp[u] == usize::MAX && joins(t, u) {
                     comp[u] = s;
                     stack.push(u);

@@ -11,8 +11,8 @@ mod stl;
 use crate::error::{limit_detail, MeshError, MeshErrorKind, Place, LIMIT_ADVICE_MESH};
 use crate::limits::{LimitName, Limits, MAX_COORDINATE_MM};
 use boneset_engine::Mesh;
+use foldhash::{HashMap, HashMapExt};
 use nalgebra::Point3;
-use std::collections::HashMap;
 use std::path::Path;
 
 /// The file formats the readers and writers know.
