@@ -127,6 +127,20 @@ fn db_err(e: sqlx::Error) -> StoreError {
     }
 }
 
+/// Opening reads the schema, so a damaged schema page fails here, before the integrity check
+/// (SQLITE_CORRUPT 11, SQLITE_NOTADB 26): refuse with the same advice.
+fn connect_err(e: sqlx::Error) -> StoreError {
+    match &e {
+        sqlx::Error::Database(d) if matches!(d.code().as_deref(), Some("11") | Some("26")) => {
+            StoreError::Corrupt(format!(
+                "integrity check failed: {}; restore the data directory from a backup",
+                d.message()
+            ))
+        }
+        _ => db_err(e),
+    }
+}
+
 fn io_err(e: std::io::Error) -> StoreError {
     match e.kind() {
         std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded => {
@@ -213,13 +227,13 @@ impl SqliteStore {
             })
             .connect_with(opts.clone())
             .await
-            .map_err(db_err)?;
+            .map_err(connect_err)?;
         let reader = SqlitePoolOptions::new()
             .max_connections(4)
             .acquire_timeout(std::time::Duration::from_secs(10))
             .connect_with(opts.read_only(true))
             .await
-            .map_err(db_err)?;
+            .map_err(connect_err)?;
         let store = SqliteStore {
             reader,
             writer,
