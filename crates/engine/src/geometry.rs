@@ -67,27 +67,7 @@ pub fn horn(src: &[Point3<f64>], dst: &[Point3<f64>], weights: Option<&[f64]>) -
     for i in 0..n {
         s += (src[i].coords - cs) * (dst[i].coords - cd).transpose() * w(i);
     }
-    let (sxx, sxy, sxz) = (s[(0, 0)], s[(0, 1)], s[(0, 2)]);
-    let (syx, syy, syz) = (s[(1, 0)], s[(1, 1)], s[(1, 2)]);
-    let (szx, szy, szz) = (s[(2, 0)], s[(2, 1)], s[(2, 2)]);
-    let nmat = Matrix4::new(
-        sxx + syy + szz,
-        syz - szy,
-        szx - sxz,
-        sxy - syx,
-        syz - szy,
-        sxx - syy - szz,
-        sxy + syx,
-        szx + sxz,
-        szx - sxz,
-        sxy + syx,
-        -sxx + syy - szz,
-        syz + szy,
-        sxy - syx,
-        szx + sxz,
-        syz + szy,
-        -sxx - syy + szz,
-    );
+    let nmat = horn_matrix(&s);
     let eig = nmat.symmetric_eigen();
     let mut best = 0;
     for k in 1..4 {
@@ -124,27 +104,7 @@ pub fn aligned_rmse(src: &[Point3<f64>], dst: &[Point3<f64>]) -> f64 {
         gd += b.norm_squared();
         m += a * b.transpose();
     }
-    let (sxx, sxy, sxz) = (m[(0, 0)], m[(0, 1)], m[(0, 2)]);
-    let (syx, syy, syz) = (m[(1, 0)], m[(1, 1)], m[(1, 2)]);
-    let (szx, szy, szz) = (m[(2, 0)], m[(2, 1)], m[(2, 2)]);
-    let nmat = Matrix4::new(
-        sxx + syy + szz,
-        syz - szy,
-        szx - sxz,
-        sxy - syx,
-        syz - szy,
-        sxx - syy - szz,
-        sxy + syx,
-        szx + sxz,
-        szx - sxz,
-        sxy + syx,
-        -sxx + syy - szz,
-        syz + szy,
-        sxy - syx,
-        szx + sxz,
-        syz + szy,
-        -sxx - syy + szz,
-    );
+    let nmat = horn_matrix(&m);
     // P(λ) = λ⁴ + c2 λ² + c1 λ + c0 (Horn's matrix is traceless).
     let c2 = -2.0 * m.norm_squared();
     let c1 = -8.0 * m.determinant();
@@ -173,6 +133,32 @@ pub fn aligned_rmse(src: &[Point3<f64>], dst: &[Point3<f64>]) -> f64 {
         lambda = eig.eigenvalues.max();
     }
     ((gs + gd - 2.0 * lambda).max(0.0) * inv).sqrt()
+}
+
+/// Horn's symmetric 4x4 matrix of the cross-covariance `s` (Σ (src - s̄)(dst - d̄)ᵀ): its
+/// eigenvector of the largest eigenvalue is the best rotation's quaternion.
+fn horn_matrix(s: &Matrix3<f64>) -> Matrix4<f64> {
+    let (sxx, sxy, sxz) = (s[(0, 0)], s[(0, 1)], s[(0, 2)]);
+    let (syx, syy, syz) = (s[(1, 0)], s[(1, 1)], s[(1, 2)]);
+    let (szx, szy, szz) = (s[(2, 0)], s[(2, 1)], s[(2, 2)]);
+    Matrix4::new(
+        sxx + syy + szz,
+        syz - szy,
+        szx - sxz,
+        sxy - syx,
+        syz - szy,
+        sxx - syy - szz,
+        sxy + syx,
+        szx + sxz,
+        szx - sxz,
+        sxy + syx,
+        -sxx + syy - szz,
+        syz + szy,
+        sxy - syx,
+        szx + sxz,
+        syz + szy,
+        -sxx - syy + szz,
+    )
 }
 
 /// Determinant of a 4x4 matrix by cofactors of its first two rows.
