@@ -82,3 +82,51 @@ pub fn moved(case: &Case, motions: &[Rigid]) -> Case {
     }
     c
 }
+
+/// The two real humerus meshes of `shared/data/humerus` (O35, then U35), if present.
+pub fn humerus_meshes() -> Option<Vec<boneset_engine::Mesh>> {
+    let shared = shared()?;
+    Some(
+        ["O35_M_humerus_right.stl", "U35_F_proximal_humerus.stl"]
+            .iter()
+            .map(|f| {
+                boneset_io::read_mesh_file(
+                    &shared.join("data/humerus").join(f),
+                    &Default::default(),
+                )
+                .expect("shared humerus mesh reads")
+            })
+            .collect(),
+    )
+}
+
+/// Reconstruct a generated case with the default parameters (an engine error fails the test,
+/// named by `label`) and score its best solution against the truth; also the warning codes
+/// of the result and of that solution.
+pub fn reconstruct_scored(
+    c: &boneset_synth::SynthCase,
+    label: &str,
+) -> (
+    Reconstruction,
+    boneset_synth::score::CaseScore,
+    Vec<boneset_engine::WarningCode>,
+) {
+    let res = boneset_engine::reconstruct(
+        &c.case,
+        &boneset_engine::Params::default(),
+        &boneset_engine::NoProgress,
+        &boneset_engine::CancelToken::new(),
+    )
+    .unwrap_or_else(|e| panic!("{label}: {e}"));
+    let best = &res.solutions[0];
+    let score = boneset_synth::score::Scorer::from_synth(c)
+        .score(&best.transforms)
+        .expect("scores");
+    let codes = res
+        .warnings
+        .iter()
+        .chain(&best.warnings)
+        .map(|w| w.code)
+        .collect();
+    (res, score, codes)
+}

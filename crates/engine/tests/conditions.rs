@@ -15,25 +15,11 @@
 
 mod common;
 
-use boneset_engine::{reconstruct, CancelToken, Mesh, NoProgress, Params, WarningCode};
-use boneset_synth::score::Scorer;
+use boneset_engine::WarningCode;
 use boneset_synth::{generate, MeshKind, Source, SynthCase, SynthSpec};
 use nalgebra::{Point3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-
-fn humerus_meshes() -> Vec<Mesh> {
-    let Some(shared) = common::shared() else {
-        return Vec::new();
-    };
-    ["O35_M_humerus_right.stl", "U35_F_proximal_humerus.stl"]
-        .iter()
-        .map(|f| {
-            boneset_io::read_mesh_file(&shared.join("data/humerus").join(f), &Default::default())
-                .expect("shared humerus mesh reads")
-        })
-        .collect()
-}
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Condition {
@@ -101,7 +87,7 @@ fn sparse_clicks(c: &mut SynthCase, rng: &mut ChaCha8Rng) {
 }
 
 fn suite(cond: Condition, count: usize) -> Vec<(String, SynthCase)> {
-    let meshes = humerus_meshes();
+    let meshes = common::humerus_meshes().unwrap_or_default();
     let mut out = Vec::new();
     let mut seed = 9000 + 100 * cond as u64;
     while out.len() < count {
@@ -168,23 +154,8 @@ struct Tally {
 fn evaluate(cond: Condition, tally: &mut Tally) -> Tally {
     let mut mine = Tally::default();
     for (label, c) in suite(cond, 10) {
-        let res = reconstruct(
-            &c.case,
-            &Params::default(),
-            &NoProgress,
-            &CancelToken::new(),
-        )
-        .unwrap_or_else(|e| panic!("{label}: {e}"));
+        let (res, score, codes) = common::reconstruct_scored(&c, &label);
         let best = &res.solutions[0];
-        let score = Scorer::from_synth(&c)
-            .score(&best.transforms)
-            .expect("scores");
-        let codes: Vec<WarningCode> = res
-            .warnings
-            .iter()
-            .chain(&best.warnings)
-            .map(|w| w.code)
-            .collect();
         let ok = score.clinically_acceptable;
         mine.cases += 1;
         if ok {

@@ -9,29 +9,15 @@
 
 mod common;
 
-use boneset_engine::{reconstruct, CancelToken, Mesh, NoProgress, Params, WarningCode};
-use boneset_synth::score::Scorer;
+use boneset_engine::{Mesh, WarningCode};
 use boneset_synth::{generate, MeshKind, Source, SynthSpec};
 
 fn humerus_meshes() -> Option<Vec<Mesh>> {
-    let Some(shared) = common::shared() else {
-        if std::env::var("BONESET_REQUIRE_SHARED").is_ok_and(|v| v == "1") {
-            panic!("the real humerus meshes are missing, and BONESET_REQUIRE_SHARED=1 says they must be there");
-        }
-        return None;
-    };
-    Some(
-        ["O35_M_humerus_right.stl", "U35_F_proximal_humerus.stl"]
-            .iter()
-            .map(|f| {
-                boneset_io::read_mesh_file(
-                    &shared.join("data/humerus").join(f),
-                    &Default::default(),
-                )
-                .expect("shared humerus mesh reads")
-            })
-            .collect(),
-    )
+    let meshes = common::humerus_meshes();
+    if meshes.is_none() && std::env::var("BONESET_REQUIRE_SHARED").is_ok_and(|v| v == "1") {
+        panic!("the real humerus meshes are missing, and BONESET_REQUIRE_SHARED=1 says they must be there");
+    }
+    meshes
 }
 
 const CASES_PER_KIND: usize = 12;
@@ -71,23 +57,7 @@ fn run_kind(meshes: &[Mesh], kind: MeshKind) -> Tally {
             "{kind:?} n={} voxel {} spread {} seed {seed}",
             spec.fragments, spec.voxel_size_mm, spec.point_spread_mm
         );
-        let res = reconstruct(
-            &c.case,
-            &Params::default(),
-            &NoProgress,
-            &CancelToken::new(),
-        )
-        .unwrap_or_else(|e| panic!("{label}: {e}"));
-        let best = &res.solutions[0];
-        let score = Scorer::from_synth(&c)
-            .score(&best.transforms)
-            .expect("scores");
-        let codes: Vec<WarningCode> = res
-            .warnings
-            .iter()
-            .chain(&best.warnings)
-            .map(|w| w.code)
-            .collect();
+        let (res, score, codes) = common::reconstruct_scored(&c, &label);
         t.cases += 1;
         if score.clinically_acceptable {
             t.correct += 1;
