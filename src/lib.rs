@@ -9,6 +9,8 @@
 //!   webhooks;
 //! - [`store`]: the [`store::JobStore`] contract and its SQLite and PostgreSQL
 //!   implementations;
+//! - [`lifecycle`]: the job state machine (which status a job goes to on which event), pure:
+//!   the stores persist what it decides;
 //! - [`export`]: a solution as a binary glTF scene, reduced STL/PLY models and DICOM
 //!   (Encapsulated STL);
 //! - [`config`], [`metrics`], [`problem`] (RFC 9457 documents), [`serve`] (start-up and
@@ -20,6 +22,7 @@ pub mod cases;
 pub mod config;
 pub mod export;
 pub mod jobs;
+pub mod lifecycle;
 pub mod metrics;
 pub mod problem;
 pub mod serve;

@@ -18,7 +18,6 @@ pub mod dicomweb;
 pub mod doc;
 pub mod failpoint;
 pub mod hub;
-pub mod lifecycle;
 pub mod webhook;
 
 use crate::metrics::Metrics;

@@ -5,10 +5,11 @@
 //! [`sqlite::SqliteStore`] implements it for one process (SQLite in WAL mode plus
 //! content-addressed files), [`postgres::PgStore`] for several replicas (rows and bytea
 //! blobs, `FOR UPDATE SKIP LOCKED` claims, LISTEN/NOTIFY wake-ups); both pass the same suite,
-//! `contract.rs`. Which state a job goes to is decided by [`crate::jobs::lifecycle`]; the
-//! stores persist it.
+//! `contract.rs`. Which state a job goes to is decided by [`crate::lifecycle`], a domain
+//! module below both the stores and the job runner; the stores persist it.
 
-use crate::jobs::lifecycle::{Ending, Refused};
+pub use crate::lifecycle::JobStatus;
+use crate::lifecycle::{Ending, Refused};
 use crate::problem::Problem;
 use async_trait::async_trait;
 use serde::{Deserialize, Serialize};
@@ -16,6 +17,8 @@ use serde_json::Value;
 use std::collections::BTreeMap;
 use std::time::Duration;
 
+#[macro_use]
+mod by_concern;
 #[cfg(test)]
 pub(crate) mod contract;
 pub mod postgres;
@@ -64,58 +67,6 @@ pub enum StoreError {
 
 /// Result of a store operation.
 pub type StoreResult<T> = Result<T, StoreError>;
-
-/// The lifecycle of a job: `queued -> running -> succeeded | failed | canceled`, and
-/// `running -> queued` when a lease expires or a worker hands the job back.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum JobStatus {
-    /// Waiting for a worker.
-    Queued,
-    /// Claimed by a worker holding a lease.
-    Running,
-    /// Finished with a result.
-    Succeeded,
-    /// Finished with an error (a problem document).
-    Failed,
-    /// Canceled by the client.
-    Canceled,
-}
-
-impl JobStatus {
-    /// All statuses, in lifecycle order.
-    pub const ALL: [JobStatus; 5] = [
-        JobStatus::Queued,
-        JobStatus::Running,
-        JobStatus::Succeeded,
-        JobStatus::Failed,
-        JobStatus::Canceled,
-    ];
-
-    /// The stable lower-case name.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            JobStatus::Queued => "queued",
-            JobStatus::Running => "running",
-            JobStatus::Succeeded => "succeeded",
-            JobStatus::Failed => "failed",
-            JobStatus::Canceled => "canceled",
-        }
-    }
-
-    /// Parse the stable name.
-    pub fn parse(s: &str) -> Option<JobStatus> {
-        JobStatus::ALL.into_iter().find(|st| st.as_str() == s)
-    }
-
-    /// Whether the job will not change any more.
-    pub fn is_terminal(self) -> bool {
-        matches!(
-            self,
-            JobStatus::Succeeded | JobStatus::Failed | JobStatus::Canceled
-        )
-    }
-}
 
 /// One stored file of a case (a mesh), content-addressed.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]

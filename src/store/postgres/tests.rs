@@ -243,7 +243,7 @@ async fn replicas_starting_together_migrate_once() {
             .fetch_all(a.pool())
             .await
             .unwrap();
-    let all: Vec<i64> = super::MIGRATIONS.iter().map(|m| m.0).collect();
+    let all: Vec<i64> = super::migrations::MIGRATIONS.iter().map(|m| m.0).collect();
     assert_eq!(versions, all, "each migration applied once");
     // A restart finds the schema current and changes nothing.
     drop((a, b, c));

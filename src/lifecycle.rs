@@ -4,6 +4,11 @@
 //! state and everything that goes with it. Pure: the stores persist what [`next`] decides
 //! (fenced by the attempt number, in one transaction) and decide nothing themselves.
 //!
+//! A domain module below the stores ([`crate::store`] persists its decisions) and the job
+//! runner ([`crate::jobs`], which sees them through the store), depending on neither: it has
+//! its own [`JobStatus`] (re-exported as `store::JobStatus`) and [`Problem`] for the error it
+//! decides.
+//!
 //! ```text
 //! queued --claim--> running --finish--> succeeded | failed | canceled
 //!   |                 |  \--hand back--> queued (canceled if a cancel was requested)
@@ -13,8 +18,60 @@
 //! ```
 
 use crate::problem::Problem;
-use crate::store::JobStatus;
 use axum::http::StatusCode;
+use serde::{Deserialize, Serialize};
+
+/// The lifecycle of a job: `queued -> running -> succeeded | failed | canceled`, and
+/// `running -> queued` when a lease expires or a worker hands the job back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum JobStatus {
+    /// Waiting for a worker.
+    Queued,
+    /// Claimed by a worker holding a lease.
+    Running,
+    /// Finished with a result.
+    Succeeded,
+    /// Finished with an error (a problem document).
+    Failed,
+    /// Canceled by the client.
+    Canceled,
+}
+
+impl JobStatus {
+    /// All statuses, in lifecycle order.
+    pub const ALL: [JobStatus; 5] = [
+        JobStatus::Queued,
+        JobStatus::Running,
+        JobStatus::Succeeded,
+        JobStatus::Failed,
+        JobStatus::Canceled,
+    ];
+
+    /// The stable lower-case name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobStatus::Queued => "queued",
+            JobStatus::Running => "running",
+            JobStatus::Succeeded => "succeeded",
+            JobStatus::Failed => "failed",
+            JobStatus::Canceled => "canceled",
+        }
+    }
+
+    /// Parse the stable name.
+    pub fn parse(s: &str) -> Option<JobStatus> {
+        JobStatus::ALL.into_iter().find(|st| st.as_str() == s)
+    }
+
+    /// Whether the job will not change any more.
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            JobStatus::Succeeded | JobStatus::Failed | JobStatus::Canceled
+        )
+    }
+}
 
 /// What the lifecycle needs to know of a stored job.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
