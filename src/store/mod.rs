@@ -22,6 +22,8 @@ mod by_concern;
 #[cfg(test)]
 pub(crate) mod contract;
 pub mod postgres;
+mod rows;
+mod sql;
 pub mod sqlite;
 
 /// Open the store that `--database` names: PostgreSQL for a `postgres://` or `postgresql://`

@@ -30,7 +30,7 @@ pub(super) async fn put_case(s: &PgStore, case: CaseRecord, bytes: CaseBytes) ->
     .bind(case.parameters.to_string())
     .bind(&case.manifest.sha256)
     .bind(case.manifest.size as i64)
-    .bind(listing::labels_json(&case.labels))
+    .bind(labels_json(&case.labels))
     .execute(&mut *tx)
     .await
     .map_err(db_err)?;
@@ -53,9 +53,9 @@ pub(super) async fn get_case(
     tenant: &str,
     id: &str,
 ) -> StoreResult<Option<CaseRecord>> {
-    let Some(row) = sqlx::query(
-        "SELECT id, tenant, created_at, fragments, parameters, manifest_sha256, manifest_size, labels FROM cases WHERE tenant = $1 AND id = $2",
-    )
+    let Some(row) = sqlx::query_as::<_, CaseRow>(&format!(
+        "SELECT {CASE_COLS} FROM cases WHERE tenant = $1 AND id = $2"
+    ))
     .bind(tenant)
     .bind(id)
     .fetch_optional(&s.pool)
@@ -64,36 +64,14 @@ pub(super) async fn get_case(
     else {
         return Ok(None);
     };
-    let fragments: Vec<String> = serde_json::from_value(json_col(&row, "fragments")?)
-        .map_err(|e| StoreError::Corrupt(e.to_string()))?;
-    let files: Vec<(String, String, i64)> = sqlx::query_as(
+    let files: Vec<CaseFileRow> = sqlx::query_as(
         "SELECT name, sha256, size FROM case_files WHERE case_id = $1 ORDER BY name",
     )
     .bind(id)
     .fetch_all(&s.pool)
     .await
     .map_err(db_err)?;
-    Ok(Some(CaseRecord {
-        id: row.try_get("id").map_err(db_err)?,
-        tenant: row.try_get("tenant").map_err(db_err)?,
-        created_at: row.try_get("created_at").map_err(db_err)?,
-        fragments,
-        parameters: json_col(&row, "parameters")?,
-        manifest: CaseFile {
-            name: "manifest".into(),
-            sha256: row.try_get("manifest_sha256").map_err(db_err)?,
-            size: row.try_get::<i64, _>("manifest_size").map_err(db_err)? as u64,
-        },
-        files: files
-            .into_iter()
-            .map(|(name, sha256, size)| CaseFile {
-                name,
-                sha256,
-                size: size as u64,
-            })
-            .collect(),
-        labels: listing::labels_col(&row)?,
-    }))
+    CaseRecord::try_from((row, files)).map(Some)
 }
 
 pub(super) async fn read_case(s: &PgStore, case: &CaseRecord) -> StoreResult<CaseBytes> {

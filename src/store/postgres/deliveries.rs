@@ -27,15 +27,11 @@ pub(super) async fn insert_delivery_if_webhook(
 }
 
 pub(super) async fn due_deliveries(s: &PgStore, limit: i64) -> StoreResult<Vec<Delivery>> {
-    let cols: String = JOB_COLS
-        .split(", ")
-        .map(|c| format!("j.{c}"))
-        .collect::<Vec<_>>()
-        .join(", ");
+    let cols = job_cols("j");
     // Reading claims: the deliveries returned are hidden from the other replicas for
     // DELIVERY_CLAIM_MS (or until `delivery_attempted` reschedules them), so one
     // completion is not POSTed by every replica at once.
-    let rows = sqlx::query(&format!(
+    let rows = sqlx::query_as::<_, DeliveryRow>(&format!(
         "WITH due AS (SELECT id, next_at FROM deliveries WHERE state = 'pending' AND next_at <= boneset_now_ms() \
                       ORDER BY next_at LIMIT $1 FOR UPDATE SKIP LOCKED), \
          claimed AS (UPDATE deliveries d SET next_at = boneset_now_ms() + $2 FROM due WHERE d.id = due.id \
@@ -48,22 +44,7 @@ pub(super) async fn due_deliveries(s: &PgStore, limit: i64) -> StoreResult<Vec<D
     .fetch_all(&s.pool)
     .await
     .map_err(db_err)?;
-    rows.iter()
-        .map(|r| {
-            let job = job_from_row(r)?;
-            let hook = job
-                .webhook
-                .clone()
-                .ok_or_else(|| StoreError::Corrupt("delivery without webhook".into()))?;
-            Ok(Delivery {
-                id: r.try_get("delivery_id").map_err(db_err)?,
-                attempts: r.try_get("delivery_attempts").map_err(db_err)?,
-                url: hook.url,
-                secret: hook.secret,
-                job,
-            })
-        })
-        .collect()
+    rows.into_iter().map(Delivery::try_from).collect()
 }
 
 pub(super) async fn delivery_attempted(
@@ -72,11 +53,7 @@ pub(super) async fn delivery_attempted(
     delivered: bool,
     retry_at_ms: Option<i64>,
 ) -> StoreResult<()> {
-    let state = match (delivered, retry_at_ms) {
-        (true, _) => "delivered",
-        (false, Some(_)) => "pending",
-        (false, None) => "gave_up",
-    };
+    let state = delivery_state(delivered, retry_at_ms);
     sqlx::query(
         "UPDATE deliveries SET attempts = attempts + 1, state = $1, next_at = COALESCE($2, next_at) WHERE id = $3",
     )

@@ -30,40 +30,20 @@ pub(super) async fn add(s: &PgStore, job_id: &str) -> StoreResult<()> {
     Ok(())
 }
 
-fn from_row(r: &PgRow) -> StoreResult<DicomDelivery> {
-    let state: String = r.try_get("d_state").map_err(db_err)?;
-    let stored: Option<String> = r.try_get("d_stored").map_err(db_err)?;
-    Ok(DicomDelivery {
-        state: DicomDeliveryState::parse(&state)
-            .ok_or_else(|| StoreError::Corrupt(format!("DICOMweb delivery state `{state}`")))?,
-        attempts: r.try_get("d_attempts").map_err(db_err)?,
-        stored: stored
-            .map(|s| serde_json::from_str(&s))
-            .transpose()
-            .map_err(|e| StoreError::Corrupt(format!("stored series: {e}")))?,
-        answer: r.try_get("d_answer").map_err(db_err)?,
-        next_at: Some(r.try_get("d_next_at").map_err(db_err)?),
-        attempted_at: r.try_get("d_attempted_at").map_err(db_err)?,
-    })
-}
-
-const COLS: &str = "d.state AS d_state, d.attempts AS d_attempts, d.stored AS d_stored, \
-     d.answer AS d_answer, d.next_at AS d_next_at, d.attempted_at AS d_attempted_at";
-
 pub(super) async fn get(
     s: &PgStore,
     tenant: &str,
     job_id: &str,
 ) -> StoreResult<Option<DicomDelivery>> {
-    let row = sqlx::query(&format!(
-        "SELECT {COLS} FROM dicom_deliveries d JOIN jobs j ON j.id = d.job_id WHERE d.job_id = $1 AND j.tenant = $2"
+    let row = sqlx::query_as::<_, DicomDeliveryRow>(&format!(
+        "SELECT {DICOM_COLS} FROM dicom_deliveries d JOIN jobs j ON j.id = d.job_id WHERE d.job_id = $1 AND j.tenant = $2"
     ))
     .bind(job_id)
     .bind(tenant)
     .fetch_optional(&s.pool)
     .await
     .map_err(db_err)?;
-    row.as_ref().map(from_row).transpose()
+    row.map(DicomDelivery::try_from).transpose()
 }
 
 pub(super) async fn due(
@@ -71,12 +51,8 @@ pub(super) async fn due(
     limit: i64,
     claim: Duration,
 ) -> StoreResult<Vec<DueDicomDelivery>> {
-    let cols: String = JOB_COLS
-        .split(", ")
-        .map(|c| format!("j.{c}"))
-        .collect::<Vec<_>>()
-        .join(", ");
-    let rows = sqlx::query(&format!(
+    let cols = job_cols("j");
+    let rows = sqlx::query_as::<_, DueDicomRow>(&format!(
         "WITH due AS (SELECT d.job_id, d.next_at FROM dicom_deliveries d JOIN jobs j ON j.id = d.job_id \
                       WHERE d.state = 'pending' AND j.status = 'succeeded' AND d.next_at <= boneset_now_ms() \
                       ORDER BY d.next_at LIMIT $1 FOR UPDATE OF d SKIP LOCKED), \
@@ -89,37 +65,19 @@ pub(super) async fn due(
     .fetch_all(&s.pool)
     .await
     .map_err(db_err)?;
-    rows.iter()
-        .map(|r| {
-            Ok(DueDicomDelivery {
-                attempts: r.try_get("d_attempts").map_err(db_err)?,
-                job: job_from_row(r)?,
-            })
-        })
-        .collect()
+    rows.into_iter().map(DueDicomDelivery::try_from).collect()
 }
 
 pub(super) async fn attempted(s: &PgStore, job_id: &str, attempt: DicomAttempt) -> StoreResult<()> {
-    let (state, next_at, answer, stored) = match attempt {
-        DicomAttempt::Delivered { stored, answer } => (
-            DicomDeliveryState::Delivered,
-            None,
-            answer,
-            Some(serde_json::to_string(&stored).expect("JSON serialises")),
-        ),
-        DicomAttempt::Retry { at_ms, answer } => {
-            (DicomDeliveryState::Pending, Some(at_ms), answer, None)
-        }
-        DicomAttempt::Failed { answer } => (DicomDeliveryState::Failed, None, answer, None),
-    };
+    let row = DicomAttemptRow::from(attempt);
     sqlx::query(
         "UPDATE dicom_deliveries SET attempts = attempts + 1, state = $1, next_at = COALESCE($2, next_at), \
          answer = $3, stored = COALESCE($4, stored), attempted_at = boneset_now_ms() WHERE job_id = $5",
     )
-    .bind(state.as_str())
-    .bind(next_at)
-    .bind(answer)
-    .bind(stored)
+    .bind(row.state.as_str())
+    .bind(row.next_at)
+    .bind(row.answer)
+    .bind(row.stored)
     .bind(job_id)
     .execute(&s.pool)
     .await

@@ -29,12 +29,13 @@ pub(super) async fn create_job(
             if &seen_hash != hash {
                 return Ok(CreateJob::KeyReused);
             }
-            let row = sqlx::query(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = $1"))
-                .bind(&job_id)
-                .fetch_one(&mut *tx)
-                .await
-                .map_err(db_err)?;
-            return Ok(CreateJob::Replayed(job_from_row(&row)?));
+            let row =
+                sqlx::query_as::<_, JobRow>(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = $1"))
+                    .bind(&job_id)
+                    .fetch_one(&mut *tx)
+                    .await
+                    .map_err(db_err)?;
+            return Ok(CreateJob::Replayed(JobRecord::try_from(row)?));
         }
     }
     // FOR KEY SHARE: the case cannot be deleted under the job being created.
@@ -61,7 +62,7 @@ pub(super) async fn create_job(
     if mine as u64 >= limits.max_queued_per_tenant {
         return Ok(CreateJob::TenantQueueFull);
     }
-    let row = sqlx::query(&format!(
+    let row = sqlx::query_as::<_, JobRow>(&format!(
         "INSERT INTO jobs (id, tenant, case_id, status, parameters, created_at, webhook_url, webhook_secret, labels) \
          VALUES ($1, $2, $3, 'queued', $4, boneset_now_ms(), $5, $6, $7) RETURNING {JOB_COLS}"
     ))
@@ -71,11 +72,11 @@ pub(super) async fn create_job(
     .bind(job.parameters.to_string())
     .bind(job.webhook.as_ref().map(|w| w.url.clone()))
     .bind(job.webhook.as_ref().map(|w| w.secret.clone()))
-    .bind(listing::labels_json(&job.labels))
+    .bind(labels_json(&job.labels))
     .fetch_one(&mut *tx)
     .await
     .map_err(db_err)?;
-    let record = job_from_row(&row)?;
+    let record = JobRecord::try_from(row)?;
     listing::insert_labels(&mut tx, "job_labels", "job_id", &job.id, &job.labels).await?;
     if let Some((key, hash)) = &job.idempotency {
         sqlx::query(
@@ -96,7 +97,7 @@ pub(super) async fn create_job(
 }
 
 pub(super) async fn get_job(s: &PgStore, tenant: &str, id: &str) -> StoreResult<Option<JobRecord>> {
-    let row = sqlx::query(&format!(
+    let row = sqlx::query_as::<_, JobRow>(&format!(
         "SELECT {JOB_COLS} FROM jobs WHERE tenant = $1 AND id = $2"
     ))
     .bind(tenant)
@@ -104,7 +105,7 @@ pub(super) async fn get_job(s: &PgStore, tenant: &str, id: &str) -> StoreResult<
     .fetch_optional(&s.pool)
     .await
     .map_err(db_err)?;
-    row.as_ref().map(job_from_row).transpose()
+    row.map(JobRecord::try_from).transpose()
 }
 
 pub(super) async fn delete_job(s: &PgStore, tenant: &str, id: &str) -> StoreResult<Deleted> {
@@ -206,7 +207,7 @@ pub(super) async fn claim(
     // One statement: the row is locked, skipped by every other claimer, updated and
     // returned in a single short transaction.
     let t = lifecycle::next(JobState::QUEUED, Event::Claim).map_err(refused)?;
-    let row = sqlx::query(&format!(
+    let row = sqlx::query_as::<_, JobRow>(&format!(
         "UPDATE jobs SET status = $3, attempt = attempt + 1, lease_owner = $1, \
          lease_until = boneset_now_ms() + $2, started_at = COALESCE(started_at, boneset_now_ms()) \
          WHERE seq = (SELECT seq FROM jobs WHERE status = $4 ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED) \
@@ -222,7 +223,7 @@ pub(super) async fn claim(
     match row {
         None => Ok(None),
         Some(r) => {
-            let job = job_from_row(&r)?;
+            let job = JobRecord::try_from(r)?;
             Ok(Some(Claim {
                 attempt: job.attempt,
                 job,
@@ -358,7 +359,7 @@ pub(super) async fn request_cancel(
     id: &str,
 ) -> StoreResult<CancelOutcome> {
     let mut tx = s.pool.begin().await.map_err(db_err)?;
-    let Some(row) = sqlx::query(&format!(
+    let Some(row) = sqlx::query_as::<_, JobRow>(&format!(
         "SELECT {JOB_COLS} FROM jobs WHERE tenant = $1 AND id = $2 FOR UPDATE"
     ))
     .bind(tenant)
@@ -369,7 +370,7 @@ pub(super) async fn request_cancel(
     else {
         return Ok(CancelOutcome::NotFound);
     };
-    let job = job_from_row(&row)?;
+    let job = JobRecord::try_from(row)?;
     let state = JobState {
         status: job.status,
         cancel_requested: job.cancel_requested,
@@ -399,12 +400,12 @@ pub(super) async fn request_cancel(
     } else {
         CancelOutcome::Requested
     };
-    let row = sqlx::query(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = $1"))
+    let row = sqlx::query_as::<_, JobRow>(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = $1"))
         .bind(id)
         .fetch_one(&mut *tx)
         .await
         .map_err(db_err)?;
-    let job = job_from_row(&row)?;
+    let job = JobRecord::try_from(row)?;
     tx.commit().await.map_err(db_err)?;
     Ok(make(job))
 }

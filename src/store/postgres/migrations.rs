@@ -94,7 +94,7 @@ CREATE INDEX deliveries_job ON deliveries(job_id);
 "#,
     ),
     (2, dicom::MIGRATION),
-    (3, listing::MIGRATION),
+    (3, sql::LISTING_MIGRATION),
 ];
 
 /// Apply the migrations not yet applied, under an advisory lock so that replicas starting

@@ -16,8 +16,8 @@
 //!   store `LISTEN`s on a dedicated connection and [`JobStore::work_available`] resolves, so
 //!   idle workers of every replica claim at once instead of at their next poll.
 //!
-//! By concern: [`migrations`] (schema), [`blobs`], [`cases`], [`jobs`] (queue, leases,
-//! results), [`deliveries`] (webhooks), [`dicom`] (DICOMweb pushes), [`listing`] (listings and
+//! By concern: `migrations` (schema), `blobs`, `cases`, `jobs` (queue, leases,
+//! results), `deliveries` (webhooks), `dicom` (DICOMweb pushes), `listing` (listings and
 //! labels); here connecting, the errors, the wake-ups, housekeeping (ping, purge, stats) and
 //! the `JobStore` implementation that calls them.
 
@@ -31,11 +31,12 @@ mod migrations;
 #[cfg(any(test, feature = "test-support"))]
 pub mod scratch;
 
+use super::rows::*;
 use super::*;
 use crate::lifecycle::{self, Event, JobState};
 use crate::util::{new_id, sha256_hex};
-use sqlx::postgres::{PgConnectOptions, PgListener, PgPool, PgPoolOptions, PgRow};
-use sqlx::{Connection, PgConnection, Row};
+use sqlx::postgres::{PgConnectOptions, PgListener, PgPool, PgPoolOptions};
+use sqlx::{Connection, PgConnection};
 use std::collections::HashMap;
 use std::str::FromStr;
 use std::sync::Arc;
@@ -54,9 +55,6 @@ const MIGRATION_LOCK: i64 = 0x0062_6f6e_6573_6574;
 /// Advisory lock serialising job creation, so the queue bounds hold across replicas (two
 /// replicas counting the queue at once could otherwise both admit the last free place).
 const QUEUE_LOCK: i64 = MIGRATION_LOCK + 1;
-
-const JOB_COLS: &str = "id, tenant, case_id, status, progress, stage, parameters, attempt, \
-     cancel_requested, created_at, started_at, finished_at, error, webhook_url, webhook_secret, labels";
 
 /// Whether a `--database` URL names PostgreSQL.
 pub fn is_postgres_url(url: &str) -> bool {
@@ -108,44 +106,6 @@ fn db_err(e: sqlx::Error) -> StoreError {
 
 fn is_fk_violation(e: &sqlx::Error) -> bool {
     matches!(e, sqlx::Error::Database(d) if d.code().as_deref() == Some("23503"))
-}
-
-fn json_col(row: &PgRow, col: &str) -> StoreResult<Value> {
-    let s: String = row.try_get(col).map_err(db_err)?;
-    serde_json::from_str(&s).map_err(|e| StoreError::Corrupt(format!("{col}: {e}")))
-}
-
-fn job_from_row(row: &PgRow) -> StoreResult<JobRecord> {
-    let status: String = row.try_get("status").map_err(db_err)?;
-    let error: Option<String> = row.try_get("error").map_err(db_err)?;
-    let url: Option<String> = row.try_get("webhook_url").map_err(db_err)?;
-    let secret: Option<String> = row.try_get("webhook_secret").map_err(db_err)?;
-    Ok(JobRecord {
-        id: row.try_get("id").map_err(db_err)?,
-        tenant: row.try_get("tenant").map_err(db_err)?,
-        case_id: row.try_get("case_id").map_err(db_err)?,
-        status: JobStatus::parse(&status)
-            .ok_or_else(|| StoreError::Corrupt(format!("status {status}")))?,
-        progress: row.try_get("progress").map_err(db_err)?,
-        stage: row.try_get("stage").map_err(db_err)?,
-        parameters: json_col(row, "parameters")?,
-        attempt: row.try_get("attempt").map_err(db_err)?,
-        cancel_requested: row.try_get("cancel_requested").map_err(db_err)?,
-        created_at: row.try_get("created_at").map_err(db_err)?,
-        started_at: row.try_get("started_at").map_err(db_err)?,
-        finished_at: row.try_get("finished_at").map_err(db_err)?,
-        error: match error {
-            Some(e) => {
-                Some(serde_json::from_str(&e).map_err(|e| StoreError::Corrupt(e.to_string()))?)
-            }
-            None => None,
-        },
-        webhook: match (url, secret) {
-            (Some(url), Some(secret)) => Some(WebhookSpec { url, secret }),
-            _ => None,
-        },
-        labels: listing::labels_col(row)?,
-    })
 }
 
 impl PgStore {
@@ -300,29 +260,18 @@ async fn purge(s: &PgStore, cutoff_ms: i64) -> StoreResult<(u64, u64)> {
 }
 
 async fn stats(s: &PgStore) -> StoreResult<StoreStats> {
-    let mut stats = StoreStats::default();
-    for s in JobStatus::ALL {
-        stats.jobs.insert(s.as_str(), 0);
-    }
-    let rows: Vec<(String, i64)> =
+    let per_status: Vec<(String, i64)> =
         sqlx::query_as("SELECT status, COUNT(*) FROM jobs GROUP BY status")
             .fetch_all(&s.pool)
             .await
             .map_err(db_err)?;
-    for (s, n) in rows {
-        if let Some(st) = JobStatus::parse(&s) {
-            stats.jobs.insert(st.as_str(), n as u64);
-        }
-    }
     let (cases, pending): (i64, i64) = sqlx::query_as(
         "SELECT (SELECT COUNT(*) FROM cases), (SELECT COUNT(*) FROM deliveries WHERE state = 'pending')",
     )
     .fetch_one(&s.pool)
     .await
     .map_err(db_err)?;
-    stats.cases = cases as u64;
-    stats.pending_webhooks = pending as u64;
-    Ok(stats)
+    Ok(StoreStats::from_counts(per_status, cases, pending))
 }
 
 impl_job_store!(

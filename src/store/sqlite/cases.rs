@@ -34,7 +34,7 @@ pub(super) async fn put_case(
         .bind(case.parameters.to_string())
         .bind(&case.manifest.sha256)
         .bind(case.manifest.size as i64)
-        .bind(listing::labels_json(&case.labels))
+        .bind(labels_json(&case.labels))
         .execute(&mut *tx)
         .await
         .map_err(db_err)?;
@@ -65,9 +65,9 @@ pub(super) async fn get_case(
     tenant: &str,
     id: &str,
 ) -> StoreResult<Option<CaseRecord>> {
-    let Some(row) = sqlx::query(
-        "SELECT id, tenant, created_at, fragments, parameters, manifest_sha256, manifest_size, labels FROM cases WHERE tenant = ? AND id = ?",
-    )
+    let Some(row) = sqlx::query_as::<_, CaseRow>(&format!(
+        "SELECT {CASE_COLS} FROM cases WHERE tenant = ? AND id = ?"
+    ))
     .bind(tenant)
     .bind(id)
     .fetch_optional(&s.reader)
@@ -76,22 +76,8 @@ pub(super) async fn get_case(
     else {
         return Ok(None);
     };
-    let fragments: Vec<String> = serde_json::from_value(json_col(&row, "fragments")?)
-        .map_err(|e| StoreError::Corrupt(e.to_string()))?;
-    Ok(Some(CaseRecord {
-        id: row.try_get("id").map_err(db_err)?,
-        tenant: row.try_get("tenant").map_err(db_err)?,
-        created_at: row.try_get("created_at").map_err(db_err)?,
-        fragments,
-        parameters: json_col(&row, "parameters")?,
-        manifest: CaseFile {
-            name: "manifest".into(),
-            sha256: row.try_get("manifest_sha256").map_err(db_err)?,
-            size: row.try_get::<i64, _>("manifest_size").map_err(db_err)? as u64,
-        },
-        files: s.case_files(id).await?,
-        labels: listing::labels_col(&row)?,
-    }))
+    let files = s.case_files(id).await?;
+    CaseRecord::try_from((row, files)).map(Some)
 }
 
 pub(super) async fn read_case(s: &SqliteStore, case: &CaseRecord) -> StoreResult<CaseBytes> {
@@ -142,23 +128,13 @@ pub(super) async fn delete_case(s: &SqliteStore, tenant: &str, id: &str) -> Stor
 }
 
 impl SqliteStore {
-    pub(super) async fn case_files(&self, case_id: &str) -> StoreResult<Vec<CaseFile>> {
-        let rows = sqlx::query(
-            "SELECT name, sha256, size FROM case_files WHERE case_id = ? ORDER BY name",
-        )
-        .bind(case_id)
-        .fetch_all(&self.reader)
-        .await
-        .map_err(db_err)?;
-        rows.iter()
-            .map(|r| {
-                Ok(CaseFile {
-                    name: r.try_get("name").map_err(db_err)?,
-                    sha256: r.try_get("sha256").map_err(db_err)?,
-                    size: r.try_get::<i64, _>("size").map_err(db_err)? as u64,
-                })
-            })
-            .collect()
+    /// The file rows of a case, in name order.
+    pub(super) async fn case_files(&self, case_id: &str) -> StoreResult<Vec<CaseFileRow>> {
+        sqlx::query_as("SELECT name, sha256, size FROM case_files WHERE case_id = ? ORDER BY name")
+            .bind(case_id)
+            .fetch_all(&self.reader)
+            .await
+            .map_err(db_err)
     }
 
     /// Blob hashes of one case (manifest and meshes), read inside a transaction.

@@ -23,12 +23,8 @@ impl SqliteStore {
 }
 
 pub(super) async fn due_deliveries(s: &SqliteStore, limit: i64) -> StoreResult<Vec<Delivery>> {
-    let cols: String = JOB_COLS
-        .split(", ")
-        .map(|c| format!("j.{c}"))
-        .collect::<Vec<_>>()
-        .join(", ");
-    let rows = sqlx::query(&format!(
+    let cols = job_cols("j");
+    let rows = sqlx::query_as::<_, DeliveryRow>(&format!(
         "SELECT d.id AS delivery_id, d.attempts AS delivery_attempts, {cols} FROM deliveries d JOIN jobs j ON j.id = d.job_id \
          WHERE d.state = 'pending' AND d.next_at <= ? ORDER BY d.next_at LIMIT ?"
     ))
@@ -37,22 +33,7 @@ pub(super) async fn due_deliveries(s: &SqliteStore, limit: i64) -> StoreResult<V
     .fetch_all(&s.reader)
     .await
     .map_err(db_err)?;
-    rows.iter()
-        .map(|r| {
-            let job = job_from_row(r)?;
-            let hook = job
-                .webhook
-                .clone()
-                .ok_or_else(|| StoreError::Corrupt("delivery without webhook".into()))?;
-            Ok(Delivery {
-                id: r.try_get("delivery_id").map_err(db_err)?,
-                attempts: r.try_get("delivery_attempts").map_err(db_err)?,
-                url: hook.url,
-                secret: hook.secret,
-                job,
-            })
-        })
-        .collect()
+    rows.into_iter().map(Delivery::try_from).collect()
 }
 
 pub(super) async fn delivery_attempted(
@@ -61,11 +42,7 @@ pub(super) async fn delivery_attempted(
     delivered: bool,
     retry_at_ms: Option<i64>,
 ) -> StoreResult<()> {
-    let state = match (delivered, retry_at_ms) {
-        (true, _) => "delivered",
-        (false, Some(_)) => "pending",
-        (false, None) => "gave_up",
-    };
+    let state = delivery_state(delivered, retry_at_ms);
     sqlx::query("UPDATE deliveries SET attempts = attempts + 1, state = ?, next_at = COALESCE(?, next_at) WHERE id = ?")
         .bind(state)
         .bind(retry_at_ms)

@@ -29,40 +29,20 @@ pub(super) async fn add(s: &SqliteStore, job_id: &str) -> StoreResult<()> {
     Ok(())
 }
 
-fn from_row(r: &SqliteRow) -> StoreResult<DicomDelivery> {
-    let state: String = r.try_get("d_state").map_err(db_err)?;
-    let stored: Option<String> = r.try_get("d_stored").map_err(db_err)?;
-    Ok(DicomDelivery {
-        state: DicomDeliveryState::parse(&state)
-            .ok_or_else(|| StoreError::Corrupt(format!("DICOMweb delivery state `{state}`")))?,
-        attempts: r.try_get("d_attempts").map_err(db_err)?,
-        stored: stored
-            .map(|s| serde_json::from_str(&s))
-            .transpose()
-            .map_err(|e| StoreError::Corrupt(format!("stored series: {e}")))?,
-        answer: r.try_get("d_answer").map_err(db_err)?,
-        next_at: Some(r.try_get("d_next_at").map_err(db_err)?),
-        attempted_at: r.try_get("d_attempted_at").map_err(db_err)?,
-    })
-}
-
-const COLS: &str = "d.state AS d_state, d.attempts AS d_attempts, d.stored AS d_stored, \
-     d.answer AS d_answer, d.next_at AS d_next_at, d.attempted_at AS d_attempted_at";
-
 pub(super) async fn get(
     s: &SqliteStore,
     tenant: &str,
     job_id: &str,
 ) -> StoreResult<Option<DicomDelivery>> {
-    let row = sqlx::query(&format!(
-        "SELECT {COLS} FROM dicom_deliveries d JOIN jobs j ON j.id = d.job_id WHERE d.job_id = ? AND j.tenant = ?"
+    let row = sqlx::query_as::<_, DicomDeliveryRow>(&format!(
+        "SELECT {DICOM_COLS} FROM dicom_deliveries d JOIN jobs j ON j.id = d.job_id WHERE d.job_id = ? AND j.tenant = ?"
     ))
     .bind(job_id)
     .bind(tenant)
     .fetch_optional(&s.reader)
     .await
     .map_err(db_err)?;
-    row.as_ref().map(from_row).transpose()
+    row.map(DicomDelivery::try_from).transpose()
 }
 
 pub(super) async fn due(
@@ -70,14 +50,10 @@ pub(super) async fn due(
     limit: i64,
     claim: Duration,
 ) -> StoreResult<Vec<DueDicomDelivery>> {
-    let cols: String = JOB_COLS
-        .split(", ")
-        .map(|c| format!("j.{c}"))
-        .collect::<Vec<_>>()
-        .join(", ");
+    let cols = job_cols("j");
     let now = now_ms();
     let mut tx = s.writer.begin().await.map_err(db_err)?;
-    let rows = sqlx::query(&format!(
+    let rows = sqlx::query_as::<_, DueDicomRow>(&format!(
         "SELECT d.attempts AS d_attempts, {cols} FROM dicom_deliveries d JOIN jobs j ON j.id = d.job_id \
          WHERE d.state = 'pending' AND j.status = 'succeeded' AND d.next_at <= ? ORDER BY d.next_at, j.finished_at LIMIT ?"
     ))
@@ -87,18 +63,15 @@ pub(super) async fn due(
     .await
     .map_err(db_err)?;
     let mut out = Vec::with_capacity(rows.len());
-    for r in &rows {
-        let job = job_from_row(r)?;
+    for r in rows {
+        let due = DueDicomDelivery::try_from(r)?;
         sqlx::query("UPDATE dicom_deliveries SET next_at = ? WHERE job_id = ?")
             .bind(now + claim.as_millis() as i64)
-            .bind(&job.id)
+            .bind(&due.job.id)
             .execute(&mut *tx)
             .await
             .map_err(db_err)?;
-        out.push(DueDicomDelivery {
-            attempts: r.try_get("d_attempts").map_err(db_err)?,
-            job,
-        });
+        out.push(due);
     }
     tx.commit().await.map_err(db_err)?;
     Ok(out)
@@ -109,26 +82,15 @@ pub(super) async fn attempted(
     job_id: &str,
     attempt: DicomAttempt,
 ) -> StoreResult<()> {
-    let (state, next_at, answer, stored) = match attempt {
-        DicomAttempt::Delivered { stored, answer } => (
-            DicomDeliveryState::Delivered,
-            None,
-            answer,
-            Some(serde_json::to_string(&stored).expect("JSON serialises")),
-        ),
-        DicomAttempt::Retry { at_ms, answer } => {
-            (DicomDeliveryState::Pending, Some(at_ms), answer, None)
-        }
-        DicomAttempt::Failed { answer } => (DicomDeliveryState::Failed, None, answer, None),
-    };
+    let row = DicomAttemptRow::from(attempt);
     sqlx::query(
         "UPDATE dicom_deliveries SET attempts = attempts + 1, state = ?, next_at = COALESCE(?, next_at), \
          answer = ?, stored = COALESCE(?, stored), attempted_at = ? WHERE job_id = ?",
     )
-    .bind(state.as_str())
-    .bind(next_at)
-    .bind(answer)
-    .bind(stored)
+    .bind(row.state.as_str())
+    .bind(row.next_at)
+    .bind(row.answer)
+    .bind(row.stored)
     .bind(now_ms())
     .bind(job_id)
     .execute(&s.writer)

@@ -11,7 +11,7 @@ pub(super) async fn create_job(
 ) -> StoreResult<CreateJob> {
     let mut tx = s.writer.begin().await.map_err(db_err)?;
     if let Some((key, hash)) = &job.idempotency {
-        let seen = sqlx::query(
+        let seen: Option<(String, String)> = sqlx::query_as(
             "SELECT request_sha256, job_id FROM idempotency_keys WHERE tenant = ? AND key = ?",
         )
         .bind(&job.tenant)
@@ -19,18 +19,17 @@ pub(super) async fn create_job(
         .fetch_optional(&mut *tx)
         .await
         .map_err(db_err)?;
-        if let Some(row) = seen {
-            let seen_hash: String = row.try_get("request_sha256").map_err(db_err)?;
+        if let Some((seen_hash, job_id)) = seen {
             if &seen_hash != hash {
                 return Ok(CreateJob::KeyReused);
             }
-            let job_id: String = row.try_get("job_id").map_err(db_err)?;
-            let row = sqlx::query(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = ?"))
-                .bind(&job_id)
-                .fetch_one(&mut *tx)
-                .await
-                .map_err(db_err)?;
-            return Ok(CreateJob::Replayed(job_from_row(&row)?));
+            let row =
+                sqlx::query_as::<_, JobRow>(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = ?"))
+                    .bind(&job_id)
+                    .fetch_one(&mut *tx)
+                    .await
+                    .map_err(db_err)?;
+            return Ok(CreateJob::Replayed(JobRecord::try_from(row)?));
         }
     }
     let case: Option<i64> = sqlx::query_scalar("SELECT 1 FROM cases WHERE tenant = ? AND id = ?")
@@ -56,7 +55,7 @@ pub(super) async fn create_job(
         return Ok(CreateJob::TenantQueueFull);
     }
     let now = now_ms();
-    let row = sqlx::query(&format!(
+    let row = sqlx::query_as::<_, JobRow>(&format!(
         "INSERT INTO jobs (id, tenant, case_id, status, parameters, created_at, webhook_url, webhook_secret, labels) VALUES (?, ?, ?, 'queued', ?, ?, ?, ?, ?) RETURNING {JOB_COLS}"
     ))
     .bind(&job.id)
@@ -66,11 +65,11 @@ pub(super) async fn create_job(
     .bind(now)
     .bind(job.webhook.as_ref().map(|w| w.url.clone()))
     .bind(job.webhook.as_ref().map(|w| w.secret.clone()))
-    .bind(listing::labels_json(&job.labels))
+    .bind(labels_json(&job.labels))
     .fetch_one(&mut *tx)
     .await
     .map_err(db_err)?;
-    let record = job_from_row(&row)?;
+    let record = JobRecord::try_from(row)?;
     listing::insert_labels(&mut tx, "job_labels", "job_id", &job.id, &job.labels).await?;
     if let Some((key, hash)) = &job.idempotency {
         sqlx::query("INSERT INTO idempotency_keys (tenant, key, request_sha256, job_id, created_at) VALUES (?, ?, ?, ?, ?)")
@@ -92,7 +91,7 @@ pub(super) async fn get_job(
     tenant: &str,
     id: &str,
 ) -> StoreResult<Option<JobRecord>> {
-    let row = sqlx::query(&format!(
+    let row = sqlx::query_as::<_, JobRow>(&format!(
         "SELECT {JOB_COLS} FROM jobs WHERE tenant = ? AND id = ?"
     ))
     .bind(tenant)
@@ -100,7 +99,7 @@ pub(super) async fn get_job(
     .fetch_optional(&s.reader)
     .await
     .map_err(db_err)?;
-    row.as_ref().map(job_from_row).transpose()
+    row.map(JobRecord::try_from).transpose()
 }
 
 pub(super) async fn delete_job(s: &SqliteStore, tenant: &str, id: &str) -> StoreResult<Deleted> {
@@ -132,7 +131,7 @@ pub(super) async fn get_result(
     tenant: &str,
     id: &str,
 ) -> StoreResult<Option<ResultRecord>> {
-    let row = sqlx::query(
+    let row: Option<(String, String)> = sqlx::query_as(
         "SELECT r.body, r.sha256 FROM results r JOIN jobs j ON j.id = r.job_id WHERE j.tenant = ? AND j.id = ? AND j.status = 'succeeded'",
     )
     .bind(tenant)
@@ -140,13 +139,7 @@ pub(super) async fn get_result(
     .fetch_optional(&s.reader)
     .await
     .map_err(db_err)?;
-    row.map(|r| {
-        Ok(ResultRecord {
-            body: r.try_get("body").map_err(db_err)?,
-            sha256: r.try_get("sha256").map_err(db_err)?,
-        })
-    })
-    .transpose()
+    Ok(row.map(|(body, sha256)| ResultRecord { body, sha256 }))
 }
 
 pub(super) async fn replace_result(
@@ -179,7 +172,7 @@ pub(super) async fn claim(
 ) -> StoreResult<Option<Claim>> {
     let now = now_ms();
     let t = lifecycle::next(JobState::QUEUED, Event::Claim).map_err(refused)?;
-    let row = sqlx::query(&format!(
+    let row = sqlx::query_as::<_, JobRow>(&format!(
         "UPDATE jobs SET status = ?4, attempt = attempt + 1, lease_owner = ?1, lease_until = ?2, started_at = COALESCE(started_at, ?3) \
          WHERE seq = (SELECT seq FROM jobs WHERE status = ?5 ORDER BY seq LIMIT 1) RETURNING {JOB_COLS}"
     ))
@@ -194,7 +187,7 @@ pub(super) async fn claim(
     match row {
         None => Ok(None),
         Some(r) => {
-            let job = job_from_row(&r)?;
+            let job = JobRecord::try_from(r)?;
             Ok(Some(Claim {
                 attempt: job.attempt,
                 job,
@@ -314,7 +307,7 @@ pub(super) async fn request_cancel(
     id: &str,
 ) -> StoreResult<CancelOutcome> {
     let mut tx = s.writer.begin().await.map_err(db_err)?;
-    let Some(row) = sqlx::query(&format!(
+    let Some(row) = sqlx::query_as::<_, JobRow>(&format!(
         "SELECT {JOB_COLS} FROM jobs WHERE tenant = ? AND id = ?"
     ))
     .bind(tenant)
@@ -325,7 +318,7 @@ pub(super) async fn request_cancel(
     else {
         return Ok(CancelOutcome::NotFound);
     };
-    let job = job_from_row(&row)?;
+    let job = JobRecord::try_from(row)?;
     let state = JobState {
         status: job.status,
         cancel_requested: job.cancel_requested,
@@ -356,12 +349,12 @@ pub(super) async fn request_cancel(
     } else {
         CancelOutcome::Requested
     };
-    let row = sqlx::query(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = ?"))
+    let row = sqlx::query_as::<_, JobRow>(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = ?"))
         .bind(id)
         .fetch_one(&mut *tx)
         .await
         .map_err(db_err)?;
-    let job = job_from_row(&row)?;
+    let job = JobRecord::try_from(row)?;
     tx.commit().await.map_err(db_err)?;
     Ok(make(job))
 }

@@ -77,7 +77,7 @@ CREATE INDEX deliveries_due ON deliveries(state, next_at);
 "#,
     ),
     (2, dicom::MIGRATION),
-    (3, listing::MIGRATION),
+    (3, sql::LISTING_MIGRATION),
 ];
 
 impl SqliteStore {

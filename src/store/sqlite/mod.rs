@@ -4,9 +4,9 @@
 //! transactions never race each other for SQLite's lock (no `SQLITE_BUSY` on upgrade);
 //! reads use a separate pool and run concurrently thanks to WAL.
 //!
-//! By concern: [`migrations`] (schema, integrity checks), [`blobs`] (the files), [`cases`],
-//! [`jobs`] (queue, leases, results), [`deliveries`] (webhooks), [`dicom`] (DICOMweb pushes),
-//! [`listing`] (listings and labels); here opening, the errors, housekeeping (ping, purge,
+//! By concern: `migrations` (schema, integrity checks), `blobs` (the files), `cases`,
+//! `jobs` (queue, leases, results), `deliveries` (webhooks), `dicom` (DICOMweb pushes),
+//! `listing` (listings and labels); here opening, the errors, housekeeping (ping, purge,
 //! stats, close) and the `JobStore` implementation that calls them.
 
 mod blobs;
@@ -17,18 +17,14 @@ mod jobs;
 mod listing;
 mod migrations;
 
+use super::rows::*;
 use super::*;
 use crate::lifecycle::{self, Event, JobState};
 use crate::util::{new_id, now_ms, sha256_hex};
-use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteRow, SqliteSynchronous,
-};
-use sqlx::{Row, SqlitePool};
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::SqlitePool;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
-
-const JOB_COLS: &str = "id, tenant, case_id, status, progress, stage, parameters, attempt, \
-     cancel_requested, created_at, started_at, finished_at, error, webhook_url, webhook_secret, labels";
 
 /// SQLite rows plus blob files under one data directory.
 pub struct SqliteStore {
@@ -82,44 +78,6 @@ fn io_err(e: std::io::Error) -> StoreError {
         }
         _ => StoreError::Io(e.to_string()),
     }
-}
-
-fn json_col(row: &SqliteRow, col: &str) -> StoreResult<Value> {
-    let s: String = row.try_get(col).map_err(db_err)?;
-    serde_json::from_str(&s).map_err(|e| StoreError::Corrupt(format!("{col}: {e}")))
-}
-
-fn job_from_row(row: &SqliteRow) -> StoreResult<JobRecord> {
-    let status: String = row.try_get("status").map_err(db_err)?;
-    let error: Option<String> = row.try_get("error").map_err(db_err)?;
-    let url: Option<String> = row.try_get("webhook_url").map_err(db_err)?;
-    let secret: Option<String> = row.try_get("webhook_secret").map_err(db_err)?;
-    Ok(JobRecord {
-        id: row.try_get("id").map_err(db_err)?,
-        tenant: row.try_get("tenant").map_err(db_err)?,
-        case_id: row.try_get("case_id").map_err(db_err)?,
-        status: JobStatus::parse(&status)
-            .ok_or_else(|| StoreError::Corrupt(format!("status {status}")))?,
-        progress: row.try_get("progress").map_err(db_err)?,
-        stage: row.try_get("stage").map_err(db_err)?,
-        parameters: json_col(row, "parameters")?,
-        attempt: row.try_get("attempt").map_err(db_err)?,
-        cancel_requested: row.try_get::<i64, _>("cancel_requested").map_err(db_err)? != 0,
-        created_at: row.try_get("created_at").map_err(db_err)?,
-        started_at: row.try_get("started_at").map_err(db_err)?,
-        finished_at: row.try_get("finished_at").map_err(db_err)?,
-        error: match error {
-            Some(e) => {
-                Some(serde_json::from_str(&e).map_err(|e| StoreError::Corrupt(e.to_string()))?)
-            }
-            None => None,
-        },
-        webhook: match (url, secret) {
-            (Some(url), Some(secret)) => Some(WebhookSpec { url, secret }),
-            _ => None,
-        },
-        labels: listing::labels_col(row)?,
-    })
 }
 
 impl SqliteStore {
@@ -234,20 +192,11 @@ async fn purge(s: &SqliteStore, cutoff_ms: i64) -> StoreResult<(u64, u64)> {
 }
 
 async fn stats(s: &SqliteStore) -> StoreResult<StoreStats> {
-    let mut stats = StoreStats::default();
-    for s in JobStatus::ALL {
-        stats.jobs.insert(s.as_str(), 0);
-    }
-    let rows: Vec<(String, i64)> =
+    let per_status: Vec<(String, i64)> =
         sqlx::query_as("SELECT status, COUNT(*) FROM jobs GROUP BY status")
             .fetch_all(&s.reader)
             .await
             .map_err(db_err)?;
-    for (s, n) in rows {
-        if let Some(st) = JobStatus::parse(&s) {
-            stats.jobs.insert(st.as_str(), n as u64);
-        }
-    }
     let cases: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM cases")
         .fetch_one(&s.reader)
         .await
@@ -257,9 +206,7 @@ async fn stats(s: &SqliteStore) -> StoreResult<StoreStats> {
             .fetch_one(&s.reader)
             .await
             .map_err(db_err)?;
-    stats.cases = cases as u64;
-    stats.pending_webhooks = pending as u64;
-    Ok(stats)
+    Ok(StoreStats::from_counts(per_status, cases, pending))
 }
 
 impl_job_store!(
