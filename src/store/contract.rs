@@ -1,9 +1,8 @@
 //! The `JobStore` contract as a test suite, generic over the implementation: every backend
-//! runs exactly these checks (`run_all(|| async { MyStore::new().await })`).
+//! runs exactly these checks, each as a test of its own (`contract_tests!(make_store)`).
 
 use super::*;
 use crate::util::{new_id, now_ms, sha256_hex};
-use std::future::Future;
 
 const LEASE: Duration = Duration::from_secs(30);
 const LIMITS: QueueLimits = QueueLimits {
@@ -64,31 +63,32 @@ async fn created<S: JobStore>(s: &S, job: NewJob) -> JobRecord {
     }
 }
 
-/// Run every contract check, each on a fresh store from `make`.
-pub async fn run_all<S, F, Fut>(make: F)
-where
-    S: JobStore,
-    F: Fn() -> Fut,
-    Fut: Future<Output = S>,
-{
-    cases_are_per_tenant(&make().await).await;
-    idempotency_replays_and_refuses_other_bodies(&make().await).await;
-    queue_bounds(&make().await).await;
-    claims_are_fifo_and_fenced(&make().await).await;
-    result_only_with_success(&make().await).await;
-    results_are_replaced_only_if_unchanged(&make().await).await;
-    cancel_queued_and_running(&make().await).await;
-    expired_leases_requeue_then_fail(&make().await).await;
-    release_hands_back(&make().await).await;
-    deletes_and_purge(&make().await).await;
-    dicom_deliveries(&make().await).await;
-    webhook_deliveries(&make().await).await;
-    labels_are_stored_and_go_with_their_row(&make().await).await;
-    case_listings_page_and_filter(&make().await).await;
-    job_listings_page_and_filter(&make().await).await;
+/// One `#[tokio::test]` per contract check, so that a failing check hides none of the others.
+/// `$make` is an async fn taking the test's name and giving the store with a guard kept alive
+/// for the test (its temporary directory, its scratch database), or `None` to skip (no
+/// PostgreSQL server and `BONESET_REQUIRE_POSTGRES` unset). Every backend runs exactly these.
+macro_rules! contract_tests {
+    (@each $make:path; $($check:ident),*) => {
+        $(
+            #[tokio::test]
+            async fn $check() {
+                let Some((guard, store)) = $make(stringify!($check)).await else {
+                    return;
+                };
+                $crate::store::contract::$check(&store).await;
+                // The store first: its connections are closed before its database goes.
+                drop(store);
+                drop(guard);
+            }
+        )*
+    };
+    ($make:path) => {
+        $crate::store::contract::contract_tests!(@each $make; cases_are_per_tenant, idempotency_replays_and_refuses_other_bodies, queue_bounds, claims_are_fifo_and_fenced, result_only_with_success, results_are_replaced_only_if_unchanged, cancel_queued_and_running, expired_leases_requeue_then_fail, release_hands_back, deletes_and_purge, dicom_deliveries, webhook_deliveries, labels_are_stored_and_go_with_their_row, case_listings_page_and_filter, job_listings_page_and_filter);
+    };
 }
+pub(crate) use contract_tests;
 
-async fn cases_are_per_tenant<S: JobStore>(s: &S) {
+pub(crate) async fn cases_are_per_tenant<S: JobStore>(s: &S) {
     let (rec, bytes) = case("t1");
     s.put_case(rec.clone(), bytes.clone()).await.unwrap();
     let got = s
@@ -109,7 +109,7 @@ async fn cases_are_per_tenant<S: JobStore>(s: &S) {
     assert_eq!(s.stats().await.unwrap().cases, 1);
 }
 
-async fn idempotency_replays_and_refuses_other_bodies<S: JobStore>(s: &S) {
+pub(crate) async fn idempotency_replays_and_refuses_other_bodies<S: JobStore>(s: &S) {
     let c = stored_case(s, "t1").await;
     let mut a = new_job("t1", &c.id);
     a.idempotency = Some(("k1".into(), "hash-a".into()));
@@ -133,7 +133,7 @@ async fn idempotency_replays_and_refuses_other_bodies<S: JobStore>(s: &S) {
     assert_eq!(s.stats().await.unwrap().jobs["queued"], 2);
 }
 
-async fn queue_bounds<S: JobStore>(s: &S) {
+pub(crate) async fn queue_bounds<S: JobStore>(s: &S) {
     let c1 = stored_case(s, "t1").await;
     let c2 = stored_case(s, "t2").await;
     let limits = QueueLimits {
@@ -166,7 +166,7 @@ async fn queue_bounds<S: JobStore>(s: &S) {
     ));
 }
 
-async fn claims_are_fifo_and_fenced<S: JobStore>(s: &S) {
+pub(crate) async fn claims_are_fifo_and_fenced<S: JobStore>(s: &S) {
     let c = stored_case(s, "t1").await;
     let j1 = created(s, new_job("t1", &c.id)).await;
     let j2 = created(s, new_job("t1", &c.id)).await;
@@ -201,7 +201,7 @@ async fn claims_are_fifo_and_fenced<S: JobStore>(s: &S) {
     assert!(s.claim("w3", LEASE).await.unwrap().is_none());
 }
 
-async fn result_only_with_success<S: JobStore>(s: &S) {
+pub(crate) async fn result_only_with_success<S: JobStore>(s: &S) {
     let c = stored_case(s, "t1").await;
     let j = created(s, new_job("t1", &c.id)).await;
     assert!(s.get_result("t1", &j.id).await.unwrap().is_none());
@@ -243,7 +243,7 @@ async fn result_only_with_success<S: JobStore>(s: &S) {
     assert!(s.get_result("t1", &f.id).await.unwrap().is_none());
 }
 
-async fn results_are_replaced_only_if_unchanged<S: JobStore>(s: &S) {
+pub(crate) async fn results_are_replaced_only_if_unchanged<S: JobStore>(s: &S) {
     let c = stored_case(s, "t1").await;
     let j = created(s, new_job("t1", &c.id)).await;
     let (v1, v2, v3) = ("{\"v\":1}", "{\"v\":2}", "{\"v\":3}");
@@ -281,7 +281,7 @@ async fn results_are_replaced_only_if_unchanged<S: JobStore>(s: &S) {
     assert_eq!(s.delete_job("t1", &j.id).await.unwrap(), Deleted::Yes);
 }
 
-async fn cancel_queued_and_running<S: JobStore>(s: &S) {
+pub(crate) async fn cancel_queued_and_running<S: JobStore>(s: &S) {
     let c = stored_case(s, "t1").await;
     let running = created(s, new_job("t1", &c.id)).await;
     let queued = created(s, new_job("t1", &c.id)).await;
@@ -322,7 +322,7 @@ async fn cancel_queued_and_running<S: JobStore>(s: &S) {
     ));
 }
 
-async fn expired_leases_requeue_then_fail<S: JobStore>(s: &S) {
+pub(crate) async fn expired_leases_requeue_then_fail<S: JobStore>(s: &S) {
     let c = stored_case(s, "t1").await;
     let j = created(s, new_job("t1", &c.id)).await;
     let first = s.claim("w1", Duration::ZERO).await.unwrap().unwrap();
@@ -363,7 +363,7 @@ async fn expired_leases_requeue_then_fail<S: JobStore>(s: &S) {
     assert!(s.requeue_expired(2).await.unwrap().is_empty());
 }
 
-async fn release_hands_back<S: JobStore>(s: &S) {
+pub(crate) async fn release_hands_back<S: JobStore>(s: &S) {
     let c = stored_case(s, "t1").await;
     let j = created(s, new_job("t1", &c.id)).await;
     let claim = s.claim("w", LEASE).await.unwrap().unwrap();
@@ -376,7 +376,7 @@ async fn release_hands_back<S: JobStore>(s: &S) {
     );
 }
 
-async fn deletes_and_purge<S: JobStore>(s: &S) {
+pub(crate) async fn deletes_and_purge<S: JobStore>(s: &S) {
     let c = stored_case(s, "t1").await;
     let j = created(s, new_job("t1", &c.id)).await;
     assert_eq!(s.delete_job("t1", &j.id).await.unwrap(), Deleted::InUse);
@@ -408,7 +408,7 @@ async fn deletes_and_purge<S: JobStore>(s: &S) {
     assert_eq!(s.stats().await.unwrap().cases, 0);
 }
 
-async fn webhook_deliveries<S: JobStore>(s: &S) {
+pub(crate) async fn webhook_deliveries<S: JobStore>(s: &S) {
     let c = stored_case(s, "t1").await;
     let mut nj = new_job("t1", &c.id);
     nj.webhook = Some(WebhookSpec {
@@ -443,7 +443,7 @@ async fn webhook_deliveries<S: JobStore>(s: &S) {
     assert_eq!(s.stats().await.unwrap().pending_webhooks, 0);
 }
 
-async fn dicom_deliveries<S: JobStore>(s: &S) {
+pub(crate) async fn dicom_deliveries<S: JobStore>(s: &S) {
     let c = stored_case(s, "t1").await;
     let j = created(s, new_job("t1", &c.id)).await;
     let other = created(s, new_job("t1", &c.id)).await;
@@ -574,7 +574,7 @@ async fn all_case_pages<S: JobStore>(
     }
 }
 
-async fn labels_are_stored_and_go_with_their_row<S: JobStore>(s: &S) {
+pub(crate) async fn labels_are_stored_and_go_with_their_row<S: JobStore>(s: &S) {
     let l = labels(&[("patient", "p-17"), ("ward/bed", "3: left")]);
     let c = case_at(s, "t1", now_ms(), l.clone()).await;
     assert_eq!(s.get_case("t1", &c.id).await.unwrap().unwrap().labels, l);
@@ -618,7 +618,7 @@ async fn labels_are_stored_and_go_with_their_row<S: JobStore>(s: &S) {
     assert!(s.list_jobs(&jq).await.unwrap().is_empty());
 }
 
-async fn case_listings_page_and_filter<S: JobStore>(s: &S) {
+pub(crate) async fn case_listings_page_and_filter<S: JobStore>(s: &S) {
     let t0 = now_ms() - 100_000;
     // Five cases share one millisecond: the id orders them, and no page boundary between
     // them loses or repeats one.
@@ -724,7 +724,7 @@ async fn case_listings_page_and_filter<S: JobStore>(s: &S) {
     assert_eq!(s.list_cases(&q).await.unwrap().len(), 2);
 }
 
-async fn job_listings_page_and_filter<S: JobStore>(s: &S) {
+pub(crate) async fn job_listings_page_and_filter<S: JobStore>(s: &S) {
     let a = stored_case(s, "t1").await;
     let b = stored_case(s, "t1").await;
     let other = stored_case(s, "t2").await;

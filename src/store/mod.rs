@@ -494,8 +494,8 @@ pub struct Expired {
 }
 
 /// The persistence contract of the service. Every method is one short transaction; every
-/// read a client can trigger is filtered by tenant. Implementations must pass
-/// `contract::run_all`.
+/// read a client can trigger is filtered by tenant. Implementations must pass the contract
+/// suite (`contract.rs`, one test per check).
 #[async_trait]
 pub trait JobStore: Send + Sync + 'static {
     /// Cheap round trip for readiness.

@@ -6,7 +6,6 @@ use super::scratch::{self, ScratchDatabase};
 use super::*;
 use crate::store::contract;
 use crate::util::now_ms;
-use std::sync::Mutex;
 
 const LEASE: Duration = Duration::from_secs(30);
 const LIMITS: QueueLimits = QueueLimits {
@@ -61,24 +60,17 @@ async fn count(s: &PgStore, table: &str) -> i64 {
         .unwrap()
 }
 
-#[tokio::test]
-async fn postgres_store_meets_the_contract() {
-    // Probe once: unreachable means skipped (loudly), not ten failures.
-    let Some(probe) = ScratchDatabase::create("postgres_store_meets_the_contract").await else {
-        return;
-    };
-    drop(probe);
-    let dbs = Mutex::new(Vec::new());
-    let dbs_ref = &dbs;
-    contract::run_all(|| async move {
-        let db = ScratchDatabase::create("postgres_store_meets_the_contract")
-            .await
-            .expect("the server answered a moment ago");
-        let s = store(&db).await;
-        dbs_ref.lock().unwrap().push(db);
-        s
-    })
-    .await;
+/// The contract suite, each check on a fresh database (skipped, loudly, without a server).
+mod meets_the_contract {
+    use super::*;
+
+    async fn fresh(test: &str) -> Option<(ScratchDatabase, PgStore)> {
+        let db = ScratchDatabase::create(test).await?;
+        let store = store(&db).await;
+        Some((db, store))
+    }
+
+    contract::contract_tests!(fresh);
 }
 
 #[tokio::test]

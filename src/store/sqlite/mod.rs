@@ -221,18 +221,17 @@ impl_job_store!(
 mod tests {
     use super::*;
 
-    #[tokio::test]
-    async fn sqlite_store_meets_the_contract() {
-        let root = tempfile::tempdir().unwrap();
-        let n = std::sync::atomic::AtomicUsize::new(0);
-        super::super::contract::run_all(|| {
-            let dir = root.path().join(
-                n.fetch_add(1, std::sync::atomic::Ordering::SeqCst)
-                    .to_string(),
-            );
-            async move { SqliteStore::open(&dir).await.unwrap() }
-        })
-        .await;
+    /// The contract suite, each check on a fresh store in a temporary directory.
+    mod meets_the_contract {
+        use super::*;
+
+        async fn fresh(_test: &str) -> Option<(tempfile::TempDir, SqliteStore)> {
+            let dir = tempfile::tempdir().unwrap();
+            let store = SqliteStore::open(dir.path()).await.unwrap();
+            Some((dir, store))
+        }
+
+        crate::store::contract::contract_tests!(fresh);
     }
 
     #[tokio::test]
