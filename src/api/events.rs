@@ -153,6 +153,11 @@ async fn produce(
                 if tx.is_closed() {
                     return;
                 }
+                // The run may have started here during the sleep (and even finished: the hub
+                // keeps its log a while); replay its log rather than skip to the store's end.
+                if st.rt.hub.get(&job.id).is_some() {
+                    continue;
+                }
                 match st.rt.store.get_job(&tenant, &job.id).await {
                     Ok(Some(j)) if j.status.is_terminal() => {
                         let doc = job_document(&j);
