@@ -4,14 +4,15 @@
 //! phantom when they are absent, said with SKIPPED), and from the same cases with every mesh
 //! subdivided, to check that the cost stays linear in the triangles up to about 1 000 000.
 //!
-//! `cargo bench -p boneset-engine --bench fixed_cost`; each benchmark's id carries the
+//! `cargo bench -p boneset-engine --bench fixed_cost` (`-- "read and prepare"` for the fixed
+//! cost with the reading of the case directory); each benchmark's id carries the
 //! triangle count, so time per 100 000 triangles is the median times 100 000 / triangles.
 
 use boneset_engine::fragments::{prepare, select};
 use boneset_engine::{Case, Mesh, Params};
 use boneset_io::{encode_mesh, read_mesh, Limits, MeshFormat};
 use boneset_synth::meshops::subdivide_long_edges;
-use boneset_synth::{generate, MeshKind, Source, SynthSpec};
+use boneset_synth::{generate, MeshKind, Source, SynthCase, SynthSpec};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use rayon::prelude::*;
 use std::path::PathBuf;
@@ -30,7 +31,7 @@ fn source() -> (String, Source) {
     }
 }
 
-fn case(fragments: usize, seed: u64) -> Case {
+fn synth_case(fragments: usize, seed: u64) -> SynthCase {
     let (_, src) = source();
     generate(&SynthSpec {
         source: src,
@@ -40,7 +41,10 @@ fn case(fragments: usize, seed: u64) -> Case {
         ..Default::default()
     })
     .expect("synthetic case")
-    .case
+}
+
+fn case(fragments: usize, seed: u64) -> Case {
+    synth_case(fragments, seed).case
 }
 
 fn triangles(case: &Case) -> usize {
@@ -124,5 +128,41 @@ fn read_bench(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, prepare_bench, read_bench);
+/// The whole fixed cost as `boneset reconstruct` pays it: the case directory read (its meshes
+/// in parallel, binary STL, binary PLY and OBJ as `boneset synth` writes them), then every
+/// fragment prepared.
+fn read_and_prepare_bench(c: &mut Criterion) {
+    let params = Params::default();
+    let (label, _) = source();
+    let base = synth_case(3, 11);
+    let root = std::env::temp_dir().join(format!("boneset-fixed-cost-{}", std::process::id()));
+    let mut g = c.benchmark_group(format!("read and prepare ({label}, 3 fragments)"));
+    g.sample_size(10).measurement_time(Duration::from_secs(8));
+    for (name, max_edge) in [("as generated", None), ("edges <= 0.6 mm", Some(0.6))] {
+        let mut sc = base.clone();
+        if let Some(e) = max_edge {
+            sc.case = densified(&sc.case, e);
+        }
+        let dir = root.join(name.replace([' ', '<', '=', '.'], "_"));
+        sc.write(&dir).expect("case written");
+        let case_dir = dir.join(&sc.truth.case_dir);
+        let n = triangles(&sc.case);
+        let limits = Limits::default();
+        g.throughput(Throughput::Elements(n as u64));
+        g.bench_with_input(
+            BenchmarkId::new(name, format!("{n} triangles")),
+            &case_dir,
+            |b, case_dir| {
+                b.iter(|| {
+                    let loaded = boneset_io::load_case_dir(case_dir, &limits).unwrap();
+                    prepare_all(&loaded.case, &params)
+                })
+            },
+        );
+    }
+    g.finish();
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+criterion_group!(benches, prepare_bench, read_bench, read_and_prepare_bench);
 criterion_main!(benches);

@@ -35,7 +35,7 @@ impl FractureLine {
     pub fn wrap(&self, i: isize) -> usize {
         let n = self.points.len() as isize;
         if self.closed {
-            i.rem_euclid(n) as usize
+            wrap_loop(i, n)
         } else {
             i.clamp(0, n - 1) as usize
         }
@@ -77,6 +77,22 @@ impl FractureLine {
         l.outer_normal.reverse();
         l.sign_vector.reverse();
         l
+    }
+}
+
+/// `i.rem_euclid(n)` (panics for n = 0 as it does), without the integer division for the
+/// indices within one lap of the loop that the matching walks: a division was a third of the
+/// pairwise reduction's own time.
+#[inline]
+pub fn wrap_loop(i: isize, n: isize) -> usize {
+    if (0..n).contains(&i) {
+        i as usize
+    } else if i < 0 && i >= -n {
+        (i + n) as usize
+    } else if i >= n && i - n < n {
+        (i - n) as usize
+    } else {
+        i.rem_euclid(n) as usize
     }
 }
 

@@ -490,16 +490,91 @@ impl Grid {
                     self.starts[row + x0] as usize,
                     self.starts[row + x1 + 1] as usize,
                 );
-                for j in s..e {
-                    let q = &self.pts[j];
+                // Zipped slices: one bounds check per row, not two per point.
+                for (q, &id) in self.pts[s..e].iter().zip(&self.ids[s..e]) {
                     let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2);
-                    if d2 <= r2 && f(self.ids[j], d2) {
+                    if d2 <= r2 && f(id, d2) {
                         return true;
                     }
                 }
             }
         }
         false
+    }
+}
+
+impl Grid {
+    /// As [`Grid::visit`], the rows of cells (z, y) in order of their distance from the
+    /// query's row, the nearest first.
+    #[inline]
+    fn visit_centre_out(
+        &self,
+        p: &[f64; 3],
+        range: &[(usize, usize); 3],
+        r: f64,
+        mut f: impl FnMut(u32, f64) -> bool,
+    ) -> bool {
+        let r2 = r * r;
+        let [(x0, x1), (y0, y1), (z0, z1)] = *range;
+        let centre = |k: usize, a: usize, b: usize| {
+            let c = ((p[k] - self.lo[k]) * self.inv_cell).max(0.0) as usize;
+            c.clamp(a, b)
+        };
+        let (yc, zc) = (centre(1, y0, y1), centre(2, z0, z1));
+        for z in CentreOut::new(zc, z0, z1) {
+            for y in CentreOut::new(yc, y0, y1) {
+                let row = (z * self.dims[1] + y) * self.dims[0];
+                let (s, e) = (
+                    self.starts[row + x0] as usize,
+                    self.starts[row + x1 + 1] as usize,
+                );
+                // Zipped slices: one bounds check per row, not two per point.
+                for (q, &id) in self.pts[s..e].iter().zip(&self.ids[s..e]) {
+                    let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2);
+                    if d2 <= r2 && f(id, d2) {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+}
+
+/// The integers of `lo..=hi` from `c` outwards: c, c + 1, c - 1, c + 2, ...
+struct CentreOut {
+    c: usize,
+    lo: usize,
+    hi: usize,
+    step: usize,
+}
+
+impl CentreOut {
+    fn new(c: usize, lo: usize, hi: usize) -> CentreOut {
+        CentreOut { c, lo, hi, step: 0 }
+    }
+}
+
+impl Iterator for CentreOut {
+    type Item = usize;
+    fn next(&mut self) -> Option<usize> {
+        // Steps 0, 1, 2, 3, ... are c, c + 1, c - 1, c + 2, c - 2, ...; skip those outside.
+        loop {
+            let k = self.step;
+            let off = k.div_ceil(2);
+            if off > (self.hi - self.lo) {
+                return None;
+            }
+            self.step += 1;
+            let v = if k % 2 == 1 {
+                self.c.checked_add(off).filter(|&v| v <= self.hi)
+            } else {
+                self.c.checked_sub(off).filter(|&v| v >= self.lo)
+            };
+            if v.is_some() {
+                return v;
+            }
+        }
     }
 }
 
@@ -574,22 +649,29 @@ impl PointIndex {
     }
 
     /// Whether some indexed point within `r` of `p` satisfies `pred` (given its index);
-    /// stops at the first one.
+    /// stops at the first one. Rows of cells are visited from the query's outwards, where a
+    /// point that satisfies it usually is (`pred` must not depend on the order).
     pub fn any_within(&self, p: &Point3<f64>, r: f64, mut pred: impl FnMut(usize) -> bool) -> bool {
         let q = [p.x, p.y, p.z];
         match self.grid.range(&q, r) {
             None => false,
-            Some(range) => self.grid.visit(&q, &range, r, |id, _| pred(id as usize)),
+            Some(range) => self
+                .grid
+                .visit_centre_out(&q, &range, r, |id, _| pred(id as usize)),
         }
     }
 
-    /// Indices of all points within `r` of `p`, in no particular order.
+    /// Indices of all points within `r` of `p`, in no particular order (but always the same
+    /// order for the same index and query).
     pub fn within(&self, p: &Point3<f64>, r: f64) -> Vec<usize> {
         let mut out = Vec::new();
-        self.any_within(p, r, |i| {
-            out.push(i);
-            false
-        });
+        let q = [p.x, p.y, p.z];
+        if let Some(range) = self.grid.range(&q, r) {
+            self.grid.visit(&q, &range, r, |id, _| {
+                out.push(id as usize);
+                false
+            });
+        }
         out
     }
 }
@@ -737,6 +819,18 @@ mod tests {
         let obb = Obb::of(&box_pts);
         assert!((obb.sides[0] - 40.0).abs() < 1.0 && (obb.sides[1] - 10.0).abs() < 1.0);
         assert!((obb.area() - 400.0).abs() < 30.0);
+    }
+
+    #[test]
+    fn centre_out_visits_each_once_nearest_first() {
+        for (c, lo, hi) in [(0, 0, 0), (3, 0, 9), (0, 0, 5), (9, 2, 9), (5, 5, 6)] {
+            let seq: Vec<usize> = CentreOut::new(c, lo, hi).collect();
+            let mut sorted = seq.clone();
+            sorted.sort();
+            assert_eq!(sorted, (lo..=hi).collect::<Vec<_>>(), "{c} {lo} {hi}");
+            let dist: Vec<usize> = seq.iter().map(|&v| v.abs_diff(c)).collect();
+            assert!(dist.windows(2).all(|w| w[0] <= w[1]), "{seq:?}");
+        }
     }
 
     #[test]

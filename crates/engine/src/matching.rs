@@ -67,29 +67,76 @@ fn grow(
     sb: f64,
 ) -> (usize, usize) {
     let thr = (ka[u].abs() + kb[v].abs()) / 2.0;
-    let na = a.len() as isize;
-    let nb = b.len() as isize;
-    let cap = (a.len().min(b.len()) as isize - 1).max(0);
-    let ok = |t: isize| -> bool {
-        let ia = u as isize + t;
-        let ib = v as isize + dir * t;
-        if (!a.closed && (ia < 0 || ia >= na)) || (!b.closed && (ib < 0 || ib >= nb)) {
-            return false;
-        }
-        let ca = ka[ia.rem_euclid(na) as usize];
-        let cb = sb * kb[ib.rem_euclid(nb) as usize];
-        (ca + cb).abs() < thr
-    };
+    let (na, nb) = (a.len(), b.len());
+    let cap = (na.min(nb) as isize - 1).max(0);
+    // Position t of the interval pairs a's u + t with b's v + dir t; both walk one point per
+    // step (round a loop, to the end of an open line), never a whole lap (t < cap).
+    let ok = |ia: usize, ib: usize| (ka[ia] + sb * kb[ib]).abs() < thr;
     // Backward and forward separately, each to its first failure; λ < min(|a|, |b|).
     let mut l1 = 0isize;
-    while l1 < cap && ok(-(l1 + 1)) {
+    let (mut ia, mut ib) = (u, v);
+    while l1 < cap {
+        let (Some(pa), Some(pb)) = (
+            step(ia, false, na, a.closed),
+            step(ib, dir == -1, nb, b.closed),
+        ) else {
+            break;
+        };
+        if !ok(pa, pb) {
+            break;
+        }
+        (ia, ib) = (pa, pb);
         l1 += 1;
     }
     let mut l2 = 0isize;
-    while l1 + l2 < cap && ok(l2 + 1) {
+    let (mut ia, mut ib) = (u, v);
+    while l1 + l2 < cap {
+        let (Some(pa), Some(pb)) = (
+            step(ia, true, na, a.closed),
+            step(ib, dir == 1, nb, b.closed),
+        ) else {
+            break;
+        };
+        if !ok(pa, pb) {
+            break;
+        }
+        (ia, ib) = (pa, pb);
         l2 += 1;
     }
     (l1 as usize, l2 as usize)
+}
+
+/// The index one point on from `i` along a line of `n` points, forwards or backwards: round a
+/// loop, `None` past the end of an open line.
+#[inline]
+fn step(i: usize, forward: bool, n: usize, closed: bool) -> Option<usize> {
+    if forward {
+        if i + 1 < n {
+            Some(i + 1)
+        } else if closed {
+            Some(0)
+        } else {
+            None
+        }
+    } else if i > 0 {
+        Some(i - 1)
+    } else if closed {
+        Some(n - 1)
+    } else {
+        None
+    }
+}
+
+/// `points` followed by themselves (reversed first when `backwards`).
+fn twice(points: &[Point3<f64>], backwards: bool) -> Vec<Point3<f64>> {
+    let mut out: Vec<Point3<f64>> = Vec::with_capacity(2 * points.len());
+    if backwards {
+        out.extend(points.iter().rev());
+    } else {
+        out.extend_from_slice(points);
+    }
+    out.extend_from_within(..);
+    out
 }
 
 /// All pairwise reductions between the lines of side A and side B: the `b_max` best matching
@@ -103,12 +150,31 @@ pub fn pairwise_reduction(
     let mut per_scale: Vec<Vec<MatchingInterval>> = vec![Vec::new(); params.scales.len()];
     let mut src: Vec<Point3<f64>> = Vec::new();
     let mut dst: Vec<Point3<f64>> = Vec::new();
+    let dirs: &[isize] = match params.orientation {
+        Orientation::Consistent => &[-1],
+        Orientation::BothDirections => &[-1, 1],
+    };
+    // Every line twice over (b's also backwards): an interval, at most one lap, is then a
+    // contiguous slice of them in the order it pairs its points, where gathering its points
+    // into `src` and `dst` was two fifths of this function's own time.
+    let a_twice: Vec<Vec<Point3<f64>>> = lines_a
+        .iter()
+        .map(|(l, _)| twice(&l.points, false))
+        .collect();
+    let b_twice_back: Vec<Vec<Point3<f64>>> = lines_b
+        .iter()
+        .map(|(l, _)| twice(&l.points, true))
+        .collect();
+    let b_twice: Vec<Vec<Point3<f64>>> = if dirs.contains(&1) {
+        lines_b
+            .iter()
+            .map(|(l, _)| twice(&l.points, false))
+            .collect()
+    } else {
+        Vec::new()
+    };
     for (ia, (la, sa)) in lines_a.iter().enumerate() {
         for (ib, (lb, sb)) in lines_b.iter().enumerate() {
-            let dirs: &[isize] = match params.orientation {
-                Orientation::Consistent => &[-1],
-                Orientation::BothDirections => &[-1, 1],
-            };
             for (s, bucket) in per_scale.iter_mut().enumerate() {
                 let (ka, kb) = (&sa.k[s], &sb.k[s]);
                 let mut seen: HashSet<(usize, usize, usize, bool)> = HashSet::new();
@@ -135,14 +201,18 @@ pub fn pairwise_reduction(
                             if !seen.insert(key) {
                                 continue;
                             }
-                            src.clear();
-                            dst.clear();
-                            for t in 0..=len as isize {
-                                dst.push(la.points[la.wrap(a_start + t)]);
-                                src.push(lb.points[lb.wrap(b_start + dir * t)]);
-                            }
+                            // Position t pairs a's point a_start + t (wrapped) with b's
+                            // b_start + dir t: from key.0 on in a twice over, from key.1 on
+                            // in b twice over, or from (|b| - 1 - key.1) on backwards.
+                            let dst_pts = &a_twice[ia][key.0..=key.0 + len];
+                            let src_pts = if dir == -1 {
+                                let k0 = lb.len() - 1 - key.1;
+                                &b_twice_back[ib][k0..=k0 + len]
+                            } else {
+                                &b_twice[ib][key.1..=key.1 + len]
+                            };
                             // The transform only for the intervals kept (below).
-                            let e = aligned_rmse(&src, &dst);
+                            let e = aligned_rmse(src_pts, dst_pts);
                             *counter += 1;
                             bucket.push(MatchingInterval {
                                 line_a: ia,
@@ -247,6 +317,39 @@ mod tests {
         // Open lines stop at their ends.
         let (l1, _) = grow(&vec![0.0; 40], &vec![0.0; 40], &a, &b, 2, 30, -1, 1.0);
         assert_eq!(l1, 0, "zero threshold never grows");
+    }
+
+    #[test]
+    fn intervals_are_the_slices_of_the_lines_twice_over() {
+        // What pairwise_reduction reads from `twice` is what indexing the line gives.
+        for (n, closed) in [(7, true), (12, true), (9, false)] {
+            let mut l = open_line(n);
+            l.closed = closed;
+            for (i, p) in l.points.iter_mut().enumerate() {
+                p.y = (i * i) as f64;
+            }
+            let (fwd, back) = (twice(&l.points, false), twice(&l.points, true));
+            for start in -(n as isize)..2 * n as isize {
+                for len in 0..n - 1 {
+                    for dir in [-1isize, 1] {
+                        let inside = |t: isize| (0..n as isize).contains(&(start + dir * t));
+                        if !closed && !(inside(0) && inside(len as isize)) {
+                            continue;
+                        }
+                        let w = l.wrap(start);
+                        let got = if dir == -1 {
+                            &back[n - 1 - w..=n - 1 - w + len]
+                        } else {
+                            &fwd[w..=w + len]
+                        };
+                        let want: Vec<_> = (0..=len as isize)
+                            .map(|t| l.points[l.wrap(start + dir * t)])
+                            .collect();
+                        assert_eq!(got, &want[..], "n {n} start {start} len {len} dir {dir}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]

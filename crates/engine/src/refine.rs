@@ -29,6 +29,66 @@ fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
 }
 
+/// -[v]ₓ as rows: the rotation block of a moving point's Jacobian (what `-skew(v)` holds,
+/// negative zeros on the diagonal included).
+#[inline]
+fn neg_skew(v: &Vector3<f64>) -> [[f64; 3]; 3] {
+    [[-0.0, v.z, -v.y], [-v.z, -0.0, v.x], [v.y, -v.x, -0.0]]
+}
+
+/// [v]ₓ as rows (what `skew(v)` holds).
+#[inline]
+fn skew_rows(v: &Vector3<f64>) -> [[f64; 3]; 3] {
+    [[0.0, -v.z, v.y], [v.z, 0.0, -v.x], [-v.y, v.x, 0.0]]
+}
+
+/// Add one correspondence's J^T w J and J^T w r to the normal equations, for the blocks
+/// J = [A | s I] of its (one or two) free fragments (slot, A by rows, s).
+///
+/// The same sums, in the same order, as the dense 3x6 products `(Jaᵀ Jb) w` and
+/// `(Jaᵀ r) w` that were accumulated before (nalgebra sums a small product over k = 0, 1, 2
+/// in turn), so the equations are bit for bit the same: the identity and zero entries of J
+/// only contribute exact products (±v, ±0), and adding a zero leaves a sum as it is. Only
+/// those multiplications are left out, and the entries of H they would add zeros to
+/// (`h` starts at +0 and never turns -0).
+#[inline]
+fn accumulate(
+    h: &mut DMatrix<f64>,
+    g: &mut DVector<f64>,
+    dim: usize,
+    blocks: &[(usize, [[f64; 3]; 3], f64)],
+    r: &Vector3<f64>,
+    w: f64,
+) {
+    let hs = h.as_mut_slice();
+    let gs = g.as_mut_slice();
+    // Column-major: entry (row, col) at col * dim + row.
+    let at = |row: usize, col: usize| col * dim + row;
+    for &(a, ref aa, sa) in blocks {
+        let (ra, ta) = (6 * a, 6 * a + 3);
+        for k in 0..3 {
+            gs[ra + k] += (aa[0][k] * r[0] + aa[1][k] * r[1] + aa[2][k] * r[2]) * w;
+            gs[ta + k] += (sa * r[k]) * w;
+        }
+        for &(b, ref ab, sb) in blocks {
+            let (rb, tb) = (6 * b, 6 * b + 3);
+            for i in 0..3 {
+                for j in 0..3 {
+                    // Rotation of a against rotation of b: Σ_k A_a[k][i] A_b[k][j].
+                    hs[at(ra + i, rb + j)] +=
+                        (aa[0][i] * ab[0][j] + aa[1][i] * ab[1][j] + aa[2][i] * ab[2][j]) * w;
+                    // Rotation of a against translation of b: A_a[j][i] s_b.
+                    hs[at(ra + i, tb + j)] += (aa[j][i] * sb) * w;
+                    // Translation of a against rotation of b: s_a A_b[i][j].
+                    hs[at(ta + i, rb + j)] += (sa * ab[i][j]) * w;
+                }
+                // Translation against translation: s_a s_b on the diagonal.
+                hs[at(ta + i, tb + i)] += (sa * sb) * w;
+            }
+        }
+    }
+}
+
 /// The Gauss-Newton normal equations of the contact residuals at the current poses.
 struct Normal {
     h: DMatrix<f64>,
@@ -84,36 +144,19 @@ fn normal_equations(
             used += 1;
             let r = x - y;
             let (xt, yt) = (x.coords - c, y.coords - c);
-            // r(δ) ≈ r + J_f δ_f + J_o δ_o; δ = (ω, t). Two blocks at most, on the stack.
-            let mut blocks: [Option<(usize, nalgebra::SMatrix<f64, 3, 6>)>; 2] = [None, None];
+            // r(δ) ≈ r + J_f δ_f + J_o δ_o; δ = (ω, t), J = [A | s I]: A = -[x]ₓ, s = 1 for
+            // f and A = [y]ₓ, s = -1 for its partner. Two blocks at most.
+            let mut blocks = [(0usize, [[0.0; 3]; 3], 0.0); 2];
+            let mut nb = 0;
             if slot[f] != usize::MAX {
-                let mut j = nalgebra::SMatrix::<f64, 3, 6>::zeros();
-                j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-skew(&xt)));
-                j.fixed_view_mut::<3, 3>(0, 3)
-                    .copy_from(&Matrix3::identity());
-                blocks[0] = Some((slot[f], j));
+                blocks[nb] = (slot[f], neg_skew(&xt), 1.0);
+                nb += 1;
             }
             if slot[o] != usize::MAX {
-                let mut j = nalgebra::SMatrix::<f64, 3, 6>::zeros();
-                j.fixed_view_mut::<3, 3>(0, 0).copy_from(&skew(&yt));
-                j.fixed_view_mut::<3, 3>(0, 3)
-                    .copy_from(&(-Matrix3::identity()));
-                blocks[1] = Some((slot[o], j));
+                blocks[nb] = (slot[o], skew_rows(&yt), -1.0);
+                nb += 1;
             }
-            for (a, ja) in blocks.iter().flatten() {
-                let ga = ja.transpose() * r * w;
-                for k in 0..6 {
-                    g[6 * a + k] += ga[k];
-                }
-                for (b, jb) in blocks.iter().flatten() {
-                    let hab = ja.transpose() * jb * w;
-                    for r_ in 0..6 {
-                        for c_ in 0..6 {
-                            h[(6 * a + r_, 6 * b + c_)] += hab[(r_, c_)];
-                        }
-                    }
-                }
-            }
+            accumulate(&mut h, &mut g, dim, &blocks[..nb], &r, w);
         }
     }
     Normal { h, g, sq, used }
@@ -249,4 +292,98 @@ pub fn refine_locked(
         }
     }
     last
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::SMatrix;
+
+    /// The normal equations as they were accumulated before [`accumulate`]: dense 3x6
+    /// Jacobian blocks, `(Jaᵀ Jb) w` and `(Jaᵀ r) w` by nalgebra, added entry by entry.
+    fn dense_reference(
+        h: &mut DMatrix<f64>,
+        g: &mut DVector<f64>,
+        blocks: &[(usize, Vector3<f64>, bool)],
+        r: &Vector3<f64>,
+        w: f64,
+    ) {
+        let js: Vec<(usize, SMatrix<f64, 3, 6>)> = blocks
+            .iter()
+            .map(|&(slot, v, moving)| {
+                let mut j = SMatrix::<f64, 3, 6>::zeros();
+                if moving {
+                    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-skew(&v)));
+                    j.fixed_view_mut::<3, 3>(0, 3)
+                        .copy_from(&Matrix3::identity());
+                } else {
+                    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&skew(&v));
+                    j.fixed_view_mut::<3, 3>(0, 3)
+                        .copy_from(&(-Matrix3::identity()));
+                }
+                (slot, j)
+            })
+            .collect();
+        for (a, ja) in &js {
+            let ga = ja.transpose() * r * w;
+            for k in 0..6 {
+                g[6 * a + k] += ga[k];
+            }
+            for (b, jb) in &js {
+                let hab = ja.transpose() * jb * w;
+                for r_ in 0..6 {
+                    for c_ in 0..6 {
+                        h[(6 * a + r_, 6 * b + c_)] += hab[(r_, c_)];
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn structured_accumulation_is_bit_for_bit_the_dense_one() {
+        let mut x: u64 = 0x9e37_79b9_7f4a_7c15;
+        let mut rnd = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64 * 80.0 - 40.0
+        };
+        let dim = 18;
+        let (mut h1, mut g1) = (DMatrix::zeros(dim, dim), DVector::zeros(dim));
+        let (mut h2, mut g2) = (DMatrix::zeros(dim, dim), DVector::zeros(dim));
+        for case in 0..5000 {
+            let v = |rnd: &mut dyn FnMut() -> f64| Vector3::new(rnd(), rnd(), rnd());
+            let (xt, yt, r) = (v(&mut rnd), v(&mut rnd), v(&mut rnd) * 0.01);
+            // Exact zeros and negative values too, as real coordinates give them.
+            let xt = if case % 7 == 0 {
+                Vector3::new(0.0, xt.y, -0.0)
+            } else {
+                xt
+            };
+            let w = huber(rnd().abs() * 0.05, 0.5);
+            let (sf, so) = (case % 3, (case % 3 + 1 + case % 2) % 3);
+            let both = [(sf, xt, true), (so, yt, false)];
+            let blocks: &[(usize, Vector3<f64>, bool)] = match case % 4 {
+                0 => &both[..1],
+                1 => &both[1..],
+                _ => &both,
+            };
+            dense_reference(&mut h1, &mut g1, blocks, &r, w);
+            let structured: Vec<(usize, [[f64; 3]; 3], f64)> = blocks
+                .iter()
+                .map(|&(slot, v, moving)| {
+                    if moving {
+                        (slot, neg_skew(&v), 1.0)
+                    } else {
+                        (slot, skew_rows(&v), -1.0)
+                    }
+                })
+                .collect();
+            accumulate(&mut h2, &mut g2, dim, &structured, &r, w);
+        }
+        for (a, b) in h1.iter().zip(h2.iter()).chain(g1.iter().zip(g2.iter())) {
+            assert_eq!(a.to_bits(), b.to_bits(), "{a} vs {b}");
+        }
+    }
 }

@@ -174,31 +174,13 @@ impl Surface {
         // interpenetration test costs the same whatever the mesh resolution. Only distances
         // decide (the hash grid just finds neighbours), so the choice does not depend on the
         // fragment's pose.
-        let mut cells: HashMap<(i64, i64, i64), Vec<usize>> = HashMap::new();
+        let mut thinning = SampleGrid::new(&outer_points);
         let mut samples: Vec<SurfaceSample> = Vec::new();
-        let cell = |p: &Point3<f64>| {
-            (
-                (p.x / SAMPLE_CELL).floor() as i64,
-                (p.y / SAMPLE_CELL).floor() as i64,
-                (p.z / SAMPLE_CELL).floor() as i64,
-            )
-        };
         for (k, p) in outer_points.iter().enumerate() {
-            let (cx, cy, cz) = cell(p);
-            let crowded = (-1..=1).any(|dx| {
-                (-1..=1).any(|dy| {
-                    (-1..=1).any(|dz| {
-                        cells.get(&(cx + dx, cy + dy, cz + dz)).is_some_and(|v| {
-                            v.iter()
-                                .any(|&i| (samples[i].point - p).norm() < SAMPLE_CELL)
-                        })
-                    })
-                })
-            });
-            if crowded {
+            if thinning.crowded(p, |i| (samples[i].point - p).norm() < SAMPLE_CELL) {
                 continue;
             }
-            cells.entry((cx, cy, cz)).or_default().push(samples.len());
+            thinning.insert(p, samples.len());
             let interior = line_index
                 .nearest_within(p, INTERIOR_MARGIN)
                 .is_none_or(|(_, d)| d > INTERIOR_MARGIN);
@@ -263,6 +245,107 @@ impl Surface {
     /// Number of mesh faces analysed (for diagnostics).
     pub fn face_count(&self) -> usize {
         self.all_points.len()
+    }
+}
+
+/// The accepted samples of the thinning by [`SAMPLE_CELL`] cells: a dense array of cells over
+/// the points' box when that stays small (always for a bone; a list per cell threaded
+/// through `next`), a hash map of cells otherwise. Which samples are accepted depends only on
+/// the distances, not on how the neighbours are found.
+struct SampleGrid {
+    lo: [i64; 3],
+    dims: [i64; 3],
+    /// First sample of each cell (dense), `u32::MAX` for none.
+    heads: Vec<u32>,
+    /// First sample of each cell (sparse fallback).
+    sparse: HashMap<(i64, i64, i64), u32>,
+    /// The next sample of the same cell, `u32::MAX` at the end.
+    next: Vec<u32>,
+}
+
+impl SampleGrid {
+    fn cell(p: &Point3<f64>) -> [i64; 3] {
+        [
+            (p.x / SAMPLE_CELL).floor() as i64,
+            (p.y / SAMPLE_CELL).floor() as i64,
+            (p.z / SAMPLE_CELL).floor() as i64,
+        ]
+    }
+
+    fn new(points: &[Point3<f64>]) -> SampleGrid {
+        let mut lo = [i64::MAX; 3];
+        let mut hi = [i64::MIN; 3];
+        for p in points {
+            let c = Self::cell(p);
+            for k in 0..3 {
+                lo[k] = lo[k].min(c[k]);
+                hi[k] = hi[k].max(c[k]);
+            }
+        }
+        // One cell of margin on each side: the neighbours of every point are inside.
+        let dims = [0, 1, 2].map(|k| (hi[k].saturating_sub(lo[k])).saturating_add(3).max(0));
+        let cells = dims.iter().try_fold(1i64, |a, &d| a.checked_mul(d));
+        let dense = !points.is_empty()
+            && cells.is_some_and(|c| c as u64 <= 16 * points.len() as u64 + 4096);
+        SampleGrid {
+            lo: lo.map(|l| l.saturating_sub(1)),
+            dims,
+            heads: if dense {
+                vec![u32::MAX; cells.unwrap_or(0) as usize]
+            } else {
+                Vec::new()
+            },
+            sparse: HashMap::new(),
+            next: Vec::new(),
+        }
+    }
+
+    fn head(&self, c: [i64; 3]) -> u32 {
+        if self.heads.is_empty() {
+            return self
+                .sparse
+                .get(&(c[0], c[1], c[2]))
+                .copied()
+                .unwrap_or(u32::MAX);
+        }
+        let r = [0, 1, 2].map(|k| c[k] - self.lo[k]);
+        if (0..3).any(|k| r[k] < 0 || r[k] >= self.dims[k]) {
+            return u32::MAX;
+        }
+        self.heads[((r[2] * self.dims[1] + r[1]) * self.dims[0] + r[0]) as usize]
+    }
+
+    /// Whether `near(i)` holds for a sample `i` in the 27 cells around `p`.
+    fn crowded(&self, p: &Point3<f64>, mut near: impl FnMut(usize) -> bool) -> bool {
+        let c = Self::cell(p);
+        for dz in -1..=1 {
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    let mut i = self.head([c[0] + dx, c[1] + dy, c[2] + dz]);
+                    while i != u32::MAX {
+                        if near(i as usize) {
+                            return true;
+                        }
+                        i = self.next[i as usize];
+                    }
+                }
+            }
+        }
+        false
+    }
+
+    /// Add sample `i` (the next one: samples are numbered in insertion order) at `p`.
+    fn insert(&mut self, p: &Point3<f64>, i: usize) {
+        debug_assert_eq!(i, self.next.len());
+        let c = Self::cell(p);
+        let slot = if self.heads.is_empty() {
+            self.sparse.entry((c[0], c[1], c[2])).or_insert(u32::MAX)
+        } else {
+            let r = [0, 1, 2].map(|k| c[k] - self.lo[k]);
+            &mut self.heads[((r[2] * self.dims[1] + r[1]) * self.dims[0] + r[0]) as usize]
+        };
+        self.next.push(*slot);
+        *slot = i as u32;
     }
 }
 
@@ -584,4 +667,44 @@ fn components(n: usize, adj: &[Neighbours], joins: impl Fn(usize, usize) -> bool
         }
     }
     comp
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The thinning's grid accepts what a scan of every accepted sample accepts.
+    #[test]
+    fn sample_grid_thins_as_brute_force() {
+        let mut x: u64 = 7;
+        let mut rnd = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for spread in [5.0, 40.0, 1e6] {
+            let pts: Vec<Point3<f64>> = (0..3000)
+                .map(|_| Point3::new(rnd() * spread - 3.0, rnd() * 30.0, rnd() * 2.0 - 1.0))
+                .collect();
+            let mut grid = SampleGrid::new(&pts);
+            let mut kept: Vec<Point3<f64>> = Vec::new();
+            let mut brute: Vec<Point3<f64>> = Vec::new();
+            for p in &pts {
+                if !grid.crowded(p, |i| (kept[i] - p).norm() < SAMPLE_CELL) {
+                    grid.insert(p, kept.len());
+                    kept.push(*p);
+                }
+                if !brute.iter().any(|q| (q - p).norm() < SAMPLE_CELL) {
+                    brute.push(*p);
+                }
+            }
+            assert_eq!(kept, brute, "spread {spread}");
+            assert_eq!(
+                grid.heads.is_empty(),
+                spread > 1e5,
+                "dense unless the box is huge"
+            );
+        }
+    }
 }

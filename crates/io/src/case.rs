@@ -8,6 +8,7 @@ use crate::manifest::{parse_manifest, write_manifest, Manifest, MANIFEST_FILE};
 use crate::mesh::read_mesh;
 use boneset_engine::{Case, FractureLineInput, Fragment, Mesh};
 use nalgebra::Point3;
+use rayon::prelude::*;
 use std::borrow::Cow;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -59,7 +60,8 @@ pub fn build_case(
 /// Load a case directory: `case.json` and the mesh files it names (see [`build_case`]).
 ///
 /// Unlike an upload, other files in the directory are allowed and ignored. Sizes are checked
-/// against the limits before reading; meshes are read one at a time.
+/// against the limits before reading; the meshes are read and parsed in parallel, each file's
+/// bytes dropped once parsed (kept until hashed when the manifest has no `case_id`).
 pub fn load_case_dir(dir: &Path, limits: &Limits) -> Result<LoadedCase, CaseError> {
     limits.validate()?;
     let manifest_path = dir.join(MANIFEST_FILE);
@@ -236,19 +238,33 @@ fn assemble<'m>(
     manifest_bytes: &[u8],
     manifest: Manifest,
     limits: &Limits,
-    mut mesh_bytes: impl FnMut(&str) -> Result<Cow<'m, [u8]>, CaseError>,
+    mesh_bytes: impl Fn(&str) -> Result<Cow<'m, [u8]>, CaseError> + Sync,
 ) -> Result<LoadedCase, CaseError> {
+    // The meshes are read and parsed in parallel (parsing is most of a small case's fixed
+    // cost), then checked in manifest order, so the error reported is the one a reading in
+    // order meets first. The content hash is only needed without a `case_id`; then each
+    // mesh's bytes are kept until they are hashed, in order (FNV is sequential).
+    let need_hash = manifest.case_id.is_none();
+    let read: Vec<Result<(Mesh, Option<Cow<'m, [u8]>>), CaseError>> = manifest
+        .fragments
+        .par_iter()
+        .map(|spec| {
+            let bytes = mesh_bytes(&spec.mesh)?;
+            let mesh = read_mesh(&spec.mesh, &bytes, limits)
+                .map_err(|e| CaseError::from_mesh(&spec.id, e))?;
+            Ok((mesh, need_hash.then_some(bytes)))
+        })
+        .collect();
     let mut hash = Fnv::new();
     hash.part(manifest_bytes);
     let mut total_triangles = 0usize;
     let mut fragments = Vec::with_capacity(manifest.fragments.len());
-    for spec in &manifest.fragments {
-        let bytes = mesh_bytes(&spec.mesh)?;
-        hash.part(spec.mesh.as_bytes());
-        hash.part(&bytes);
-        let mesh =
-            read_mesh(&spec.mesh, &bytes, limits).map_err(|e| CaseError::from_mesh(&spec.id, e))?;
-        drop(bytes);
+    for (spec, read) in manifest.fragments.iter().zip(read) {
+        let (mesh, bytes) = read?;
+        if let Some(bytes) = bytes {
+            hash.part(spec.mesh.as_bytes());
+            hash.part(&bytes);
+        }
         total_triangles += mesh.triangles.len();
         if total_triangles > limits.max_total_triangles {
             return Err(CaseError::LimitExceeded {
