@@ -333,7 +333,7 @@ mod tests {
                 for len in 0..n - 1 {
                     for dir in [-1isize, 1] {
                         let inside = |t: isize| (0..n as isize).contains(&(start + dir * t));
-                        if !closed && !(inside(0) && inside(len as isize)) {
+                        if !closed && (!inside(0) || !inside(len as isize)) {
                             continue;
                         }
                         let w = l.wrap(start);

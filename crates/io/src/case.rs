@@ -234,6 +234,9 @@ fn check_parts<'a>(
     Ok(())
 }
 
+/// A fragment's parsed mesh, with its bytes when they are still to be hashed.
+type ReadMesh<'m> = (Mesh, Option<Cow<'m, [u8]>>);
+
 fn assemble<'m>(
     manifest_bytes: &[u8],
     manifest: Manifest,
@@ -245,7 +248,7 @@ fn assemble<'m>(
     // order meets first. The content hash is only needed without a `case_id`; then each
     // mesh's bytes are kept until they are hashed, in order (FNV is sequential).
     let need_hash = manifest.case_id.is_none();
-    let read: Vec<Result<(Mesh, Option<Cow<'m, [u8]>>), CaseError>> = manifest
+    let read: Vec<Result<ReadMesh<'m>, CaseError>> = manifest
         .fragments
         .par_iter()
         .map(|spec| {
