@@ -485,17 +485,8 @@ impl Grid {
         let [(x0, x1), (y0, y1), (z0, z1)] = *range;
         for z in z0..=z1 {
             for y in y0..=y1 {
-                let row = (z * self.dims[1] + y) * self.dims[0];
-                let (s, e) = (
-                    self.starts[row + x0] as usize,
-                    self.starts[row + x1 + 1] as usize,
-                );
-                // Zipped slices: one bounds check per row, not two per point.
-                for (q, &id) in self.pts[s..e].iter().zip(&self.ids[s..e]) {
-                    let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2);
-                    if d2 <= r2 && f(id, d2) {
-                        return true;
-                    }
+                if self.scan_row(p, z, y, x0, x1, r2, &mut f) {
+                    return true;
                 }
             }
         }
@@ -504,6 +495,35 @@ impl Grid {
 }
 
 impl Grid {
+    /// The points of cells x0..=x1 of row (z, y) within sqrt(r2) of `p`, to `f` until it
+    /// returns true (then true): the inner loop of both visiting orders.
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    fn scan_row(
+        &self,
+        p: &[f64; 3],
+        z: usize,
+        y: usize,
+        x0: usize,
+        x1: usize,
+        r2: f64,
+        f: &mut impl FnMut(u32, f64) -> bool,
+    ) -> bool {
+        let row = (z * self.dims[1] + y) * self.dims[0];
+        let (s, e) = (
+            self.starts[row + x0] as usize,
+            self.starts[row + x1 + 1] as usize,
+        );
+        // Zipped slices: one bounds check per row, not two per point.
+        for (q, &id) in self.pts[s..e].iter().zip(&self.ids[s..e]) {
+            let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2);
+            if d2 <= r2 && f(id, d2) {
+                return true;
+            }
+        }
+        false
+    }
+
     /// As [`Grid::visit`], the rows of cells (z, y) in order of their distance from the
     /// query's row, the nearest first.
     #[inline]
@@ -523,17 +543,8 @@ impl Grid {
         let (yc, zc) = (centre(1, y0, y1), centre(2, z0, z1));
         for z in CentreOut::new(zc, z0, z1) {
             for y in CentreOut::new(yc, y0, y1) {
-                let row = (z * self.dims[1] + y) * self.dims[0];
-                let (s, e) = (
-                    self.starts[row + x0] as usize,
-                    self.starts[row + x1 + 1] as usize,
-                );
-                // Zipped slices: one bounds check per row, not two per point.
-                for (q, &id) in self.pts[s..e].iter().zip(&self.ids[s..e]) {
-                    let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2);
-                    if d2 <= r2 && f(id, d2) {
-                        return true;
-                    }
+                if self.scan_row(p, z, y, x0, x1, r2, &mut f) {
+                    return true;
                 }
             }
         }
