@@ -7,7 +7,7 @@ use crate::geometry::{fit_sphere, Obb, PointIndex};
 use crate::params::Params;
 use crate::result::{Excluded, Warning};
 use crate::scale_space::ScaleSpace;
-use crate::surface::Surface;
+use crate::surface::{Side, Surface};
 use crate::{Case, EngineError, Fragment, Role};
 use nalgebra::Point3;
 
@@ -183,6 +183,32 @@ pub fn prepare(
     obb_area: f64,
     params: &Params,
 ) -> Result<PreparedFragment, EngineError> {
+    prepare_side(case_index, fragment, role, obb_area, params, Side::Likely)
+        .map(|p| p.expect("the likely side always exists"))
+}
+
+/// As [`prepare`], with the outer cortex on the other wall of a closed mesh
+/// ([`Side::Other`]); None when there is none.
+pub fn prepare_other_side(
+    case_index: usize,
+    fragment: &Fragment,
+    role: Role,
+    obb_area: f64,
+    params: &Params,
+) -> Option<PreparedFragment> {
+    prepare_side(case_index, fragment, role, obb_area, params, Side::Other)
+        .ok()
+        .flatten()
+}
+
+fn prepare_side(
+    case_index: usize,
+    fragment: &Fragment,
+    role: Role,
+    obb_area: f64,
+    params: &Params,
+    side: Side,
+) -> Result<Option<PreparedFragment>, EngineError> {
     // Lines too short to hold a matching interval (several short lines per fragment, open
     // pieces of an annotation with gaps) still count for contacts and refinement below; only
     // the matchable ones get a scale space. A fragment needs at least one.
@@ -225,7 +251,9 @@ pub fn prepare(
             ),
         });
     }
-    let surface = Surface::new(&fragment.mesh, &barrier);
+    let Some(surface) = Surface::with_side(&fragment.mesh, &barrier, side) else {
+        return Ok(None);
+    };
     let lines: Vec<FractureLine> = resampled
         .into_iter()
         .map(|(pts, closed)| orient(pts, closed, &surface, params))
@@ -277,7 +305,7 @@ pub fn prepare(
         ),
         |(lo, hi), p| (lo.inf(p), hi.sup(p)),
     );
-    Ok(PreparedFragment {
+    Ok(Some(PreparedFragment {
         case_index,
         id: fragment.id.clone(),
         role,
@@ -292,5 +320,5 @@ pub fn prepare(
         line_points,
         sample_index: PointIndex::new(&sample_points),
         surface,
-    })
+    }))
 }

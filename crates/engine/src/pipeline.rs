@@ -3,14 +3,14 @@
 
 use crate::assembly::{frem, members_of, oriented_contact, pose_difference, Assembly, Members};
 use crate::contacts::{contacts_out, stretches_out, summarise, ContactSummary};
-use crate::fragments::{prepare, select, PreparedFragment};
+use crate::fragments::{prepare, prepare_other_side, select, PreparedFragment};
 use crate::geometry::{fit_sphere, to_rows, Rigid};
 use crate::params::Ranking;
 use crate::refine::{pose_sigma, refine};
 use crate::result::{
     Reconstruction, Solution, Stats, Uncertainty, Warning, WarningCode, RESULT_FORMAT,
 };
-use crate::search::{search, search_units, Tracker};
+use crate::search::{complete_with, search, search_units, Tracker};
 use crate::{CancelToken, Case, EngineError, Params, ProgressSink, Role, Stage};
 use rayon::prelude::*;
 use std::collections::BTreeMap;
@@ -44,6 +44,9 @@ const UNPINNED_MM: f64 = 1000.0;
 /// RMS contact residual (mm) that annotation noise and 1 mm spacing alone produce; only the
 /// excess widens the bound.
 const UNCERTAINTY_RMS_NOISE: f64 = 1.0;
+/// A closed fragment's other wall is tried as its outer cortex only when at least this much
+/// of it lies away from the line, mm² (a sliver's side says nothing).
+const MIN_OTHER_SIDE_MM2: f64 = 40.0;
 /// Ranked solutions closer than this (mm, degrees) on every fragment are one solution.
 const DISTINCT_MM: f64 = 1.0;
 const DISTINCT_DEG: f64 = 2.0;
@@ -84,7 +87,7 @@ pub(crate) fn run(
             p
         })
         .collect();
-    let frags: Vec<PreparedFragment> = prepared.into_iter().collect::<Result<_, _>>()?;
+    let mut frags: Vec<PreparedFragment> = prepared.into_iter().collect::<Result<_, _>>()?;
     let reference = frags
         .iter()
         .position(|f| f.case_index == selection.reference)
@@ -101,8 +104,49 @@ pub(crate) fn run(
         .into_iter()
         .take(final_candidates(params))
         .collect();
-    let ranked = rank_finals(&frags, finals, full, reference, params, &tracker, cancel)?;
+    let mut ranked = rank_finals(&frags, finals, full, reference, params, &tracker, cancel)?;
     tracker.finish_to(after_search + refine_units, Stage::Refine);
+
+    // Stage 3b (beyond the paper): a closed fragment whose other wall could be its outer
+    // cortex (a small piece from a concave stretch, where the inner cortex bulges) is placed
+    // again with that wall outside, onto the best assemblies of all the others; the side whose
+    // best solution has more oriented contact is kept.
+    for f in 0..n {
+        if f == reference || !frags[f].surface.has_other_side {
+            continue;
+        }
+        let ci = frags[f].case_index;
+        let Some(other) = prepare_other_side(
+            ci,
+            &case.fragments[ci],
+            selection.roles[ci],
+            selection.areas[ci],
+            params,
+        ) else {
+            continue;
+        };
+        if other.surface.outer_areas.iter().sum::<f64>() < MIN_OTHER_SIDE_MM2 {
+            continue;
+        }
+        let likely = std::mem::replace(&mut frags[f], other);
+        let complete = complete_with(&frags, params, &found.partial, f, cancel)?;
+        let finals: Vec<Assembly> = complete
+            .into_iter()
+            .take(final_candidates(params))
+            .collect();
+        let quiet = Tracker::new(&crate::progress::NoProgress, 0);
+        let alt_ranked = rank_finals(&frags, finals, full, reference, params, &quiet, cancel)?;
+        let better = match (alt_ranked.first(), ranked.first()) {
+            (Some(a), Some(b)) => a.score > b.score,
+            (Some(_), None) => true,
+            _ => false,
+        };
+        if better {
+            ranked = alt_ranked;
+        } else {
+            frags[f] = likely;
+        }
+    }
     let distinct = distinct_solutions(&frags, ranked, full, reference);
     if distinct.is_empty() {
         return Err(EngineError::NoMatch(

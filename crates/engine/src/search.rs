@@ -116,6 +116,9 @@ pub struct SearchOutput {
     pub reductions: u64,
     /// Merged lines computed.
     pub merges: u64,
+    /// The subset search's best partial assemblies by subset (empty for `exhaustive`), for
+    /// [`complete_with`].
+    pub partial: HashMap<Members, Vec<Assembly>>,
 }
 
 fn singleton(frags: &[PreparedFragment], i: usize) -> Assembly {
@@ -220,6 +223,7 @@ fn search_subsets(
                     cancel,
                     &reductions,
                     &merges,
+                    None,
                 )?;
                 Ok((s, out))
             })
@@ -249,7 +253,47 @@ fn search_subsets(
         complete: best.remove(&full).unwrap_or_default(),
         reductions: reductions.into_inner(),
         merges: merges.into_inner(),
+        partial: best,
     })
+}
+
+/// Complete assemblies that add fragment `f`, as prepared in `frags` (its other side), to the
+/// best assemblies of all the others that the subset search kept in `partial`: the last level
+/// of the search again, for that one split. Empty when `partial` lacks them.
+pub fn complete_with(
+    frags: &[PreparedFragment],
+    params: &Params,
+    partial: &HashMap<Members, Vec<Assembly>>,
+    f: usize,
+    cancel: &CancelToken,
+) -> Result<Vec<Assembly>, EngineError> {
+    let full: Members = (1 << frags.len()) - 1;
+    let rest = full & !(1 << f);
+    let Some(others) = partial.get(&rest) else {
+        return Ok(Vec::new());
+    };
+    let mut best: HashMap<Members, Vec<Assembly>> = HashMap::new();
+    best.insert(rest, others.clone());
+    best.insert(1 << f, vec![singleton(frags, f)]);
+    let split = if rest & 1 != 0 {
+        (rest, 1 << f)
+    } else {
+        (1 << f, rest)
+    };
+    let quiet = Tracker::new(&crate::progress::NoProgress, 0);
+    let counter = AtomicU64::new(0);
+    build_subset(
+        frags,
+        params,
+        &best,
+        full,
+        true,
+        &quiet,
+        cancel,
+        &counter,
+        &counter,
+        Some(split),
+    )
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -263,18 +307,23 @@ fn build_subset(
     cancel: &CancelToken,
     reductions: &AtomicU64,
     merges: &AtomicU64,
+    only: Option<(Members, Members)>,
 ) -> Result<Vec<Assembly>, EngineError> {
     let low = s & s.wrapping_neg();
     // Splits s = A ∪ B with A holding the lowest member: each unordered split once.
-    let mut a_set = (s - 1) & s;
     let mut splits = Vec::new();
-    while a_set > 0 {
-        if a_set & low != 0 {
-            splits.push((a_set, s & !a_set));
+    if let Some(split) = only {
+        splits.push(split);
+    } else {
+        let mut a_set = (s - 1) & s;
+        while a_set > 0 {
+            if a_set & low != 0 {
+                splits.push((a_set, s & !a_set));
+            }
+            a_set = (a_set - 1) & s;
         }
-        a_set = (a_set - 1) & s;
+        splits.sort_unstable();
     }
-    splits.sort_unstable();
     // Splits, and below the refinement of the shortlist, run in parallel: the complete set
     // is one subset of its level, and it would otherwise hold one core while the other
     // idles. Results are collected in split order, so the candidates are the same.
@@ -532,6 +581,7 @@ fn search_exhaustive(
         complete: ranked,
         reductions: reductions.into_inner(),
         merges: merges.into_inner(),
+        partial: HashMap::new(),
     })
 }
 

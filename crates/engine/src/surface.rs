@@ -60,6 +60,9 @@ pub enum MeshKind {
 pub struct Surface {
     /// The kind of mesh.
     pub kind: MeshKind,
+    /// A closed mesh with a second candidate outer piece facing the other way
+    /// ([`Side::Other`]).
+    pub has_other_side: bool,
     /// Centroids of the outer-cortex faces (the largest smooth piece away from the line).
     pub outer_points: Vec<Point3<f64>>,
     /// Outward unit normals of those faces.
@@ -86,9 +89,26 @@ pub struct SurfaceSample {
     pub interior: bool,
 }
 
+/// Which side of a closed mesh to take for its outer cortex.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Side {
+    /// The piece that looks most like the outside of a dome (see `bulge`).
+    Likely,
+    /// The best piece facing the other way: a shell's other wall. On a small fragment from a
+    /// concave stretch of bone (beside the bicipital groove) the inner cortex is the one that
+    /// bulges, and only the neighbours can tell (the pipeline tries both).
+    Other,
+}
+
 impl Surface {
     /// Analyse `mesh` given the (resampled, any direction) fracture line points.
     pub fn new(mesh: &Mesh, line_points: &[Point3<f64>]) -> Surface {
+        Self::with_side(mesh, line_points, Side::Likely).expect("the likely side always exists")
+    }
+
+    /// As [`Surface::new`] with the outer cortex taken on `side`; None when the mesh has no
+    /// piece facing the other way.
+    pub fn with_side(mesh: &Mesh, line_points: &[Point3<f64>], side: Side) -> Option<Surface> {
         let nt = mesh.triangles.len();
         let mut normals = Vec::with_capacity(nt);
         let mut areas = Vec::with_capacity(nt);
@@ -152,7 +172,7 @@ impl Surface {
             MeshKind::Solid
         };
 
-        let outer_faces = outer_cortex(
+        let (likely, other) = outer_cortex(
             &adjacency,
             &line_distance,
             &centroids,
@@ -160,6 +180,11 @@ impl Surface {
             &areas,
             closed,
         );
+        let has_other_side = other.is_some();
+        let outer_faces = match side {
+            Side::Likely => likely,
+            Side::Other => other?,
+        };
         let outer_faces = if closed {
             without_inward_faces(outer_faces, &centroids, &normals, &areas)
         } else {
@@ -191,8 +216,9 @@ impl Surface {
             });
         }
 
-        Surface {
+        Some(Surface {
             kind,
+            has_other_side,
             outer_index: PointIndex::new(&outer_points),
             outer_points,
             outer_normals,
@@ -201,7 +227,7 @@ impl Surface {
             all_points: centroids,
             all_normals: normals,
             samples,
-        }
+        })
     }
 
     /// Outward normal of the outer cortex near `p` (area-weighted over a few mm).
@@ -365,7 +391,7 @@ fn outer_cortex(
     normals: &[Vector3<f64>],
     areas: &[f64],
     closed: bool,
-) -> Vec<usize> {
+) -> (Vec<usize>, Option<Vec<usize>>) {
     let nt = centroids.len();
     let cos_sharp = SHARP_EDGE_DEG.to_radians().cos();
     let radii: &[f64] = if closed {
@@ -373,54 +399,84 @@ fn outer_cortex(
     } else {
         &[RIM_RADIUS]
     };
-    // (score, radius index, faces); the score is the area for open patches.
-    let mut best: Option<(f64, Vec<usize>)> = None;
-    for (ri, &radius) in radii.iter().enumerate() {
+    let pieces_at = |radius: f64| {
         let away: Vec<bool> = line_distance.iter().map(|&d| d >= radius).collect();
         let comp = components(nt, adjacency, |a, b| {
             away[a] && away[b] && normals[a].dot(&normals[b]) > cos_sharp
         });
-        // Component ids are triangle indices: areas by id, in id order.
-        let mut comp_area: Vec<Option<f64>> = vec![None; nt];
+        (away, comp)
+    };
+    // Every candidate piece: (score, radius index, component id, area-weighted normal); the
+    // score is the area for open patches.
+    let mut candidates: Vec<(f64, usize, usize, Vector3<f64>)> = Vec::new();
+    for (ri, &radius) in radii.iter().enumerate() {
+        let (away, comp) = pieces_at(radius);
+        // Component ids are triangle indices: areas and normals by id, in id order.
+        let mut comp_area: Vec<Option<(f64, Vector3<f64>)>> = vec![None; nt];
         for t in (0..nt).filter(|&t| away[t]) {
-            *comp_area[comp[t]].get_or_insert(0.0) += areas[t];
+            let e = comp_area[comp[t]].get_or_insert((0.0, Vector3::zeros()));
+            e.0 += areas[t];
+            e.1 += normals[t] * areas[t];
         }
-        let largest = comp_area.iter().flatten().fold(0.0f64, |m, &a| m.max(a));
-        let pieces: Vec<(usize, f64)> = comp_area
+        let largest = comp_area.iter().flatten().fold(0.0f64, |m, a| m.max(a.0));
+        for (c, (area, normal)) in comp_area
             .iter()
             .enumerate()
             .filter_map(|(c, a)| a.map(|a| (c, a)))
-            .filter(|&(_, a)| a >= OUTER_MIN_AREA_FRACTION * largest)
-            .collect();
-        for (c, area) in pieces {
+            .filter(|&(_, a)| a.0 >= OUTER_MIN_AREA_FRACTION * largest)
+        {
             let faces = (0..nt).filter(|&t| away[t] && comp[t] == c);
             let score = if closed {
                 bulge(faces, centroids, normals, areas)
             } else {
                 area
             };
-            if best.as_ref().is_none_or(|b| score > b.0) {
-                let mut member: Vec<bool> = (0..nt).map(|t| away[t] && comp[t] == c).collect();
-                if ri > 0 {
-                    let mut stack: Vec<usize> = (0..nt).filter(|&t| member[t]).collect();
-                    while let Some(t) = stack.pop() {
-                        for (u, _) in adjacency[t].iter() {
-                            if !member[u]
-                                && (RIM_RADIUS..radius).contains(&line_distance[u])
-                                && normals[t].dot(&normals[u]) > cos_sharp
-                            {
-                                member[u] = true;
-                                stack.push(u);
-                            }
-                        }
-                    }
-                }
-                best = Some((score, (0..nt).filter(|&t| member[t]).collect()));
-            }
+            candidates.push((score, ri, c, normal));
         }
     }
+    // The first best in candidate order, as before: ties keep the smaller radius.
+    let best_of = |keep: &dyn Fn(&(f64, usize, usize, Vector3<f64>)) -> bool| {
+        candidates.iter().filter(|c| keep(c)).fold(
+            None::<&(f64, usize, usize, Vector3<f64>)>,
+            |b, c| {
+                if b.is_none_or(|b| c.0 > b.0) {
+                    Some(c)
+                } else {
+                    b
+                }
+            },
+        )
+    };
+    let grow = |ri: usize, c: usize| -> Vec<usize> {
+        let radius = radii[ri];
+        let (away, comp) = pieces_at(radius);
+        let mut member: Vec<bool> = (0..nt).map(|t| away[t] && comp[t] == c).collect();
+        if ri > 0 {
+            let mut stack: Vec<usize> = (0..nt).filter(|&t| member[t]).collect();
+            while let Some(t) = stack.pop() {
+                for (u, _) in adjacency[t].iter() {
+                    if !member[u]
+                        && (RIM_RADIUS..radius).contains(&line_distance[u])
+                        && normals[t].dot(&normals[u]) > cos_sharp
+                    {
+                        member[u] = true;
+                        stack.push(u);
+                    }
+                }
+            }
+        }
+        (0..nt).filter(|&t| member[t]).collect()
+    };
     // Everything is near the line (a tiny fragment): use all faces.
-    best.map_or_else(|| (0..nt).collect(), |b| b.1)
+    let Some(&(_, ri, c, normal)) = best_of(&|_| true) else {
+        return ((0..nt).collect(), None);
+    };
+    let other = if closed {
+        best_of(&|x| x.3.dot(&normal) < 0.0).map(|&(_, ri, c, _)| grow(ri, c))
+    } else {
+        None
+    };
+    (grow(ri, c), other)
 }
 
 /// Fitted spheres or circles wider than this are taken as flat: no bulge, mm.
