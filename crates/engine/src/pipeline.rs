@@ -47,6 +47,9 @@ const UNCERTAINTY_RMS_NOISE: f64 = 1.0;
 /// A closed fragment's other wall is tried as its outer cortex only when at least this much
 /// of it lies away from the line, mm² (a sliver's side says nothing).
 const MIN_OTHER_SIDE_MM2: f64 = 40.0;
+/// The other side is screened with this beam (complete assemblies kept and refined); only
+/// when the screen beats the best solution is the stage run with the full beam.
+const OTHER_SIDE_SCREEN_BEAM: usize = 3;
 /// Ranked solutions closer than this (mm, degrees) on every fragment are one solution.
 const DISTINCT_MM: f64 = 1.0;
 const DISTINCT_DEG: f64 = 2.0;
@@ -108,9 +111,9 @@ pub(crate) fn run(
     tracker.finish_to(after_search + refine_units, Stage::Refine);
 
     // Stage 3b (beyond the paper): a closed fragment whose other wall could be its outer
-    // cortex (a small piece from a concave stretch, where the inner cortex bulges) is placed
-    // again with that wall outside, onto the best assemblies of all the others; the side whose
-    // best solution has more oriented contact is kept.
+    // cortex (a piece from a concave stretch, where the inner cortex bulges) is placed again
+    // with that wall outside, onto the best assemblies of all the others; the side whose best
+    // solution has more oriented contact is kept.
     for f in 0..n {
         if f == reference || !frags[f].surface.has_other_side {
             continue;
@@ -129,19 +132,31 @@ pub(crate) fn run(
             continue;
         }
         let likely = std::mem::replace(&mut frags[f], other);
-        let complete = complete_with(&frags, params, &found.partial, f, cancel)?;
-        let finals: Vec<Assembly> = complete
-            .into_iter()
-            .take(final_candidates(params))
-            .collect();
         let quiet = Tracker::new(&crate::progress::NoProgress, 0);
-        let alt_ranked = rank_finals(&frags, finals, full, reference, params, &quiet, cancel)?;
-        let better = match (alt_ranked.first(), ranked.first()) {
+        let beats = |alt: &[Ranked], best: &[Ranked]| match (alt.first(), best.first()) {
             (Some(a), Some(b)) => a.score > b.score,
             (Some(_), None) => true,
             _ => false,
         };
-        if better {
+        // A narrow screen first (most fragments keep their side), then the full stage.
+        let screen = Params {
+            subset_beam: OTHER_SIDE_SCREEN_BEAM,
+            ..params.clone()
+        };
+        let complete = complete_with(&frags, &screen, &found.partial, f, cancel)?;
+        let finals: Vec<Assembly> = complete.into_iter().take(OTHER_SIDE_SCREEN_BEAM).collect();
+        let screened = rank_finals(&frags, finals, full, reference, &screen, &quiet, cancel)?;
+        let alt_ranked = if beats(&screened, &ranked) {
+            let complete = complete_with(&frags, params, &found.partial, f, cancel)?;
+            let finals: Vec<Assembly> = complete
+                .into_iter()
+                .take(final_candidates(params))
+                .collect();
+            rank_finals(&frags, finals, full, reference, params, &quiet, cancel)?
+        } else {
+            Vec::new()
+        };
+        if beats(&alt_ranked, &ranked) {
             ranked = alt_ranked;
         } else {
             frags[f] = likely;

@@ -185,7 +185,8 @@ impl Surface {
             Side::Likely => likely,
             Side::Other => other?,
         };
-        let outer_faces = if closed {
+        // The other wall faces its sphere's centre by choice: nothing of it is dropped.
+        let outer_faces = if closed && side == Side::Likely {
             without_inward_faces(outer_faces, &centroids, &normals, &areas)
         } else {
             outer_faces
