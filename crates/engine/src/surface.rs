@@ -407,9 +407,10 @@ fn outer_cortex(
         });
         (away, comp)
     };
-    // Every candidate piece: (score, radius index, component id, area-weighted normal); the
+    // A candidate piece: (score, radius index, component id, area-weighted normal); the
     // score is the area for open patches.
-    let mut candidates: Vec<(f64, usize, usize, Vector3<f64>)> = Vec::new();
+    type Piece = (f64, usize, usize, Vector3<f64>);
+    let mut candidates: Vec<Piece> = Vec::new();
     for (ri, &radius) in radii.iter().enumerate() {
         let (away, comp) = pieces_at(radius);
         // Component ids are triangle indices: areas and normals by id, in id order.
@@ -436,7 +437,7 @@ fn outer_cortex(
         }
     }
     // The first best in candidate order, as before: ties keep the smaller radius.
-    let best_of = |keep: &dyn Fn(&(f64, usize, usize, Vector3<f64>)) -> bool| {
+    let best_of = |keep: &dyn Fn(&Piece) -> bool| {
         candidates.iter().filter(|c| keep(c)).fold(
             None::<&(f64, usize, usize, Vector3<f64>)>,
             |b, c| {
