@@ -114,8 +114,15 @@ pub(crate) fn run(
     // cortex (a piece from a concave stretch, where the inner cortex bulges) is placed again
     // with that wall outside, onto the best assemblies of all the others; the side whose best
     // solution has more oriented contact is kept.
+    let quiet = Tracker::new(&crate::progress::NoProgress, 0);
+    let beats = |alt: &[Ranked], best: &[Ranked]| match (alt.first(), best.first()) {
+        (Some(a), Some(b)) => a.score > b.score,
+        (Some(_), None) => true,
+        _ => false,
+    };
     for f in 0..n {
-        if f == reference || !frags[f].surface.has_other_side {
+        // Known before preparing it again: the other wall's area is that of its faces.
+        if f == reference || frags[f].surface.other_side_mm2 < MIN_OTHER_SIDE_MM2 {
             continue;
         }
         let ci = frags[f].case_index;
@@ -128,16 +135,7 @@ pub(crate) fn run(
         ) else {
             continue;
         };
-        if other.surface.outer_areas.iter().sum::<f64>() < MIN_OTHER_SIDE_MM2 {
-            continue;
-        }
         let likely = std::mem::replace(&mut frags[f], other);
-        let quiet = Tracker::new(&crate::progress::NoProgress, 0);
-        let beats = |alt: &[Ranked], best: &[Ranked]| match (alt.first(), best.first()) {
-            (Some(a), Some(b)) => a.score > b.score,
-            (Some(_), None) => true,
-            _ => false,
-        };
         // A narrow screen first (most fragments keep their side), then the full stage.
         let screen = Params {
             subset_beam: OTHER_SIDE_SCREEN_BEAM,

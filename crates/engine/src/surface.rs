@@ -60,9 +60,9 @@ pub enum MeshKind {
 pub struct Surface {
     /// The kind of mesh.
     pub kind: MeshKind,
-    /// A closed mesh with a second candidate outer piece facing the other way
-    /// ([`Side::Other`]).
-    pub has_other_side: bool,
+    /// Area of a closed mesh's second candidate outer piece, the one facing the other way
+    /// ([`Side::Other`]), mm²; 0 when there is none.
+    pub other_side_mm2: f64,
     /// Centroids of the outer-cortex faces (the largest smooth piece away from the line).
     pub outer_points: Vec<Point3<f64>>,
     /// Outward unit normals of those faces.
@@ -180,7 +180,9 @@ impl Surface {
             &areas,
             closed,
         );
-        let has_other_side = other.is_some();
+        let other_side_mm2 = other
+            .as_ref()
+            .map_or(0.0, |faces| faces.iter().map(|&t| areas[t]).sum());
         let outer_faces = match side {
             Side::Likely => likely,
             Side::Other => other?,
@@ -219,7 +221,7 @@ impl Surface {
 
         Some(Surface {
             kind,
-            has_other_side,
+            other_side_mm2,
             outer_index: PointIndex::new(&outer_points),
             outer_points,
             outer_normals,
@@ -411,8 +413,9 @@ fn outer_cortex(
     // score is the area for open patches.
     type Piece = (f64, usize, usize, Vector3<f64>);
     let mut candidates: Vec<Piece> = Vec::new();
-    for (ri, &radius) in radii.iter().enumerate() {
-        let (away, comp) = pieces_at(radius);
+    // Per radius, which faces lie away from the line and their components, kept for `grow`.
+    let partitions: Vec<(Vec<bool>, Vec<usize>)> = radii.iter().map(|&r| pieces_at(r)).collect();
+    for (ri, (away, comp)) in partitions.iter().enumerate() {
         // Component ids are triangle indices: areas and normals by id, in id order.
         let mut comp_area: Vec<Option<(f64, Vector3<f64>)>> = vec![None; nt];
         for t in (0..nt).filter(|&t| away[t]) {
@@ -438,20 +441,20 @@ fn outer_cortex(
     }
     // The first best in candidate order, as before: ties keep the smaller radius.
     let best_of = |keep: &dyn Fn(&Piece) -> bool| {
-        candidates.iter().filter(|c| keep(c)).fold(
-            None::<&(f64, usize, usize, Vector3<f64>)>,
-            |b, c| {
+        candidates
+            .iter()
+            .filter(|c| keep(c))
+            .fold(None::<&Piece>, |b, c| {
                 if b.is_none_or(|b| c.0 > b.0) {
                     Some(c)
                 } else {
                     b
                 }
-            },
-        )
+            })
     };
     let grow = |ri: usize, c: usize| -> Vec<usize> {
         let radius = radii[ri];
-        let (away, comp) = pieces_at(radius);
+        let (away, comp) = &partitions[ri];
         let mut member: Vec<bool> = (0..nt).map(|t| away[t] && comp[t] == c).collect();
         if ri > 0 {
             let mut stack: Vec<usize> = (0..nt).filter(|&t| member[t]).collect();
