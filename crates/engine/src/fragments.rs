@@ -7,7 +7,7 @@ use crate::geometry::{fit_sphere, Obb, PointIndex};
 use crate::params::Params;
 use crate::result::{Excluded, Warning};
 use crate::scale_space::ScaleSpace;
-use crate::surface::{Side, Surface};
+use crate::surface::Surface;
 use crate::{Case, EngineError, Fragment, Role};
 use nalgebra::Point3;
 
@@ -183,32 +183,20 @@ pub fn prepare(
     obb_area: f64,
     params: &Params,
 ) -> Result<PreparedFragment, EngineError> {
-    prepare_side(case_index, fragment, role, obb_area, params, Side::Likely)
-        .map(|p| p.expect("the likely side always exists"))
+    prepare_sides(case_index, fragment, role, obb_area, params, f64::INFINITY).map(|(p, _)| p)
 }
 
-/// As [`prepare`], with the outer cortex on the other wall of a closed mesh
-/// ([`Side::Other`]); None when there is none.
-pub fn prepare_other_side(
+/// As [`prepare`], and also the fragment prepared with its outer cortex on the other wall of
+/// a closed mesh ([`Side::Other`](crate::surface::Side::Other)) when that wall has at least `min_other_mm2` of area; both
+/// from one analysis of the mesh.
+pub fn prepare_sides(
     case_index: usize,
     fragment: &Fragment,
     role: Role,
     obb_area: f64,
     params: &Params,
-) -> Option<PreparedFragment> {
-    prepare_side(case_index, fragment, role, obb_area, params, Side::Other)
-        .ok()
-        .flatten()
-}
-
-fn prepare_side(
-    case_index: usize,
-    fragment: &Fragment,
-    role: Role,
-    obb_area: f64,
-    params: &Params,
-    side: Side,
-) -> Result<Option<PreparedFragment>, EngineError> {
+    min_other_mm2: f64,
+) -> Result<(PreparedFragment, Option<PreparedFragment>), EngineError> {
     // Lines too short to hold a matching interval (several short lines per fragment, open
     // pieces of an annotation with gaps) still count for contacts and refinement below; only
     // the matchable ones get a scale space. A fragment needs at least one.
@@ -251,12 +239,30 @@ fn prepare_side(
             ),
         });
     }
-    let Some(surface) = Surface::with_side(&fragment.mesh, &barrier, side) else {
-        return Ok(None);
+    let (likely, other) = Surface::both_sides(&fragment.mesh, &barrier, min_other_mm2);
+    let build = |surface| {
+        with_surface(
+            case_index, fragment, role, obb_area, params, &resampled, surface,
+        )
     };
+    let other = other.map(build);
+    Ok((build(likely), other))
+}
+
+/// The prepared fragment on one of its surfaces: the lines oriented by it, their scale
+/// spaces and the indices the search queries.
+fn with_surface(
+    case_index: usize,
+    fragment: &Fragment,
+    role: Role,
+    obb_area: f64,
+    params: &Params,
+    resampled: &[(Vec<Point3<f64>>, bool)],
+    surface: Surface,
+) -> PreparedFragment {
     let lines: Vec<FractureLine> = resampled
-        .into_iter()
-        .map(|(pts, closed)| orient(pts, closed, &surface, params))
+        .iter()
+        .map(|(pts, closed)| orient(pts.clone(), *closed, &surface, params))
         .collect();
     let spaces = lines.iter().map(|l| ScaleSpace::new(l, params)).collect();
     // Contacts, refinement and frem use the lines resampled WITHOUT smoothing: smoothing
@@ -305,7 +311,7 @@ fn prepare_side(
         ),
         |(lo, hi), p| (lo.inf(p), hi.sup(p)),
     );
-    Ok(Some(PreparedFragment {
+    PreparedFragment {
         case_index,
         id: fragment.id.clone(),
         role,
@@ -320,5 +326,5 @@ fn prepare_side(
         line_points,
         sample_index: PointIndex::new(&sample_points),
         surface,
-    }))
+    }
 }

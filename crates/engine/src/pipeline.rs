@@ -3,7 +3,7 @@
 
 use crate::assembly::{frem, members_of, oriented_contact, pose_difference, Assembly, Members};
 use crate::contacts::{contacts_out, stretches_out, summarise, ContactSummary};
-use crate::fragments::{prepare, prepare_other_side, select, PreparedFragment};
+use crate::fragments::{prepare_sides, select, PreparedFragment};
 use crate::geometry::{fit_sphere, to_rows, Rigid};
 use crate::params::Ranking;
 use crate::refine::{pose_sigma, refine};
@@ -76,8 +76,10 @@ pub(crate) fn run(
         n as u64 + search_units(n, params.search) + refine_units,
     );
 
-    // Stage 1: fracture lines, outer cortex, scale spaces (per fragment, in parallel).
-    let prepared: Vec<Result<PreparedFragment, EngineError>> = selection
+    // Stage 1: fracture lines, outer cortex, scale spaces (per fragment, in parallel). A
+    // closed fragment's other wall is prepared with it for stage 3b; the reference never moves.
+    type Sides = (PreparedFragment, Option<PreparedFragment>);
+    let prepared: Vec<Result<Sides, EngineError>> = selection
         .included
         .par_iter()
         .map(|&ci| {
@@ -85,12 +87,29 @@ pub(crate) fn run(
                 return Err(EngineError::Cancelled);
             }
             let f = &case.fragments[ci];
-            let p = prepare(ci, f, selection.roles[ci], selection.areas[ci], params);
+            let min_other = if ci == selection.reference {
+                f64::INFINITY
+            } else {
+                MIN_OTHER_SIDE_MM2
+            };
+            let p = prepare_sides(
+                ci,
+                f,
+                selection.roles[ci],
+                selection.areas[ci],
+                params,
+                min_other,
+            );
             tracker.step(Stage::ScaleSpace);
             p
         })
         .collect();
-    let mut frags: Vec<PreparedFragment> = prepared.into_iter().collect::<Result<_, _>>()?;
+    let (mut frags, mut other_sides): (Vec<PreparedFragment>, Vec<Option<PreparedFragment>>) =
+        prepared
+            .into_iter()
+            .collect::<Result<Vec<Sides>, _>>()?
+            .into_iter()
+            .unzip();
     let reference = frags
         .iter()
         .position(|f| f.case_index == selection.reference)
@@ -121,18 +140,7 @@ pub(crate) fn run(
         _ => false,
     };
     for f in 0..n {
-        // Known before preparing it again: the other wall's area is that of its faces.
-        if f == reference || frags[f].surface.other_side_mm2 < MIN_OTHER_SIDE_MM2 {
-            continue;
-        }
-        let ci = frags[f].case_index;
-        let Some(other) = prepare_other_side(
-            ci,
-            &case.fragments[ci],
-            selection.roles[ci],
-            selection.areas[ci],
-            params,
-        ) else {
+        let Some(other) = other_sides[f].take() else {
             continue;
         };
         let likely = std::mem::replace(&mut frags[f], other);

@@ -11,6 +11,7 @@ use crate::geometry::{fit_sphere, triangle_normal, PointIndex};
 use crate::Mesh;
 use foldhash::{HashMap, HashMapExt};
 use nalgebra::{Point3, Vector3};
+use std::sync::Arc;
 
 /// Faces whose centroid lies closer than this to the fracture line belong to the fracture
 /// surface (or its rim) and are dropped before looking for the outer cortex, mm.
@@ -70,10 +71,8 @@ pub struct Surface {
     /// Areas of those faces.
     pub outer_areas: Vec<f64>,
     outer_index: PointIndex,
-    /// Centroids and consistently oriented normals of all faces (the paper's sign vector).
-    all_points: Vec<Point3<f64>>,
-    all_normals: Vec<Vector3<f64>>,
-    all_index: PointIndex,
+    /// All faces (the paper's sign vector), shared by both sides of a closed mesh.
+    all: Arc<AllFaces>,
     /// Thinned outer samples with normals and whether they lie away from the fracture line.
     pub samples: Vec<SurfaceSample>,
 }
@@ -109,6 +108,21 @@ impl Surface {
     /// As [`Surface::new`] with the outer cortex taken on `side`; None when the mesh has no
     /// piece facing the other way.
     pub fn with_side(mesh: &Mesh, line_points: &[Point3<f64>], side: Side) -> Option<Surface> {
+        let (likely, other) = Self::both_sides(mesh, line_points, 0.0);
+        match side {
+            Side::Likely => Some(likely),
+            Side::Other => other,
+        }
+    }
+
+    /// Both candidate outer cortices of `mesh` from one analysis of its faces: the likely
+    /// side, and the other wall when the mesh is closed and that wall has at least
+    /// `min_other_mm2` of area (the likely side's `other_side_mm2` tells its area either way).
+    pub fn both_sides(
+        mesh: &Mesh,
+        line_points: &[Point3<f64>],
+        min_other_mm2: f64,
+    ) -> (Surface, Option<Surface>) {
         let nt = mesh.triangles.len();
         let mut normals = Vec::with_capacity(nt);
         let mut areas = Vec::with_capacity(nt);
@@ -183,54 +197,24 @@ impl Surface {
         let other_side_mm2 = other
             .as_ref()
             .map_or(0.0, |faces| faces.iter().map(|&t| areas[t]).sum());
-        let outer_faces = match side {
-            Side::Likely => likely,
-            Side::Other => other?,
-        };
         // The other wall faces its sphere's centre by choice: nothing of it is dropped.
-        let outer_faces = if closed && side == Side::Likely {
-            without_inward_faces(outer_faces, &centroids, &normals, &areas)
+        let likely = if closed {
+            without_inward_faces(likely, &centroids, &normals, &areas)
         } else {
-            outer_faces
+            likely
         };
-
-        let outer_points: Vec<_> = outer_faces.iter().map(|&t| centroids[t]).collect();
-        let outer_normals: Vec<_> = outer_faces.iter().map(|&t| normals[t]).collect();
-        let outer_areas: Vec<_> = outer_faces.iter().map(|&t| areas[t]).collect();
-
-        // Thin the outer samples to one per SAMPLE_CELL mm, greedily in face order, so the
-        // interpenetration test costs the same whatever the mesh resolution. Only distances
-        // decide (the hash grid just finds neighbours), so the choice does not depend on the
-        // fragment's pose.
-        let mut thinning = SampleGrid::new(&outer_points);
-        let mut samples: Vec<SurfaceSample> = Vec::new();
-        for (k, p) in outer_points.iter().enumerate() {
-            if thinning.crowded(p, |i| (samples[i].point - p).norm() < SAMPLE_CELL) {
-                continue;
-            }
-            thinning.insert(p, samples.len());
-            let interior = line_index
-                .nearest_within(p, INTERIOR_MARGIN)
-                .is_none_or(|(_, d)| d > INTERIOR_MARGIN);
-            samples.push(SurfaceSample {
-                point: *p,
-                normal: outer_normals[k],
-                interior,
-            });
-        }
-
-        Some(Surface {
+        let all = Arc::new(AllFaces {
+            index: all_index,
+            points: centroids,
+            normals,
+        });
+        let side = |faces: Vec<usize>| Surface {
             kind,
             other_side_mm2,
-            outer_index: PointIndex::new(&outer_points),
-            outer_points,
-            outer_normals,
-            outer_areas,
-            all_index,
-            all_points: centroids,
-            all_normals: normals,
-            samples,
-        })
+            ..outer_surface(&faces, &all, &areas, &line_index)
+        };
+        let other = other.filter(|_| other_side_mm2 >= min_other_mm2).map(&side);
+        (side(likely), other)
     }
 
     /// Outward normal of the outer cortex near `p` (area-weighted over a few mm).
@@ -265,15 +249,67 @@ impl Surface {
 
     /// The paper's sign vector: the oriented normal of the nearest mesh face.
     pub fn nearest_face_normal(&self, p: &Point3<f64>) -> Vector3<f64> {
-        match self.all_index.nearest(p) {
-            Some((k, _)) => self.all_normals[k],
+        match self.all.index.nearest(p) {
+            Some((k, _)) => self.all.normals[k],
             None => Vector3::zeros(),
         }
     }
 
     /// Number of mesh faces analysed (for diagnostics).
     pub fn face_count(&self) -> usize {
-        self.all_points.len()
+        self.all.points.len()
+    }
+}
+
+/// Centroids, consistently oriented normals and an index of all of a mesh's faces (the
+/// paper's sign vector), shared by both sides of a closed mesh.
+struct AllFaces {
+    index: PointIndex,
+    points: Vec<Point3<f64>>,
+    normals: Vec<Vector3<f64>>,
+}
+
+/// The outer-cortex part of a [`Surface`] made of `faces`; `kind` and `other_side_mm2` are
+/// placeholders for the caller to set.
+fn outer_surface(
+    faces: &[usize],
+    all: &Arc<AllFaces>,
+    areas: &[f64],
+    line_index: &PointIndex,
+) -> Surface {
+    let outer_points: Vec<_> = faces.iter().map(|&t| all.points[t]).collect();
+    let outer_normals: Vec<_> = faces.iter().map(|&t| all.normals[t]).collect();
+    let outer_areas: Vec<_> = faces.iter().map(|&t| areas[t]).collect();
+
+    // Thin the outer samples to one per SAMPLE_CELL mm, greedily in face order, so the
+    // interpenetration test costs the same whatever the mesh resolution. Only distances
+    // decide (the hash grid just finds neighbours), so the choice does not depend on the
+    // fragment's pose.
+    let mut thinning = SampleGrid::new(&outer_points);
+    let mut samples: Vec<SurfaceSample> = Vec::new();
+    for (k, p) in outer_points.iter().enumerate() {
+        if thinning.crowded(p, |i| (samples[i].point - p).norm() < SAMPLE_CELL) {
+            continue;
+        }
+        thinning.insert(p, samples.len());
+        let interior = line_index
+            .nearest_within(p, INTERIOR_MARGIN)
+            .is_none_or(|(_, d)| d > INTERIOR_MARGIN);
+        samples.push(SurfaceSample {
+            point: *p,
+            normal: outer_normals[k],
+            interior,
+        });
+    }
+    Surface {
+        kind: MeshKind::Open,
+        other_side_mm2: 0.0,
+        outer_index: PointIndex::new(&outer_points),
+        outer_points,
+        outer_normals,
+        outer_areas,
+        all: Arc::clone(all),
+        samples,
     }
 }
 
