@@ -8,7 +8,7 @@
 //! cost with the reading of the case directory); each benchmark's id carries the
 //! triangle count, so time per 100 000 triangles is the median times 100 000 / triangles.
 
-use boneset_engine::fragments::{prepare, select};
+use boneset_engine::fragments::{prepare_sides, select, MIN_OTHER_SIDE_MM2};
 use boneset_engine::{Case, Mesh, Params};
 use boneset_io::{encode_mesh, read_mesh, Limits, MeshFormat};
 use boneset_synth::meshops::subdivide_long_edges;
@@ -62,16 +62,28 @@ fn densified(case: &Case, max_edge: f64) -> Case {
 }
 
 /// Everything a reconstruction does before its search: area filter and roles, then every
-/// fragment prepared, in parallel as the pipeline does.
+/// fragment prepared, in parallel as the pipeline does (with the other wall of a closed
+/// non-reference fragment where it is large enough).
 fn prepare_all(case: &Case, params: &Params) -> usize {
     let sel = select(case, params).unwrap();
     sel.included
         .par_iter()
         .map(|&i| {
-            prepare(i, &case.fragments[i], sel.roles[i], sel.areas[i], params)
-                .unwrap()
-                .line_points
-                .len()
+            let min_other = if i == sel.reference {
+                f64::INFINITY
+            } else {
+                MIN_OTHER_SIDE_MM2
+            };
+            let (likely, other) = prepare_sides(
+                i,
+                &case.fragments[i],
+                sel.roles[i],
+                sel.areas[i],
+                params,
+                min_other,
+            )
+            .unwrap();
+            likely.line_points.len() + other.map_or(0, |o| o.line_points.len())
         })
         .sum()
 }

@@ -175,6 +175,10 @@ pub fn select(case: &Case, params: &Params) -> Result<Selection, EngineError> {
     })
 }
 
+/// A closed fragment's other wall is tried as its outer cortex (the pipeline's stage 3b) only
+/// when at least this much of it lies away from the line, mm² (a sliver's side says nothing).
+pub const MIN_OTHER_SIDE_MM2: f64 = 40.0;
+
 /// Resample and orient the fragment's lines, analyse its surface, build its scale spaces.
 pub fn prepare(
     case_index: usize,

@@ -3,7 +3,7 @@
 
 use crate::assembly::{frem, members_of, oriented_contact, pose_difference, Assembly, Members};
 use crate::contacts::{contacts_out, stretches_out, summarise, ContactSummary};
-use crate::fragments::{prepare_sides, select, PreparedFragment};
+use crate::fragments::{prepare_sides, select, PreparedFragment, MIN_OTHER_SIDE_MM2};
 use crate::geometry::{fit_sphere, to_rows, Rigid};
 use crate::params::Ranking;
 use crate::refine::{pose_sigma, refine};
@@ -44,9 +44,6 @@ const UNPINNED_MM: f64 = 1000.0;
 /// RMS contact residual (mm) that annotation noise and 1 mm spacing alone produce; only the
 /// excess widens the bound.
 const UNCERTAINTY_RMS_NOISE: f64 = 1.0;
-/// A closed fragment's other wall is tried as its outer cortex only when at least this much
-/// of it lies away from the line, mm² (a sliver's side says nothing).
-const MIN_OTHER_SIDE_MM2: f64 = 40.0;
 /// The other side is screened with this beam (complete assemblies kept and refined); only
 /// when the screen beats the best solution is the stage run with the full beam.
 const OTHER_SIDE_SCREEN_BEAM: usize = 3;
