@@ -113,7 +113,8 @@ pub(crate) fn run(
         .expect("reference is included");
 
     // Stage 2: the merge-order search.
-    let found = search(&frags, params, &tracker, cancel)?;
+    let mut found = search(&frags, params, &tracker, cancel)?;
+    let mut reductions = found.reductions;
     let after_search = tracker.done();
 
     // Stage 3: refine the best complete assemblies over all contacts and rank them.
@@ -136,10 +137,16 @@ pub(crate) fn run(
         (Some(_), None) => true,
         _ => false,
     };
-    for f in 0..n {
-        let Some(other) = other_sides[f].take() else {
-            continue;
-        };
+    // A swap found on assemblies built with another fragment's wrong side can fail to beat
+    // (two fragments of a comminuted case turned over): after every accepted swap the search
+    // runs again with the new side, and the fragments not swapped yet are screened anew.
+    let mut pending: Vec<usize> = (0..n).filter(|&f| other_sides[f].is_some()).collect();
+    let mut next = 0;
+    while next < pending.len() {
+        let f = pending[next];
+        let other = other_sides[f]
+            .take()
+            .expect("pending fragments have another side");
         let likely = std::mem::replace(&mut frags[f], other);
         // A narrow screen first (most fragments keep their side), then the full stage.
         let screen = Params {
@@ -159,11 +166,29 @@ pub(crate) fn run(
         } else {
             Vec::new()
         };
-        if beats(&alt_ranked, &ranked) {
-            ranked = alt_ranked;
-        } else {
-            frags[f] = likely;
+        if !beats(&alt_ranked, &ranked) {
+            other_sides[f] = Some(std::mem::replace(&mut frags[f], likely));
+            next += 1;
+            continue;
         }
+        ranked = alt_ranked;
+        pending.remove(next);
+        if pending.is_empty() {
+            break;
+        }
+        let again = search(&frags, params, &quiet, cancel)?;
+        reductions += again.reductions;
+        let finals: Vec<Assembly> = again
+            .complete
+            .into_iter()
+            .take(final_candidates(params))
+            .collect();
+        let re_ranked = rank_finals(&frags, finals, full, reference, params, &quiet, cancel)?;
+        if beats(&re_ranked, &ranked) {
+            ranked = re_ranked;
+        }
+        found.partial = again.partial;
+        next = 0;
     }
     let distinct = distinct_solutions(&frags, ranked, full, reference);
     if distinct.is_empty() {
@@ -222,7 +247,7 @@ pub(crate) fn run(
         solutions,
         stats: Stats {
             elapsed_ms: started.elapsed().as_millis() as u64,
-            pairwise_reductions: found.reductions,
+            pairwise_reductions: reductions,
             merges: found.merges,
             fragments: n,
             search: match params.search {

@@ -568,7 +568,9 @@ fn bulge(
 /// cortex one piece. The inner cortex faces the piece's sphere centre, the outer cortex away
 /// from it: when more than [`INWARD_MERGED_FRACTION`] of the area faces inwards, those faces
 /// are dropped (a genuinely concave stretch of outer cortex, such as the bicipital groove, is
-/// far less).
+/// far less). A piece that faces inwards almost all over is one wall of a concave fragment
+/// (a split lesser tuberosity beside the groove), not two walls merged: it is kept whole,
+/// where trimming left 1 % of it.
 fn without_inward_faces(
     faces: Vec<usize>,
     centroids: &[Point3<f64>],
@@ -587,7 +589,9 @@ fn without_inward_faces(
         .filter(|&&t| inward(t))
         .map(|&t| areas[t])
         .sum();
-    if facing_in <= INWARD_MERGED_FRACTION * total || facing_in >= total {
+    if facing_in <= INWARD_MERGED_FRACTION * total
+        || facing_in >= (1.0 - INWARD_MERGED_FRACTION) * total
+    {
         return faces;
     }
     faces.into_iter().filter(|&t| !inward(t)).collect()

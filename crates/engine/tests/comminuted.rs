@@ -3,6 +3,11 @@
 //! than the outer one. The engine of 01d4706 took the inner wall for the outer cortex there
 //! and placed the piece turned over (lt2 at 179 degrees, no warning) in both cases below; the
 //! other-side stage of the pipeline must place every fragment within 5 mm and 10 degrees.
+//!
+//! Two more from `boneset eval --counts 7,8` (U35) that the engine of f4f5b37 still turned
+//! over: seed 52 (7 fragments), where the trim meant for merged walls left lt2's concave
+//! outer cortex 2 mm² of 161; seed 68 (8 fragments), where gt and lt2 both had the wrong wall
+//! and each swap was tried on assemblies built with the other's wrong side.
 
 mod common;
 
@@ -16,17 +21,17 @@ fn a_small_concave_shell_piece_is_not_turned_over() {
         }
         return;
     };
-    // (mesh: 0 O35, 1 U35; seed), 7 fragments each.
-    for (m, seed) in [(0usize, 2u64), (1, 5)] {
+    // (mesh: 0 O35, 1 U35; seed; fragments).
+    for (m, seed, fragments) in [(0usize, 2u64, 7usize), (1, 5, 7), (1, 52, 7), (1, 68, 8)] {
         let c = generate(&SynthSpec {
             source: Source::Mesh(meshes[m].clone()),
-            fragments: 7,
+            fragments,
             kind: MeshKind::Shell,
             seed,
             ..Default::default()
         })
         .expect("the case generates");
-        let label = format!("7 fragments, mesh {m}, seed {seed}");
+        let label = format!("{fragments} fragments, mesh {m}, seed {seed}");
         let (res, score, _) = common::reconstruct_scored(&c, &label);
         assert!(
             score.unplaced.is_empty(),

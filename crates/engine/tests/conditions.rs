@@ -3,7 +3,8 @@
 //! fragment moved by a random rigid transform:
 //! - clean (0.3 mm line noise), noisy (0.5 mm line, 0.15 mm mesh noise, 0.5 mm bone loss),
 //!   one fragment lost, a quarter of the loop not annotated on half of the fragments, 1 mm bone
-//!   loss on each side, sparse clicks every 2.5-5 mm with 0.5 mm jitter;
+//!   loss on each side, sparse clicks every 2.5-5 mm with 0.5 mm jitter, comminuted fractures
+//!   of 6-8 fragments;
 //! - at least 90 % within 5 mm and 10 degrees for every condition;
 //! - on complete cases with at most 0.5 mm line noise, at most 5 % of correct results carry
 //!   `ambiguous_solution` or `low_margin`;
@@ -29,6 +30,7 @@ enum Condition {
     AnnotationGaps,
     BoneLoss,
     SparseClicks,
+    Comminuted,
 }
 
 /// A quarter of each loop left unannotated on half of the fragments (the lines become open).
@@ -95,6 +97,7 @@ fn suite(cond: Condition, count: usize) -> Vec<(String, SynthCase)> {
         let k = out.len();
         let fragments = match cond {
             Condition::Lost => [3, 4, 5][k % 3],
+            Condition::Comminuted => [6, 7, 8][k % 3],
             _ => [2, 3, 4, 5][k % 4],
         };
         let source = match k % (meshes.len() + 1) {
@@ -226,6 +229,7 @@ fn imperfect_cases_are_reconstructed_and_their_warnings_are_calibrated() {
         Condition::AnnotationGaps,
         Condition::BoneLoss,
         Condition::SparseClicks,
+        Condition::Comminuted,
     ] {
         let t = evaluate(cond, &mut all);
         if (t.correct as f64) < 0.9 * t.cases as f64 {
@@ -246,7 +250,10 @@ fn imperfect_cases_are_reconstructed_and_their_warnings_are_calibrated() {
             _ => {
                 complete_cases += t.cases;
                 complete_incomplete_fired += t.incomplete_fired;
-                if matches!(cond, Condition::Clean | Condition::Noisy) {
+                if matches!(
+                    cond,
+                    Condition::Clean | Condition::Noisy | Condition::Comminuted
+                ) {
                     complete_low_noise_correct += t.correct;
                     complete_low_noise_alarms += t.ambiguity_false_alarms;
                 }
