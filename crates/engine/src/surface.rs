@@ -108,7 +108,12 @@ impl Surface {
     /// As [`Surface::new`] with the outer cortex taken on `side`; None when the mesh has no
     /// piece facing the other way.
     pub fn with_side(mesh: &Mesh, line_points: &[Point3<f64>], side: Side) -> Option<Surface> {
-        let (likely, other) = Self::both_sides(mesh, line_points, 0.0);
+        // The other wall is only built when asked for.
+        let min_other = match side {
+            Side::Likely => f64::INFINITY,
+            Side::Other => 0.0,
+        };
+        let (likely, other) = Self::both_sides(mesh, line_points, min_other);
         match side {
             Side::Likely => Some(likely),
             Side::Other => other,
