@@ -399,6 +399,14 @@ async fn bad_job_requests_are_problems() {
     let p = problem(post("{\"case_id\": ", "application/json").await, 400).await;
     assert_eq!(p["type"], "urn:boneset:problem:malformed-request");
     problem(post("{}", "text/plain").await, 415).await;
+    // A body must be an object: serde's structs would also take an array of their fields.
+    for body in ["[]", "[\"case_nope\"]", "3"] {
+        let p = problem(post(body, "application/json").await, 422).await;
+        assert!(
+            p["detail"].as_str().unwrap().contains("JSON object"),
+            "{body}: {p}"
+        );
+    }
     let p = problem(
         create_job(&c, &s, None, &json!({"case_id": case, "colour": 1}), None).await,
         422,

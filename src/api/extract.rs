@@ -14,11 +14,31 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
     type Rejection = Problem;
 
     async fn from_request(req: Request, state: &S) -> Result<Self, Problem> {
-        match axum::Json::<T>::from_request(req, state).await {
-            Ok(axum::Json(v)) => Ok(ApiJson(v)),
-            Err(rej) => Err(json_problem(rej)),
+        // Every request body of the API is a JSON object; serde's derived structs would also
+        // take an array of their fields in order (`[]` made an adjustment with no changes).
+        let value = match axum::Json::<serde_json::Value>::from_request(req, state).await {
+            Ok(axum::Json(v)) => v,
+            Err(rej) => return Err(json_problem(rej)),
+        };
+        if !value.is_object() {
+            return Err(not_acceptable(
+                "the request body must be a JSON object".into(),
+            ));
         }
+        serde_json::from_value(value)
+            .map(ApiJson)
+            .map_err(|e| not_acceptable(e.to_string()))
     }
+}
+
+/// `422`: the body is JSON but not what the operation takes.
+fn not_acceptable(detail: String) -> Problem {
+    Problem::new(
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "validation-failed",
+        "A value in the request is not acceptable",
+        detail,
+    )
 }
 
 fn json_problem(rej: JsonRejection) -> Problem {
@@ -34,15 +54,10 @@ fn json_problem(rej: JsonRejection) -> Problem {
         StatusCode::PAYLOAD_TOO_LARGE => {
             Problem::new(status, "payload-too-large", "Request body too large", text)
         }
-        StatusCode::UNPROCESSABLE_ENTITY => Problem::new(
-            status,
-            "validation-failed",
-            "A value in the request is not acceptable",
-            text.replace(
-                "Failed to deserialize the JSON body into the target type: ",
-                "",
-            ),
-        ),
+        StatusCode::UNPROCESSABLE_ENTITY => not_acceptable(text.replace(
+            "Failed to deserialize the JSON body into the target type: ",
+            "",
+        )),
         _ => Problem::bad_request(text),
     }
 }
