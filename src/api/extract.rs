@@ -41,6 +41,8 @@ fn not_acceptable(detail: String) -> Problem {
     )
 }
 
+/// The body is read as a `serde_json::Value` first, so only its media type, its size and its
+/// syntax can fail here; what does not fit the operation is [`not_acceptable`].
 fn json_problem(rej: JsonRejection) -> Problem {
     let status = rej.status();
     let text = rej.body_text();
@@ -54,10 +56,6 @@ fn json_problem(rej: JsonRejection) -> Problem {
         StatusCode::PAYLOAD_TOO_LARGE => {
             Problem::new(status, "payload-too-large", "Request body too large", text)
         }
-        StatusCode::UNPROCESSABLE_ENTITY => not_acceptable(text.replace(
-            "Failed to deserialize the JSON body into the target type: ",
-            "",
-        )),
         _ => Problem::bad_request(text),
     }
 }

@@ -191,8 +191,8 @@ pub fn prepare(
 }
 
 /// As [`prepare`], and also the fragment prepared with its outer cortex on the other wall of
-/// a closed mesh ([`Side::Other`](crate::surface::Side::Other)) when that wall has at least `min_other_mm2` of area; both
-/// from one analysis of the mesh.
+/// a closed mesh when that wall has at least `min_other_mm2` of area; both from one analysis
+/// of the mesh ([`Surface::both_sides`]).
 pub fn prepare_sides(
     case_index: usize,
     fragment: &Fragment,

@@ -62,7 +62,7 @@ pub struct Surface {
     /// The kind of mesh.
     pub kind: MeshKind,
     /// Area of a closed mesh's second candidate outer piece, the one facing the other way
-    /// ([`Side::Other`]), mm²; 0 when there is none.
+    /// (see [`Surface::both_sides`]), mm²; 0 when there is none.
     pub other_side_mm2: f64,
     /// Centroids of the outer-cortex faces (the largest smooth piece away from the line).
     pub outer_points: Vec<Point3<f64>>,
@@ -88,41 +88,19 @@ pub struct SurfaceSample {
     pub interior: bool,
 }
 
-/// Which side of a closed mesh to take for its outer cortex.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Side {
-    /// The piece that looks most like the outside of a dome (see `bulge`).
-    Likely,
-    /// The best piece facing the other way: a shell's other wall. On a small fragment from a
-    /// concave stretch of bone (beside the bicipital groove) the inner cortex is the one that
-    /// bulges, and only the neighbours can tell (the pipeline tries both).
-    Other,
-}
-
 impl Surface {
     /// Analyse `mesh` given the (resampled, any direction) fracture line points.
     pub fn new(mesh: &Mesh, line_points: &[Point3<f64>]) -> Surface {
-        Self::with_side(mesh, line_points, Side::Likely).expect("the likely side always exists")
-    }
-
-    /// As [`Surface::new`] with the outer cortex taken on `side`; None when the mesh has no
-    /// piece facing the other way.
-    pub fn with_side(mesh: &Mesh, line_points: &[Point3<f64>], side: Side) -> Option<Surface> {
-        // The other wall is only built when asked for.
-        let min_other = match side {
-            Side::Likely => f64::INFINITY,
-            Side::Other => 0.0,
-        };
-        let (likely, other) = Self::both_sides(mesh, line_points, min_other);
-        match side {
-            Side::Likely => Some(likely),
-            Side::Other => other,
-        }
+        Self::both_sides(mesh, line_points, f64::INFINITY).0
     }
 
     /// Both candidate outer cortices of `mesh` from one analysis of its faces: the likely
-    /// side, and the other wall when the mesh is closed and that wall has at least
-    /// `min_other_mm2` of area (the likely side's `other_side_mm2` tells its area either way).
+    /// side (the piece that looks most like the outside of a dome, see `bulge`), and, when
+    /// the mesh is closed and that wall has at least `min_other_mm2` of area, the best piece
+    /// facing the other way. On a small fragment from a concave stretch of bone (beside the
+    /// bicipital groove) the inner cortex is the one that bulges, and only the neighbours can
+    /// tell (the pipeline tries both). The likely side's `other_side_mm2` gives the other
+    /// wall's area either way.
     pub fn both_sides(
         mesh: &Mesh,
         line_points: &[Point3<f64>],
@@ -213,10 +191,8 @@ impl Surface {
             points: centroids,
             normals,
         });
-        let side = |faces: Vec<usize>| Surface {
-            kind,
-            other_side_mm2,
-            ..outer_surface(&faces, &all, &areas, &line_index)
+        let side = |faces: Vec<usize>| {
+            outer_surface(&faces, kind, other_side_mm2, &all, &areas, &line_index)
         };
         let other = other.filter(|_| other_side_mm2 >= min_other_mm2).map(&side);
         (side(likely), other)
@@ -274,10 +250,11 @@ struct AllFaces {
     normals: Vec<Vector3<f64>>,
 }
 
-/// The outer-cortex part of a [`Surface`] made of `faces`; `kind` and `other_side_mm2` are
-/// placeholders for the caller to set.
+/// The [`Surface`] whose outer cortex is made of `faces`.
 fn outer_surface(
     faces: &[usize],
+    kind: MeshKind,
+    other_side_mm2: f64,
     all: &Arc<AllFaces>,
     areas: &[f64],
     line_index: &PointIndex,
@@ -307,8 +284,8 @@ fn outer_surface(
         });
     }
     Surface {
-        kind: MeshKind::Open,
-        other_side_mm2: 0.0,
+        kind,
+        other_side_mm2,
         outer_index: PointIndex::new(&outer_points),
         outer_points,
         outer_normals,
