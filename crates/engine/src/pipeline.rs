@@ -119,12 +119,22 @@ pub(crate) fn run(
 
     // Stage 3: refine the best complete assemblies over all contacts and rank them.
     let full: Members = (1 << n) - 1;
-    let finals: Vec<Assembly> = found
-        .complete
-        .into_iter()
-        .take(final_candidates(params))
-        .collect();
-    let mut ranked = rank_finals(&frags, finals, full, reference, params, &tracker, cancel)?;
+    let best_k = final_candidates(params);
+    let rank = |frags: &[PreparedFragment],
+                complete: Vec<Assembly>,
+                k: usize,
+                params: &Params,
+                tracker: &Tracker| {
+        let finals = complete.into_iter().take(k).collect();
+        rank_finals(frags, finals, full, reference, params, tracker, cancel)
+    };
+    let mut ranked = rank(
+        &frags,
+        std::mem::take(&mut found.complete),
+        best_k,
+        params,
+        &tracker,
+    )?;
     tracker.finish_to(after_search + refine_units, Stage::Refine);
 
     // Stage 3b (beyond the paper): a closed fragment whose other wall could be its outer
@@ -137,6 +147,11 @@ pub(crate) fn run(
         (Some(_), None) => true,
         _ => false,
     };
+    // A narrow screen first (most fragments keep their side), then the full stage.
+    let screen = Params {
+        subset_beam: OTHER_SIDE_SCREEN_BEAM,
+        ..params.clone()
+    };
     // A swap found on assemblies built with another fragment's wrong side can fail to beat
     // (two fragments of a comminuted case turned over): after every accepted swap the search
     // runs again with the new side, and the fragments not swapped yet are screened anew.
@@ -148,21 +163,13 @@ pub(crate) fn run(
             .take()
             .expect("pending fragments have another side");
         let likely = std::mem::replace(&mut frags[f], other);
-        // A narrow screen first (most fragments keep their side), then the full stage.
-        let screen = Params {
-            subset_beam: OTHER_SIDE_SCREEN_BEAM,
-            ..params.clone()
-        };
-        let complete = complete_with(&frags, &screen, &found.partial, f, cancel)?;
-        let finals: Vec<Assembly> = complete.into_iter().take(OTHER_SIDE_SCREEN_BEAM).collect();
-        let screened = rank_finals(&frags, finals, full, reference, &screen, &quiet, cancel)?;
+        let (complete, count) = complete_with(&frags, &screen, &found.partial, f, cancel)?;
+        reductions += count;
+        let screened = rank(&frags, complete, OTHER_SIDE_SCREEN_BEAM, &screen, &quiet)?;
         let alt_ranked = if beats(&screened, &ranked) {
-            let complete = complete_with(&frags, params, &found.partial, f, cancel)?;
-            let finals: Vec<Assembly> = complete
-                .into_iter()
-                .take(final_candidates(params))
-                .collect();
-            rank_finals(&frags, finals, full, reference, params, &quiet, cancel)?
+            let (complete, count) = complete_with(&frags, params, &found.partial, f, cancel)?;
+            reductions += count;
+            rank(&frags, complete, best_k, params, &quiet)?
         } else {
             Vec::new()
         };
@@ -178,12 +185,7 @@ pub(crate) fn run(
         }
         let again = search(&frags, params, &quiet, cancel)?;
         reductions += again.reductions;
-        let finals: Vec<Assembly> = again
-            .complete
-            .into_iter()
-            .take(final_candidates(params))
-            .collect();
-        let re_ranked = rank_finals(&frags, finals, full, reference, params, &quiet, cancel)?;
+        let re_ranked = rank(&frags, again.complete, best_k, params, &quiet)?;
         if beats(&re_ranked, &ranked) {
             ranked = re_ranked;
         }

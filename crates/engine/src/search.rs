@@ -259,18 +259,19 @@ fn search_subsets(
 
 /// Complete assemblies that add fragment `f`, as prepared in `frags` (its other side), to the
 /// best assemblies of all the others that the subset search kept in `partial`: the last level
-/// of the search again, for that one split. Empty when `partial` lacks them.
+/// of the search again, for that one split, best first, with the pairwise reductions it
+/// evaluated. Empty when `partial` lacks them.
 pub fn complete_with(
     frags: &[PreparedFragment],
     params: &Params,
     partial: &HashMap<Members, Vec<Assembly>>,
     f: usize,
     cancel: &CancelToken,
-) -> Result<Vec<Assembly>, EngineError> {
+) -> Result<(Vec<Assembly>, u64), EngineError> {
     let full: Members = (1 << frags.len()) - 1;
     let rest = full & !(1 << f);
     let Some(others) = partial.get(&rest) else {
-        return Ok(Vec::new());
+        return Ok((Vec::new(), 0));
     };
     let mut best: HashMap<Members, Vec<Assembly>> = HashMap::new();
     best.insert(rest, others.clone());
@@ -281,8 +282,8 @@ pub fn complete_with(
         (1 << f, rest)
     };
     let quiet = Tracker::new(&crate::progress::NoProgress, 0);
-    let counter = AtomicU64::new(0);
-    build_subset(
+    let (reductions, merges) = (AtomicU64::new(0), AtomicU64::new(0));
+    let complete = build_subset(
         frags,
         params,
         &best,
@@ -290,10 +291,11 @@ pub fn complete_with(
         true,
         &quiet,
         cancel,
-        &counter,
-        &counter,
+        &reductions,
+        &merges,
         Some(split),
-    )
+    )?;
+    Ok((complete, reductions.into_inner()))
 }
 
 #[allow(clippy::too_many_arguments)]
