@@ -25,6 +25,9 @@ pub const DEFAULT_PAGE_SIZE: u32 = 20;
 pub const MAX_PAGE_SIZE: u32 = 100;
 /// `label` filters per request, at most (as many as an item can carry).
 const MAX_LABEL_FILTERS: usize = labels::MAX_LABELS;
+/// At most one `status` filter per job status (openapi.yaml's `maxItems`); schemathesis found
+/// 16 repeated values answered 200.
+const MAX_STATUS_FILTERS: usize = 5;
 /// Bytes of checksum at the end of a page token.
 const CHECK_BYTES: usize = 8;
 
@@ -120,6 +123,12 @@ fn parse_request(pairs: Vec<(String, String)>, kind: Kind) -> Result<Request, Pr
             return Err(Problem::invalid(
                 &k,
                 format!("`{k}` is given twice; give it once"),
+            ));
+        }
+        if k == "status" && seen.iter().filter(|s| *s == "status").count() == MAX_STATUS_FILTERS {
+            return Err(Problem::invalid(
+                "status",
+                format!("at most {MAX_STATUS_FILTERS} `status` values are allowed, one per status"),
             ));
         }
         seen.push(k.clone());
@@ -447,6 +456,7 @@ mod tests {
             (vec![("page_size", "ten")], "page_size"),
             (vec![("page_size", "5"), ("page_size", "6")], "page_size"),
             (vec![("status", "done")], "status"),
+            (vec![("status", "queued"); 6], "status"),
             (vec![("label", "nocolon")], "label"),
             (vec![("created_after", "yesterday")], "created_after"),
             (vec![("colour", "red")], "colour"),
@@ -458,6 +468,8 @@ mod tests {
                 "{q:?}"
             );
         }
+        let five = ["queued", "running", "succeeded", "failed", "canceled"].map(|v| ("status", v));
+        assert_eq!(req(&five, Kind::Jobs).unwrap().statuses.len(), 5);
         let p = req(&[("status", "queued")], Kind::Cases).unwrap_err();
         assert!(
             p.detail.contains("unknown query parameter `status`"),
