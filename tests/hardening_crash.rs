@@ -25,7 +25,11 @@ fn part(boundary: &str, name: &str, bytes: &[u8]) -> Vec<u8> {
 
 #[tokio::test]
 async fn kill_9_during_uploads_loses_no_accepted_case_and_leaves_nothing_behind() {
-    let mut s = Server::start(&["--concurrent-jobs", "0"], &[]);
+    // Slots for every upload below: with the default 4, the stalled upload was sometimes
+    // answered 503 before it started (CI, sixth session), and a refused burst upload is not
+    // one the kill interrupted.
+    const ARGS: [&str; 4] = ["--concurrent-jobs", "0", "--max-concurrent-uploads", "32"];
+    let mut s = Server::start(&ARGS, &[]);
     let c = client();
     let mut accepted = vec![
         upload_ok(&c, &s, None, &tiny_case()).await,
@@ -101,7 +105,7 @@ async fn kill_9_during_uploads_loses_no_accepted_case_and_leaves_nothing_behind(
     std::fs::write(&orphan_path, &orphan).unwrap();
     std::fs::write(s.data.join("tmp").join("blob_partial"), &orphan[..100]).unwrap();
     let blobs_at_kill = s.blob_count();
-    s.spawn(&["--concurrent-jobs", "0"], &[]);
+    s.spawn(&ARGS, &[]);
     let report = inspect(&s.data).await;
     println!(
         "kill -9 during uploads: {} accepted, {interrupted} interrupted (+1 stalled), {} cases stored, {blobs_at_kill} blobs at the kill, {} after the restart, {} tmp files",
