@@ -25,8 +25,7 @@ pub const DEFAULT_PAGE_SIZE: u32 = 20;
 pub const MAX_PAGE_SIZE: u32 = 100;
 /// `label` filters per request, at most (as many as an item can carry).
 const MAX_LABEL_FILTERS: usize = labels::MAX_LABELS;
-/// At most one `status` filter per job status (openapi.yaml's `maxItems`); schemathesis found
-/// 16 repeated values answered 200.
+/// `status` filters per request, at most: one per job status (openapi.yaml's `maxItems`).
 const MAX_STATUS_FILTERS: usize = 5;
 /// Bytes of checksum at the end of a page token.
 const CHECK_BYTES: usize = 8;
@@ -125,12 +124,6 @@ fn parse_request(pairs: Vec<(String, String)>, kind: Kind) -> Result<Request, Pr
                 format!("`{k}` is given twice; give it once"),
             ));
         }
-        if k == "status" && seen.iter().filter(|s| *s == "status").count() == MAX_STATUS_FILTERS {
-            return Err(Problem::invalid(
-                "status",
-                format!("at most {MAX_STATUS_FILTERS} `status` values are allowed, one per status"),
-            ));
-        }
         seen.push(k.clone());
         match k.as_str() {
             "page_size" => {
@@ -158,6 +151,13 @@ fn parse_request(pairs: Vec<(String, String)>, kind: Kind) -> Result<Request, Pr
             "created_after" => r.created_after = Some(parse_time("created_after", &v)?),
             "created_before" => r.created_before = Some(parse_time("created_before", &v)?),
             "status" => {
+                // Counted as given: repeated values are merged below, but still count.
+                if seen.iter().filter(|s| *s == "status").count() > MAX_STATUS_FILTERS {
+                    return Err(Problem::invalid(
+                        "status",
+                        format!("at most {MAX_STATUS_FILTERS} `status` values are allowed, one per status"),
+                    ));
+                }
                 let st = JobStatus::parse(&v).ok_or_else(|| {
                     Problem::invalid(
                         "status",

@@ -114,7 +114,8 @@ pub(crate) fn run(
 
     // Stage 2: the merge-order search.
     let mut found = search(&frags, params, &tracker, cancel)?;
-    let mut reductions = found.reductions;
+    // Every search below (screens, full stages, re-searches) adds its work to the stats.
+    let (mut reductions, mut merges) = (found.reductions, found.merges);
     let after_search = tracker.done();
 
     // Stage 3: refine the best complete assemblies over all contacts and rank them.
@@ -163,13 +164,21 @@ pub(crate) fn run(
             .take()
             .expect("pending fragments have another side");
         let likely = std::mem::replace(&mut frags[f], other);
-        let (complete, count) = complete_with(&frags, &screen, &found.partial, f, cancel)?;
-        reductions += count;
-        let screened = rank(&frags, complete, OTHER_SIDE_SCREEN_BEAM, &screen, &quiet)?;
+        let screen_out = complete_with(&frags, &screen, &found.partial, f, cancel)?;
+        reductions += screen_out.reductions;
+        merges += screen_out.merges;
+        let screened = rank(
+            &frags,
+            screen_out.complete,
+            OTHER_SIDE_SCREEN_BEAM,
+            &screen,
+            &quiet,
+        )?;
         let alt_ranked = if beats(&screened, &ranked) {
-            let (complete, count) = complete_with(&frags, params, &found.partial, f, cancel)?;
-            reductions += count;
-            rank(&frags, complete, best_k, params, &quiet)?
+            let full_out = complete_with(&frags, params, &found.partial, f, cancel)?;
+            reductions += full_out.reductions;
+            merges += full_out.merges;
+            rank(&frags, full_out.complete, best_k, params, &quiet)?
         } else {
             Vec::new()
         };
@@ -185,6 +194,7 @@ pub(crate) fn run(
         }
         let again = search(&frags, params, &quiet, cancel)?;
         reductions += again.reductions;
+        merges += again.merges;
         let re_ranked = rank(&frags, again.complete, best_k, params, &quiet)?;
         if beats(&re_ranked, &ranked) {
             ranked = re_ranked;
@@ -250,7 +260,7 @@ pub(crate) fn run(
         stats: Stats {
             elapsed_ms: started.elapsed().as_millis() as u64,
             pairwise_reductions: reductions,
-            merges: found.merges,
+            merges,
             fragments: n,
             search: match params.search {
                 crate::SearchMode::Subsets => "subsets".into(),

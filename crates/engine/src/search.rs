@@ -259,19 +259,24 @@ fn search_subsets(
 
 /// Complete assemblies that add fragment `f`, as prepared in `frags` (its other side), to the
 /// best assemblies of all the others that the subset search kept in `partial`: the last level
-/// of the search again, for that one split, best first, with the pairwise reductions it
-/// evaluated. Empty when `partial` lacks them.
+/// of the search again, for that one split (no partial assemblies). Nothing complete when
+/// `partial` lacks them.
 pub fn complete_with(
     frags: &[PreparedFragment],
     params: &Params,
     partial: &HashMap<Members, Vec<Assembly>>,
     f: usize,
     cancel: &CancelToken,
-) -> Result<(Vec<Assembly>, u64), EngineError> {
+) -> Result<SearchOutput, EngineError> {
     let full: Members = (1 << frags.len()) - 1;
     let rest = full & !(1 << f);
     let Some(others) = partial.get(&rest) else {
-        return Ok((Vec::new(), 0));
+        return Ok(SearchOutput {
+            complete: Vec::new(),
+            reductions: 0,
+            merges: 0,
+            partial: HashMap::new(),
+        });
     };
     let mut best: HashMap<Members, Vec<Assembly>> = HashMap::new();
     best.insert(rest, others.clone());
@@ -295,7 +300,12 @@ pub fn complete_with(
         &merges,
         Some(split),
     )?;
-    Ok((complete, reductions.into_inner()))
+    Ok(SearchOutput {
+        complete,
+        reductions: reductions.into_inner(),
+        merges: merges.into_inner(),
+        partial: HashMap::new(),
+    })
 }
 
 #[allow(clippy::too_many_arguments)]
