@@ -981,6 +981,21 @@ components:
           type: object
           description: Per fragment id, the kind of mesh detected.
           additionalProperties: { enum: [shell, solid, open] }
+        bone_loss:
+          type: object
+          description: >-
+            The bone lost along the fracture lines (crushed cortex, impaction) that every
+            solution assumes: each contact is held open by `mm_per_side` on either side. Stated
+            by the job's `bone_loss_mm` parameter, or estimated as the width at which the
+            contacts of the best solution fit best (`residuals`: per width tried, mm per side,
+            the RMS distance across the contacts, mm).
+          required: [mm_per_side, source]
+          properties:
+            mm_per_side: { type: number, minimum: 0 }
+            source: { enum: [stated, estimated, none] }
+            residuals:
+              type: array
+              items: { type: array, items: { type: number }, minItems: 2, maxItems: 2 }
     Origin:
       type: object
       description: Where a saved adjustment came from (absent on the engine's own solutions).

@@ -123,6 +123,7 @@ impl PreparedCase {
         result: &Reconstruction,
     ) -> Result<PreparedCase, EngineError> {
         params.validate().map_err(EngineError::BadParameters)?;
+        let params = &as_reconstructed(params, result);
         let placed: BTreeSet<&str> = result
             .solutions
             .iter()
@@ -135,6 +136,15 @@ impl PreparedCase {
             params: params.clone(),
             frags: prepare_members(case, params, &members)?,
         })
+    }
+}
+
+/// `params` with the bone loss the reconstruction assumed (stated or estimated), so the
+/// contacts hold open as they did there.
+fn as_reconstructed(params: &Params, result: &Reconstruction) -> Params {
+    Params {
+        bone_loss_mm: Some(result.bone_loss.mm_per_side),
+        ..params.clone()
     }
 }
 
@@ -204,6 +214,7 @@ fn adjust_with(
     locked: &BTreeSet<String>,
 ) -> Result<Adjustment, EngineError> {
     params.validate().map_err(EngineError::BadParameters)?;
+    let params = &as_reconstructed(params, result);
     let base = result
         .solutions
         .iter()

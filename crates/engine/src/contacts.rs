@@ -81,6 +81,20 @@ impl ContactSummary {
     pub fn unexplained_mm(&self) -> f64 {
         self.stretches.iter().map(|s| s.4).sum()
     }
+
+    /// RMS partner distance over all contacts, weighted by their lengths, mm.
+    pub fn rms(&self) -> f64 {
+        let (mut sq, mut w) = (0.0, 0.0);
+        for x in &self.contacts {
+            sq += x.3 * x.3 * x.2;
+            w += x.2;
+        }
+        if w > 0.0 {
+            (sq / w).sqrt()
+        } else {
+            0.0
+        }
+    }
 }
 
 /// Analyse a complete assembly: partners within `dist` mm count as matched.
@@ -264,7 +278,8 @@ pub fn contacts_out(frags: &[PreparedFragment], summary: &ContactSummary) -> Vec
             fragments: [frags[f].id.clone(), frags[g].id.clone()],
             length_mm: (len * 10.0).round() / 10.0,
             rms_mm: round2(rms),
-            gap_mm: round2(gap),
+            // What the refinement left open, on top of the band taken as lost on each side.
+            gap_mm: round2(gap + frags[f].bone_loss_mm + frags[g].bone_loss_mm),
         })
         .collect()
 }

@@ -43,6 +43,9 @@ pub struct PreparedFragment {
     pub line_bounds: (Point3<f64>, Point3<f64>),
     /// Index over the surface samples.
     pub sample_index: PointIndex,
+    /// Bone lost along the lines, mm per side: `line_points` lie this far across the break
+    /// from the clicked lines, where the break ran ([`PreparedFragment::with_bone_loss`]).
+    pub bone_loss_mm: f64,
 }
 
 impl PreparedFragment {
@@ -253,6 +256,50 @@ pub fn prepare_sides(
     Ok((build(likely), other))
 }
 
+/// The line points moved `mm` across the break along their conormals (which point away from
+/// the fragment): where the break ran when a band that wide was lost along the line.
+fn restored(
+    points: &[Point3<f64>],
+    conormals: &[nalgebra::Vector3<f64>],
+    mm: f64,
+) -> Vec<Point3<f64>> {
+    points
+        .iter()
+        .zip(conormals)
+        .map(|(p, v)| p + v * mm)
+        .collect()
+}
+
+fn bounds_of(points: &[Point3<f64>]) -> (Point3<f64>, Point3<f64>) {
+    points.iter().fold(
+        (
+            Point3::from([f64::INFINITY; 3]),
+            Point3::from([f64::NEG_INFINITY; 3]),
+        ),
+        |(lo, hi), p| (lo.inf(p), hi.sup(p)),
+    )
+}
+
+impl PreparedFragment {
+    /// Take `mm` of bone as lost along the lines instead of `self.bone_loss_mm`: the line
+    /// points move across the break by the difference. Only the geometry of the contacts
+    /// changes (refinement, contacts, frem); the scale spaces stay those of the clicked
+    /// lines, as the search used them.
+    pub fn set_bone_loss(&mut self, mm: f64) {
+        if mm == self.bone_loss_mm {
+            return;
+        }
+        self.line_points = restored(
+            &self.line_points,
+            &self.line_conormals,
+            mm - self.bone_loss_mm,
+        );
+        self.line_index = PointIndex::new(&self.line_points);
+        self.line_bounds = bounds_of(&self.line_points);
+        self.bone_loss_mm = mm;
+    }
+}
+
 /// The prepared fragment on one of its surfaces: the lines oriented by it, their scale
 /// spaces and the indices the search queries.
 fn with_surface(
@@ -285,7 +332,7 @@ fn with_surface(
             )
         })
         .collect();
-    let line_points: Vec<Point3<f64>> = geometry_lines
+    let clicked: Vec<Point3<f64>> = geometry_lines
         .iter()
         .flat_map(|l| l.points.iter().copied())
         .collect();
@@ -293,7 +340,7 @@ fn with_surface(
         .iter()
         .flat_map(|l| l.outer_normal.iter().copied())
         .collect();
-    let line_conormals = geometry_lines
+    let line_conormals: Vec<nalgebra::Vector3<f64>> = geometry_lines
         .iter()
         .flat_map(|l| {
             let mut l = l.clone();
@@ -301,6 +348,8 @@ fn with_surface(
             l.sign_vector
         })
         .collect();
+    let bone_loss_mm = params.bone_loss_mm.unwrap_or(0.0);
+    let line_points = restored(&clicked, &line_conormals, bone_loss_mm);
     let mut line_ranges = Vec::with_capacity(geometry_lines.len());
     let mut start = 0;
     for l in &geometry_lines {
@@ -308,14 +357,9 @@ fn with_surface(
         start += l.len();
     }
     let sample_points: Vec<Point3<f64>> = surface.samples.iter().map(|s| s.point).collect();
-    let line_bounds = line_points.iter().fold(
-        (
-            Point3::from([f64::INFINITY; 3]),
-            Point3::from([f64::NEG_INFINITY; 3]),
-        ),
-        |(lo, hi), p| (lo.inf(p), hi.sup(p)),
-    );
+    let line_bounds = bounds_of(&line_points);
     PreparedFragment {
+        bone_loss_mm,
         case_index,
         id: fragment.id.clone(),
         role,

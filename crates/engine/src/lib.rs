@@ -14,7 +14,8 @@
 //! - 2.5 peaks, matching intervals, pairwise reduction (Eq. 4-5): [`matching`]
 //! - 2.6 merged fracture line: [`merge`]
 //! - 2.7 merge-order search, frem (Eq. 6), warnings: [`search`]
-//! - beyond the paper, the final refinement over all contacts: [`refine`]
+//! - beyond the paper, the final refinement over all contacts: [`refine`]; bone lost along
+//!   the lines: [`bone_loss`]
 //! - 3.2 fragment filtering and the reference fragment: [`fragments`]
 //! - for the front ends: the surgeon's interactive adjustment [`adjust`] and the clinical
 //!   measures of a reduction [`clinical`]
@@ -23,6 +24,7 @@
 
 pub mod adjust;
 pub mod assembly;
+pub mod bone_loss;
 pub mod case;
 pub mod clinical;
 pub mod contacts;
@@ -43,8 +45,8 @@ pub use case::{Case, FractureLineInput, Fragment, Mesh, Role};
 pub use params::{Orientation, Params, Ranking, SearchMode, SignVector};
 pub use progress::{CancelToken, NoProgress, ProgressSink, Stage};
 pub use result::{
-    Contact, Excluded, Reconstruction, Solution, Stats, Stretch, Uncertainty, Warning, WarningCode,
-    RESULT_FORMAT,
+    BoneLoss, BoneLossSource, Contact, Excluded, Reconstruction, Solution, Stats, Stretch,
+    Uncertainty, Warning, WarningCode, RESULT_FORMAT,
 };
 pub use surface::MeshKind;
 

@@ -66,6 +66,11 @@ pub struct Params {
     /// Gaussian smoothing of the input line along its length before resampling, mm
     /// (0 = the paper: interpolate the noisy points).
     pub line_smoothing: f64,
+    /// Bone lost along every fracture line (crushed cortex, impaction), mm per side: the
+    /// width of the band between the clicked line and where the break ran. `null` (the
+    /// default): estimated from how the contacts fit ([`crate::bone_loss`]); a number: as
+    /// stated, e.g. read off the CT; 0: none.
+    pub bone_loss_mm: Option<f64>,
     /// Minimum matching interval length λ, points (paper: 10).
     pub min_interval: usize,
     /// Peaks below this fraction of the line's maximum |K| are dropped (paper: 0.1).
@@ -115,6 +120,7 @@ impl Default for Params {
             orientation: Orientation::Consistent,
             sign_vector: SignVector::Conormal,
             line_smoothing: 1.5,
+            bone_loss_mm: None,
             min_interval: 20,
             peak_fraction: 0.1,
             peak_reference_percentile: 0.95,
@@ -142,6 +148,7 @@ impl Params {
             orientation: Orientation::BothDirections,
             sign_vector: SignVector::SurfaceNormal,
             line_smoothing: 0.0,
+            bone_loss_mm: Some(0.0),
             min_interval: 10,
             peak_reference_percentile: 1.0,
             refine: false,
@@ -193,6 +200,14 @@ impl Params {
         }
         if !(self.line_smoothing.is_finite() && (0.0..=20.0).contains(&self.line_smoothing)) {
             return bad("line_smoothing", "must be in 0..=20 mm");
+        }
+        if let Some(mm) = self.bone_loss_mm {
+            if !(mm.is_finite() && (0.0..=crate::bone_loss::MAX_MM).contains(&mm)) {
+                return bad(
+                    "bone_loss_mm",
+                    "must be null (estimate it) or in 0..=3 mm per side",
+                );
+            }
         }
         if !(3..=1000).contains(&self.min_interval) {
             return bad("min_interval", "must be in 3..=1000 points");

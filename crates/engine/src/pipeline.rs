@@ -2,13 +2,15 @@
 //! rank, then the warnings a surgeon needs.
 
 use crate::assembly::{frem, members_of, oriented_contact, pose_difference, Assembly, Members};
+use crate::bone_loss::{self, Estimate};
 use crate::contacts::{contacts_out, stretches_out, summarise, ContactSummary};
 use crate::fragments::{prepare_sides, select, PreparedFragment, MIN_OTHER_SIDE_MM2};
 use crate::geometry::{fit_sphere, to_rows, Rigid};
 use crate::params::Ranking;
 use crate::refine::{pose_sigma, refine};
 use crate::result::{
-    Reconstruction, Solution, Stats, Uncertainty, Warning, WarningCode, RESULT_FORMAT,
+    BoneLossSource, Reconstruction, Solution, Stats, Uncertainty, Warning, WarningCode,
+    RESULT_FORMAT,
 };
 use crate::search::{complete_with, search, search_units, Tracker};
 use crate::{CancelToken, Case, EngineError, Params, ProgressSink, Role, Stage};
@@ -202,6 +204,27 @@ pub(crate) fn run(
         found.partial = again.partial;
         next = 0;
     }
+    // Stage 3c (beyond the paper): the bone lost along the lines, stated or estimated on the
+    // best solution; when some is, every solution is refined again with it.
+    let loss = match params.bone_loss_mm {
+        Some(mm) => Estimate::given(mm, BoneLossSource::Stated),
+        None if params.refine && !ranked.is_empty() => {
+            let e = bone_loss::estimate(
+                &mut frags,
+                &ranked[0].poses,
+                &ranked[0].tree,
+                full,
+                reference,
+                params,
+            );
+            if e.reported.mm_per_side > 0.0 {
+                let again = ranked.into_iter().map(|r| (r.poses, r.tree)).collect();
+                ranked = rank_poses(&frags, again, full, reference, params, &quiet, cancel)?;
+            }
+            e
+        }
+        None => Estimate::given(0.0, BoneLossSource::None),
+    };
     let distinct = distinct_solutions(&frags, ranked, full, reference);
     if distinct.is_empty() {
         return Err(EngineError::NoMatch(
@@ -224,7 +247,15 @@ pub(crate) fn run(
         warnings.push(w);
     }
     let uncertainties: Vec<Vec<Option<(f64, f64)>>> = (0..distinct.len().min(params.max_solutions))
-        .map(|k| uncertainty(&frags, &distinct, k, reference, full))
+        .map(|k| {
+            // Where the best solution could as well be at another width of bone loss.
+            let near: &[Vec<Rigid>] = if k == 0 && distinct[0].tree == loss.tree {
+                &loss.near
+            } else {
+                &[]
+            };
+            uncertainty(&frags, &distinct, k, near, reference, full)
+        })
         .collect();
     warnings.extend(ambiguity_warning(
         &frags, &distinct, reference, full, params,
@@ -271,6 +302,7 @@ pub(crate) fn run(
             .iter()
             .map(|f| (f.id.clone(), f.surface.kind))
             .collect(),
+        bone_loss: loss.reported,
     })
 }
 
@@ -299,13 +331,29 @@ fn rank_finals(
     tracker: &Tracker,
     cancel: &CancelToken,
 ) -> Result<Vec<Ranked>, EngineError> {
+    let finals = finals
+        .iter_mut()
+        .map(|a| (std::mem::take(&mut a.poses), std::mem::take(&mut a.tree)))
+        .collect();
+    rank_poses(frags, finals, full, reference, params, tracker, cancel)
+}
+
+/// [`rank_finals`] on poses and their merge trees.
+fn rank_poses(
+    frags: &[PreparedFragment],
+    finals: Vec<(Vec<Rigid>, String)>,
+    full: Members,
+    reference: usize,
+    params: &Params,
+    tracker: &Tracker,
+    cancel: &CancelToken,
+) -> Result<Vec<Ranked>, EngineError> {
     let mut ranked: Vec<Ranked> = finals
-        .par_iter_mut()
-        .filter_map(|a| {
+        .into_par_iter()
+        .filter_map(|(mut poses, tree)| {
             if cancel.is_cancelled() {
                 return None;
             }
-            let mut poses = std::mem::take(&mut a.poses);
             if params.refine {
                 refine(
                     frags,
@@ -325,7 +373,7 @@ fn rank_finals(
             };
             Some(Ranked {
                 poses,
-                tree: std::mem::take(&mut a.tree),
+                tree,
                 score,
                 frem_all,
                 contacts,
@@ -409,19 +457,20 @@ fn incomplete_warning(
 }
 
 /// Per fragment, the bound on how far its pose in solution `k` may be off (mm, degrees):
-/// the spread among the solutions whose score lies within the noise of this one, the
-/// covariance of its contacts and the gaps across them, over a floor for what the data
+/// the spread among the solutions whose score lies within the noise of this one and over
+/// `near` (its poses at other widths of bone loss that fit as well), the covariance of its contacts and the gaps across them, over a floor for what the data
 /// cannot resolve.
 fn uncertainty(
     frags: &[PreparedFragment],
     distinct: &[Ranked],
     k: usize,
+    near: &[Vec<Rigid>],
     reference: usize,
     full: Members,
 ) -> Vec<Option<(f64, f64)>> {
     let me = &distinct[k];
     let sigma = pose_sigma(frags, &me.poses, full, reference, 1.5);
-    let rms = rms_contact(&me.contacts);
+    let rms = me.contacts.rms();
     let mut out = vec![None; frags.len()];
     for f in members_of(full).filter(|&f| f != reference) {
         let (s_mm, s_deg) = sigma[f].unwrap_or((0.0, 0.0));
@@ -437,11 +486,16 @@ fn uncertainty(
         let slack = gap + (rms - UNCERTAINTY_RMS_NOISE).max(0.0);
         let mut mm = UNCERTAINTY_FLOOR_MM + slack + 3.0 * s_mm;
         let mut deg = ((UNCERTAINTY_FLOOR_MM + slack) / lever).atan().to_degrees() + 3.0 * s_deg;
-        for other in distinct.iter().filter(|d| within_noise(d, me)) {
+        let others = distinct
+            .iter()
+            .filter(|d| within_noise(d, me))
+            .map(|d| &d.poses)
+            .chain(near);
+        for other in others {
             let (d, r) = pose_difference(
                 &frags[f],
                 &rel(&me.poses, reference, f),
-                &rel(&other.poses, reference, f),
+                &rel(other, reference, f),
             );
             mm = mm.max(d);
             deg = deg.max(r);
@@ -458,20 +512,6 @@ fn uncertainty(
 fn within_noise(other: &Ranked, me: &Ranked) -> bool {
     let hi = other.score.max(me.score);
     hi > 0.0 && (other.score - me.score).abs() <= NOISE_FRACTION * hi
-}
-
-/// RMS partner distance over all contacts, mm.
-fn rms_contact(c: &ContactSummary) -> f64 {
-    let (mut sq, mut w) = (0.0, 0.0);
-    for x in &c.contacts {
-        sq += x.3 * x.3 * x.2;
-        w += x.2;
-    }
-    if w > 0.0 {
-        (sq / w).sqrt()
-    } else {
-        0.0
-    }
 }
 
 /// RMS distance of a fragment's line points from their centroid, mm (the lever arm that

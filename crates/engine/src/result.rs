@@ -31,6 +31,37 @@ pub struct Reconstruction {
     /// (closed, marrow filled, e.g. a threshold segmentation) or `open` (outer surface patch).
     #[serde(default)]
     pub mesh_kinds: BTreeMap<String, crate::MeshKind>,
+    /// The bone lost along the fracture lines that every solution assumes.
+    #[serde(default)]
+    pub bone_loss: BoneLoss,
+}
+
+/// The bone lost along the fracture lines (crushed cortex, impaction) that the solutions
+/// assume: each contact is held open by this width on either side.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct BoneLoss {
+    /// Width lost on each side of every break, mm (a contact's `gap_mm` holds twice it).
+    pub mm_per_side: f64,
+    /// Where the width comes from.
+    pub source: BoneLossSource,
+    /// What the estimate tried on the best solution: per width (mm per side), the RMS
+    /// distance across the contacts (mm) after refinement; the least is kept. Empty when the
+    /// width was stated.
+    #[serde(default)]
+    pub residuals: Vec<[f64; 2]>,
+}
+
+/// Where [`BoneLoss::mm_per_side`] comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum BoneLossSource {
+    /// The job's `bone_loss_mm` parameter.
+    Stated,
+    /// The width at which the contacts of the best solution fit best.
+    Estimated,
+    /// Not estimated (refinement off, or a result from before the estimate): none assumed.
+    #[default]
+    None,
 }
 
 /// A fragment that did not take part in the reconstruction.

@@ -92,6 +92,9 @@ const COMMINUTED_COUNTS: &[usize] = &[6, 7, 8];
 /// CT voxel sizes and point spreads cycled through the CT-like cases.
 const VOXELS: [f64; 4] = [0.6, 0.8, 0.4, 1.0];
 const SPREADS: [f64; 3] = [0.0, 0.5, 0.3];
+/// Band widths (mm per side) cycled through the bone-loss range: the estimate must not
+/// hold only at the 1 mm of the main condition.
+const BONE_LOSS_RANGE: [f64; 5] = [0.25, 0.5, 0.75, 1.25, 1.5];
 
 fn ct(s: &mut CaseSpec, k: usize, kind: MeshKind) {
     s.kind = kind;
@@ -163,6 +166,25 @@ const CONDITIONS: &[Condition] = &[
         table: Table::Imperfection,
         counts: IMPERFECT_COUNTS,
         apply: |s, _| s.bone_loss = 1.0,
+    },
+    Condition {
+        key: "boneloss_range",
+        name: "bone loss 0.25-1.5 mm on each side",
+        what: "3-5 fragments; as bone loss, the band 0.25, 0.5, 0.75, 1.25 or 1.5 mm wide in turn",
+        table: Table::Imperfection,
+        counts: IMPERFECT_COUNTS,
+        apply: |s, k| s.bone_loss = BONE_LOSS_RANGE[k % BONE_LOSS_RANGE.len()],
+    },
+    Condition {
+        key: "boneloss_solid",
+        name: "bone loss 1 mm on each side, solid CT fragments",
+        what: "3-5 fragments; as bone loss, on solid fragments voxelised as the CT-like kinds below",
+        table: Table::Imperfection,
+        counts: IMPERFECT_COUNTS,
+        apply: |s, k| {
+            s.bone_loss = 1.0;
+            ct(s, k, MeshKind::Solid);
+        },
     },
     Condition {
         key: "sparse",
@@ -808,6 +830,8 @@ mod tests {
                     },
                 )])
             }),
+            contacts: Vec::new(),
+            bone_loss: Default::default(),
         }
     }
 

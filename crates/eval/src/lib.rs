@@ -143,6 +143,11 @@ pub struct CaseResult {
     /// Per fragment, the best solution's reported uncertainty bound (rotation degrees,
     /// displacement mm) when the result carries one.
     pub bounds: Option<std::collections::BTreeMap<String, conditions::Bound>>,
+    /// The best solution's contacts (length, RMS and gap across each), to see what the
+    /// bounds and warnings were made from.
+    pub contacts: Vec<boneset_engine::Contact>,
+    /// The bone loss the result assumed (stated or estimated).
+    pub bone_loss: boneset_engine::BoneLoss,
 }
 
 impl CaseResult {
@@ -389,6 +394,8 @@ pub fn run_case(spec: &CaseSpec, bones: &[Bone]) -> CaseResult {
         triangles: 0,
         peak_rss_mib: None,
         bounds: None,
+        contacts: Vec::new(),
+        bone_loss: Default::default(),
     };
     let (case, params) = match generate_case(spec, bones) {
         Ok(c) => c,
@@ -428,6 +435,8 @@ pub fn run_case(spec: &CaseSpec, bones: &[Bone]) -> CaseResult {
         }
     }
     result.bounds = conditions::bounds_of(best);
+    result.contacts = best.contacts.clone();
+    result.bone_loss = res.bone_loss.clone();
     result.frem = best.frem;
     match Scorer::from_synth(&case).score(&best.transforms) {
         Ok(s) => {

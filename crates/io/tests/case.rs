@@ -337,6 +337,7 @@ fn result_document_round_trip() {
         solutions: vec![],
         stats: Stats::default(),
         mesh_kinds: Default::default(),
+        bone_loss: Default::default(),
     };
     let bytes = write_result(&r);
     assert_eq!(read_result(&bytes).unwrap(), r);
