@@ -869,7 +869,11 @@ components:
         case_id: { type: string }
         parameters:
           type: object
-          description: Overrides of the method's parameters, on top of the manifest's; unknown keys are an error.
+          description: >-
+            Overrides of the method's parameters, on top of the manifest's; unknown keys are an
+            error. Among them `bone_loss_mm`: the bone crushed along every fracture line, mm
+            per side (0-3), e.g. read off the CT; `null` (the default) estimates it, 0 assumes
+            none (the result's `bone_loss` says which was used).
         webhook:
           type: object
           required: [url, secret]

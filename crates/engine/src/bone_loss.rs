@@ -31,8 +31,8 @@ const ITERATIONS: usize = 30;
 pub(crate) struct Estimate {
     /// The result document's view.
     pub reported: BoneLoss,
-    /// Merge tree of the solution the widths were tried on.
-    pub tree: String,
+    /// The poses of the solution the widths were tried on, at the chosen width.
+    pub chosen: Vec<Rigid>,
     /// That solution's poses at the other widths that fit within the noise of the chosen
     /// one: where it could as well be (the uncertainty bound takes them in).
     pub near: Vec<Vec<Rigid>>,
@@ -47,19 +47,18 @@ impl Estimate {
                 source,
                 residuals: Vec::new(),
             },
-            tree: String::new(),
+            chosen: Vec::new(),
             near: Vec::new(),
         }
     }
 }
 
-/// Try every candidate width on one solution (`poses`, from merge tree `tree`): the lines set
+/// Try every candidate width on one solution (`poses`): the lines set
 /// to it, the poses refined over all contacts, the contacts' RMS residual measured. Leaves
 /// `frags` at the width that fits best (the smaller on a tie).
 pub(crate) fn estimate(
     frags: &mut [PreparedFragment],
     poses: &[Rigid],
-    tree: &str,
     full: Members,
     reference: usize,
     params: &Params,
@@ -97,7 +96,7 @@ pub(crate) fn estimate(
                 .map(|t| [t.0, (t.1 * 1000.0).round() / 1000.0])
                 .collect(),
         },
-        tree: tree.to_string(),
+        chosen: tried[best].2.clone(),
         near,
     }
 }

@@ -269,4 +269,23 @@ mod tests {
             .unwrap_err();
         assert!(e.contains("b_max"), "{e}");
     }
+
+    #[test]
+    fn bone_loss_is_estimated_unless_stated_within_range() {
+        assert_eq!(Params::default().bone_loss_mm, None);
+        let p = Params::default()
+            .with_overrides(&serde_json::json!({"bone_loss_mm": 1.0}))
+            .unwrap();
+        assert_eq!(p.bone_loss_mm, Some(1.0));
+        let p = p
+            .with_overrides(&serde_json::json!({"bone_loss_mm": null}))
+            .unwrap();
+        assert_eq!(p.bone_loss_mm, None);
+        for bad in [-0.5, 3.5] {
+            let e = Params::default()
+                .with_overrides(&serde_json::json!({ "bone_loss_mm": bad }))
+                .unwrap_err();
+            assert!(e.contains("bone_loss_mm"), "{e}");
+        }
+    }
 }

@@ -209,14 +209,7 @@ pub(crate) fn run(
     let loss = match params.bone_loss_mm {
         Some(mm) => Estimate::given(mm, BoneLossSource::Stated),
         None if params.refine && !ranked.is_empty() => {
-            let e = bone_loss::estimate(
-                &mut frags,
-                &ranked[0].poses,
-                &ranked[0].tree,
-                full,
-                reference,
-                params,
-            );
+            let e = bone_loss::estimate(&mut frags, &ranked[0].poses, full, reference, params);
             if e.reported.mm_per_side > 0.0 {
                 let again = ranked.into_iter().map(|r| (r.poses, r.tree)).collect();
                 ranked = rank_poses(&frags, again, full, reference, params, &quiet, cancel)?;
@@ -249,11 +242,19 @@ pub(crate) fn run(
     let uncertainties: Vec<Vec<Option<(f64, f64)>>> = (0..distinct.len().min(params.max_solutions))
         .map(|k| {
             // Where the best solution could as well be at another width of bone loss.
-            let near: &[Vec<Rigid>] = if k == 0 && distinct[0].tree == loss.tree {
-                &loss.near
-            } else {
-                &[]
-            };
+            let same = !loss.chosen.is_empty()
+                && members_of(full).all(|f| {
+                    !apart(
+                        &frags,
+                        reference,
+                        f,
+                        &loss.chosen,
+                        &distinct[0].poses,
+                        DISTINCT_MM,
+                        DISTINCT_DEG,
+                    )
+                });
+            let near: &[Vec<Rigid>] = if k == 0 && same { &loss.near } else { &[] };
             uncertainty(&frags, &distinct, k, near, reference, full)
         })
         .collect();

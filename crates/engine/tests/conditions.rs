@@ -12,7 +12,10 @@
 //!   at most 5 % of the complete ones;
 //! - at least 90 % of the wrong results (any fragment beyond 5 mm or 10 degrees) carry a
 //!   warning;
-//! - the true error lies within the reported per-fragment bound for at least 90 % of fragments.
+//! - the true error lies within the reported per-fragment bound for at least 90 % of fragments,
+//!   in every condition and over all;
+//! - with 1 mm of bone lost per side the width is estimated within 0.5 mm and the fragments
+//!   are not pulled into the gap; on clean cases no loss is estimated.
 
 mod common;
 
@@ -152,6 +155,10 @@ struct Tally {
     wrong_warned: usize,
     fragments: usize,
     covered: usize,
+    /// Per case, the bone loss the result assumed (mm per side) and its worst fragment's
+    /// displacement (mm).
+    widths: Vec<f64>,
+    worst_mm: Vec<f64>,
 }
 
 fn evaluate(cond: Condition, tally: &mut Tally) -> Tally {
@@ -161,6 +168,14 @@ fn evaluate(cond: Condition, tally: &mut Tally) -> Tally {
         let best = &res.solutions[0];
         let ok = score.clinically_acceptable;
         mine.cases += 1;
+        mine.widths.push(res.bone_loss.mm_per_side);
+        mine.worst_mm.push(
+            score
+                .fragments
+                .iter()
+                .map(|f| f.displacement_mm)
+                .fold(0.0, f64::max),
+        );
         if ok {
             mine.correct += 1;
             if cond != Condition::Lost
@@ -198,9 +213,10 @@ fn evaluate(cond: Condition, tally: &mut Tally) -> Tally {
             ));
         }
         eprintln!(
-            "{label}: {} {line} warnings {:?}",
+            "{label}: {} {line} warnings {:?}, bone loss {} mm",
             if ok { "ok " } else { "BAD" },
-            codes
+            codes,
+            res.bone_loss.mm_per_side
         );
     }
     eprintln!("{cond:?}: {mine:?}");
@@ -237,6 +253,40 @@ fn imperfect_cases_are_reconstructed_and_their_warnings_are_calibrated() {
                 "{cond:?}: {}/{} within the cut-off",
                 t.correct, t.cases
             ));
+        }
+        if (t.covered as f64) < 0.9 * t.fragments as f64 {
+            failures.push(format!(
+                "{cond:?}: the bound holds the true error for {} of {} fragments (at least 90 %)",
+                t.covered, t.fragments
+            ));
+        }
+        // Bone loss: the lost band is found (within 0.5 mm of the 1 mm per side) and the
+        // fragments are not pulled into the gap (with the lines as clicked the worst
+        // fragment's median displacement was 2.9 mm); on clean cases none is found.
+        let within = |lo: f64, hi: f64| t.widths.iter().filter(|&&w| w >= lo && w <= hi).count();
+        match cond {
+            Condition::BoneLoss => {
+                if (within(0.5, 1.5) as f64) < 0.8 * t.cases as f64 {
+                    failures.push(format!(
+                        "bone loss of 1 mm per side estimated as {:?}",
+                        t.widths
+                    ));
+                }
+                let mut worst = t.worst_mm.clone();
+                worst.sort_by(f64::total_cmp);
+                if worst[worst.len() / 2] > 2.0 {
+                    failures.push(format!(
+                        "bone loss: worst fragments' displacements {worst:?} mm (median at most 2)"
+                    ));
+                }
+            }
+            Condition::Clean if (within(0.0, 0.25) as f64) < 0.9 * t.cases as f64 => {
+                failures.push(format!(
+                    "clean cases estimated with bone loss {:?}",
+                    t.widths
+                ));
+            }
+            _ => {}
         }
         match cond {
             Condition::Lost => {
@@ -286,4 +336,54 @@ fn imperfect_cases_are_reconstructed_and_their_warnings_are_calibrated() {
         ));
     }
     assert!(failures.is_empty(), "{}", failures.join("; "));
+}
+
+/// A width the job states is used as given: 1 mm holds the contacts open where the band was
+/// lost, 0 turns the estimate off and the fragments close the gap again.
+#[test]
+fn a_stated_bone_loss_is_used_as_given() {
+    let spec = SynthSpec {
+        source: Source::Phantom,
+        fragments: 4,
+        line_noise: 0.3,
+        bone_loss: 1.0,
+        seed: 9402,
+        ..Default::default()
+    };
+    let c = generate(&spec).expect("generates");
+    let worst = |mm: f64| {
+        let params = boneset_engine::Params {
+            bone_loss_mm: Some(mm),
+            ..Default::default()
+        };
+        let res = boneset_engine::reconstruct(
+            &c.case,
+            &params,
+            &boneset_engine::NoProgress,
+            &boneset_engine::CancelToken::new(),
+        )
+        .expect("reconstructs");
+        assert_eq!(res.bone_loss.source, boneset_engine::BoneLossSource::Stated);
+        assert_eq!(res.bone_loss.mm_per_side, mm);
+        assert!(res.bone_loss.residuals.is_empty());
+        // Every contact's gap holds the two stated bands.
+        for k in &res.solutions[0].contacts {
+            assert!(k.gap_mm >= 2.0 * mm, "{k:?}");
+        }
+        let score = boneset_synth::score::Scorer::from_synth(&c)
+            .score(&res.solutions[0].transforms)
+            .expect("scores");
+        score
+            .fragments
+            .iter()
+            .map(|f| f.displacement_mm)
+            .fold(0.0, f64::max)
+    };
+    let (held, closed) = (worst(1.0), worst(0.0));
+    eprintln!("worst displacement: {held:.2} mm held open, {closed:.2} mm closed");
+    assert!(held < 2.0, "held open: {held:.2} mm");
+    assert!(
+        closed > held + 1.0,
+        "closed {closed:.2} mm, held {held:.2} mm"
+    );
 }
