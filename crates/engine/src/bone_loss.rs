@@ -24,6 +24,10 @@ const CANDIDATES_MM: [f64; 7] = [0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5];
 /// Widths whose contact residual is within this of the best one's (mm) fit as well: the
 /// residual's own scatter between neighbouring widths on cases without loss.
 const RESIDUAL_NOISE_MM: f64 = 0.03;
+/// A width is taken only when its contacts fit better than with none by more than this, mm:
+/// on complete cases without loss the best width's gain was 0.001-0.017 mm (7 of 100 cases
+/// above 0), with 0.25-1.5 mm lost 0.024-0.28 mm.
+const MIN_GAIN_MM: f64 = 0.01;
 /// Refinement iterations per width (as the final refinement).
 const ITERATIONS: usize = 30;
 
@@ -55,7 +59,8 @@ impl Estimate {
 
 /// Try every candidate width on one solution (`poses`): the lines set
 /// to it, the poses refined over all contacts, the contacts' RMS residual measured. Leaves
-/// `frags` at the width that fits best (the smaller on a tie).
+/// `frags` at the width that fits best (the smaller on a tie; none unless it beats none by
+/// [`MIN_GAIN_MM`]).
 pub(crate) fn estimate(
     frags: &mut [PreparedFragment],
     poses: &[Rigid],
@@ -73,10 +78,16 @@ pub(crate) fn estimate(
         let rms = summarise(frags, &p, full, params.unmatched_distance, params.r_fl).rms();
         tried.push((mm, rms, p));
     }
-    let best = tried
+    let least = tried
         .iter()
         .enumerate()
         .fold(0, |b, (k, t)| if t.1 < tried[b].1 { k } else { b });
+    // The first candidate is no loss.
+    let best = if tried[0].1 - tried[least].1 > MIN_GAIN_MM {
+        least
+    } else {
+        0
+    };
     let (mm, rms) = (tried[best].0, tried[best].1);
     for f in frags.iter_mut() {
         f.set_bone_loss(mm);
