@@ -60,6 +60,48 @@ pub(crate) fn run(
     cancel: &CancelToken,
 ) -> Result<Reconstruction, EngineError> {
     let started = Instant::now();
+    let (mut best, score) = run_once(case, params, progress, cancel)?;
+    // A best solution that leaves fracture line unexplained may come from a search that
+    // missed a match on short annotated stretches (a line with a gap holds fewer long
+    // intervals): the case runs again with shorter matching intervals, and the run whose best
+    // solution has more oriented contact is kept. Its progress is not reported again.
+    let unexplained = best
+        .warnings
+        .iter()
+        .any(|w| w.code == WarningCode::IncompleteReconstruction);
+    if unexplained && params.min_interval > RETRY_MIN_INTERVAL {
+        let shorter = Params {
+            min_interval: RETRY_MIN_INTERVAL,
+            ..params.clone()
+        };
+        let quiet = crate::progress::NoProgress;
+        let (again, again_score) = run_once(case, &shorter, &quiet, cancel)?;
+        let (reductions, merges) = (
+            best.stats.pairwise_reductions + again.stats.pairwise_reductions,
+            best.stats.merges + again.stats.merges,
+        );
+        if again_score > score {
+            best = again;
+        }
+        best.stats.pairwise_reductions = reductions;
+        best.stats.merges = merges;
+    }
+    best.stats.elapsed_ms = started.elapsed().as_millis() as u64;
+    Ok(best)
+}
+
+/// Matching intervals (points) of the second search after an unexplained stretch: three
+/// quarters of the default.
+const RETRY_MIN_INTERVAL: usize = 15;
+
+/// One reconstruction with `params`, and the ranking score of its best solution.
+fn run_once(
+    case: &Case,
+    params: &Params,
+    progress: &dyn ProgressSink,
+    cancel: &CancelToken,
+) -> Result<(Reconstruction, f64), EngineError> {
+    let started = Instant::now();
     params.validate().map_err(EngineError::BadParameters)?;
     let selection = select(case, params)?;
     let n = selection.included.len();
@@ -282,29 +324,33 @@ pub(crate) fn run(
         })
         .collect();
 
-    Ok(Reconstruction {
-        format: RESULT_FORMAT.to_string(),
-        case_id: case.id.clone(),
-        reference_fragment: frags[reference].id.clone(),
-        excluded_fragments: selection.excluded,
-        warnings,
-        solutions,
-        stats: Stats {
-            elapsed_ms: started.elapsed().as_millis() as u64,
-            pairwise_reductions: reductions,
-            merges,
-            fragments: n,
-            search: match params.search {
-                crate::SearchMode::Subsets => "subsets".into(),
-                crate::SearchMode::Exhaustive => "exhaustive".into(),
+    let best_score = distinct[0].score;
+    Ok((
+        Reconstruction {
+            format: RESULT_FORMAT.to_string(),
+            case_id: case.id.clone(),
+            reference_fragment: frags[reference].id.clone(),
+            excluded_fragments: selection.excluded,
+            warnings,
+            solutions,
+            stats: Stats {
+                elapsed_ms: started.elapsed().as_millis() as u64,
+                pairwise_reductions: reductions,
+                merges,
+                fragments: n,
+                search: match params.search {
+                    crate::SearchMode::Subsets => "subsets".into(),
+                    crate::SearchMode::Exhaustive => "exhaustive".into(),
+                },
             },
+            mesh_kinds: frags
+                .iter()
+                .map(|f| (f.id.clone(), f.surface.kind))
+                .collect(),
+            bone_loss: loss.reported,
         },
-        mesh_kinds: frags
-            .iter()
-            .map(|f| (f.id.clone(), f.surface.kind))
-            .collect(),
-        bone_loss: loss.reported,
-    })
+        best_score,
+    ))
 }
 
 /// A complete assembly after the final refinement, with what ranks it.

@@ -387,3 +387,46 @@ fn a_stated_bone_loss_is_used_as_given() {
         "closed {closed:.2} mm, held {held:.2} mm"
     );
 }
+
+/// A case the search got wrong with the default matching intervals (the proximal group of 5
+/// fragments turned 115° on the shaft, a quarter of the loop unannotated where it meets the
+/// shaft; `eval --conditions` row "gaps", O35 humerus, seed 9): its best solution left line
+/// unexplained, so the engine searched again with shorter intervals and kept the better run.
+#[test]
+fn a_match_missed_on_lines_with_gaps_is_found_by_the_second_search() {
+    let Some(meshes) = common::humerus_meshes() else {
+        eprintln!("SKIPPED: a_match_missed_on_lines_with_gaps_... needs shared/data/humerus");
+        return;
+    };
+    let bone = boneset_synth::prepare_mesh(&meshes[0], 2.0).expect("prepares");
+    let spec = SynthSpec {
+        source: Source::Bone(Box::new(bone)),
+        fragments: 5,
+        line_noise: 0.3,
+        mesh_noise: 0.1,
+        annotation: boneset_synth::AnnotationSpec {
+            gap_fragments: 0.5,
+            gap_fraction: 0.25,
+            ..Default::default()
+        },
+        seed: 9,
+        ..Default::default()
+    };
+    let c = generate(&spec).expect("generates");
+    let (res, score, codes) = common::reconstruct_scored(&c, "gaps O35 seed 9");
+    for f in &score.fragments {
+        eprintln!(
+            "{}: {:.1} mm, {:.1}°",
+            f.id, f.displacement_mm, f.rotation_deg
+        );
+    }
+    assert!(
+        score.clinically_acceptable,
+        "wrong again, warnings {codes:?}"
+    );
+    assert!(
+        !codes.contains(&WarningCode::IncompleteReconstruction),
+        "{codes:?}"
+    );
+    assert_eq!(res.bone_loss.mm_per_side, 0.0);
+}

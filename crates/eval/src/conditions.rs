@@ -176,7 +176,7 @@ const CONDITIONS: &[Condition] = &[
         apply: |s, k| s.bone_loss = BONE_LOSS_RANGE[k % BONE_LOSS_RANGE.len()],
     },
     Condition {
-        key: "boneloss_solid",
+        key: "boneloss_ct",
         name: "bone loss 1 mm on each side, solid CT fragments",
         what: "3-5 fragments; as bone loss, on solid fragments voxelised as the CT-like kinds below",
         table: Table::Imperfection,
