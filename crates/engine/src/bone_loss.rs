@@ -6,7 +6,7 @@
 //! outer cortex do not see it, since closing the gap slides a fragment along the surface.
 //! The lines' shape does: the two edges of a jagged break interlock only when each is moved
 //! back across the band by the width it lost, so the contacts fit best at the true width.
-//! [`estimate`] tries widths on the best solution and keeps the one whose contacts fit best;
+//! The estimate tries widths on the best solution and keeps the one whose contacts fit best;
 //! a width the job states (`bone_loss_mm`, e.g. read off the CT) is used as given.
 
 use crate::assembly::Members;

@@ -44,7 +44,7 @@ pub struct PreparedFragment {
     /// Index over the surface samples.
     pub sample_index: PointIndex,
     /// Bone lost along the lines, mm per side: `line_points` lie this far across the break
-    /// from the clicked lines, where the break ran ([`PreparedFragment::with_bone_loss`]).
+    /// from the clicked lines, where the break ran ([`PreparedFragment::set_bone_loss`]).
     pub bone_loss_mm: f64,
 }
 
