@@ -281,22 +281,27 @@ fn run_once(
     if let Some(w) = incomplete_warning(&frags, &distinct[0], params) {
         warnings.push(w);
     }
+    // Where the best solution could as well be at another width of bone loss, when it is the
+    // solution the widths were tried on.
+    let tried_on_best = !loss.chosen.is_empty()
+        && members_of(full).all(|f| {
+            !apart(
+                &frags,
+                reference,
+                f,
+                &loss.chosen,
+                &distinct[0].poses,
+                DISTINCT_MM,
+                DISTINCT_DEG,
+            )
+        });
     let uncertainties: Vec<Vec<Option<(f64, f64)>>> = (0..distinct.len().min(params.max_solutions))
         .map(|k| {
-            // Where the best solution could as well be at another width of bone loss.
-            let same = !loss.chosen.is_empty()
-                && members_of(full).all(|f| {
-                    !apart(
-                        &frags,
-                        reference,
-                        f,
-                        &loss.chosen,
-                        &distinct[0].poses,
-                        DISTINCT_MM,
-                        DISTINCT_DEG,
-                    )
-                });
-            let near: &[Vec<Rigid>] = if k == 0 && same { &loss.near } else { &[] };
+            let near: &[Vec<Rigid>] = if k == 0 && tried_on_best {
+                &loss.near
+            } else {
+                &[]
+            };
             uncertainty(&frags, &distinct, k, near, reference, full)
         })
         .collect();
@@ -505,8 +510,8 @@ fn incomplete_warning(
 
 /// Per fragment, the bound on how far its pose in solution `k` may be off (mm, degrees):
 /// the spread among the solutions whose score lies within the noise of this one and over
-/// `near` (its poses at other widths of bone loss that fit as well), the covariance of its contacts and the gaps across them, over a floor for what the data
-/// cannot resolve.
+/// `near` (its poses at other widths of bone loss that fit as well), the covariance of its
+/// contacts and the gaps across them, over a floor for what the data cannot resolve.
 fn uncertainty(
     frags: &[PreparedFragment],
     distinct: &[Ranked],
