@@ -9,7 +9,8 @@
 //! [`Reconstruction`] (the result document) or an [`EngineError`].
 //!
 //! Where each section of the paper lives:
-//! - 2.3 fracture line resampling, orientation, sign vector: [`fracture_line`]
+//! - 2.3 fracture line resampling, orientation, sign vector: [`fracture_line`]; lines found
+//!   on the mesh when none were annotated: [`fracture_surface`]
 //! - 2.4 scale-space curvature (Eq. 1-3): [`scale_space`]
 //! - 2.5 peaks, matching intervals, pairwise reduction (Eq. 4-5): [`matching`]
 //! - 2.6 merged fracture line: [`merge`]
@@ -29,6 +30,7 @@ pub mod case;
 pub mod clinical;
 pub mod contacts;
 pub mod fracture_line;
+pub mod fracture_surface;
 pub mod fragments;
 pub mod geometry;
 pub mod matching;

@@ -37,7 +37,7 @@ const PAIRED_MIN_DEPTH: f64 = 0.6;
 /// a solid (marrow filled) fragment has it only at its thin edges. Measured: shells (synthetic
 /// and CT-made, 0.4-1.0 mm voxels) 0.99-1.0; solids 0.04-0.23 at 0.6-1.0 mm voxels but up to
 /// 0.58 at 0.4 mm, where the voxel steps fold the surface.
-const SHELL_PAIRED_FRACTION: f64 = 0.8;
+pub(crate) const SHELL_PAIRED_FRACTION: f64 = 0.8;
 /// Components smaller than this fraction of the largest are not candidates for the outer
 /// cortex (a lesser tuberosity's outer cortex beyond the separation band can be a fifth of
 /// its fracture face).
@@ -106,25 +106,14 @@ impl Surface {
         line_points: &[Point3<f64>],
         min_other_mm2: f64,
     ) -> (Surface, Option<Surface>) {
-        let nt = mesh.triangles.len();
-        let mut normals = Vec::with_capacity(nt);
-        let mut areas = Vec::with_capacity(nt);
-        let mut centroids = Vec::with_capacity(nt);
-        for t in &mesh.triangles {
-            let (n, a) = triangle_normal(&mesh.vertices, t);
-            normals.push(n);
-            areas.push(a);
-            let [a, b, c] = t.map(|i| mesh.vertices[i as usize].coords);
-            centroids.push(Point3::from((a + b + c) / 3.0));
-        }
-        let adjacency = edge_adjacency(mesh);
-        let flip = consistent_orientation(&adjacency);
-        for (n, f) in normals.iter_mut().zip(&flip) {
-            if *f {
-                *n = -*n;
-            }
-        }
-
+        let FaceGeometry {
+            centroids,
+            normals,
+            areas,
+            adjacency,
+            closed,
+            index: all_index,
+        } = face_geometry(mesh);
         let line_index = PointIndex::new(line_points);
         // Only distances below the widest band are ever compared (outer_cortex): a bounded
         // query, infinity beyond it.
@@ -136,30 +125,6 @@ impl Surface {
                     .map_or(f64::INFINITY, |(_, d)| d)
             })
             .collect();
-        // Outward: a closed shell's winding is right when its signed volume is positive; an
-        // open patch keeps the winding most of its area was uploaded with (meshes are written
-        // outward-facing by convention, and the outer cortex alone cannot tell: a patch in the
-        // bicipital groove is concave).
-        let flipped_area: f64 = (0..nt).filter(|&t| flip[t]).map(|t| areas[t]).sum();
-        let total_area: f64 = areas.iter().sum();
-        let closed = adjacency.iter().all(|a| a.len() == 3);
-        let all_index = PointIndex::new(&centroids);
-        let invert = if closed {
-            let mut vol = 0.0;
-            for (t, tri) in mesh.triangles.iter().enumerate() {
-                let [a, b, c] = tri.map(|i| mesh.vertices[i as usize].coords);
-                let v = a.dot(&b.cross(&c));
-                vol += if flip[t] { -v } else { v };
-            }
-            vol < 0.0
-        } else {
-            flipped_area > total_area / 2.0
-        };
-        if invert {
-            for n in normals.iter_mut() {
-                *n = -*n;
-            }
-        }
         let kind = if !closed {
             MeshKind::Open
         } else if paired_fraction(&all_index, &centroids, &normals, &areas) >= SHELL_PAIRED_FRACTION
@@ -239,6 +204,72 @@ impl Surface {
     /// Number of mesh faces analysed (for diagnostics).
     pub fn face_count(&self) -> usize {
         self.all.points.len()
+    }
+}
+
+/// A mesh's faces as the analyses need them: centroids, outward unit normals (consistently
+/// oriented), areas, edge adjacency and an index of the centroids.
+pub(crate) struct FaceGeometry {
+    pub(crate) centroids: Vec<Point3<f64>>,
+    pub(crate) normals: Vec<Vector3<f64>>,
+    pub(crate) areas: Vec<f64>,
+    pub(crate) adjacency: Vec<Neighbours>,
+    /// Every edge is shared by two faces.
+    pub(crate) closed: bool,
+    pub(crate) index: PointIndex,
+}
+
+/// The faces of `mesh`, their normals oriented consistently and outwards.
+pub(crate) fn face_geometry(mesh: &Mesh) -> FaceGeometry {
+    let nt = mesh.triangles.len();
+    let mut normals = Vec::with_capacity(nt);
+    let mut areas = Vec::with_capacity(nt);
+    let mut centroids = Vec::with_capacity(nt);
+    for t in &mesh.triangles {
+        let (n, a) = triangle_normal(&mesh.vertices, t);
+        normals.push(n);
+        areas.push(a);
+        let [a, b, c] = t.map(|i| mesh.vertices[i as usize].coords);
+        centroids.push(Point3::from((a + b + c) / 3.0));
+    }
+    let adjacency = edge_adjacency(mesh);
+    let flip = consistent_orientation(&adjacency);
+    for (n, f) in normals.iter_mut().zip(&flip) {
+        if *f {
+            *n = -*n;
+        }
+    }
+    // Outward: a closed shell's winding is right when its signed volume is positive; an
+    // open patch keeps the winding most of its area was uploaded with (meshes are written
+    // outward-facing by convention, and the outer cortex alone cannot tell: a patch in the
+    // bicipital groove is concave).
+    let flipped_area: f64 = (0..nt).filter(|&t| flip[t]).map(|t| areas[t]).sum();
+    let total_area: f64 = areas.iter().sum();
+    let closed = adjacency.iter().all(|a| a.len() == 3);
+    let index = PointIndex::new(&centroids);
+    let invert = if closed {
+        let mut vol = 0.0;
+        for (t, tri) in mesh.triangles.iter().enumerate() {
+            let [a, b, c] = tri.map(|i| mesh.vertices[i as usize].coords);
+            let v = a.dot(&b.cross(&c));
+            vol += if flip[t] { -v } else { v };
+        }
+        vol < 0.0
+    } else {
+        flipped_area > total_area / 2.0
+    };
+    if invert {
+        for n in normals.iter_mut() {
+            *n = -*n;
+        }
+    }
+    FaceGeometry {
+        centroids,
+        normals,
+        areas,
+        adjacency,
+        closed,
+        index,
     }
 }
 
@@ -515,7 +546,7 @@ const BULGE_MAX_RADIUS_MM: f64 = 60.0;
 /// back of 3 of 18 lesser tuberosities and 1 greater tuberosity. (A sphere fitted to the
 /// positions and the normals together was tried: it explains a convex ridge as a dome and
 /// took the back of 2 more greater tuberosities.)
-fn bulge(
+pub(crate) fn bulge(
     faces: impl Iterator<Item = usize>,
     centroids: &[Point3<f64>],
     normals: &[Vector3<f64>],
@@ -585,7 +616,7 @@ const INWARD_MERGED_FRACTION: f64 = 0.2;
 /// Fraction of a closed mesh's area that has an opposite wall (a face facing the other way)
 /// straight behind it within [`SHELL_WALL_MM`]: most of it for a cortical shell, little for a
 /// solid fragment. Every face is looked at up to about 4000 (the estimate needs no more).
-fn paired_fraction(
+pub(crate) fn paired_fraction(
     index: &PointIndex,
     centroids: &[Point3<f64>],
     normals: &[Vector3<f64>],
@@ -594,19 +625,8 @@ fn paired_fraction(
     let step = (centroids.len() / 4000).max(1);
     let (mut paired, mut total) = (0.0, 0.0);
     for t in (0..centroids.len()).step_by(step) {
-        let (p, n) = (centroids[t], normals[t]);
         total += areas[t];
-        // Look around the point half a wall behind, so the query stays small.
-        let probe = p - n * (SHELL_WALL_MM / 2.0);
-        let found = index.any_within(&probe, SHELL_WALL_MM / 2.0 + 0.5, |q| {
-            let off = p - centroids[q];
-            let depth = off.dot(&n);
-            normals[q].dot(&n) < -0.7
-                && depth > PAIRED_MIN_DEPTH
-                && depth <= SHELL_WALL_MM
-                && (off - n * depth).norm() < 2.0
-        });
-        if found {
+        if has_wall_behind(index, centroids, normals, t) {
             paired += areas[t];
         }
     }
@@ -617,10 +637,31 @@ fn paired_fraction(
     }
 }
 
+/// Whether face `t` has an opposite wall (a face facing the other way) straight behind it
+/// within [`SHELL_WALL_MM`]: the other cortex of a shell. A shell's fracture band has none.
+pub(crate) fn has_wall_behind(
+    index: &PointIndex,
+    centroids: &[Point3<f64>],
+    normals: &[Vector3<f64>],
+    t: usize,
+) -> bool {
+    let (p, n) = (centroids[t], normals[t]);
+    // Look around the point half a wall behind, so the query stays small.
+    let probe = p - n * (SHELL_WALL_MM / 2.0);
+    index.any_within(&probe, SHELL_WALL_MM / 2.0 + 0.5, |q| {
+        let off = p - centroids[q];
+        let depth = off.dot(&n);
+        normals[q].dot(&n) < -0.7
+            && depth > PAIRED_MIN_DEPTH
+            && depth <= SHELL_WALL_MM
+            && (off - n * depth).norm() < 2.0
+    })
+}
+
 /// A triangle's neighbours across manifold edges (at most one per edge, so three), with
 /// whether the shared edge runs the same way in both (an orientation flip).
 #[derive(Clone, Copy, Default)]
-struct Neighbours {
+pub(crate) struct Neighbours {
     len: u8,
     tri: [u32; 3],
     same_dir: [bool; 3],
@@ -636,7 +677,7 @@ impl Neighbours {
         self.same_dir[k] = same_dir;
         self.len += 1;
     }
-    fn iter(&self) -> impl Iterator<Item = (usize, bool)> + '_ {
+    pub(crate) fn iter(&self) -> impl Iterator<Item = (usize, bool)> + '_ {
         (0..self.len()).map(|k| (self.tri[k] as usize, self.same_dir[k]))
     }
 }
@@ -731,7 +772,7 @@ fn consistent_orientation(adj: &[Neighbours]) -> Vec<bool> {
 }
 
 /// Connected components of triangles over adjacency edges accepted by `joins`.
-fn components(n: usize, adj: &[Neighbours], joins: impl Fn(usize, usize) -> bool) -> Vec<usize> {
+pub(crate) fn components(n: usize, adj: &[Neighbours], joins: impl Fn(usize, usize) -> bool) -> Vec<usize> {
     let mut comp = vec![usize::MAX; n];
     let mut stack = Vec::new();
     for s in 0..n {

@@ -265,7 +265,7 @@ pub enum CaseError {
 
     /// A fragment with an empty `fracture_lines`.
     #[error(
-        "case.json{}: fragment `{fragment}` has no fracture lines; annotate at least one",
+        "case.json{}: fragment `{fragment}` has an empty list of fracture lines; annotate at least one, or leave `fracture_lines` out to let the engine find them on the mesh",
         at(path)
     )]
     NoFractureLines {

@@ -74,7 +74,9 @@ pub struct FragmentSpec {
     /// Anatomical role, when given.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub role: Option<Role>,
-    /// At least one fracture line.
+    /// The fracture lines annotated on the fragment; empty when the manifest gives none and
+    /// the engine is to find them on the mesh.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
     pub fracture_lines: Vec<FractureLineSpec>,
 }
 
@@ -1165,13 +1167,8 @@ fn validate_fragment(
     };
     let lines_path = format!("{here}.fracture_lines");
     let raw_lines = match rf.lines {
-        None => {
-            return Err(CaseError::MissingField {
-                path: here,
-                fragment,
-                key: "fracture_lines",
-            })
-        }
+        // No annotation: the engine finds the fragment's fracture lines on its mesh.
+        None => Vec::new(),
         Some(Err(found)) => {
             return Err(CaseError::BadValue {
                 path: lines_path,

@@ -205,14 +205,6 @@ fn format_units_and_missing_fields() {
     );
     reject(
         |v| {
-            obj(v, "/fragments/1").remove("fracture_lines");
-        },
-        "missing_field",
-        "fragments[1]",
-        Some("head"),
-    );
-    reject(
-        |v| {
             obj(v, "/fragments/1/fracture_lines/1").remove("points");
         },
         "missing_field",
@@ -640,4 +632,18 @@ fn parameters() {
     let mut v = valid();
     *ptr(&mut v, "/parameters") = json!({});
     assert_eq!(parse(&v).unwrap().parameters, Some(serde_json::Map::new()));
+}
+
+/// A fragment without `fracture_lines` is valid (the engine finds its lines), mixed with
+/// fragments whose lines are given; it round-trips without the key.
+#[test]
+fn fracture_lines_are_optional() {
+    let mut v = valid();
+    obj(&mut v, "/fragments/1").remove("fracture_lines");
+    let m = parse(&v).expect("a fragment without lines is valid");
+    assert!(m.fragments[1].fracture_lines.is_empty());
+    assert_eq!(m.fragments[0].fracture_lines.len(), 1, "given lines are kept");
+    let written: Value = serde_json::from_slice(&write_manifest(&m).unwrap()).unwrap();
+    assert!(written["fragments"][1].get("fracture_lines").is_none());
+    assert_eq!(parse(&written).unwrap(), m);
 }
