@@ -67,6 +67,10 @@ paths:
         (ASCII or binary) and OBJ. The whole case is validated before anything is stored; a
         rejected upload leaves nothing behind and is answered with a problem document naming
         the `fault`, the `fragment` and the `part`.
+
+        `fracture_lines` is optional per fragment: a fragment uploaded without the key gets
+        its lines found by the engine on its mesh (see `getCaseFractureLines`); given lines
+        are always used as given. An explicit empty list is refused (`no_fracture_lines`).
       requestBody:
         required: true
         content:
@@ -149,6 +153,36 @@ paths:
         '401': { $ref: '#/components/responses/Unauthorized' }
         '404': { $ref: '#/components/responses/Problem' }
         '409': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/cases/{id}/fracture-lines:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+    get:
+      tags: [cases]
+      operationId: getCaseFractureLines
+      summary: Every fragment's fracture lines, given or found on its mesh
+      description: |
+        Per fragment, in upload order: the lines given in case.json (`source: given`), or
+        those the engine finds on the mesh of a fragment uploaded without any (`source:
+        extracted`, each with a `confidence`, and the `mesh_kind` they were found on), or, when
+        none can be found on it, an `error` saying why (a job of this case then fails naming
+        the fragment). Points are in the fragment's uploaded coordinates, so a viewer draws
+        them on the uploaded mesh; a client corrects them and uploads a new case with them as
+        `fracture_lines`. These are the lines a job of the case uses. Found on each request (a
+        few hundred milliseconds for a case of real CT meshes).
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The lines.
+          headers:
+            ETag: { schema: { type: string } }
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/LinesDocument' }
+        '304': { description: Not modified. }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs:
     get:
@@ -957,6 +991,39 @@ components:
         minItems: 4
         maxItems: 4
         items: { type: number }
+    LinesDocument:
+      type: object
+      required: [case_id, fragments]
+      properties:
+        case_id: { type: string }
+        fragments:
+          type: array
+          items: { $ref: '#/components/schemas/FragmentLines' }
+    FragmentLines:
+      type: object
+      required: [id, source, lines]
+      properties:
+        id: { type: string }
+        source: { enum: [given, extracted] }
+        mesh_kind: { enum: [shell, solid, open], description: The kind of mesh the lines were found on (extracted only). }
+        lines:
+          type: array
+          items:
+            type: object
+            required: [points, closed]
+            properties:
+              points:
+                type: array
+                items: { type: array, items: { type: number }, minItems: 3, maxItems: 3 }
+              closed: { type: boolean }
+              confidence:
+                type: number
+                minimum: 0
+                maximum: 1
+                description: >-
+                  Extracted lines only: the fraction of the line where the fracture surface was
+                  seen on both sides, less for lines under 40 mm. Below 0.6 the line is unsure.
+        error: { type: string, description: Why no line was found on the mesh (then `lines` is empty). }
     Result:
       type: object
       description: The result document (`boneset-result/1`, see case-format.md).
@@ -981,6 +1048,13 @@ components:
           description: The engine's ranked solutions, then the adjustments saved since (with `origin`).
           items: { $ref: '#/components/schemas/Solution' }
         stats: { type: object }
+        found_lines:
+          type: array
+          description: >-
+            The fragments whose lines the engine found on their meshes (uploaded without
+            `fracture_lines`), with the lines it used, in each fragment's uploaded coordinates.
+            Absent when every fragment came with its lines.
+          items: { $ref: '#/components/schemas/FragmentLines' }
         mesh_kinds:
           type: object
           description: Per fragment id, the kind of mesh detected.
@@ -1137,7 +1211,9 @@ components:
           type: string
           description: >-
             Stable code: `incomplete_reconstruction` (a piece is missing; `stretches` says where),
-            `ambiguous_solution`, `low_margin`, `uncertain_pose`, `role_inferred`. Clients should
+            `ambiguous_solution`, `low_margin`, `uncertain_pose`, `role_inferred`,
+            `found_lines_unsure` (a fragment's lines were found on its mesh with low confidence:
+            check them with `getCaseFractureLines`). Clients should
             tolerate codes added later.
         message: { type: string }
         stretches:

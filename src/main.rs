@@ -1,4 +1,4 @@
-//! The `boneset` command line: `serve`, `reconstruct`, `synth`, `eval`. Each subcommand is one
+//! The `boneset` command line: `serve`, `reconstruct`, `lines`, `synth`, `eval`. Each subcommand is one
 //! variant of [`Command`] and one function; `synth` and `eval` live in the `boneset-eval` crate
 //! so that the service library does not carry the generator and the evaluation.
 
@@ -28,6 +28,10 @@ enum Command {
     Serve(Box<ServeArgs>),
     /// Reconstruct a case directory; the result document goes to stdout or --out.
     Reconstruct(ReconstructArgs),
+    /// Print every fragment's fracture lines as JSON: the given ones, and those the engine
+    /// finds on the meshes of fragments given none (the document of
+    /// `GET /v1/cases/{id}/fracture-lines`).
+    Lines(LinesArgs),
     /// Generate synthetic fractured cases with ground truth.
     Synth(Box<boneset_eval::synth_cmd::SynthArgs>),
     /// Measure accuracy and speed on synthetic cases; prints markdown tables.
@@ -44,6 +48,15 @@ struct ReconstructArgs {
     /// Parameter overrides as a JSON object, applied over the manifest's.
     #[arg(long)]
     params: Option<String>,
+}
+
+#[derive(clap::Args)]
+struct LinesArgs {
+    /// The case directory (case.json and its meshes).
+    case_dir: PathBuf,
+    /// Write the document here instead of stdout.
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 /// Progress on stderr, at most a few lines a second.
@@ -99,12 +112,22 @@ fn reconstruct(a: ReconstructArgs) -> Result<(), String> {
             .map(|m| format!("{:.0} MiB", m.peak as f64 / (1024.0 * 1024.0)))
             .unwrap_or_else(|| "unknown".into())
     );
-    let bytes = boneset_io::write_result(&result);
-    match &a.out {
-        Some(path) => std::fs::write(path, &bytes).map_err(|e| format!("{}: {e}", path.display())),
-        None => std::io::stdout()
-            .write_all(&bytes)
-            .map_err(|e| e.to_string()),
+    write_out(a.out.as_deref(), &boneset_io::write_result(&result))
+}
+
+fn lines(a: LinesArgs) -> Result<(), String> {
+    let loaded = boneset_io::load_case_dir(&a.case_dir, &boneset_io::Limits::default())
+        .map_err(|e| e.to_string())?;
+    let doc = boneset_engine::fracture_surface::lines_document(&loaded.case);
+    let mut bytes = serde_json::to_vec_pretty(&doc).map_err(|e| e.to_string())?;
+    bytes.push(b'\n');
+    write_out(a.out.as_deref(), &bytes)
+}
+
+fn write_out(out: Option<&std::path::Path>, bytes: &[u8]) -> Result<(), String> {
+    match out {
+        Some(path) => std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display())),
+        None => std::io::stdout().write_all(bytes).map_err(|e| e.to_string()),
     }
 }
 
@@ -119,6 +142,7 @@ fn main() -> ExitCode {
             Err(e) => Err(format!("tokio runtime: {e}")),
         },
         Command::Reconstruct(a) => reconstruct(a),
+        Command::Lines(a) => lines(a),
         Command::Synth(a) => boneset_eval::synth_cmd::run(*a),
         Command::Eval(a) => boneset_eval::run(*a),
     };

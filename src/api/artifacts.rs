@@ -423,7 +423,8 @@ pub async fn measures(
     };
     let body = serde_json::to_vec(&doc).map_err(|_| Problem::internal())?;
     let sha = sha256_hex(&body);
-    Ok(immutable(&headers, &sha, "application/json", body))
+    // Revalidated, not immutable: another engine version may find other lines.
+    Ok(cached(&headers, &sha, "application/json", body, REVALIDATE))
 }
 
 /// Which body `GET .../dicom` answers with, from `Accept` (PS3.18's convention first).
@@ -512,4 +513,30 @@ pub async fn dicom_series(
             Err(Problem::internal())
         }
     }
+}
+
+/// `GET /v1/cases/{id}/fracture-lines`: every fragment's lines, given or found on its mesh
+/// (marked `source`, found ones with a confidence), in the uploaded coordinates, for a viewer
+/// to draw and a client to correct. Found again on each request (deterministic, a fraction of
+/// a reconstruction's time), so it always shows what a job of this case would use.
+pub async fn case_fracture_lines(
+    State(st): State<AppState>,
+    caller: Caller,
+    ApiPath(id): ApiPath<String>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    let case = st
+        .rt
+        .store
+        .get_case(&caller.tenant, &id)
+        .await?
+        .ok_or_else(|| Problem::not_found("case", &id))?;
+    let body = with_case(&st, &case, |case| {
+        let doc = boneset_engine::fracture_surface::lines_document(&case);
+        serde_json::to_vec(&doc).map_err(|_| Problem::internal())
+    })
+    .await?;
+    let sha = sha256_hex(&body);
+    // Revalidated, not immutable: another engine version may find other lines.
+    Ok(cached(&headers, &sha, "application/json", body, REVALIDATE))
 }

@@ -153,6 +153,9 @@ fn prepare_members(
     params: &Params,
     members: &[usize],
 ) -> Result<Vec<PreparedFragment>, EngineError> {
+    // Fragments uploaded without lines get the ones the reconstruction found.
+    let (case, _) = crate::fracture_surface::with_found_lines(case, params)?;
+    let case: &Case = &case;
     let selection = select(case, params)?;
     members
         .par_iter()

@@ -180,6 +180,9 @@ pub fn measure(
     params: &Params,
     transforms: &BTreeMap<String, Matrix4Rows>,
 ) -> Result<ClinicalMeasures, EngineError> {
+    // Fragments uploaded without lines get the ones the reconstruction found.
+    let (case, _) = crate::fracture_surface::with_found_lines(case, params)?;
+    let case: &Case = &case;
     let selection = select(case, params)?;
     let parts: Vec<(usize, Rigid)> = case
         .fragments

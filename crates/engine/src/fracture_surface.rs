@@ -13,6 +13,11 @@
 //! shaft, not a break: it never becomes a line.
 
 use crate::case::Mesh;
+use crate::fragments::select;
+use crate::result::{FragmentLines, LineDoc, LineSource, LinesDocument};
+use crate::{Case, EngineError, FractureLineInput, Params};
+use std::borrow::Cow;
+use std::collections::BTreeMap;
 use crate::fracture_line::{dedup, smooth};
 use crate::geometry::{fit_sphere, principal_axes, Obb, PointIndex};
 use crate::surface::{
@@ -37,15 +42,29 @@ const MIN_WALL_MM2: f64 = 30.0;
 const MAX_BAND_WIDTH_MM: f64 = 5.0;
 /// A solid's normals are averaged over this many median edge lengths before creases are
 /// looked for: a CT mesh's voxel steps are not creases.
-const SMOOTHING_EDGES: f64 = 1.5;
+const SMOOTHING_EDGES: f64 = 2.0;
 /// ... and never over less than this, mm.
 const MIN_SMOOTHING_MM: f64 = 1.0;
-/// A face lies on a crease when a face within twice the smoothing radius has a smoothed
-/// normal turned by more than this, degrees. The outer cortex turns by about 17 degrees over
-/// 3 mm on the narrowest shaft (radius 10 mm); a break meets it at 60-120 degrees.
-const CREASE_DEG: f64 = 40.0;
+/// A solid's face is smooth when every smoothed normal within [`SMOOTH_WINDOW_MM`] lies
+/// within this of its own, degrees: the outer cortex turns by about 17 degrees over 3 mm on
+/// the narrowest shaft (radius 10 mm); a break is wavy by millimetres and meets the cortex at
+/// 60-120 degrees.
+const SMOOTH_DEG: f64 = 25.0;
+/// See [`SMOOTH_DEG`], mm.
+const SMOOTH_WINDOW_MM: f64 = 2.5;
+/// The outer cortex grows over faces whose normal lies within this of the nearest face of the
+/// cortex as found, degrees (see [`grow_cortex`]).
+const GROW_DEG: f64 = 35.0;
 /// Solid pieces below this fraction of the largest are not candidates for the outer cortex.
 const OUTER_MIN_FRACTION: f64 = 0.1;
+/// Smooth pieces smaller than this are specks, mm².
+const MIN_PIECE_MM2: f64 = 20.0;
+/// A piece the cortex's growth reaches is cortex too when it bulges at least this much (a
+/// fracture face's piece is flat or hollow: about -0.8 to 0.3; the cortex's 0.4 on the shaft,
+/// 0.8-0.9 elsewhere).
+const ABSORB_MIN_BULGE: f64 = 0.35;
+/// Pieces of cortex joined across gaps, at most (rounds of growth).
+const MAX_CORTEX_PIECES: usize = 16;
 /// A crop end is flat to within this RMS, mm (a cut by the field of view is a plane; a break
 /// is wavy by millimetres).
 const CROP_MAX_RMS_MM: f64 = 0.5;
@@ -364,9 +383,6 @@ fn is_crop_end(points: &[Point3<f64>], obb: &Obb) -> bool {
     let across = normal.dot(&obb.axes[0]).abs() >= CROP_MAX_TILT_DEG.to_radians().cos();
     let at_end = ((c - obb.center).dot(&obb.axes[0]) / (obb.sides[0] / 2.0).max(1e-9)).abs()
         >= CROP_MIN_END_FRACTION;
-    if std::env::var("BONESET_DEBUG_LINES").is_ok() {
-        eprintln!("DEBUG crop? n {} rms {rms:.2} tilt_cos {:.2} end {:.2} elong {:.2}", points.len(), normal.dot(&obb.axes[0]).abs(), ((c - obb.center).dot(&obb.axes[0]) / (obb.sides[0] / 2.0).max(1e-9)), obb.elongation());
-    }
     rms <= CROP_MAX_RMS_MM && across && at_end
 }
 
@@ -475,11 +491,6 @@ fn shell(
         .flat_map(|(chain, closed)| chain_points(mesh, &chain, closed))
         .collect();
     let inside: Vec<bool> = (0..nt).map(|t| paired[t] && comp[t] == outer).collect();
-    if std::env::var("BONESET_DEBUG_LINES").is_ok() {
-        let np = paired.iter().filter(|&&p| p).count();
-        let top: Vec<f64> = walls.iter().take(6).map(|&c| area[c]).collect();
-        eprintln!("DEBUG shell {nt} faces, paired {np}, walls {top:.0?}, wall_min {wall_min:.0}, opposite pts {}", opposite.len());
-    }
     let mut candidates: Vec<(Vec<Point3<f64>>, bool)> = rims(mesh, faces, edges, &inside)
         .into_iter()
         .map(|(chain, closed)| (chain_points(mesh, &chain, closed), closed))
@@ -490,17 +501,16 @@ fn shell(
         candidates.remove(k);
         crops += 1;
     }
-    let lines = candidates
-        .into_iter()
-        .map(|(guide, closed)| {
-            let (points, paired) = midline(&guide, &opposite, 0.3, MAX_BAND_WIDTH_MM);
-            FoundLine {
-                points: smooth(&dedup(&points, closed), closed, CLOSED_LINE_SMOOTHING_MM),
-                closed,
-                confidence: paired,
-            }
-        })
-        .collect();
+    let mut lines = Vec::new();
+    for (guide, closed) in candidates {
+        for (points, run_closed) in midline_runs(&guide, closed, &opposite, MAX_BAND_WIDTH_MM) {
+            lines.push(FoundLine {
+                points: smooth(&dedup(&points, run_closed), run_closed, CLOSED_LINE_SMOOTHING_MM),
+                closed: run_closed,
+                confidence: 1.0,
+            });
+        }
+    }
     (lines, crops)
 }
 
@@ -526,34 +536,44 @@ fn component_areas(comp: &[usize], areas: &[f64]) -> Vec<f64> {
     out
 }
 
-/// Each guide point moved half way to its nearest opposite point when that lies within
-/// `[min, max]` mm, and the fraction of points that had one.
-fn midline(
+/// The guide polyline's points moved half way to their nearest opposite point, in runs where
+/// one lies within `max` mm (each run with whether it is the whole loop): where no opposite
+/// rim is near, the guide does not follow a fracture band (it detours round a fold of the
+/// inner wall, or runs along a flat end), and is left out.
+fn midline_runs(
     guide: &[Point3<f64>],
+    closed: bool,
     opposite: &[Point3<f64>],
-    min: f64,
     max: f64,
-) -> (Vec<Point3<f64>>, f64) {
+) -> Vec<(Vec<Point3<f64>>, bool)> {
     if opposite.is_empty() || guide.is_empty() {
-        return (guide.to_vec(), 0.0);
+        return Vec::new();
     }
     let index = PointIndex::new(opposite);
-    let mut paired = 0usize;
-    let points = guide
+    let partner: Vec<Option<usize>> = guide
         .iter()
-        .map(|p| match index.nearest_within(p, max) {
-            Some((k, d)) if d >= min => {
-                paired += 1;
-                Point3::from((p.coords + opposite[k].coords) / 2.0)
-            }
-            _ => *p,
-        })
+        .map(|p| index.nearest_within(p, max).map(|(k, _)| k))
         .collect();
-    (points, paired as f64 / guide.len() as f64)
+    runs(guide, closed, |i| partner[i].is_some())
+        .into_iter()
+        .map(|(run, run_closed)| {
+            let pts = run
+                .iter()
+                .map(|&i| {
+                    let q = opposite[partner[i].expect("kept points have a partner")];
+                    Point3::from((guide[i].coords + q.coords) / 2.0)
+                })
+                .collect();
+            (pts, run_closed)
+        })
+        .collect()
 }
 
-/// A solid fragment: the outer cortex is the piece between creases that bulges most; its rim
-/// (less a crop end) moved half way across the crease is the line.
+/// A solid fragment. Its fracture faces are broad and rough (a break through the marrow is wavy
+/// by millimetres), its outer cortex is smooth: the smooth pieces are found first, the outer
+/// cortex is the one that bulges most, and it is grown face by face while the surface goes on
+/// as the cortex does, up to the edge where it turns into a fracture face. That edge, less a
+/// crop end, is the line.
 fn solid(
     mesh: &Mesh,
     faces: &FaceGeometry,
@@ -564,98 +584,144 @@ fn solid(
     let nt = mesh.triangles.len();
     let radius = (SMOOTHING_EDGES * median_edge).max(MIN_SMOOTHING_MM);
     let smoothed = smoothed_normals(faces, radius);
-    let cos_crease = CREASE_DEG.to_radians().cos();
-    let crease: Vec<bool> = (0..nt)
+    let window = SMOOTH_WINDOW_MM;
+    let cos_smooth = SMOOTH_DEG.to_radians().cos();
+    // Smooth: the normals within the window all lie within SMOOTH_DEG of this one.
+    let is_smooth: Vec<bool> = (0..nt)
         .into_par_iter()
         .map(|t| {
-            faces
-                .index
-                .any_within(&faces.centroids[t], 2.0 * radius, |u| {
-                    smoothed[u].dot(&smoothed[t]) < cos_crease
-                })
+            !faces.index.any_within(&faces.centroids[t], window, |u| {
+                smoothed[u].dot(&smoothed[t]) < cos_smooth
+            })
         })
         .collect();
-    let comp = components(nt, &faces.adjacency, |a, b| !crease[a] && !crease[b]);
+    let comp = components(nt, &faces.adjacency, |a, b| is_smooth[a] && is_smooth[b]);
     let area = component_areas(&comp, &faces.areas);
     let largest = (0..nt)
-        .filter(|&t| !crease[t])
+        .filter(|&t| is_smooth[t])
         .map(|t| area[comp[t]])
         .fold(0.0, f64::max);
+    // Candidates for the outer cortex are large pieces; for a crop end any that is not a speck.
     let mut ids: Vec<usize> = (0..nt)
-        .filter(|&t| !crease[t] && comp[t] == t && area[t] >= OUTER_MIN_FRACTION * largest)
+        .filter(|&t| is_smooth[t] && comp[t] == t && area[t] >= MIN_PIECE_MM2)
         .collect();
     ids.sort_unstable();
-    let (crease_r, comp_r) = (&crease, &comp);
-    let members = move |c: usize| (0..nt).filter(move |&t| !crease_r[t] && comp_r[t] == c);
-    // Ties go to the smaller component id, as in the surface analysis.
-    let outer = ids
+    let (smooth_r, comp_r) = (&is_smooth, &comp);
+    let members = move |c: usize| (0..nt).filter(move |&t| smooth_r[t] && comp_r[t] == c);
+    let bulges: Vec<f64> = ids
         .iter()
-        .map(|&c| (c, bulge(members(c), &faces.centroids, &faces.normals, &faces.areas)))
-        .fold(None::<(usize, f64)>, |b, x| {
-            if b.is_none_or(|b| x.1 > b.1) {
-                Some(x)
-            } else {
-                b
-            }
-        });
-    let Some((outer, _)) = outer else {
+        .map(|&c| bulge(members(c), &faces.centroids, &faces.normals, &faces.areas))
+        .collect();
+    // The seed of the outer cortex: of the large pieces that bulge like cortex, the one with
+    // the most area times bulge (an anatomical groove splits the cortex into pieces, each a
+    // candidate; a wave crest of a fracture face can look like a small dome).
+    let Some(best) = (0..ids.len())
+        .filter(|&k| area[ids[k]] >= OUTER_MIN_FRACTION * largest && bulges[k] >= ABSORB_MIN_BULGE)
+        .fold(None::<usize>, |b, k| match b {
+            Some(b) if area[ids[b]] * bulges[b] >= area[ids[k]] * bulges[k] => Some(b),
+            _ => Some(k),
+        })
+    else {
         return (Vec::new(), 0);
     };
-    if std::env::var("BONESET_DEBUG_LINES").is_ok() {
-        let ncrease = (0..nt).filter(|&t| crease[t]).count();
-        let info: Vec<(f64, f64)> = ids.iter().map(|&c| (area[c], bulge(members(c), &faces.centroids, &faces.normals, &faces.areas))).collect();
-        eprintln!("DEBUG solid: {nt} faces, h {median_edge:.2} radius {radius:.2}, crease {ncrease}, total {:.0} mm2, pieces (area, bulge) {info:.2?}, outer {:.0}", faces.areas.iter().sum::<f64>(), area[outer]);
-    }
-    // The crop end: the flattest other large piece that is one.
+    let outer = ids[best];
+    // The crop end: the flattest other smooth piece that is one.
     let others: Vec<usize> = ids.iter().copied().filter(|&c| c != outer).collect();
     let pieces: Vec<Vec<Point3<f64>>> = others
         .iter()
         .map(|&c| face_vertices(mesh, members(c)))
         .collect();
     let crop = flattest_crop(pieces.iter().map(|p| p.as_slice()), obb).map(|k| others[k]);
-    // The fracture side of the crease: faces off the crease and off the outer cortex.
-    let fracture_faces: Vec<usize> = (0..nt)
-        .filter(|&t| !crease[t] && comp[t] != outer)
-        .collect();
-    let fracture_points: Vec<Point3<f64>> =
-        fracture_faces.iter().map(|&t| faces.centroids[t]).collect();
-    let fracture_index = PointIndex::new(&fracture_points);
-    let inside: Vec<bool> = (0..nt).map(|t| !crease[t] && comp[t] == outer).collect();
-    let reach = 4.0 * radius;
+    let mut inside: Vec<bool> = (0..nt).map(|t| is_smooth[t] && comp[t] == outer).collect();
+    let piece_bulge: BTreeMap<usize, f64> = ids.iter().copied().zip(bulges.iter().copied()).collect();
+    // Grow across the gaps between pieces of the cortex: a piece the growth reaches is cortex
+    // too, unless it is the crop end.
+    let mut sharp = grow_cortex(faces, edges, &smoothed, &mut inside, window + radius);
+    for _ in 0..MAX_CORTEX_PIECES {
+        let reached: std::collections::BTreeSet<usize> = (0..nt)
+            .filter(|&t| inside[t])
+            .flat_map(|t| edges.across[t])
+            .filter(|&u| u != NONE)
+            .map(|u| u as usize)
+            .filter(|&u| is_smooth[u] && !inside[u] && Some(comp[u]) != crop)
+            .map(|u| comp[u])
+            .filter(|c| piece_bulge.get(c).is_some_and(|&b| b >= ABSORB_MIN_BULGE))
+            .collect();
+        if reached.is_empty() {
+            break;
+        }
+        for t in 0..nt {
+            if is_smooth[t] && reached.contains(&comp[t]) {
+                inside[t] = true;
+            }
+        }
+        sharp = grow_cortex(faces, edges, &smoothed, &mut inside, window + radius);
+    }
+    let crop_faces: Vec<Point3<f64>> = crop
+        .map(|c| members(c).map(|t| faces.centroids[t]).collect())
+        .unwrap_or_default();
+    let crop_index = PointIndex::new(&crop_faces);
+    let reach = window + 2.0 * radius;
     let mut lines = Vec::new();
     for (chain, closed) in rims(mesh, faces, edges, &inside) {
         let pts = chain_points(mesh, &chain, closed);
-        // Per rim point: the nearest fracture-side face across the crease, if any near.
-        let across: Vec<Option<(usize, f64)>> = pts
-            .iter()
-            .map(|p| fracture_index.nearest_within(p, reach))
-            .collect();
-        let is_crop = |a: &Option<(usize, f64)>| {
-            a.is_some_and(|(k, _)| Some(comp[fracture_faces[k]]) == crop)
-        };
-        // Split the rim where it runs along the crop end.
-        for (run, run_closed) in runs(&pts, closed, |i| !is_crop(&across[i])) {
-            let mut paired = 0usize;
-            let points: Vec<Point3<f64>> = run
+        let on_crop = |i: usize| crop_index.nearest_within(&pts[i], reach).is_some();
+        for (run, run_closed) in runs(&pts, closed, |i| !on_crop(i)) {
+            let edge = run
                 .iter()
-                .map(|&i| match across[i] {
-                    Some((k, _)) => {
-                        paired += 1;
-                        Point3::from((pts[i].coords + fracture_points[k].coords) / 2.0)
-                    }
-                    None => pts[i],
-                })
-                .collect();
-            let confidence = paired as f64 / run.len().max(1) as f64;
+                .filter(|&&i| sharp.nearest_within(&pts[i], 2.0 * median_edge).is_some())
+                .count();
+            let points: Vec<Point3<f64>> = run.iter().map(|&i| pts[i]).collect();
             lines.push(FoundLine {
                 points: smooth(&dedup(&points, run_closed), run_closed, CLOSED_LINE_SMOOTHING_MM),
                 closed: run_closed,
-                confidence,
+                confidence: edge as f64 / run.len().max(1) as f64,
             });
         }
     }
     let crops = usize::from(crop.is_some());
     (lines, crops)
+}
+
+/// Grow the outer cortex `inside` across its rim while each new face goes on as the cortex
+/// does: its normal within [`GROW_DEG`] of the nearest face of the cortex as found (the cortex
+/// turns by less than that over the window; a fracture face meets it at 60-120 degrees) and
+/// within `reach` of it. Returns where growth stopped at a turn (the edge seen), as an index of
+/// those faces' centroids.
+fn grow_cortex(
+    faces: &FaceGeometry,
+    edges: &EdgeFaces,
+    smoothed: &[Vector3<f64>],
+    inside: &mut [bool],
+    reach: f64,
+) -> PointIndex {
+    let seed: Vec<usize> = (0..inside.len()).filter(|&t| inside[t]).collect();
+    let seed_points: Vec<Point3<f64>> = seed.iter().map(|&t| faces.centroids[t]).collect();
+    let seed_index = PointIndex::new(&seed_points);
+    let cos_grow = GROW_DEG.to_radians().cos();
+    let mut frontier: Vec<usize> = seed.clone();
+    let mut stopped = Vec::new();
+    while let Some(t) = frontier.pop() {
+        for &u in &edges.across[t] {
+            if u == NONE || inside[u as usize] {
+                continue;
+            }
+            let u = u as usize;
+            if inside[u] {
+                continue;
+            }
+            let Some((k, _)) = seed_index.nearest_within(&faces.centroids[u], reach) else {
+                continue;
+            };
+            if smoothed[u].dot(&smoothed[seed[k]]) >= cos_grow {
+                inside[u] = true;
+                frontier.push(u);
+            } else {
+                stopped.push(faces.centroids[u]);
+            }
+        }
+    }
+    PointIndex::new(&stopped)
 }
 
 /// The maximal runs of consecutive indices of a polyline where `keep` holds (wrapping on a
@@ -693,4 +759,129 @@ fn runs(
         out.push((cur, false));
     }
     out
+}
+
+/// The case with lines found on the mesh of every taking-part fragment that was given none,
+/// and what was found for each such fragment (its id to the finding).
+///
+/// A fragment excluded by area keeps no line (it takes no part). A taking-part fragment on
+/// which no line can be found is an error naming it: never a silent guess.
+pub fn with_found_lines<'a>(
+    case: &'a Case,
+    params: &Params,
+) -> Result<(Cow<'a, Case>, BTreeMap<String, LineFinding>), EngineError> {
+    let missing: Vec<usize> = (0..case.fragments.len())
+        .filter(|&i| case.fragments[i].fracture_lines.is_empty())
+        .collect();
+    if missing.is_empty() {
+        return Ok((Cow::Borrowed(case), BTreeMap::new()));
+    }
+    let included: Vec<bool> = match select(case, params) {
+        Ok(s) => (0..case.fragments.len())
+            .map(|i| s.included.contains(&i))
+            .collect(),
+        // The search says why it cannot run; every fragment is looked at meanwhile.
+        Err(_) => vec![true; case.fragments.len()],
+    };
+    let found: Vec<(usize, Result<LineFinding, String>)> = missing
+        .par_iter()
+        .filter(|&&i| included[i])
+        .map(|&i| (i, find_lines(&case.fragments[i].mesh)))
+        .collect();
+    let mut filled = case.clone();
+    let mut findings = BTreeMap::new();
+    for (i, finding) in found {
+        let fragment = &mut filled.fragments[i];
+        let finding = finding.map_err(|message| EngineError::BadFragment {
+            fragment: fragment.id.clone(),
+            message: format!("it was uploaded without fracture lines, and {message}"),
+        })?;
+        fragment.fracture_lines = finding
+            .lines
+            .iter()
+            .map(|l| FractureLineInput {
+                points: l.points.clone(),
+                closed: l.closed,
+            })
+            .collect();
+        findings.insert(fragment.id.clone(), finding);
+    }
+    Ok((Cow::Owned(filled), findings))
+}
+
+/// [`case_lines`] with the case id: the document of `boneset lines`.
+pub fn lines_document(case: &Case) -> LinesDocument {
+    LinesDocument {
+        case_id: case.id.clone(),
+        fragments: case_lines(case),
+    }
+}
+
+/// The fracture lines of every fragment of a case as a front end draws them: given lines as
+/// uploaded, the others found on the mesh (with their confidence), or why none was found.
+pub fn case_lines(case: &Case) -> Vec<FragmentLines> {
+    let found: Vec<Option<Result<LineFinding, String>>> = case
+        .fragments
+        .par_iter()
+        .map(|f| f.fracture_lines.is_empty().then(|| find_lines(&f.mesh)))
+        .collect();
+    case.fragments
+        .iter()
+        .zip(found)
+        .map(|(f, found)| match found {
+            None => FragmentLines {
+                id: f.id.clone(),
+                source: LineSource::Given,
+                mesh_kind: None,
+                lines: f
+                    .fracture_lines
+                    .iter()
+                    .map(|l| LineDoc {
+                        points: l.points.iter().map(|p| [p.x, p.y, p.z]).collect(),
+                        closed: l.closed,
+                        confidence: None,
+                    })
+                    .collect(),
+                error: None,
+            },
+            Some(Ok(finding)) => FragmentLines::found(&f.id, &finding),
+            Some(Err(e)) => FragmentLines {
+                id: f.id.clone(),
+                source: LineSource::Extracted,
+                mesh_kind: None,
+                lines: Vec::new(),
+                error: Some(e),
+            },
+        })
+        .collect()
+}
+
+impl FragmentLines {
+    /// The lines found on fragment `id`.
+    pub fn found(id: &str, finding: &LineFinding) -> FragmentLines {
+        FragmentLines {
+            id: id.to_string(),
+            source: LineSource::Extracted,
+            mesh_kind: Some(finding.kind),
+            lines: finding
+                .lines
+                .iter()
+                .map(|l| LineDoc {
+                    points: l.points.iter().map(|p| [p.x, p.y, p.z]).collect(),
+                    closed: l.closed,
+                    confidence: Some(l.confidence),
+                })
+                .collect(),
+            error: None,
+        }
+    }
+
+    /// True when every found line is below [`UNSURE_CONFIDENCE`].
+    pub fn unsure(&self) -> bool {
+        self.source == LineSource::Extracted
+            && self
+                .lines
+                .iter()
+                .all(|l| l.confidence.unwrap_or(1.0) < UNSURE_CONFIDENCE)
+    }
 }

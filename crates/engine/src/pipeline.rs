@@ -60,6 +60,9 @@ pub(crate) fn run(
     cancel: &CancelToken,
 ) -> Result<Reconstruction, EngineError> {
     let started = Instant::now();
+    params.validate().map_err(EngineError::BadParameters)?;
+    let (filled, findings) = crate::fracture_surface::with_found_lines(case, params)?;
+    let case: &Case = &filled;
     let (mut best, score) = run_once(case, params, progress, cancel)?;
     // A best solution that leaves fracture line unexplained may come from a search that
     // missed a match on short annotated stretches (a line with a gap holds fewer long
@@ -85,6 +88,30 @@ pub(crate) fn run(
         }
         best.stats.pairwise_reductions = reductions;
         best.stats.merges = merges;
+    }
+    // In upload order, as the case lists them.
+    best.found_lines = case
+        .fragments
+        .iter()
+        .filter_map(|f| findings.get(&f.id).map(|x| crate::result::FragmentLines::found(&f.id, x)))
+        .collect();
+    let unsure: Vec<&str> = best
+        .found_lines
+        .iter()
+        .filter(|f| f.unsure())
+        .map(|f| f.id.as_str())
+        .collect();
+    if !unsure.is_empty() {
+        best.warnings.push(Warning {
+            code: WarningCode::FoundLinesUnsure,
+            message: format!(
+                "the fracture lines found on {} are unsure (the fracture surface was seen on one \
+                 side only over most of them): check them in `found_lines`, or upload annotated \
+                 lines for these fragments",
+                unsure.join(", ")
+            ),
+            stretches: Vec::new(),
+        });
     }
     best.stats.elapsed_ms = started.elapsed().as_millis() as u64;
     Ok(best)
@@ -353,6 +380,7 @@ fn run_once(
                 .map(|f| (f.id.clone(), f.surface.kind))
                 .collect(),
             bone_loss: loss.reported,
+            found_lines: Vec::new(),
         },
         best_score,
     ))

@@ -34,6 +34,62 @@ pub struct Reconstruction {
     /// The bone lost along the fracture lines that every solution assumes.
     #[serde(default)]
     pub bone_loss: BoneLoss,
+    /// The fracture lines the engine found on the meshes of fragments uploaded without
+    /// them, in each fragment's uploaded coordinates (fragments with given lines are not
+    /// listed: they were used as given).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub found_lines: Vec<FragmentLines>,
+}
+
+/// Where a fragment's fracture lines come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LineSource {
+    /// Annotated by the client (`fracture_lines` in case.json), used as given.
+    Given,
+    /// Found by the engine on the fragment's mesh.
+    Extracted,
+}
+
+/// Every fragment's fracture lines of a case, given or found: what `boneset lines` prints and
+/// `GET /v1/cases/{id}/fracture-lines` returns, for a viewer to draw on the uploaded meshes
+/// and a client to correct and upload again as a new case.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LinesDocument {
+    /// The case id.
+    pub case_id: String,
+    /// Per fragment, in upload order.
+    pub fragments: Vec<FragmentLines>,
+}
+
+/// One fragment's fracture lines, as a front end draws them on its mesh.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FragmentLines {
+    /// The fragment id.
+    pub id: String,
+    /// Given or found.
+    pub source: LineSource,
+    /// The mesh kind the lines were found on (found lines only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mesh_kind: Option<crate::MeshKind>,
+    /// The lines, in the fragment's uploaded coordinates.
+    pub lines: Vec<LineDoc>,
+    /// Why no line could be found (then `lines` is empty).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+/// One fracture line.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LineDoc {
+    /// Points `[x, y, z]`, mm.
+    pub points: Vec<[f64; 3]>,
+    /// A loop.
+    pub closed: bool,
+    /// How sure the engine is of a found line, 0-1 (absent for given lines): the fraction
+    /// of it where the fracture surface was seen on both sides.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub confidence: Option<f64>,
 }
 
 /// The bone lost along the fracture lines (crushed cortex, impaction) that the solutions
@@ -90,6 +146,9 @@ pub enum WarningCode {
     UncertainPose,
     /// A fragment's role was inferred, not given.
     RoleInferred,
+    /// A fragment was uploaded without fracture lines and the lines found on its mesh are
+    /// unsure (a band or crease seen on one side only): check them (`found_lines`).
+    FoundLinesUnsure,
 }
 
 impl WarningCode {
@@ -101,6 +160,7 @@ impl WarningCode {
             WarningCode::LowMargin => "low_margin",
             WarningCode::UncertainPose => "uncertain_pose",
             WarningCode::RoleInferred => "role_inferred",
+            WarningCode::FoundLinesUnsure => "found_lines_unsure",
         }
     }
 }

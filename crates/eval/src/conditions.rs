@@ -11,7 +11,7 @@
 //! annotation conditions draw from a stream of their own and leave the fracture, the poses
 //! and the meshes as they are.
 
-use crate::{CaseResult, CaseSpec, EvalArgs};
+use crate::{CaseResult, CaseSpec, EvalArgs, Lines, FOUND_SUFFIX};
 use boneset_engine::{Role, Solution, WarningCode};
 use boneset_synth::{AnnotationSpec, MeshKind};
 use serde::Serialize;
@@ -321,10 +321,19 @@ pub fn plan(
                 point_spread_mm: 0.0,
                 seed: args.seed + k as u64,
                 params: base.clone(),
+                found_lines: false,
                 source_index,
             };
             (c.apply)(&mut s, k);
-            out.push(s);
+            if args.lines != Lines::Found {
+                out.push(s.clone());
+            }
+            if args.lines != Lines::Clicked {
+                // The same case (seed, fracture, poses, meshes) without its lines.
+                s.group = format!("{}{FOUND_SUFFIX}", c.key);
+                s.found_lines = true;
+                out.push(s);
+            }
         }
     }
     Ok(out)
@@ -528,16 +537,26 @@ pub fn summarise(results: &[CaseResult], total_seconds: f64, machine: &str) -> S
     let mut imperfections = Vec::new();
     let mut kinds = Vec::new();
     for c in CONDITIONS {
-        let v = of(c.key);
-        if v.is_empty() {
-            continue;
-        }
-        match c.table {
-            Table::Imperfection => imperfections.push(summarise_group(c.key, c.name, &v)),
-            Table::Kind => kinds.push(summarise_group(c.key, c.name, &v)),
-        }
-        if c.key == "clean" {
-            kinds.push(summarise_group("clean", "shell (the clean baseline)", &v));
+        // Each row as clicked, then the same cases with the lines found by the engine.
+        let found_key = format!("{}{FOUND_SUFFIX}", c.key);
+        let found_name = format!("{}, lines found by the engine", c.name);
+        for (key, name) in [(c.key, c.name), (found_key.as_str(), found_name.as_str())] {
+            let v = of(key);
+            if v.is_empty() {
+                continue;
+            }
+            match c.table {
+                Table::Imperfection => imperfections.push(summarise_group(key, name, &v)),
+                Table::Kind => kinds.push(summarise_group(key, name, &v)),
+            }
+            if c.key == "clean" {
+                let baseline = if key == c.key {
+                    "shell (the clean baseline)".to_string()
+                } else {
+                    "shell (the clean baseline), lines found by the engine".to_string()
+                };
+                kinds.push(summarise_group(key, &baseline, &v));
+            }
         }
     }
     let mut sizes: Vec<usize> = results
@@ -795,6 +814,7 @@ mod tests {
             point_spread_mm: 0.0,
             seed: 1,
             params: json!({}),
+            found_lines: false,
             source_index: None,
         };
         let frag = |id: &str, role: Role, r: f64| FragmentScore {

@@ -80,7 +80,27 @@ pub struct EvalArgs {
     /// Break only the given --source meshes, not the phantom too.
     #[arg(long)]
     pub no_phantom: bool,
+    /// With --conditions, whose fracture lines the engine gets: `clicked` (the generator's
+    /// annotation, as a user clicks), `found` (none: the engine finds them on the meshes), or
+    /// `both` (every case twice, the rows side by side).
+    #[arg(long, value_enum, default_value_t = Lines::Clicked)]
+    pub lines: Lines,
 }
+
+/// Whose fracture lines the engine gets (`--lines`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Lines {
+    /// The generator's annotation.
+    Clicked,
+    /// None: found by the engine on the meshes.
+    Found,
+    /// Each case both ways.
+    Both,
+}
+
+/// The group suffix of a case run with the lines found by the engine.
+pub const FOUND_SUFFIX: &str = "+found";
 
 /// One case to generate and run.
 #[derive(Debug, Clone, Serialize)]
@@ -111,6 +131,8 @@ pub struct CaseSpec {
     pub seed: u64,
     /// Engine parameter overrides of this run (ablation variants).
     pub params: serde_json::Value,
+    /// Every fragment uploaded without its lines: the engine finds them.
+    pub found_lines: bool,
     #[serde(skip)]
     source_index: Option<usize>,
 }
@@ -200,6 +222,7 @@ pub fn plan(args: &EvalArgs, source_names: &[String], base: &serde_json::Value) 
             point_spread_mm: 0.0,
             seed,
             params: params.clone(),
+            found_lines: false,
             source_index: (pick > 0).then(|| pick - 1),
         });
     };
@@ -356,7 +379,12 @@ pub fn generate_case(spec: &CaseSpec, bones: &[Bone]) -> Result<(SynthCase, Para
         seed: spec.seed,
         ..SynthSpec::default()
     };
-    let case = generate(&synth).map_err(|e| format!("generation: {e}"))?;
+    let mut case = generate(&synth).map_err(|e| format!("generation: {e}"))?;
+    if spec.found_lines {
+        for f in &mut case.case.fragments {
+            f.fracture_lines.clear();
+        }
+    }
     let params = Params::default().with_overrides(&spec.params)?;
     Ok((case, params))
 }
@@ -537,6 +565,11 @@ fn args_line(a: &EvalArgs) -> String {
     }
     if a.no_phantom {
         s.push_str(" --no-phantom");
+    }
+    match a.lines {
+        Lines::Clicked => {}
+        Lines::Found => s.push_str(" --lines found"),
+        Lines::Both => s.push_str(" --lines both"),
     }
     if a.ablation {
         s.push_str(" --ablation");

@@ -338,6 +338,7 @@ fn result_document_round_trip() {
         stats: Stats::default(),
         mesh_kinds: Default::default(),
         bone_loss: Default::default(),
+        found_lines: Vec::new(),
     };
     let bytes = write_result(&r);
     assert_eq!(read_result(&bytes).unwrap(), r);
