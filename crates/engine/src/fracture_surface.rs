@@ -29,6 +29,18 @@ use rayon::prelude::*;
 
 /// Lines shorter than this are rim noise (a hole in the mesh, a speck of band), mm.
 const MIN_LINE_MM: f64 = 15.0;
+/// A closed rim shorter than this is a hole in a wall, not a fragment's loop: it encloses
+/// less than 130 mm², below the smallest fragment the engine takes (195 mm² by default), mm.
+const MIN_LOOP_MM: f64 = 40.0;
+
+/// The shortest rim of a wall that can guide a line.
+fn min_guide(closed: bool) -> f64 {
+    if closed {
+        MIN_LOOP_MM
+    } else {
+        MIN_LINE_MM
+    }
+}
 /// Neighbouring faces of one wall of a shell turn by less than this, degrees (the band meets
 /// a wall at about 90).
 const WALL_JOIN_DEG: f64 = 45.0;
@@ -38,6 +50,8 @@ const SHELL_SMOOTHING_EDGES: f64 = 1.0;
 /// mm²; smaller pieces with a cortex behind them lie in the fracture band.
 const MIN_WALL_FRACTION: f64 = 0.05;
 const MIN_WALL_MM2: f64 = 30.0;
+/// A shell's guide is not split where it borders another wall for at most this long, mm.
+const BRIDGE_MM: f64 = 3.0;
 /// The widest band (cortex) a shell's rims are paired across, mm.
 const MAX_BAND_WIDTH_MM: f64 = 5.0;
 /// A solid's normals are averaged over this many median edge lengths before creases are
@@ -55,6 +69,9 @@ const SMOOTH_WINDOW_MM: f64 = 2.5;
 /// The outer cortex grows over faces whose normal lies within this of the nearest face of the
 /// cortex as found, degrees (see [`grow_cortex`]).
 const GROW_DEG: f64 = 35.0;
+/// ... up to this many times the smoothness window and smoothing radius from it: the faces
+/// next to a rounded edge are not smooth, and the edge is rounded over about one window.
+const GROW_REACH: f64 = 2.0;
 /// Solid pieces below this fraction of the largest are not candidates for the outer cortex.
 const OUTER_MIN_FRACTION: f64 = 0.1;
 /// Smooth pieces smaller than this are specks, mm².
@@ -264,6 +281,8 @@ impl EdgeFaces {
 struct RimEdge {
     a: u32,
     b: u32,
+    /// The face across the edge, outside the set ([`NONE`] on a mesh boundary).
+    across: u32,
 }
 
 /// The rim of the faces where `inside` holds: polylines of vertex indices with the faces
@@ -289,11 +308,11 @@ fn rims(
             }
             let (a, b) = (tri[k], tri[(k + 1) % 3]);
             let (a, b) = if along { (a, b) } else { (b, a) };
-            rim.push(RimEdge { a, b });
+            rim.push(RimEdge { a, b, across: u });
         }
     }
     // Chain head to tail: edges sorted by their start vertex.
-    rim.sort_unstable_by_key(|e| (e.a, e.b));
+    rim.sort_unstable_by_key(|e| (e.a, e.b, e.across));
     let starting = |v: u32| {
         let lo = rim.partition_point(|e| e.a < v);
         let hi = rim.partition_point(|e| e.a <= v);
@@ -491,19 +510,33 @@ fn shell(
         .flat_map(|(chain, closed)| chain_points(mesh, &chain, closed))
         .collect();
     let inside: Vec<bool> = (0..nt).map(|t| paired[t] && comp[t] == outer).collect();
-    let mut candidates: Vec<(Vec<Point3<f64>>, bool)> = rims(mesh, faces, edges, &inside)
-        .into_iter()
-        .map(|(chain, closed)| (chain_points(mesh, &chain, closed), closed))
-        .filter(|(pts, closed)| line_length(pts, *closed) >= MIN_LINE_MM)
-        .collect();
+    // A rim edge whose other side is another wall (an inner wall touching the outer one where
+    // noise flips a normal's sign) is not where the wall meets the band: the guide is split
+    // there, unless only for a few mm (a speck of band with a wall behind it). Each guide point keeps whether its edge borders the band.
+    let mut candidates: Vec<(Vec<Point3<f64>>, Vec<bool>, bool)> =
+        rims(mesh, faces, edges, &inside)
+            .into_iter()
+            .map(|(chain, closed)| {
+                let on_band = chain
+                    .iter()
+                    .map(|e| e.across == NONE || !paired[e.across as usize])
+                    .chain((!closed).then_some(true))
+                    .collect();
+                let on_band = bridged(on_band, closed, (BRIDGE_MM / median_edge).ceil() as usize);
+                (chain_points(mesh, &chain, closed), on_band, closed)
+            })
+            .filter(|(pts, _, closed)| line_length(pts, *closed) >= min_guide(*closed))
+            .collect();
     let mut crops = 0;
     if let Some(k) = flattest_crop(candidates.iter().map(|c| c.0.as_slice()), obb) {
         candidates.remove(k);
         crops += 1;
     }
     let mut lines = Vec::new();
-    for (guide, closed) in candidates {
-        for (points, run_closed) in midline_runs(&guide, closed, &opposite, MAX_BAND_WIDTH_MM) {
+    for (guide, on_band, closed) in candidates {
+        for (points, run_closed) in
+            midline_runs(&guide, closed, &opposite, MAX_BAND_WIDTH_MM, &on_band)
+        {
             lines.push(FoundLine {
                 points: smooth(&dedup(&points, run_closed), run_closed, CLOSED_LINE_SMOOTHING_MM),
                 closed: run_closed,
@@ -512,6 +545,43 @@ fn shell(
         }
     }
     (lines, crops)
+}
+
+/// `keep` with its runs of `false` no longer than `max` filled in (wrapping on a loop).
+fn bridged(mut keep: Vec<bool>, closed: bool, max: usize) -> Vec<bool> {
+    let n = keep.len();
+    if n == 0 || keep.iter().all(|&k| !k) {
+        return keep;
+    }
+    // Start just after a kept point so that no gap is cut by the wrap.
+    let start = if closed {
+        (0..n).position(|i| keep[i]).map_or(0, |i| (i + 1) % n)
+    } else {
+        0
+    };
+    let mut gap: Vec<usize> = Vec::new();
+    let mut seen_kept = false;
+    for s in 0..n {
+        let i = (start + s) % n;
+        if keep[i] {
+            // A gap at the open start or end of a line is not between two kept stretches.
+            if gap.len() <= max && (closed || seen_kept) {
+                for &g in &gap {
+                    keep[g] = true;
+                }
+            }
+            gap.clear();
+            seen_kept = true;
+        } else {
+            gap.push(i);
+        }
+    }
+    if closed && gap.len() <= max {
+        for &g in &gap {
+            keep[g] = true;
+        }
+    }
+    keep
 }
 
 /// Face normals averaged (by area) over the faces within `radius` mm.
@@ -545,6 +615,7 @@ fn midline_runs(
     closed: bool,
     opposite: &[Point3<f64>],
     max: f64,
+    on_band: &[bool],
 ) -> Vec<(Vec<Point3<f64>>, bool)> {
     if opposite.is_empty() || guide.is_empty() {
         return Vec::new();
@@ -554,7 +625,7 @@ fn midline_runs(
         .iter()
         .map(|p| index.nearest_within(p, max).map(|(k, _)| k))
         .collect();
-    runs(guide, closed, |i| partner[i].is_some())
+    runs(guide, closed, |i| partner[i].is_some() && on_band[i])
         .into_iter()
         .map(|(run, run_closed)| {
             let pts = run
@@ -636,7 +707,7 @@ fn solid(
     let piece_bulge: BTreeMap<usize, f64> = ids.iter().copied().zip(bulges.iter().copied()).collect();
     // Grow across the gaps between pieces of the cortex: a piece the growth reaches is cortex
     // too, unless it is the crop end.
-    let mut sharp = grow_cortex(faces, edges, &smoothed, &mut inside, window + radius);
+    let mut sharp = grow_cortex(faces, edges, &smoothed, &mut inside, GROW_REACH * (window + radius));
     for _ in 0..MAX_CORTEX_PIECES {
         let reached: std::collections::BTreeSet<usize> = (0..nt)
             .filter(|&t| inside[t])
@@ -655,7 +726,7 @@ fn solid(
                 inside[t] = true;
             }
         }
-        sharp = grow_cortex(faces, edges, &smoothed, &mut inside, window + radius);
+        sharp = grow_cortex(faces, edges, &smoothed, &mut inside, GROW_REACH * (window + radius));
     }
     let crop_faces: Vec<Point3<f64>> = crop
         .map(|c| members(c).map(|t| faces.centroids[t]).collect())
@@ -665,6 +736,9 @@ fn solid(
     let mut lines = Vec::new();
     for (chain, closed) in rims(mesh, faces, edges, &inside) {
         let pts = chain_points(mesh, &chain, closed);
+        if line_length(&pts, closed) < min_guide(closed) {
+            continue;
+        }
         let on_crop = |i: usize| crop_index.nearest_within(&pts[i], reach).is_some();
         for (run, run_closed) in runs(&pts, closed, |i| !on_crop(i)) {
             let edge = run

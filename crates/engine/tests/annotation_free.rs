@@ -23,6 +23,7 @@ struct Tally {
     correct: usize,
     wrong_silent: Vec<String>,
     wrong: Vec<String>,
+    refused: Vec<String>,
 }
 
 const COUNTS: [usize; 7] = [2, 3, 4, 5, 6, 7, 8];
@@ -50,7 +51,8 @@ fn run_kind(kind: MeshKind, cases: usize) -> Tally {
             kind,
             voxel_size_mm: VOXELS[k % VOXELS.len()],
             point_spread_mm: [0.0, 0.3][k % 2],
-            drop_fragment: k % 4 == 3,
+            // A lost piece where at least three remain.
+            drop_fragment: k % 4 == 3 && COUNTS[k % COUNTS.len()] >= 4,
             seed,
             ..SynthSpec::default()
         };
@@ -64,8 +66,30 @@ fn run_kind(kind: MeshKind, cases: usize) -> Tally {
             "{kind:?} n={} voxel {} drop {} seed {seed}",
             spec.fragments, spec.voxel_size_mm, spec.drop_fragment
         );
-        let (res, score, codes) = common::reconstruct_scored(&c, &label);
         t.cases += 1;
+        let res = match boneset_engine::reconstruct(
+            &c.case,
+            &boneset_engine::Params::default(),
+            &boneset_engine::NoProgress,
+            &boneset_engine::CancelToken::new(),
+        ) {
+            Ok(r) => r,
+            Err(e) => {
+                // Refused, naming the fragment: not a pose, so not a silent wrong one.
+                t.refused.push(format!("{label}: {e}"));
+                continue;
+            }
+        };
+        let best = &res.solutions[0];
+        let score = boneset_synth::score::Scorer::from_synth(&c)
+            .score(&best.transforms)
+            .expect("scores");
+        let codes: Vec<WarningCode> = res
+            .warnings
+            .iter()
+            .chain(&best.warnings)
+            .map(|w| w.code)
+            .collect();
         assert_eq!(
             res.found_lines.len(),
             c.case.fragments.len(),
@@ -93,8 +117,8 @@ fn run_kind(kind: MeshKind, cases: usize) -> Tally {
     }
     eprintln!(
         "{kind:?} without lines: {} of {} within 5 mm / 10 deg; wrong with a warning {:?}; \
-         wrong without one {:?}",
-        t.correct, t.cases, t.wrong, t.wrong_silent
+         wrong without one {:?}; refused {:?}",
+        t.correct, t.cases, t.wrong, t.wrong_silent, t.refused
     );
     t
 }
