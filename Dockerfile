@@ -1,7 +1,7 @@
 # syntax=docker/dockerfile:1
 #
 # boneset: multi-stage build from source, small Debian runtime, non-root, tini as PID 1,
-# configured by environment only (BONESET_*; see the README's Operations section).
+# configured by environment only (BONESET_*; see docs/operating.md).
 #
 #   docker build -t boneset .
 #   docker run -p 8080:8080 -e BONESET_API_KEYS=radiology:<sha256 of the key> boneset

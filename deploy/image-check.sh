@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The container image, built and run for real without a Docker engine (issue 14).
+# The container image, built and run for real without a Docker engine.
 #
 #   bash deploy/image-check.sh
 #
@@ -37,7 +37,7 @@ cd "$(dirname "$0")/.."
 STORE=${BONESET_IMAGE_STORE:-/var/tmp/boneset-image}
 TAG=${BONESET_IMAGE_TAG:-localhost/boneset:check}
 BASE_RUNTIME=localhost/boneset-base/debian:bookworm-slim
-# The image's goal size (issue 14); over it the check fails.
+# The image's goal size; over it the check fails.
 MAX_MB=120
 SUITE=bookworm
 
@@ -284,10 +284,27 @@ R=$("${BUILDAH[@]}" mount "$CTR")
 in_image() { chroot --userspec="$IMG_UID:$IMG_GID" "$R" /usr/bin/env -i "${IMG_ENV[@]}" "$@"; }
 in_image /usr/bin/tini --version || fail "tini does not start in the runtime root filesystem"
 in_image /usr/local/bin/boneset --version || fail "boneset does not start in the runtime root filesystem (glibc or library mismatch?)"
+# No fault injection in the shipped binary: the failpoints are compiled only for tests
+# (cfg(any(test, feature = "test-support")); tests/cli.rs shows that a test build does have
+# both the flag and these names, so this check can fail). The flag is unknown to clap, and
+# none of the failpoint names is anywhere in the binary.
+FP_OUT=$(in_image /usr/local/bin/boneset serve --failpoint abort_after_claim 2>&1 || true)
+grep -q "unexpected argument '--failpoint'" <<<"$FP_OUT" \
+    || fail "the image's boneset does not reject --failpoint: $FP_OUT"
+for name in BONESET_FAILPOINT BONESET_STORE_FAILPOINT abort_after_claim abort_in_result_write panic_in_engine; do
+    if grep -q -a -F "$name" "$R/usr/local/bin/boneset"; then
+        fail "the image's boneset contains the failpoint name $name: a test-support build was shipped"
+    fi
+done
+echo "no failpoints: --failpoint rejected, no failpoint names in the binary"
 # A small synthetic case, made by the image's own binary (as .ci/run's schemathesis run does).
 in_image /usr/local/bin/boneset synth --out /tmp/synth --count 1 --fragments 3 --seed 3 >/dev/null 2>&1 \
     || fail "boneset synth failed in the runtime root filesystem"
 mv "$R/tmp/synth" "$WORK/synth"
+# And an 8-fragment one: a job that runs long enough to be stopped by a shutdown (4b).
+in_image /usr/local/bin/boneset synth --out /tmp/synth8 --count 1 --fragments 8 --seed 3 >/dev/null 2>&1 \
+    || fail "boneset synth (8 fragments) failed in the runtime root filesystem"
+mv "$R/tmp/synth8" "$WORK/synth8"
 
 # ---- 4. the service, started from the image ----------------------------------------------
 phase run "tini as PID 1, uid $IMG_UID, read-only root, data directory mounted, production defaults"
@@ -416,12 +433,16 @@ fi
 [ "$(api -o /dev/null -w '%{http_code}' "$B/v1/jobs/00000000-0000-0000-0000-000000000000")" = 401 ] \
     || fail "production mode: a request without a key was not refused with 401"
 AUTH=(-H "Authorization: Bearer $KEY")
-CASE_DIR=$WORK/synth/case-0001/case
-FORM=(-F "manifest=@$CASE_DIR/case.json")
-for mesh in $(json "' '.join(f['mesh'] for f in d['fragments'])" <"$CASE_DIR/case.json"); do
-    FORM+=(-F "$mesh=@$CASE_DIR/$mesh")
-done
-CASE_ID=$(api -f "${AUTH[@]}" "$B/v1/cases" "${FORM[@]}" | json 'd["id"]')
+# upload CASE_DIR: the new case's id.
+upload() {
+    local form=(-F "manifest=@$1/case.json") mesh
+    for mesh in $(json "' '.join(f['mesh'] for f in d['fragments'])" <"$1/case.json"); do
+        form+=(-F "$mesh=@$1/$mesh")
+    done
+    api -f "${AUTH[@]}" "$B/v1/cases" "${form[@]}" | json 'd["id"]'
+}
+CASE_ID=$(upload "$WORK/synth/case-0001/case")
+CASE8_ID=$(upload "$WORK/synth8/case-0001/case")
 JOB1=$(api -f "${AUTH[@]}" "$B/v1/jobs" -H 'Content-Type: application/json' -d "{\"case_id\": \"$CASE_ID\"}" | json 'd["id"]')
 api -fN --max-time 300 "${AUTH[@]}" "$B/v1/jobs/$JOB1/events" >"$WORK/events-1.txt"
 STATUS=$(api -f "${AUTH[@]}" "$B/v1/jobs/$JOB1" | json 'd["status"]')
@@ -438,12 +459,12 @@ OTHERS=$(find "$DATA" ! -user "$IMG_UID" | head -3)
 [ -z "$OTHERS" ] || fail "files in the data directory not owned by uid $IMG_UID: $OTHERS"
 echo "data directory: $(find "$DATA" -type f | wc -l) files, $(du -sh "$DATA" | cut -f1), all owned by uid $IMG_UID"
 
-# 4b. SIGTERM while a job runs: it is handed back, exit 0 within the grace period. The job
-# is made to last with the failure tests' delay failpoint (the engine waits before it
-# starts, honouring a stop like an engine checkpoint); nothing else differs.
-start_container "$WORK/serve-2.log" BONESET_FAILPOINT=delay_engine=600000
+# 4b. SIGTERM while a job runs: it is handed back, exit 0 within the grace period. The image
+# has no fault injection, so the job is a real one that lasts: the 8-fragment case (seconds
+# to tens of seconds) on one engine thread, with a grace period of 2 s; nothing else differs.
+start_container "$WORK/serve-2.log" BONESET_ENGINE_THREADS=1 BONESET_SHUTDOWN_GRACE_SECONDS=2
 wait_healthy "$WORK/serve-2.log"
-JOB2=$(api -f "${AUTH[@]}" "$B/v1/jobs" -H 'Content-Type: application/json' -d "{\"case_id\": \"$CASE_ID\"}" | json 'd["id"]')
+JOB2=$(api -f "${AUTH[@]}" "$B/v1/jobs" -H 'Content-Type: application/json' -d "{\"case_id\": \"$CASE8_ID\"}" | json 'd["id"]')
 for _ in $(seq 1 300); do
     STATUS=$(api -f "${AUTH[@]}" "$B/v1/jobs/$JOB2" | json 'd["status"]')
     [ "$STATUS" = queued ] || break

@@ -4,8 +4,8 @@
 
 use crate::problem::Problem;
 use crate::store::CaseBytes;
-use axum::http::StatusCode;
 use boneset_io::{CaseError, LimitName, LoadedCase};
+use http::StatusCode;
 use serde_json::json;
 
 /// The multipart part that carries `case.json`.

@@ -128,6 +128,8 @@ pub struct ServeArgs {
     #[arg(long, env = "BONESET_LOG", default_value = "info")]
     pub log: String,
     /// Fault injection for the failure tests (`NAME` or `NAME=ARG`); see `jobs::failpoint`.
+    /// Test builds only: the service binary has no such flag.
+    #[cfg(any(test, feature = "test-support"))]
     #[arg(long, env = "BONESET_FAILPOINT", hide = true)]
     pub failpoint: Option<String>,
 }

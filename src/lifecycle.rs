@@ -5,9 +5,10 @@
 //! (fenced by the attempt number, in one transaction) and decide nothing themselves.
 //!
 //! A domain module below the stores ([`crate::store`] persists its decisions) and the job
-//! runner ([`crate::jobs`], which sees them through the store), depending on neither: it has
-//! its own [`JobStatus`] (re-exported as `store::JobStatus`) and [`Problem`] for the error it
-//! decides.
+//! runner ([`crate::jobs`], which sees them through the store), depending on nothing of the
+//! service: it has its own [`JobStatus`] (re-exported as `store::JobStatus`) and says why it
+//! gave a job up as a [`GivenUp`], which the store writes as the job's problem document.
+//! No SQL, no HTTP.
 //!
 //! ```text
 //! queued --claim--> running --finish--> succeeded | failed | canceled
@@ -17,8 +18,6 @@
 //!   \--cancel--> canceled        running --cancel--> running, cancel requested
 //! ```
 
-use crate::problem::Problem;
-use axum::http::StatusCode;
 use serde::{Deserialize, Serialize};
 
 /// The lifecycle of a job: `queued -> running -> succeeded | failed | canceled`, and
@@ -157,8 +156,8 @@ pub struct Transition {
     pub lost_leases: i64,
     /// The lease.
     pub lease: Lease,
-    /// The problem document to store as the job's error (a job given up), if any.
-    pub error: Option<Problem>,
+    /// Why the job was given up (it fails with this as its error), if it was.
+    pub error: Option<GivenUp>,
 }
 
 impl Transition {
@@ -182,6 +181,16 @@ impl Transition {
             error: None,
         }
     }
+}
+
+/// Why the lifecycle gave a job up; the store writes it as the job's error document.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GivenUp {
+    /// Its worker stopped (crash, restart) this many times without finishing it.
+    WorkerLost {
+        /// Leases lost.
+        times: i64,
+    },
 }
 
 /// Why an event does not apply to the job; the store writes nothing.
@@ -233,7 +242,7 @@ pub fn next(state: JobState, event: Event) -> Result<Transition, Refused> {
             let (status, error) = if state.cancel_requested {
                 (Canceled, None)
             } else if lost >= max_lost {
-                (Failed, Some(worker_lost(lost)))
+                (Failed, Some(GivenUp::WorkerLost { times: lost }))
             } else {
                 (Queued, None)
             };
@@ -245,19 +254,6 @@ pub fn next(state: JobState, event: Event) -> Result<Transition, Refused> {
             })
         }
     }
-}
-
-/// The error of a job whose worker stopped `times` times without finishing it.
-pub fn worker_lost(times: i64) -> Problem {
-    Problem::new(
-        StatusCode::INTERNAL_SERVER_ERROR,
-        "worker-lost",
-        "The job's worker stopped repeatedly",
-        format!(
-            "the worker running this job stopped {times} times without finishing (crash or \
-             restart); the job was given up"
-        ),
-    )
 }
 
 #[cfg(test)]
@@ -400,14 +396,7 @@ mod tests {
                 } else {
                     assert_eq!(t.status, Failed);
                     assert!(t.finishes());
-                    let p = t.error.expect("the worker-lost problem");
-                    assert_eq!(p.slug(), "worker-lost");
-                    assert_eq!(p.status, 500);
-                    assert!(
-                        p.detail.contains(&format!("stopped {k} times")),
-                        "{}",
-                        p.detail
-                    );
+                    assert_eq!(t.error, Some(GivenUp::WorkerLost { times: k }));
                 }
             }
             let t = next(
@@ -416,20 +405,5 @@ mod tests {
             );
             assert_eq!(t.unwrap().status, Canceled);
         }
-    }
-
-    /// The stored error is a problem document with the four members of RFC 9457.
-    #[test]
-    fn worker_lost_is_a_problem_document() {
-        let v = serde_json::to_value(worker_lost(3)).unwrap();
-        assert_eq!(v["type"], "urn:boneset:problem:worker-lost");
-        assert_eq!(v["title"], "The job's worker stopped repeatedly");
-        assert_eq!(v["status"], 500);
-        assert_eq!(
-            v["detail"],
-            "the worker running this job stopped 3 times without finishing (crash or restart); \
-             the job was given up"
-        );
-        assert_eq!(v.as_object().unwrap().len(), 4);
     }
 }

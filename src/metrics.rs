@@ -3,6 +3,7 @@
 //! read from the store at scrape time so every replica reports the same truth.
 
 use crate::store::StoreStats;
+use crate::util::lock;
 use std::collections::BTreeMap;
 use std::fmt::Write;
 use std::sync::Mutex;
@@ -74,15 +75,10 @@ impl Metrics {
     /// Count one HTTP request on a route template (never a raw path: ids would explode the
     /// label set and could identify patients' cases).
     pub fn observe_request(&self, method: &str, route: &str, status: u16, seconds: f64) {
-        *self
-            .requests
-            .lock()
-            .unwrap()
+        *lock(&self.requests)
             .entry((method.into(), route.into(), status))
             .or_default() += 1;
-        self.latency
-            .lock()
-            .unwrap()
+        lock(&self.latency)
             .entry(route.into())
             .or_insert_with(|| Histogram::new(LATENCY_BUCKETS))
             .observe(seconds);
@@ -90,9 +86,7 @@ impl Metrics {
 
     /// Record a finished run of the engine by its outcome.
     pub fn observe_job(&self, outcome: &'static str, seconds: f64) {
-        self.job_duration
-            .lock()
-            .unwrap()
+        lock(&self.job_duration)
             .entry(outcome)
             .or_insert_with(|| Histogram::new(JOB_BUCKETS))
             .observe(seconds);
@@ -100,7 +94,7 @@ impl Metrics {
 
     /// Count a webhook delivery attempt by result (`delivered`, `retry`, `gave_up`).
     pub fn observe_webhook(&self, result: &'static str) {
-        *self.webhooks.lock().unwrap().entry(result).or_default() += 1;
+        *lock(&self.webhooks).entry(result).or_default() += 1;
     }
 
     /// The exposition text, with the store's gauges and this process's running jobs.
@@ -133,7 +127,7 @@ impl Metrics {
         }
 
         out.push_str("# HELP boneset_http_requests_total HTTP requests by route and status.\n# TYPE boneset_http_requests_total counter\n");
-        for ((m, r, s), n) in self.requests.lock().unwrap().iter() {
+        for ((m, r, s), n) in lock(&self.requests).iter() {
             let _ = writeln!(
                 out,
                 "boneset_http_requests_total{{method=\"{}\",route=\"{}\",status=\"{s}\"}} {n}",
@@ -142,7 +136,7 @@ impl Metrics {
             );
         }
         out.push_str("# HELP boneset_http_request_duration_seconds HTTP request latency.\n# TYPE boneset_http_request_duration_seconds histogram\n");
-        for (r, h) in self.latency.lock().unwrap().iter() {
+        for (r, h) in lock(&self.latency).iter() {
             h.render(
                 &mut out,
                 "boneset_http_request_duration_seconds",
@@ -150,7 +144,7 @@ impl Metrics {
             );
         }
         out.push_str("# HELP boneset_job_duration_seconds Engine run time by outcome.\n# TYPE boneset_job_duration_seconds histogram\n");
-        for (o, h) in self.job_duration.lock().unwrap().iter() {
+        for (o, h) in lock(&self.job_duration).iter() {
             h.render(
                 &mut out,
                 "boneset_job_duration_seconds",
@@ -158,7 +152,7 @@ impl Metrics {
             );
         }
         out.push_str("# HELP boneset_webhook_attempts_total Webhook delivery attempts by result.\n# TYPE boneset_webhook_attempts_total counter\n");
-        for (r, n) in self.webhooks.lock().unwrap().iter() {
+        for (r, n) in lock(&self.webhooks).iter() {
             let _ = writeln!(out, "boneset_webhook_attempts_total{{result=\"{r}\"}} {n}");
         }
         out
@@ -198,6 +192,28 @@ mod tests {
     use super::*;
     use openmetrics_parser::prometheus::parse_prometheus;
     use openmetrics_parser::{PrometheusType, PrometheusValue};
+
+    /// A panic while a metrics lock is held (a handler's, say) does not take /metrics down
+    /// nor stop the counting.
+    #[test]
+    fn metrics_survive_a_panic_while_a_lock_is_held() {
+        let m = Metrics::default();
+        m.observe_request("GET", "/v1/jobs", 200, 0.01);
+        let r = std::panic::catch_unwind(|| {
+            let _held = m.requests.lock().unwrap();
+            let _also = m.latency.lock().unwrap();
+            panic!("a panic while the metrics are locked");
+        });
+        assert!(r.is_err() && m.requests.is_poisoned() && m.latency.is_poisoned());
+        m.observe_request("GET", "/v1/jobs", 200, 0.01);
+        let text = m.render(&StoreStats::default(), 0);
+        assert!(
+            text.contains(
+                "boneset_http_requests_total{method=\"GET\",route=\"/v1/jobs\",status=\"200\"} 2"
+            ),
+            "{text}"
+        );
+    }
 
     /// The families every exposition has (the memory gauges only where /proc is read).
     const FAMILIES: [(&str, PrometheusType); 9] = [

@@ -1,16 +1,20 @@
 //! Problem documents (RFC 9457): the one error type of the API layer, also stored as the
 //! `error` of a failed job. Each has a stable `type` (`urn:boneset:problem:<slug>`) and a
 //! `detail` that says what to fix; internals never appear in it.
+//!
+//! A document, not a response: its `status` is the HTTP status code the RFC makes part of
+//! it (hence `http::StatusCode`), but how it is sent, and how the other modules' errors
+//! become problems, is the API's business (`api::errors`).
 
-use axum::http::{header, HeaderValue, StatusCode};
-use axum::response::{IntoResponse, Response};
+use crate::lifecycle::GivenUp;
+use http::StatusCode;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
 /// The media type of problem documents.
 pub const PROBLEM_JSON: &str = "application/problem+json";
 
-/// An RFC 9457 problem document, renderable as an axum response.
+/// An RFC 9457 problem document.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Problem {
     /// Stable machine-readable type, `urn:boneset:problem:<slug>`.
@@ -132,42 +136,41 @@ impl std::fmt::Display for Problem {
 
 impl std::error::Error for Problem {}
 
-impl IntoResponse for Problem {
-    fn into_response(self) -> Response {
-        let status = StatusCode::from_u16(self.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
-        let body = serde_json::to_vec(&self).unwrap_or_default();
-        let mut res = (status, body).into_response();
-        let h = res.headers_mut();
-        h.insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
-        if let Some(s) = self.retry_after {
-            h.insert(header::RETRY_AFTER, HeaderValue::from(s));
+impl From<GivenUp> for Problem {
+    /// The error stored with a job the lifecycle gave up.
+    fn from(g: GivenUp) -> Self {
+        match g {
+            GivenUp::WorkerLost { times } => Problem::new(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                "worker-lost",
+                "The job's worker stopped repeatedly",
+                format!(
+                    "the worker running this job stopped {times} times without finishing \
+                     (crash or restart); the job was given up"
+                ),
+            ),
         }
-        res
     }
 }
 
-impl From<crate::store::StoreError> for Problem {
-    fn from(e: crate::store::StoreError) -> Self {
-        // Logged here, once, with the cause; the client sees a generic 500 or 503.
-        match e {
-            crate::store::StoreError::Busy => {
-                tracing::warn!(error = %e, "store busy");
-                Problem::unavailable("store-busy", "the store is busy; retry shortly", 1)
-            }
-            crate::store::StoreError::Full(_) => {
-                tracing::error!(error = %e, "storage full");
-                Problem::new(
-                    StatusCode::INSUFFICIENT_STORAGE,
-                    "insufficient-storage",
-                    "Insufficient storage",
-                    "the service has run out of storage space; nothing was stored. Retry later; the operator has been alerted",
-                )
-                .retry_after(60)
-            }
-            other => {
-                tracing::error!(error = %other, "store failure");
-                Problem::internal()
-            }
-        }
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The stored error is a problem document with the four members of RFC 9457.
+    #[test]
+    fn worker_lost_is_a_problem_document() {
+        let p = Problem::from(GivenUp::WorkerLost { times: 3 });
+        assert_eq!((p.slug(), p.status), ("worker-lost", 500));
+        let v = serde_json::to_value(p).unwrap();
+        assert_eq!(v["type"], "urn:boneset:problem:worker-lost");
+        assert_eq!(v["title"], "The job's worker stopped repeatedly");
+        assert_eq!(v["status"], 500);
+        assert_eq!(
+            v["detail"],
+            "the worker running this job stopped 3 times without finishing (crash or restart); \
+             the job was given up"
+        );
+        assert_eq!(v.as_object().unwrap().len(), 4);
     }
 }

@@ -3,6 +3,7 @@
 
 use crate::api::{router, AppState};
 use crate::config::{Config, Mode, ServeArgs};
+#[cfg(any(test, feature = "test-support"))]
 use crate::jobs::failpoint::Failpoint;
 use crate::jobs::webhook::WebhookConfig;
 use crate::jobs::{Runtime, WorkerConfig};
@@ -28,6 +29,7 @@ pub fn init_logging(filter: &str) {
 pub async fn serve(args: ServeArgs) -> Result<(), String> {
     init_logging(&args.log);
     let cfg = Config::from_args(args)?;
+    #[cfg(any(test, feature = "test-support"))]
     let failpoint = Failpoint::parse(cfg.args.failpoint.as_deref())?;
     match cfg.args.mode {
         Mode::Development => warn!(
@@ -40,6 +42,7 @@ pub async fn serve(args: ServeArgs) -> Result<(), String> {
             info!(listen = %cfg.listen, data_dir = %cfg.args.data_dir.display(), tenants = cfg.keys.values().collect::<std::collections::BTreeSet<_>>().len(), "production mode")
         }
     }
+    #[cfg(any(test, feature = "test-support"))]
     if failpoint != Failpoint::None {
         warn!(failpoint = ?failpoint, "fault injection is on (tests only)");
     }
@@ -69,6 +72,7 @@ pub async fn serve(args: ServeArgs) -> Result<(), String> {
         shutdown_grace: Duration::from_secs(cfg.args.shutdown_grace_seconds),
         retention: Duration::from_secs(cfg.args.retention_hours.saturating_mul(3600)),
         limits: cfg.limits,
+        #[cfg(any(test, feature = "test-support"))]
         failpoint,
         webhooks: WebhookConfig {
             allow_private: cfg.args.webhook_allow_private,

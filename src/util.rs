@@ -1,7 +1,19 @@
-//! Small helpers shared by the layers: clocks, ids and hashes.
+//! Small helpers shared by the layers: clocks, ids, hashes and locks.
 
 use sha2::{Digest, Sha256};
+use std::sync::{Mutex, MutexGuard};
 use std::time::{SystemTime, UNIX_EPOCH};
+
+/// Lock `m`, also when a thread panicked while holding it.
+///
+/// For the in-memory state of the metrics, the progress hub and the adjustment sessions:
+/// every change to it is one step that leaves it whole (a counter incremented, an event
+/// appended), so a panic elsewhere in the holder's code cannot leave it half-changed, and
+/// refusing the lock for ever after (`lock().unwrap()` on a poisoned mutex) would only turn
+/// one failed request into a dead `/metrics` and dead event streams.
+pub fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
 
 /// Milliseconds since the Unix epoch (the store's time unit).
 pub fn now_ms() -> i64 {
@@ -35,6 +47,22 @@ pub fn new_id(prefix: &str) -> String {
 
 #[cfg(test)]
 mod tests {
+    use super::lock;
+    use std::sync::Mutex;
+
+    /// A panic while the lock is held does not make the state unreachable.
+    #[test]
+    fn a_poisoned_lock_is_still_taken() {
+        let m = Mutex::new(1);
+        let r = std::panic::catch_unwind(|| {
+            let _g = m.lock().unwrap();
+            panic!("a handler panicked while holding the lock");
+        });
+        assert!(r.is_err() && m.is_poisoned());
+        *lock(&m) += 1;
+        assert_eq!(*lock(&m), 2);
+    }
+
     #[test]
     fn rfc3339_has_millis_and_utc() {
         assert_eq!(

@@ -94,3 +94,78 @@ fn reconstruct_reports_bad_input_plainly() {
         .unwrap();
     assert!(!out.status.success());
 }
+
+/// The failpoints (`--failpoint`/`BONESET_FAILPOINT`, `BONESET_STORE_FAILPOINT`) are compiled
+/// only with `cfg(any(test, feature = "test-support"))`. The binary these tests run is a test
+/// build: the crate's dev-dependency on itself turns the feature on, so it must know the
+/// flag and carry the failpoint names. This is the other half of the release check in
+/// deploy/image-check.sh (the image's binary rejects `--failpoint` and holds none of these
+/// names): it shows that check looks for what a test-support build really contains.
+#[test]
+fn a_test_build_has_the_failpoints_the_image_check_looks_for() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = boneset()
+        .args([
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--failpoint",
+            "no_such_point",
+        ])
+        .arg("--data-dir")
+        .arg(tmp.path())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("unknown failpoint `no_such_point`"),
+        "{stderr}"
+    );
+    let bin = std::fs::read(env!("CARGO_BIN_EXE_boneset")).unwrap();
+    for name in [
+        "BONESET_FAILPOINT",
+        "BONESET_STORE_FAILPOINT",
+        "abort_after_claim",
+        "abort_in_result_write",
+        "panic_in_engine",
+    ] {
+        assert!(
+            bin.windows(name.len()).any(|w| w == name.as_bytes()),
+            "{name} is not in the test build"
+        );
+    }
+}
+
+/// The feature that compiles the failpoints reaches only test builds: cargo resolves a build
+/// of the service (`cargo build --release`, the Dockerfile's `cargo build --locked --bin
+/// boneset`) without dev-dependencies, and there `test-support` must be off. Asked of cargo
+/// itself (`cargo tree`, the resolver of `cargo build`), with the test build as the control.
+#[test]
+fn only_test_builds_turn_the_failpoints_feature_on() {
+    let features = |edges: &str| {
+        let out = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .args(["tree", "--locked", "--offline", "-p", "boneset"])
+            .args(["--edges", edges, "--invert", "boneset", "--prefix", "none"])
+            .output()
+            .expect("cargo runs");
+        assert!(
+            out.status.success(),
+            "cargo tree: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let with_dev = features("features");
+    assert!(
+        with_dev.contains("boneset feature \"test-support\""),
+        "the test build's features: {with_dev}"
+    );
+    let build = features("features,no-dev");
+    assert!(build.contains("boneset v"), "{build}");
+    assert!(
+        !build.contains("test-support"),
+        "a build of the service would have the failpoints: {build}"
+    );
+}

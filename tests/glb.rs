@@ -44,23 +44,20 @@ fn check(case: &boneset_engine::Case) {
         })
         .collect();
     let glb = scene_glb(&frags, &case.id, 1, 0.5);
-    match validate_glb(&glb) {
-        Some(report) => {
-            assert_eq!(report["numErrors"], 0, "{report}");
-            assert_eq!(report["numWarnings"], 0, "{report}");
-            assert_eq!(
-                report["info"]["drawCallCount"].as_u64().unwrap() as usize,
-                frags.len() + frags.iter().map(|f| f.lines.len()).sum::<usize>()
-            );
-        }
-        None => eprintln!("SKIPPED: gltf-validator not installed; the GLB was not validated"),
+    // None: validate_glb said SKIPPED (a failure under BONESET_REQUIRE_TOOLS=1).
+    if let Some(report) = validate_glb(&glb) {
+        assert_eq!(report["numErrors"], 0, "{report}");
+        assert_eq!(report["numWarnings"], 0, "{report}");
+        assert_eq!(
+            report["info"]["drawCallCount"].as_u64().unwrap() as usize,
+            frags.len() + frags.iter().map(|f| f.lines.len()).sum::<usize>()
+        );
     }
 }
 
 #[test]
 fn scene_of_the_shared_k3_example_validates() {
     let Some(dir) = shared_example("k3-shell") else {
-        eprintln!("SKIPPED: ../shared/examples/k3-shell is not there");
         return;
     };
     let loaded = boneset_io::load_case_dir(&dir, &boneset_io::Limits::default()).unwrap();

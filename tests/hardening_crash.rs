@@ -26,7 +26,7 @@ fn part(boundary: &str, name: &str, bytes: &[u8]) -> Vec<u8> {
 #[tokio::test]
 async fn kill_9_during_uploads_loses_no_accepted_case_and_leaves_nothing_behind() {
     // Slots for every upload below: with the default 4, the stalled upload was sometimes
-    // answered 503 before it started (CI, sixth session), and a refused burst upload is not
+    // answered 503 before it started (seen in CI), and a refused burst upload is not
     // one the kill interrupted.
     const ARGS: [&str; 4] = ["--concurrent-jobs", "0", "--max-concurrent-uploads", "32"];
     let mut s = Server::start(&ARGS, &[]);

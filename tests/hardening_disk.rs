@@ -22,17 +22,27 @@ impl Drop for Mount {
 }
 
 fn mount_tmpfs(at: &Path, size: &str) -> Option<Mount> {
-    let out = Command::new("mount")
+    let out = match Command::new("mount")
         .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
         .arg(at)
         .output()
-        .ok()?;
+    {
+        Ok(out) => out,
+        Err(e) => {
+            return boneset_testkit::missing(
+                boneset_testkit::Input::Tmpfs,
+                format!("cannot run mount ({e}); the full-disk test did not run"),
+            )
+        }
+    };
     if !out.status.success() {
-        eprintln!(
-            "SKIPPED full-disk test: cannot mount a tmpfs ({}); run as root",
-            String::from_utf8_lossy(&out.stderr).trim()
+        return boneset_testkit::missing(
+            boneset_testkit::Input::Tmpfs,
+            format!(
+                "cannot mount a tmpfs ({}); the full-disk test did not run",
+                String::from_utf8_lossy(&out.stderr).trim()
+            ),
         );
-        return None;
     }
     Some(Mount(at.to_path_buf()))
 }

@@ -7,6 +7,7 @@ use super::auth::Caller;
 use super::extract::{ApiJson, ApiPath};
 use super::AppState;
 use crate::problem::Problem;
+use crate::util::lock;
 use axum::extract::State;
 use axum::http::StatusCode;
 use axum::Json;
@@ -46,7 +47,7 @@ type Entry = (String, String, Instant, Arc<Session>);
 
 impl Sessions {
     fn get(&self, key: &str) -> Option<Arc<Session>> {
-        let mut v = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+        let mut v = lock(&self.inner);
         v.retain(|e| e.2.elapsed() < SESSION_IDLE);
         let i = v.iter().position(|e| e.0 == key)?;
         let mut e = v.remove(i);
@@ -57,7 +58,7 @@ impl Sessions {
     }
 
     fn put(&self, key: String, case_id: String, s: Arc<Session>) {
-        let mut v = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+        let mut v = lock(&self.inner);
         v.retain(|e| e.0 != key && e.2.elapsed() < SESSION_IDLE);
         if v.len() >= SESSIONS {
             v.remove(0);
@@ -67,7 +68,7 @@ impl Sessions {
 
     /// Drop the prepared copies of a deleted case.
     pub fn forget_case(&self, case_id: &str) {
-        let mut v = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+        let mut v = lock(&self.inner);
         v.retain(|e| e.1 != case_id);
     }
 }

@@ -12,6 +12,7 @@ use crate::export::mesh::{merged, posed, stream, ModelFormat};
 use crate::problem::Problem;
 use crate::store::{CaseRecord, JobRecord, JobStatus};
 use crate::util::sha256_hex;
+use axum::body::Body;
 use axum::extract::State;
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -362,7 +363,7 @@ async fn download(
         })
         .await?;
         let length = format.content_length(&mesh);
-        let mut res = Response::new(stream(mesh, format));
+        let mut res = Response::new(Body::from_stream(stream(mesh, format)));
         if let Some(n) = length {
             res.headers_mut()
                 .insert(header::CONTENT_LENGTH, HeaderValue::from(n));

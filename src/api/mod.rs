@@ -6,6 +6,7 @@ pub mod adjust;
 pub mod artifacts;
 pub mod auth;
 pub mod cases;
+pub mod errors;
 pub mod events;
 pub mod extract;
 pub mod jobs;

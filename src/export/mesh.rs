@@ -2,11 +2,11 @@
 //! (3D printing) or binary PLY, encoded on a blocking thread and streamed to the client in
 //! chunks so a large model never sits whole in memory twice.
 
-use axum::body::{Body, Bytes};
 use boneset_engine::geometry::from_rows;
 use boneset_engine::result::Matrix4Rows;
 use boneset_engine::Mesh;
 use boneset_io::{write_mesh, MeshFormat};
+use futures_util::Stream;
 use std::io::{self, Write};
 use tokio::sync::mpsc;
 
@@ -80,7 +80,7 @@ pub fn merged(parts: impl IntoIterator<Item = Mesh>) -> Mesh {
 /// A `Write` that hands fixed-size chunks to the response body; a client that went away
 /// makes the next write fail, which stops the encoder.
 struct ChunkWriter {
-    tx: mpsc::Sender<io::Result<Bytes>>,
+    tx: mpsc::Sender<io::Result<Vec<u8>>>,
     buf: Vec<u8>,
 }
 
@@ -89,7 +89,7 @@ impl ChunkWriter {
         if self.buf.is_empty() {
             return Ok(());
         }
-        let chunk = Bytes::from(std::mem::replace(&mut self.buf, Vec::with_capacity(CHUNK)));
+        let chunk = std::mem::replace(&mut self.buf, Vec::with_capacity(CHUNK));
         self.tx
             .blocking_send(Ok(chunk))
             .map_err(|_| io::Error::new(io::ErrorKind::BrokenPipe, "the client went away"))
@@ -110,9 +110,10 @@ impl Write for ChunkWriter {
     }
 }
 
-/// The response body of `mesh` in `format`, encoded on a blocking thread as it is sent.
-pub fn stream(mesh: Mesh, format: ModelFormat) -> Body {
-    let (tx, mut rx) = mpsc::channel::<io::Result<Bytes>>(4);
+/// The file of `mesh` in `format` as a stream of chunks (a response body), encoded on a
+/// blocking thread as it is taken.
+pub fn stream(mesh: Mesh, format: ModelFormat) -> impl Stream<Item = io::Result<Vec<u8>>> {
+    let (tx, mut rx) = mpsc::channel::<io::Result<Vec<u8>>>(4);
     tokio::task::spawn_blocking(move || {
         let mut w = ChunkWriter {
             tx: tx.clone(),
@@ -128,5 +129,5 @@ pub fn stream(mesh: Mesh, format: ModelFormat) -> Body {
             }
         }
     });
-    Body::from_stream(futures_util::stream::poll_fn(move |cx| rx.poll_recv(cx)))
+    futures_util::stream::poll_fn(move |cx| rx.poll_recv(cx))
 }

@@ -5,6 +5,7 @@
 //! a subscriber never sees steps collapsed. Jobs running elsewhere (another replica) are
 //! followed by polling the store instead.
 
+use crate::util::lock;
 use boneset_engine::{CancelToken, ProgressSink, Stage};
 use serde::Serialize;
 use std::collections::{HashMap, VecDeque};
@@ -85,7 +86,7 @@ impl JobChannel {
     }
 
     fn push(&self, e: Event) {
-        let mut log = self.log.lock().unwrap();
+        let mut log = lock(&self.log);
         if log.finished {
             return;
         }
@@ -126,18 +127,18 @@ impl JobChannel {
 
     /// The sequence number of the last event (0: none yet).
     pub fn last_seq(&self) -> u64 {
-        let log = self.log.lock().unwrap();
+        let log = lock(&self.log);
         log.first_seq + log.events.len() as u64 - 1
     }
 
     /// The latest step, if any.
     pub fn last_step(&self) -> Option<Step> {
-        self.log.lock().unwrap().last.clone()
+        lock(&self.log).last.clone()
     }
 
     /// Events after `seq`, with their numbers.
     pub fn events_after(&self, seq: u64) -> Vec<(u64, Event)> {
-        let log = self.log.lock().unwrap();
+        let log = lock(&self.log);
         let start = seq.saturating_add(1).max(log.first_seq);
         log.events
             .iter()
@@ -185,7 +186,8 @@ impl JobChannel {
 pub struct Sink {
     /// Where the steps go.
     pub channel: Arc<JobChannel>,
-    /// Pause after each step (the `slow_progress` failpoint; zero otherwise).
+    /// Pause after each step (the `slow_progress` failpoint; tests only).
+    #[cfg(any(test, feature = "test-support"))]
     pub pause: Duration,
 }
 
@@ -195,6 +197,7 @@ impl ProgressSink for Sink {
     }
     fn advance(&self, done: u64, total: u64, stage: Stage) {
         self.channel.progress(done, total, stage);
+        #[cfg(any(test, feature = "test-support"))]
         if !self.pause.is_zero() {
             std::thread::sleep(self.pause);
         }
@@ -211,21 +214,18 @@ impl Hub {
     /// A fresh channel for a run of `job_id` (a re-run starts a new log).
     pub fn open(&self, job_id: &str) -> Arc<JobChannel> {
         let ch = Arc::new(JobChannel::new());
-        self.jobs
-            .lock()
-            .unwrap()
-            .insert(job_id.to_string(), ch.clone());
+        lock(&self.jobs).insert(job_id.to_string(), ch.clone());
         ch
     }
 
     /// The channel of a job, if it runs (or ran recently) here.
     pub fn get(&self, job_id: &str) -> Option<Arc<JobChannel>> {
-        self.jobs.lock().unwrap().get(job_id).cloned()
+        lock(&self.jobs).get(job_id).cloned()
     }
 
     /// Forget a job's channel (some time after it finished, so late subscribers still catch up).
     pub fn remove(&self, job_id: &str, ch: &Arc<JobChannel>) {
-        let mut jobs = self.jobs.lock().unwrap();
+        let mut jobs = lock(&self.jobs);
         if jobs.get(job_id).is_some_and(|c| Arc::ptr_eq(c, ch)) {
             jobs.remove(job_id);
         }
@@ -233,11 +233,9 @@ impl Hub {
 
     /// Channels of jobs still running.
     pub fn running(&self) -> Vec<(String, Arc<JobChannel>)> {
-        self.jobs
-            .lock()
-            .unwrap()
+        lock(&self.jobs)
             .iter()
-            .filter(|(_, c)| !c.log.lock().unwrap().finished)
+            .filter(|(_, c)| !lock(&c.log).finished)
             .map(|(k, c)| (k.clone(), c.clone()))
             .collect()
     }
@@ -246,6 +244,26 @@ impl Hub {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A panic while a job's log or the hub is locked does not end every stream: the log
+    /// goes on taking steps and the hub still finds the job.
+    #[test]
+    fn the_hub_survives_a_panic_while_locked() {
+        let hub = Hub::default();
+        let ch = hub.open("job_1");
+        ch.progress(1, 4, Stage::Search);
+        let r = std::panic::catch_unwind(|| {
+            let _jobs = hub.jobs.lock().unwrap();
+            let _log = ch.log.lock().unwrap();
+            panic!("a panic while the hub is locked");
+        });
+        assert!(r.is_err() && hub.jobs.is_poisoned() && ch.log.is_poisoned());
+        ch.progress(2, 4, Stage::Search);
+        assert_eq!(ch.last_seq(), 2);
+        assert_eq!(ch.last_step().map(|s| s.done), Some(2));
+        assert_eq!(hub.running().len(), 1);
+        assert!(hub.get("job_1").is_some());
+    }
 
     #[test]
     fn log_keeps_every_step_in_order_and_ends_once() {

@@ -16,6 +16,7 @@
 
 pub mod dicomweb;
 pub mod doc;
+#[cfg(any(test, feature = "test-support"))]
 pub mod failpoint;
 pub mod hub;
 pub mod webhook;
@@ -23,9 +24,10 @@ pub mod webhook;
 use crate::metrics::Metrics;
 use crate::problem::Problem;
 use crate::store::{CaseBytes, Claim, Heartbeat, JobRecord, JobStore, Outcome};
-use axum::http::StatusCode;
 use boneset_engine::{EngineError, Params};
+#[cfg(any(test, feature = "test-support"))]
 use failpoint::Failpoint;
+use http::StatusCode;
 use hub::{Hub, JobChannel, Sink, StopReason};
 use std::panic::AssertUnwindSafe;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -54,7 +56,8 @@ pub struct WorkerConfig {
     pub retention: Duration,
     /// Limits for parsing cases (as at upload).
     pub limits: boneset_io::Limits,
-    /// Injected fault (tests).
+    /// Injected fault (tests only).
+    #[cfg(any(test, feature = "test-support"))]
     pub failpoint: Failpoint,
     /// Webhook delivery settings.
     pub webhooks: webhook::WebhookConfig,
@@ -271,6 +274,7 @@ impl Runtime {
         let span = tracing::info_span!("job", job_id = %job.id, tenant = %job.tenant, attempt);
         async move {
             info!("job started");
+            #[cfg(any(test, feature = "test-support"))]
             self.cfg.failpoint.abort_if(Failpoint::AbortAfterClaim);
             let ch = self.hub.open(&job.id);
             let started = Instant::now();
@@ -313,6 +317,7 @@ impl Runtime {
             };
             self.metrics
                 .observe_job(label, started.elapsed().as_secs_f64());
+            #[cfg(any(test, feature = "test-support"))]
             self.cfg.failpoint.abort_if(Failpoint::AbortBeforeFinish);
             if self.finish(&job.id, attempt, outcome, label).await {
                 ch.finish();
@@ -409,18 +414,20 @@ impl Runtime {
         let case_id = job.case_id.clone();
         let job_params = job.parameters.clone();
         let limits = self.cfg.limits;
+        #[cfg(any(test, feature = "test-support"))]
         let fp = self.cfg.failpoint;
         self.pool.spawn(move || {
+            let sink = Sink {
+                channel: run_ch,
+                #[cfg(any(test, feature = "test-support"))]
+                pause: fp.progress_pause(),
+            };
             let r = std::panic::catch_unwind(AssertUnwindSafe(|| {
-                engine_run(
-                    &bytes,
-                    &case_id,
-                    &case_params,
-                    &job_params,
-                    &limits,
-                    &run_ch,
-                    fp,
-                )
+                #[cfg(any(test, feature = "test-support"))]
+                if !fp.before_engine(&sink.channel.cancel) {
+                    return RunEnd::Cancelled;
+                }
+                engine_run(&bytes, &case_id, &case_params, &job_params, &limits, &sink)
             }));
             let _ = tx.send(r);
         });
@@ -509,21 +516,8 @@ fn engine_run(
     case_params: &serde_json::Value,
     job_params: &serde_json::Value,
     limits: &boneset_io::Limits,
-    ch: &Arc<JobChannel>,
-    fp: Failpoint,
+    sink: &Sink,
 ) -> RunEnd {
-    if fp == Failpoint::PanicInEngine {
-        panic!("failpoint panic_in_engine");
-    }
-    if let Failpoint::DelayEngine(ms) = fp {
-        let until = Instant::now() + Duration::from_millis(ms);
-        while Instant::now() < until {
-            if ch.cancel.is_cancelled() {
-                return RunEnd::Cancelled;
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
     let mut case = match crate::cases::build(bytes, limits) {
         Ok(c) => c.case,
         Err(p) => return RunEnd::Failed(p),
@@ -536,15 +530,7 @@ fn engine_run(
         Ok(p) => p,
         Err(e) => return RunEnd::Failed(Problem::invalid("parameters", e)),
     };
-    let pause = match fp {
-        Failpoint::SlowProgress(ms) => Duration::from_millis(ms),
-        _ => Duration::ZERO,
-    };
-    let sink = Sink {
-        channel: ch.clone(),
-        pause,
-    };
-    match boneset_engine::reconstruct(&case, &params, &sink, &ch.cancel) {
+    match boneset_engine::reconstruct(&case, &params, sink, &sink.channel.cancel) {
         Ok(r) => RunEnd::Done(serde_json::to_string(&r).expect("the result serialises")),
         Err(EngineError::Cancelled) => RunEnd::Cancelled,
         Err(e) => RunEnd::Failed(engine_problem(&e)),

@@ -9,7 +9,7 @@
 //! module below both the stores and the job runner; the stores persist it.
 
 pub use crate::lifecycle::JobStatus;
-use crate::lifecycle::{Ending, Refused};
+use crate::lifecycle::{Ending, GivenUp, Refused};
 use crate::problem::Problem;
 use async_trait::async_trait;
 use serde::{Deserialize, Serialize};
@@ -396,9 +396,9 @@ fn refused(r: Refused) -> StoreError {
     StoreError::Corrupt(format!("the job lifecycle refused a transition: {r:?}"))
 }
 
-/// A problem document as the text stored in a job's `error`.
-fn problem_text(p: &Problem) -> StoreResult<String> {
-    serde_json::to_string(p).map_err(|e| StoreError::Corrupt(e.to_string()))
+/// Why the lifecycle gave a job up, as the problem document text stored in its `error`.
+fn given_up_text(g: GivenUp) -> StoreResult<String> {
+    serde_json::to_string(&Problem::from(g)).map_err(|e| StoreError::Corrupt(e.to_string()))
 }
 
 /// A position in a listing: the last item of the page before. Listings are newest first by

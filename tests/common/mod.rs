@@ -502,12 +502,15 @@ pub async fn problem(r: reqwest::Response, status: u16) -> Value {
 }
 
 /// Validate GLB bytes with the Khronos glTF validator; `None` when node or the validator is
-/// missing (the caller reports SKIPPED loudly), else the validator's report.
+/// missing (skipped loudly; a failure under `BONESET_REQUIRE_TOOLS=1`), else the validator's
+/// report.
 pub fn validate_glb(bytes: &[u8]) -> Option<Value> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support");
     if !root.join("node_modules/gltf-validator").exists() {
-        eprintln!("SKIPPED glTF validation: tests/support/node_modules/gltf-validator is missing (run `npm ci --prefix tests/support`)");
-        return None;
+        return boneset_testkit::missing(
+            boneset_testkit::Input::Tools,
+            "tests/support/node_modules/gltf-validator is missing; the GLB was not validated",
+        );
     }
     let tmp = tempfile::NamedTempFile::new().unwrap();
     std::fs::write(tmp.path(), bytes).unwrap();
@@ -518,8 +521,10 @@ pub fn validate_glb(bytes: &[u8]) -> Option<Value> {
     {
         Ok(o) => o,
         Err(e) => {
-            eprintln!("SKIPPED glTF validation: cannot run node: {e}");
-            return None;
+            return boneset_testkit::missing(
+                boneset_testkit::Input::Tools,
+                format!("cannot run node ({e}); the GLB was not validated"),
+            );
         }
     };
     let report: Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|_| {
@@ -532,11 +537,8 @@ pub fn validate_glb(bytes: &[u8]) -> Option<Value> {
     Some(report)
 }
 
-/// Path of the shared example cases, when the shared folder is there.
+/// The `case/` folder of a shared example case; `None` when the shared folder is missing
+/// (skipped loudly; a failure under `BONESET_REQUIRE_SHARED=1`).
 pub fn shared_example(name: &str) -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/examples")
-        .join(name)
-        .join("case");
-    p.exists().then_some(p)
+    boneset_testkit::shared_path(&format!("examples/{name}/case"))
 }

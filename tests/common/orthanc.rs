@@ -59,11 +59,7 @@ fn find_plugin() -> Option<PathBuf> {
 }
 
 fn skip(why: &str) -> Option<Orthanc> {
-    if std::env::var("BONESET_REQUIRE_ORTHANC").as_deref() == Ok("1") {
-        panic!("Orthanc is required (BONESET_REQUIRE_ORTHANC=1) but {why}");
-    }
-    eprintln!("\n*** SKIPPED: {why}; install Debian's orthanc and orthanc-dicomweb (BONESET_REQUIRE_ORTHANC=1 makes this a failure) ***\n");
-    None
+    boneset_testkit::missing(boneset_testkit::Input::Orthanc, why)
 }
 
 impl Orthanc {
@@ -235,19 +231,16 @@ impl Drop for Orthanc {
     }
 }
 
-/// Run `dciodvfy` (dicom3tools) on a DICOM file: (error lines, warning lines). Panics when
-/// the validator is missing and BONESET_REQUIRE_ORTHANC=1; else `None` after SKIPPED.
+/// Run `dciodvfy` (dicom3tools) on a DICOM file: (error lines, warning lines). `None` when
+/// the validator is missing (skipped loudly; a failure under `BONESET_REQUIRE_ORTHANC=1`).
 pub fn dciodvfy(file: &Path) -> Option<(Vec<String>, Vec<String>)> {
     let out = match Command::new("dciodvfy").arg(file).output() {
         Ok(o) => o,
         Err(e) => {
-            if std::env::var("BONESET_REQUIRE_ORTHANC").as_deref() == Ok("1") {
-                panic!("dciodvfy is required (BONESET_REQUIRE_ORTHANC=1): {e}");
-            }
-            eprintln!(
-                "\n*** SKIPPED: dciodvfy not found ({e}); install Debian's dicom3tools ***\n"
+            return boneset_testkit::missing(
+                boneset_testkit::Input::Orthanc,
+                format!("dciodvfy could not run ({e}); the DICOM files were not validated"),
             );
-            return None;
         }
     };
     let text = format!(

@@ -17,8 +17,6 @@ use crate::params::Params;
 use crate::refine::refine;
 use crate::result::{BoneLoss, BoneLossSource};
 
-/// Largest width per side a job may state, mm.
-pub const MAX_MM: f64 = 3.0;
 /// Widths tried, mm per side: up to 1 mm (crushed cortex) and half as much again.
 const CANDIDATES_MM: [f64; 7] = [0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5];
 /// Widths whose contact residual is within this of the best one's (mm) fit as well: the

@@ -1,7 +1,7 @@
 //! Clinical measures of a reduction, read off the reconstructed geometry as a shoulder surgeon
 //! reads them off a radiograph or a CT: the head-shaft angle, the head's retroversion (where
 //! the shaft reaches the elbow), the head's height above the greater tuberosity, and how far
-//! each fragment moved from its fractured position. Definitions (also in the README):
+//! each fragment moved from its fractured position. Definitions (also in docs/integrating.md):
 //!
 //! - shaft axis `a`: principal axis of the shaft fragment's surface (area-weighted), pointing
 //!   proximally (towards the head's centre);

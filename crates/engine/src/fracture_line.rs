@@ -3,7 +3,6 @@
 
 use crate::params::{Orientation, Params, SignVector};
 use crate::surface::Surface;
-use crate::FractureLineInput;
 use nalgebra::{Point3, Vector3};
 
 /// A resampled fracture line with what the scale space needs at each point.
@@ -339,21 +338,6 @@ fn thomas(sub: &[f64], diag: &[f64], sup: &[f64], rhs: &[Vector3<f64>]) -> Vec<V
         x[i] = d[i] - x[i + 1] * c[i];
     }
     x
-}
-
-/// Build the fragment's fracture line from the annotation: smooth, resample, orient, and
-/// attach outer normals and sign vectors.
-pub fn prepare_line(
-    input: &FractureLineInput,
-    surface_of: impl FnOnce(&[Point3<f64>]) -> Surface,
-    params: &Params,
-) -> (FractureLine, Surface) {
-    let raw = dedup(&input.points, input.closed);
-    let smoothed = smooth(&raw, input.closed, params.line_smoothing);
-    let points = resample(&smoothed, input.closed, params.r_fl);
-    let surface = surface_of(&points);
-    let line = orient(points, input.closed, &surface, params);
-    (line, surface)
 }
 
 /// Attach normals and sign vectors; in consistent mode reverse the line if needed so that it

@@ -48,13 +48,6 @@ pub struct PreparedFragment {
     pub bone_loss_mm: f64,
 }
 
-impl PreparedFragment {
-    /// Total fracture line length, mm.
-    pub fn line_length(&self, r_fl: f64) -> f64 {
-        self.line_points.len() as f64 * r_fl
-    }
-}
-
 /// Which fragments take part, and which is the reference.
 pub struct Selection {
     /// Case indices of the fragments that take part, in case order.

@@ -2,44 +2,72 @@
 //!
 //! Pose-invariant reconstruction of proximal humerus fractures from the curvature of their
 //! fracture lines in scale space (Vlachopoulos et al., Medical Image Analysis 2018), with the
-//! improvements of `shared/design/method-notes.md`.
+//! departures from the paper that docs/method.md lists and explains.
 //!
 //! The engine is pure: no I/O, no async, no HTTP. [`reconstruct`] takes a validated
 //! [`Case`], [`Params`], a [`ProgressSink`] and a [`CancelToken`] and returns a
 //! [`Reconstruction`] (the result document) or an [`EngineError`].
 //!
-//! Where each section of the paper lives:
-//! - 2.3 fracture line resampling, orientation, sign vector: [`fracture_line`]
-//! - 2.4 scale-space curvature (Eq. 1-3): [`scale_space`]
-//! - 2.5 peaks, matching intervals, pairwise reduction (Eq. 4-5): [`matching`]
-//! - 2.6 merged fracture line: [`merge`]
-//! - 2.7 merge-order search, frem (Eq. 6), warnings: [`search`]
-//! - beyond the paper, the final refinement over all contacts: [`refine`]; bone lost along
-//!   the lines: [`bone_loss`]
-//! - 3.2 fragment filtering and the reference fragment: [`fragments`]
-//! - for the front ends: the surgeon's interactive adjustment [`adjust`] and the clinical
-//!   measures of a reduction [`clinical`]
+//! # The API
+//!
+//! - the input: [`Case`] and its parts ([`case`]), [`Params`] ([`params`]);
+//! - the run: [`reconstruct`], its [`ProgressSink`] and [`CancelToken`] ([`progress`]);
+//! - the output: the result document [`Reconstruction`] ([`result`]);
+//! - for the front ends: the surgeon's interactive adjustment ([`adjust`]), the clinical
+//!   measures of a reduction ([`clinical`]), and the rigid transforms, normals and boxes the
+//!   result and the exporters are made of ([`geometry`]).
+//!
+//! The stages of the method are private to the crate. A few are public but hidden from
+//! these docs ([`#[doc(hidden)]`](https://doc.rust-lang.org/rustdoc/write-documentation/the-doc-attribute.html#hidden)),
+//! for the engine's own benches, examples and stage tests only; they are no API and change
+//! without notice.
+//!
+//! Where each section of the paper lives (files of `src/`):
+//! - 2.3 fracture line resampling, orientation, sign vector: `fracture_line.rs`
+//! - 2.4 scale-space curvature (Eq. 1-3): `scale_space.rs`
+//! - 2.5 peaks, matching intervals, pairwise reduction (Eq. 4-5): `matching.rs`
+//! - 2.6 merged fracture line: `merge.rs`
+//! - 2.7 merge-order search, frem (Eq. 6), warnings: `search.rs`, `assembly.rs`
+//! - beyond the paper, the outer cortex and the fragment's other side: `surface.rs`; the
+//!   oriented contact ranking: `contacts.rs`; the final refinement over all contacts:
+//!   `refine.rs`; bone lost along the lines: `bone_loss.rs`
+//! - 3.2 fragment filtering and the reference fragment: `fragments.rs`
+//! - the order of the stages: `pipeline.rs`
 
 #![warn(missing_docs)]
 
+// The API.
 pub mod adjust;
-pub mod assembly;
-pub mod bone_loss;
 pub mod case;
 pub mod clinical;
-pub mod contacts;
-pub mod fracture_line;
-pub mod fragments;
 pub mod geometry;
-pub mod matching;
-pub mod merge;
 pub mod params;
 pub mod progress;
-pub mod refine;
 pub mod result;
+
+// Stages the engine's benches, examples and stage tests (crates/engine/{benches,examples,
+// tests}) reach into; no API.
+#[doc(hidden)]
+pub mod assembly;
+#[doc(hidden)]
+pub mod fracture_line;
+#[doc(hidden)]
+pub mod fragments;
+#[doc(hidden)]
+pub mod matching;
+#[doc(hidden)]
+pub mod merge;
+#[doc(hidden)]
 pub mod scale_space;
+#[doc(hidden)]
 pub mod search;
-pub mod surface;
+
+// Stages nothing outside the crate uses.
+mod bone_loss;
+mod contacts;
+mod pipeline;
+mod refine;
+mod surface;
 
 pub use case::{Case, FractureLineInput, Fragment, Mesh, Role};
 pub use params::{Orientation, Params, Ranking, SearchMode, SignVector};
@@ -90,5 +118,3 @@ pub fn reconstruct(
 ) -> Result<Reconstruction, EngineError> {
     pipeline::run(case, params, progress, cancel)
 }
-
-mod pipeline;

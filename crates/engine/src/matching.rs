@@ -36,23 +36,6 @@ pub struct MatchingInterval {
     pub rmse: f64,
 }
 
-impl MatchingInterval {
-    /// Index on line a of interval position `t` in 0..=len.
-    #[inline]
-    pub fn a_index(&self, t: usize, a: &FractureLine) -> usize {
-        a.wrap(self.a_start + t as isize)
-    }
-    /// Index on line b of interval position `t` in 0..=len.
-    #[inline]
-    pub fn b_index(&self, t: usize, b: &FractureLine) -> usize {
-        if self.reversed {
-            b.wrap(self.b_start - t as isize)
-        } else {
-            b.wrap(self.b_start + t as isize)
-        }
-    }
-}
-
 /// Grow a matching interval around the peak pair (u on a, v on b); returns (λ1, λ2).
 /// `dir` is -1 when b is traversed backwards; `sb` multiplies b's curvature.
 #[allow(clippy::too_many_arguments)]

@@ -4,7 +4,7 @@
 //! within r_graph = 1.5 r_fl gives one loop along the outer boundary of the union.
 
 use crate::fracture_line::FractureLine;
-use crate::geometry::{PointIndex, Rigid};
+use crate::geometry::PointIndex;
 use crate::matching::MatchingInterval;
 use crate::params::{Params, SignVector};
 use nalgebra::{Point3, Vector3};
@@ -296,15 +296,6 @@ fn resample_nodes(nodes: &[Node], params: &Params) -> FractureLine {
         line.recompute_conormal();
     }
     line
-}
-
-/// Number of points of `line` (transformed by `t`) within `tol` of `other`: a cheap contact
-/// measure used by tests.
-pub fn contact_points(line: &FractureLine, t: &Rigid, other: &PointIndex, tol: f64) -> usize {
-    line.points
-        .iter()
-        .filter(|p| other.nearest(&(t * *p)).is_some_and(|(_, d)| d <= tol))
-        .count()
 }
 
 #[cfg(test)]

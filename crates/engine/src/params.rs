@@ -4,6 +4,9 @@
 
 use serde::{Deserialize, Serialize};
 
+/// Largest bone-loss width per side a job may state (`bone_loss_mm`), mm.
+pub const MAX_BONE_LOSS_MM: f64 = 3.0;
+
 /// How merge orders are searched (section 2.7).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -202,7 +205,7 @@ impl Params {
             return bad("line_smoothing", "must be in 0..=20 mm");
         }
         if let Some(mm) = self.bone_loss_mm {
-            if !(mm.is_finite() && (0.0..=crate::bone_loss::MAX_MM).contains(&mm)) {
+            if !(mm.is_finite() && (0.0..=MAX_BONE_LOSS_MM).contains(&mm)) {
                 return bad(
                     "bone_loss_mm",
                     "must be null (estimate it) or in 0..=3 mm per side",

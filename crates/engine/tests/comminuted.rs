@@ -1,11 +1,11 @@
-//! Comminuted fractures (issue 9, item 4): the split lesser tuberosity of the 7-fragment plan
-//! is a small shell piece from beside the bicipital groove, where the inner cortex bulges more
-//! than the outer one. The engine of 01d4706 took the inner wall for the outer cortex there
-//! and placed the piece turned over (lt2 at 179 degrees, no warning) in both cases below; the
-//! other-side stage of the pipeline must place every fragment within 5 mm and 10 degrees.
+//! Comminuted fractures: the split lesser tuberosity of the 7-fragment plan is a small shell
+//! piece from beside the bicipital groove, where the inner cortex bulges more than the outer
+//! one. Taking the inner wall for the outer cortex there places the piece turned over (lt2 at
+//! 179 degrees, no warning) in the first two cases below; the other-side stage of the pipeline
+//! must place every fragment within 5 mm and 10 degrees.
 //!
-//! Two more from `boneset eval --counts 7,8` (U35) that the engine of f4f5b37 still turned
-//! over: seed 52 (7 fragments), where the trim meant for merged walls left lt2's concave
+//! Two more from `boneset eval --counts 7,8` (U35) that were turned over once the other side
+//! was tried: seed 52 (7 fragments), where the trim meant for merged walls left lt2's concave
 //! outer cortex 2 mm² of 161; seed 68 (8 fragments), where gt and lt2 both had the wrong wall
 //! and each swap was tried on assemblies built with the other's wrong side.
 
@@ -16,9 +16,6 @@ use boneset_synth::{generate, MeshKind, Source, SynthSpec};
 #[test]
 fn a_small_concave_shell_piece_is_not_turned_over() {
     let Some(meshes) = common::humerus_meshes() else {
-        if std::env::var("BONESET_REQUIRE_SHARED").is_ok_and(|v| v == "1") {
-            panic!("the real humerus meshes are missing, and BONESET_REQUIRE_SHARED=1 says they must be there");
-        }
         return;
     };
     // (mesh: 0 O35, 1 U35; seed; fragments).

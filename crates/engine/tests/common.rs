@@ -3,25 +3,12 @@
 
 use boneset_engine::geometry::{from_rows, Rigid};
 use boneset_engine::{Case, Reconstruction};
-use std::path::PathBuf;
 
-/// `shared/` beside the repository, if present.
-pub fn shared() -> Option<PathBuf> {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared");
-    if p.is_dir() {
-        Some(p)
-    } else {
-        eprintln!(
-            "SKIPPED: {} not found; tests that need the shared data are skipped",
-            p.display()
-        );
-        None
-    }
-}
-
-/// Load a shared example case and its ground truth transforms D (displaced = D original).
+/// Load a shared example case and its ground truth transforms D (displaced = D original);
+/// `None` when the shared folder is missing (skipped loudly, a failure under
+/// `BONESET_REQUIRE_SHARED=1`).
 pub fn example(name: &str) -> Option<(Case, std::collections::BTreeMap<String, Rigid>)> {
-    let dir = shared()?.join("examples").join(name);
+    let dir = boneset_testkit::shared_path(&format!("examples/{name}"))?;
     let loaded =
         boneset_io::load_case_dir(&dir.join("case"), &Default::default()).expect("example loads");
     let truth: serde_json::Value =
@@ -83,18 +70,16 @@ pub fn moved(case: &Case, motions: &[Rigid]) -> Case {
     c
 }
 
-/// The two real humerus meshes of `shared/data/humerus` (O35, then U35), if present.
+/// The two real humerus meshes of `shared/data/humerus` (O35, then U35); `None` when the
+/// shared folder is missing (skipped loudly, a failure under `BONESET_REQUIRE_SHARED=1`).
 pub fn humerus_meshes() -> Option<Vec<boneset_engine::Mesh>> {
-    let shared = shared()?;
+    let dir = boneset_testkit::shared_path("data/humerus")?;
     Some(
         ["O35_M_humerus_right.stl", "U35_F_proximal_humerus.stl"]
             .iter()
             .map(|f| {
-                boneset_io::read_mesh_file(
-                    &shared.join("data/humerus").join(f),
-                    &Default::default(),
-                )
-                .expect("shared humerus mesh reads")
+                boneset_io::read_mesh_file(&dir.join(f), &Default::default())
+                    .expect("shared humerus mesh reads")
             })
             .collect(),
     )

@@ -1,4 +1,4 @@
-//! Clinical robustness (issue 9): the engine on imperfect cases, 10 per condition, from the
+//! Clinical robustness: the engine on imperfect cases, 10 per condition, from the
 //! phantom and the real humerus meshes of `shared/data/humerus` (when present), every
 //! fragment moved by a random rigid transform:
 //! - clean (0.3 mm line noise), noisy (0.5 mm line, 0.15 mm mesh noise, 0.5 mm bone loss),
@@ -395,7 +395,6 @@ fn a_stated_bone_loss_is_used_as_given() {
 #[test]
 fn a_match_missed_on_lines_with_gaps_is_found_by_the_second_search() {
     let Some(meshes) = common::humerus_meshes() else {
-        eprintln!("SKIPPED: a_match_missed_on_lines_with_gaps_... needs shared/data/humerus");
         return;
     };
     let bone = boneset_synth::prepare_mesh(&meshes[0], 2.0).expect("prepares");

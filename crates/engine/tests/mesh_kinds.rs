@@ -1,4 +1,4 @@
-//! Fragments as a CT segmentation hands them over (issue 15): cases from the real humerus
+//! Fragments as a CT segmentation hands them over: cases from the real humerus
 //! meshes of `shared/data/humerus`, voxelised at 0.4-1.0 mm (point spread 0-0.5 mm) and meshed
 //! per fragment, as SOLID fragments (marrow filled) and as CT-made CORTICAL SHELLS, 2-5
 //! fragments, every fragment randomly moved:
@@ -11,14 +11,6 @@ mod common;
 
 use boneset_engine::{Mesh, WarningCode};
 use boneset_synth::{generate, MeshKind, Source, SynthSpec};
-
-fn humerus_meshes() -> Option<Vec<Mesh>> {
-    let meshes = common::humerus_meshes();
-    if meshes.is_none() && std::env::var("BONESET_REQUIRE_SHARED").is_ok_and(|v| v == "1") {
-        panic!("the real humerus meshes are missing, and BONESET_REQUIRE_SHARED=1 says they must be there");
-    }
-    meshes
-}
 
 const CASES_PER_KIND: usize = 12;
 const VOXELS: [f64; 4] = [0.6, 0.8, 0.4, 1.0];
@@ -100,7 +92,7 @@ fn run_kind(meshes: &[Mesh], kind: MeshKind) -> Tally {
 
 #[test]
 fn ct_made_solid_and_shell_fragments_are_reconstructed() {
-    let Some(meshes) = humerus_meshes() else {
+    let Some(meshes) = common::humerus_meshes() else {
         return;
     };
     let mut failures = Vec::new();

@@ -1,5 +1,5 @@
-//! `boneset eval --conditions`: the engine on imperfect cases (issue 9) and on every mesh kind
-//! (issue 15), beside the clean baseline.
+//! `boneset eval --conditions`: the engine on imperfect cases (the imperfections of a real
+//! annotation) and on every mesh kind, beside the clean baseline.
 //!
 //! Per condition: success (every fragment within 5 mm and 10 degrees), engine errors, rotation
 //! and displacement errors, time, the warnings as a classifier of wrong results, and the

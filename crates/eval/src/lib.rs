@@ -62,7 +62,7 @@ pub struct EvalArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
-    /// Run the conditions suite (issues 9 and 15) instead of the main table: the clean
+    /// Run the conditions suite instead of the main table: the clean
     /// baseline, each imperfection, each mesh kind; success, errors, warnings as a classifier,
     /// uncertainty coverage, time and memory by fragment count.
     #[arg(long)]

@@ -1,6 +1,6 @@
-//! `boneset synth`: synthetic fractured cases with ground truth, written in the layout of
-//! `shared/examples` (case/, truth.json, original.ply), with every imperfection of issue 9 and
-//! the CT-like mesh kinds of issue 15 as options.
+//! `boneset synth`: synthetic fractured cases with ground truth, written in the layout of the
+//! shared example cases (case/, truth.json, original.ply), with every imperfection of a real
+//! annotation and the CT-like mesh kinds as options.
 
 use clap::ValueEnum;
 use std::path::PathBuf;

@@ -1,5 +1,5 @@
 //! The engine's accuracy on the evaluation's own cases (`boneset eval`'s plan, generation and
-//! scoring, so the test and the README's tables measure the same thing): the procedural
+//! scoring, so the test and docs/evaluation.md's tables measure the same thing): the procedural
 //! phantom, plus the real humerus meshes of `shared/data/humerus` when present. Every
 //! fragment within the clinical cut-off of 5 mm and 10 degrees of the truth in at least 90 %
 //! of the main table's 40 cases; and the default subset search picks the same best solution
@@ -9,7 +9,6 @@ use boneset_engine::geometry::from_rows;
 use boneset_engine::{reconstruct, CancelToken, NoProgress, Params, SearchMode};
 use boneset_eval::{generate_case, load_sources, plan, run_case, EvalArgs};
 use clap::Parser;
-use std::path::PathBuf;
 
 #[derive(Parser)]
 struct Cli {
@@ -19,20 +18,13 @@ struct Cli {
 
 /// `boneset eval` with these arguments, on the real humeri too when `../shared` has them.
 fn args(extra: &[&str]) -> EvalArgs {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/humerus");
     let mut argv = vec!["eval".to_string(), "--quiet".into()];
-    if dir.is_dir() {
+    // Without the shared folder the real humeri are left out (phantom only), loudly.
+    if let Some(dir) = boneset_testkit::shared_path("data/humerus") {
         for f in ["U35_F_proximal_humerus.stl", "O35_M_humerus_right.stl"] {
             argv.push("--source".into());
             argv.push(dir.join(f).display().to_string());
         }
-    } else if std::env::var("BONESET_REQUIRE_SHARED").is_ok_and(|v| v == "1") {
-        panic!("{} not found and BONESET_REQUIRE_SHARED=1", dir.display());
-    } else {
-        eprintln!(
-            "SKIPPED: {} not found; the real humeri are left out (phantom only)",
-            dir.display()
-        );
     }
     argv.extend(extra.iter().map(|s| s.to_string()));
     Cli::parse_from(argv).eval

@@ -5,16 +5,7 @@ use boneset_io::{load_case_dir, Limits};
 use std::path::{Path, PathBuf};
 
 fn examples() -> Option<PathBuf> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/examples");
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        println!(
-            "SKIPPED: example cases not found at {} (the shared folder beside the repo)",
-            dir.display()
-        );
-        None
-    }
+    boneset_testkit::shared_path("examples")
 }
 
 /// The triangle count a mesh file declares: binary STL header, PLY `element face`, or

@@ -1,5 +1,5 @@
 //! How a user clicks a fracture line: the default closed loop of irregular clicks, and the
-//! imperfect annotations of issue 9 (sparse clicks, an unannotated stretch, several lines per
+//! imperfect annotations of a real one (sparse clicks, an unannotated stretch, several lines per
 //! fragment, a loop left open).
 //!
 //! Everything is done on the arc length `s` of the clean loop (length `L`): an annotation is a
@@ -16,14 +16,14 @@ use serde::{Deserialize, Serialize};
 /// every 0.6-3 mm (log-uniform), as the generator always did.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AnnotationSpec {
-    /// Arc-length step between clicks, mm, log-uniform in `[lo, hi]` (issue 9's sparse clicks:
+    /// Arc-length step between clicks, mm, log-uniform in `[lo, hi]` (sparse clicks:
     /// `[2.5, 5.0]`).
     pub click_spacing_mm: [f64; 2],
     /// Fraction of the fragments in the case (rounded, at least one when above 0) whose loop
     /// has one unannotated stretch; their annotation is then open.
     #[serde(default)]
     pub gap_fragments: f64,
-    /// Length of that stretch as a fraction of the loop (issue 9: up to 0.25).
+    /// Length of that stretch as a fraction of the loop (up to 0.25 in the evaluation).
     #[serde(default)]
     pub gap_fraction: f64,
     /// At most this many lines per fragment (1: one line). With more, each fragment's
@@ -108,7 +108,7 @@ pub struct AnnotationTruth {
     pub loop_mm: f64,
     /// The lines, in the order of the fragment's `fracture_lines`.
     pub lines: Vec<LineTruth>,
-    /// The deliberate unannotated stretch (issue 9's gap), mm; 0 when none.
+    /// The deliberate unannotated stretch (an annotation gap), mm; 0 when none.
     pub gap_mm: f64,
 }
 

@@ -1,4 +1,4 @@
-//! CT-like fragments (issue 15): the bone voxelised at a CT's voxel size, every voxel labelled
+//! CT-like fragments: the bone voxelised at a CT's voxel size, every voxel labelled
 //! by the fracture plan that cut the surface, optionally blurred by a Gaussian point spread,
 //! and each fragment meshed by surface nets at the half level, as a segmentation pipeline
 //! (threshold, label, marching cubes) hands them over.

@@ -96,7 +96,7 @@ pub enum MeshKind {
     /// Open outer-surface patches whose boundary is the fracture.
     Open,
     /// CT-like solid fragments: the bone voxelised with the marrow filled, labelled by the
-    /// fracture and meshed per fragment (issue 15); a fracture face is a broad surface through
+    /// fracture and meshed per fragment; a fracture face is a broad surface through
     /// the bone and the line runs along its edge on the outer surface.
     Solid,
     /// CT-like cortical shells: only the voxels within the cortical thickness of the outer

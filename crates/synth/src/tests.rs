@@ -7,21 +7,10 @@ use nalgebra::Unit;
 use std::path::PathBuf;
 use std::time::Instant;
 
+/// The real humerus meshes (skipped loudly without them, a failure under
+/// `BONESET_REQUIRE_SHARED=1`).
 fn shared_humerus() -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/humerus");
-    if p.is_dir() {
-        Some(p)
-    } else {
-        let msg = format!(
-            "{} not found; the tests on real humerus meshes did not run",
-            p.display()
-        );
-        if std::env::var("BONESET_REQUIRE_SHARED").is_ok_and(|v| v == "1") {
-            panic!("{msg}, and BONESET_REQUIRE_SHARED=1 says they must");
-        }
-        eprintln!("SKIPPED: {msg}");
-        None
-    }
+    boneset_testkit::shared_path("data/humerus")
 }
 
 fn spec(seed: u64, fragments: usize, kind: MeshKind) -> SynthSpec {

@@ -1,4 +1,4 @@
-# Non-secret configuration, as environment variables (the README lists every setting).
+# Non-secret configuration, as environment variables (docs/operating.md lists every setting).
 apiVersion: v1
 kind: ConfigMap
 metadata:

@@ -1,4 +1,4 @@
-# Non-secret configuration, as environment variables (the README lists every setting).
+# Non-secret configuration, as environment variables (docs/operating.md lists every setting).
 # No BONESET_DATABASE_URL: SQLite (WAL) and the uploads live in BONESET_DATA_DIR.
 apiVersion: v1
 kind: ConfigMap

@@ -1,5 +1,5 @@
 # The SQLite database and the content-addressed uploads and results: patient data. Back it up
-# (README, Operations) and size it for BONESET_RETENTION_HOURS of uploads.
+# (docs/operating.md) and size it for BONESET_RETENTION_HOURS of uploads.
 apiVersion: v1
 kind: PersistentVolumeClaim
 metadata:

@@ -429,7 +429,7 @@ pub(super) async fn requeue_expired(s: &PgStore, max_lost: i64) -> StoreResult<V
             lost_leases: lost,
         };
         let t = lifecycle::next(state, Event::LeaseExpired { max_lost }).map_err(refused)?;
-        let error = t.error.as_ref().map(problem_text).transpose()?;
+        let error = t.error.map(given_up_text).transpose()?;
         sqlx::query(
             "UPDATE jobs SET status = $1, lost_leases = $2, lease_owner = NULL, lease_until = NULL, \
              error = $3, finished_at = CASE WHEN $4 THEN boneset_now_ms() ELSE NULL END WHERE id = $5",

@@ -72,8 +72,8 @@ pub async fn admin_connection(admin: &str) -> Result<sqlx::PgConnection, String>
 }
 
 impl ScratchDatabase {
-    /// Create a fresh database for the test `test`. `None` (after printing `SKIPPED: ...`
-    /// straight to the terminal) when the server cannot be reached; panics instead when
+    /// Create a fresh database for the test `test`. `None` (after `*** SKIPPED: ... ***` on
+    /// stderr) when the server cannot be reached; panics instead when
     /// `BONESET_REQUIRE_POSTGRES=1`.
     pub async fn create(test: &str) -> Option<ScratchDatabase> {
         Self::create_with(test, "").await
@@ -85,17 +85,13 @@ impl ScratchDatabase {
         let mut conn = match admin_connection(&admin).await {
             Ok(c) => c,
             Err(e) => {
-                let msg = format!(
-                    "SKIPPED: PostgreSQL not reachable at {} ({e}); test `{test}` did not run",
-                    host_port(&admin)
+                return boneset_testkit::missing(
+                    boneset_testkit::Input::Postgres,
+                    format!(
+                        "PostgreSQL not reachable at {} ({e}); test `{test}` did not run",
+                        host_port(&admin)
+                    ),
                 );
-                if std::env::var("BONESET_REQUIRE_POSTGRES").is_ok_and(|v| v == "1") {
-                    panic!("{msg}, and BONESET_REQUIRE_POSTGRES=1 says it must");
-                }
-                // Straight to the stderr handle: the test harness captures eprintln! output
-                // of passing tests, and a skip must be seen.
-                let _ = writeln!(std::io::stderr(), "{msg}");
-                return None;
             }
         };
         let name = format!("boneset_test_{}", uuid::Uuid::new_v4().simple());

@@ -260,11 +260,12 @@ struct TinyTablespace {
     mounted: bool,
 }
 
+/// The full-disk test cannot make its tablespace here: skipped loudly, a failure under
+/// `BONESET_REQUIRE_TMPFS=1`.
 fn skip(why: &str) {
-    use std::io::Write;
-    let _ = writeln!(
-        std::io::stderr(),
-        "SKIPPED PostgreSQL full-disk test: {why}"
+    boneset_testkit::skip(
+        boneset_testkit::Input::Tmpfs,
+        format!("PostgreSQL full-disk test: {why}"),
     );
 }
 
@@ -304,7 +305,7 @@ impl TinyTablespace {
             ])
             .arg(&ts.dir))
         {
-            skip(&format!("cannot mount a tmpfs ({e}); run as root"));
+            skip(&format!("cannot mount a tmpfs ({e})"));
             return None;
         }
         ts.mounted = true;

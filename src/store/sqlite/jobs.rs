@@ -266,6 +266,7 @@ pub(super) async fn finish(
             .execute(&mut *tx)
             .await
             .map_err(db_err)?;
+        #[cfg(any(test, feature = "test-support"))]
         if s.abort_in_result_write {
             std::process::abort();
         }
@@ -377,7 +378,7 @@ pub(super) async fn requeue_expired(s: &SqliteStore, max_lost: i64) -> StoreResu
             lost_leases: lost,
         };
         let t = lifecycle::next(state, Event::LeaseExpired { max_lost }).map_err(refused)?;
-        let error = t.error.as_ref().map(problem_text).transpose()?;
+        let error = t.error.map(given_up_text).transpose()?;
         sqlx::query(
             "UPDATE jobs SET status = ?, lost_leases = ?, lease_owner = NULL, lease_until = NULL, error = ?, \
              finished_at = CASE WHEN ? THEN ? ELSE NULL END WHERE id = ?",

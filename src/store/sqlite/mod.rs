@@ -35,12 +35,15 @@ pub struct SqliteStore {
     /// Serialises blob writes against blob garbage collection (single process).
     blob_lock: tokio::sync::Mutex<()>,
     /// Tests only: die inside the transaction that writes a result (see [`STORE_FAILPOINT`]).
+    #[cfg(any(test, feature = "test-support"))]
     abort_in_result_write: bool,
 }
 
 /// Hidden test setting: `abort_in_result_write` kills the process (as `kill -9` would) after
 /// a result row is inserted and before its transaction commits, to prove that a half-written
-/// result is never served.
+/// result is never served. Test builds only (like `jobs::failpoint`): the service binary
+/// never reads it.
+#[cfg(any(test, feature = "test-support"))]
 pub const STORE_FAILPOINT: &str = "BONESET_STORE_FAILPOINT";
 
 fn db_err(e: sqlx::Error) -> StoreError {
@@ -132,9 +135,11 @@ impl SqliteStore {
             blobs,
             tmp,
             blob_lock: Default::default(),
+            #[cfg(any(test, feature = "test-support"))]
             abort_in_result_write: std::env::var(STORE_FAILPOINT).as_deref()
                 == Ok("abort_in_result_write"),
         };
+        #[cfg(any(test, feature = "test-support"))]
         if store.abort_in_result_write {
             tracing::warn!("store failpoint abort_in_result_write is on (tests only)");
         }
