@@ -286,17 +286,21 @@ in_image /usr/bin/tini --version || fail "tini does not start in the runtime roo
 in_image /usr/local/bin/boneset --version || fail "boneset does not start in the runtime root filesystem (glibc or library mismatch?)"
 # No fault injection in the shipped binary: the failpoints are compiled only for tests
 # (cfg(any(test, feature = "test-support")); tests/cli.rs shows that a test build does have
-# both the flag and these names, so this check can fail). The flag is unknown to clap, and
-# none of the failpoint names is anywhere in the binary.
+# both the flag and this text, so this check can fail). The flag is unknown to clap, and
+# none of the failpoints' text is anywhere in the binary.
 FP_OUT=$(in_image /usr/local/bin/boneset serve --failpoint abort_after_claim 2>&1 || true)
 grep -q "unexpected argument '--failpoint'" <<<"$FP_OUT" \
     || fail "the image's boneset does not reject --failpoint: $FP_OUT"
-for name in BONESET_FAILPOINT BONESET_STORE_FAILPOINT abort_after_claim abort_in_result_write panic_in_engine; do
+# The markers of tests/cli.rs (FAILPOINT_MARKERS): settings' names and messages, text the
+# failpoints' code keeps as data.
+FP_MARKERS=("BONESET_FAILPOINT" "BONESET_STORE_FAILPOINT" "fault injection is on (tests only)"
+    "store failpoint abort_in_result_write is on" "unknown failpoint")
+for name in "${FP_MARKERS[@]}"; do
     if grep -q -a -F "$name" "$R/usr/local/bin/boneset"; then
-        fail "the image's boneset contains the failpoint name $name: a test-support build was shipped"
+        fail "the image's boneset contains the failpoint text '$name': a test-support build was shipped"
     fi
 done
-echo "no failpoints: --failpoint rejected, no failpoint names in the binary"
+echo "no failpoints: --failpoint rejected, none of their text in the binary"
 # A small synthetic case, made by the image's own binary (as .ci/run's schemathesis run does).
 in_image /usr/local/bin/boneset synth --out /tmp/synth --count 1 --fragments 3 --seed 3 >/dev/null 2>&1 \
     || fail "boneset synth failed in the runtime root filesystem"

@@ -1,8 +1,12 @@
 //! The job lifecycle, decided in one place: from what the store knows of a job (its status,
 //! whether the client asked it to stop, the leases it lost) and what happened (a claim, a
 //! heartbeat, the end of a run, a hand-back, a cancel request, an expired lease), the next
-//! state and everything that goes with it. Pure: the stores persist what [`next`] decides
-//! (fenced by the attempt number, in one transaction) and decide nothing themselves.
+//! state and everything that goes with it: status, cancel request, lost leases, the lease
+//! (taken, renewed, cleared), the progress (raised by a heartbeat, complete on success) and
+//! why a job was given up. Pure: the stores persist what [`next`] decides (fenced by the
+//! attempt number, in one transaction), all of it and through one function for both backends
+//! (`store::sql::push_transition`), and decide nothing themselves. Which statuses are
+//! finished ([`JobStatus::is_terminal`]) is said here too; retention and case deletion ask.
 //!
 //! A domain module below the stores ([`crate::store`] persists its decisions) and the job
 //! runner ([`crate::jobs`], which sees them through the store), depending on nothing of the
@@ -145,7 +149,21 @@ pub enum Lease {
     Clear,
 }
 
-/// The decision: what the store writes for an event that applies.
+/// What becomes of the job's progress (0.0-1.0, what clients are shown).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Progress {
+    /// Unchanged.
+    Keep,
+    /// Raised to what the worker reports, never lowered (a heartbeat that arrives late
+    /// does not move the bar back).
+    Raise,
+    /// Complete: 1.0 (a job that succeeded, whatever its last heartbeat said).
+    Complete,
+}
+
+/// The decision: what the store writes for an event that applies. A store writes all of it
+/// (`store::sql::push_transition` turns it into SQL for both backends), and only if the job
+/// is still in the status the decision was made on.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Transition {
     /// The next status.
@@ -156,6 +174,8 @@ pub struct Transition {
     pub lost_leases: i64,
     /// The lease.
     pub lease: Lease,
+    /// The progress.
+    pub progress: Progress,
     /// Why the job was given up (it fails with this as its error), if it was.
     pub error: Option<GivenUp>,
 }
@@ -178,6 +198,7 @@ impl Transition {
             cancel_requested: state.cancel_requested,
             lost_leases: state.lost_leases,
             lease,
+            progress: Progress::Keep,
             error: None,
         }
     }
@@ -223,14 +244,20 @@ pub fn next(state: JobState, event: Event) -> Result<Transition, Refused> {
         }),
         Event::Cancel => Ok(Transition::keeping(state, Canceled, Lease::Keep)),
         _ if !running => Err(Refused::NotRunning),
-        Event::Heartbeat => Ok(Transition::keeping(state, Running, Lease::Renew)),
+        Event::Heartbeat => Ok(Transition {
+            progress: Progress::Raise,
+            ..Transition::keeping(state, Running, Lease::Renew)
+        }),
         Event::Finish(ending) => {
-            let status = match ending {
-                Ending::Succeeded => Succeeded,
-                Ending::Failed => Failed,
-                Ending::Canceled => Canceled,
+            let (status, progress) = match ending {
+                Ending::Succeeded => (Succeeded, Progress::Complete),
+                Ending::Failed => (Failed, Progress::Keep),
+                Ending::Canceled => (Canceled, Progress::Keep),
             };
-            Ok(Transition::keeping(state, status, Lease::Clear))
+            Ok(Transition {
+                progress,
+                ..Transition::keeping(state, status, Lease::Clear)
+            })
         }
         // Handed back with a cancel request pending: nobody would run it for the client.
         Event::HandBack if state.cancel_requested => {
@@ -272,14 +299,15 @@ mod tests {
     }
 
     /// What the table expects: refused, or (status, cancel requested, lost leases, lease,
-    /// given up with worker-lost).
-    type Want = Result<(JobStatus, bool, i64, Lease, bool), Refused>;
+    /// progress, given up with worker-lost).
+    type Want = Result<(JobStatus, bool, i64, Lease, Progress, bool), Refused>;
 
     /// Every status, with and without a cancel request, with no lost lease and one short of
     /// the limit, against every event: the whole lifecycle as a table.
     #[test]
     fn every_state_and_event() {
         use Lease::{Clear, Keep, Renew, Take};
+        use Progress::{Complete, Keep as Same, Raise};
         use Refused::{Finished, NotQueued, NotRunning};
         let events = [
             Event::Claim,
@@ -299,35 +327,43 @@ mod tests {
                     for event in events {
                         let want: Want = match (status, event) {
                             (Succeeded | Failed | Canceled, _) => Err(Finished),
-                            (Queued, Event::Claim) => Ok((Running, cancel, lost, Take, false)),
+                            (Queued, Event::Claim) => {
+                                Ok((Running, cancel, lost, Take, Same, false))
+                            }
                             (Running, Event::Claim) => Err(NotQueued),
-                            (Queued, Event::Cancel) => Ok((Canceled, cancel, lost, Keep, false)),
-                            (Running, Event::Cancel) => Ok((Running, true, lost, Keep, false)),
+                            (Queued, Event::Cancel) => {
+                                Ok((Canceled, cancel, lost, Keep, Same, false))
+                            }
+                            (Running, Event::Cancel) => {
+                                Ok((Running, true, lost, Keep, Same, false))
+                            }
                             (Queued, _) => Err(NotRunning),
                             (Running, Event::Heartbeat) => {
-                                Ok((Running, cancel, lost, Renew, false))
+                                Ok((Running, cancel, lost, Renew, Raise, false))
                             }
                             (Running, Event::Finish(Ending::Succeeded)) => {
-                                Ok((Succeeded, cancel, lost, Clear, false))
+                                Ok((Succeeded, cancel, lost, Clear, Complete, false))
                             }
                             (Running, Event::Finish(Ending::Failed)) => {
-                                Ok((Failed, cancel, lost, Clear, false))
+                                Ok((Failed, cancel, lost, Clear, Same, false))
                             }
                             (Running, Event::Finish(Ending::Canceled)) => {
-                                Ok((Canceled, cancel, lost, Clear, false))
+                                Ok((Canceled, cancel, lost, Clear, Same, false))
                             }
                             (Running, Event::HandBack) if cancel => {
-                                Ok((Canceled, cancel, lost, Clear, false))
+                                Ok((Canceled, cancel, lost, Clear, Same, false))
                             }
-                            (Running, Event::HandBack) => Ok((Queued, cancel, lost, Clear, false)),
+                            (Running, Event::HandBack) => {
+                                Ok((Queued, cancel, lost, Clear, Same, false))
+                            }
                             (Running, Event::LeaseExpired { .. }) if cancel => {
-                                Ok((Canceled, cancel, lost + 1, Clear, false))
+                                Ok((Canceled, cancel, lost + 1, Clear, Same, false))
                             }
                             (Running, Event::LeaseExpired { .. }) if lost + 1 >= MAX_LOST => {
-                                Ok((Failed, cancel, lost + 1, Clear, true))
+                                Ok((Failed, cancel, lost + 1, Clear, Same, true))
                             }
                             (Running, Event::LeaseExpired { .. }) => {
-                                Ok((Queued, cancel, lost + 1, Clear, false))
+                                Ok((Queued, cancel, lost + 1, Clear, Same, false))
                             }
                         };
                         let got = next(s, event).map(|t| {
@@ -336,6 +372,7 @@ mod tests {
                                 t.cancel_requested,
                                 t.lost_leases,
                                 t.lease,
+                                t.progress,
                                 t.error.is_some(),
                             )
                         });

@@ -95,12 +95,21 @@ fn reconstruct_reports_bad_input_plainly() {
     assert!(!out.status.success());
 }
 
+/// Text that only the failpoints' code holds; deploy/image-check.sh looks for the same.
+const FAILPOINT_MARKERS: [&str; 5] = [
+    "BONESET_FAILPOINT",
+    "BONESET_STORE_FAILPOINT",
+    "fault injection is on (tests only)",
+    "store failpoint abort_in_result_write is on",
+    "unknown failpoint",
+];
+
 /// The failpoints (`--failpoint`/`BONESET_FAILPOINT`, `BONESET_STORE_FAILPOINT`) are compiled
 /// only with `cfg(any(test, feature = "test-support"))`. The binary these tests run is a test
 /// build: the crate's dev-dependency on itself turns the feature on, so it must know the
-/// flag and carry the failpoint names. This is the other half of the release check in
-/// deploy/image-check.sh (the image's binary rejects `--failpoint` and holds none of these
-/// names): it shows that check looks for what a test-support build really contains.
+/// flag and carry the failpoints' text. This is the other half of the release check in
+/// deploy/image-check.sh (the image's binary rejects `--failpoint` and holds none of this
+/// text): it shows that check looks for what a test-support build really contains.
 #[test]
 fn a_test_build_has_the_failpoints_the_image_check_looks_for() {
     let tmp = tempfile::tempdir().unwrap();
@@ -123,13 +132,10 @@ fn a_test_build_has_the_failpoints_the_image_check_looks_for() {
         "{stderr}"
     );
     let bin = std::fs::read(env!("CARGO_BIN_EXE_boneset")).unwrap();
-    for name in [
-        "BONESET_FAILPOINT",
-        "BONESET_STORE_FAILPOINT",
-        "abort_after_claim",
-        "abort_in_result_write",
-        "panic_in_engine",
-    ] {
+    // The settings' names and the failpoints' log and error messages: text the code keeps
+    // as data. (Not the points' own names: a `match` on a short string may be compiled to
+    // integer comparisons, leaving no such text behind.)
+    for name in FAILPOINT_MARKERS {
         assert!(
             bin.windows(name.len()).any(|w| w == name.as_bytes()),
             "{name} is not in the test build"

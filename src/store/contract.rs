@@ -188,6 +188,14 @@ pub(crate) async fn claims_are_fifo_and_fenced<S: JobStore>(s: &S) {
         (seen.progress, seen.stage.as_deref()),
         (0.5, Some("search"))
     );
+    // A late heartbeat with less progress and no stage lowers nothing.
+    s.heartbeat(&j1.id, 1, 0.3, None, LEASE).await.unwrap();
+    let seen = s.get_job("t1", &j1.id).await.unwrap().unwrap();
+    assert_eq!(
+        (seen.progress, seen.stage.as_deref()),
+        (0.5, Some("search")),
+        "progress is raised, never lowered"
+    );
     assert_eq!(
         s.heartbeat(&j1.id, 0, 0.6, None, LEASE).await.unwrap(),
         Heartbeat::Lost,

@@ -106,9 +106,10 @@ pub(super) async fn delete_case(s: &PgStore, tenant: &str, id: &str) -> StoreRes
     if exists.is_none() {
         return Ok(Deleted::NotFound);
     }
-    let busy: Option<i32> = sqlx::query_scalar(
-        "SELECT 1 FROM jobs WHERE case_id = $1 AND status IN ('queued', 'running') LIMIT 1",
-    )
+    let busy: Option<i32> = sqlx::query_scalar(&format!(
+        "SELECT 1 FROM jobs WHERE case_id = $1 AND status IN ({}) LIMIT 1",
+        sql::statuses(false)
+    ))
     .bind(id)
     .fetch_optional(&mut *tx)
     .await

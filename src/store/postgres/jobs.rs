@@ -4,6 +4,18 @@
 //! [`crate::lifecycle`] decides (fenced by the attempt number, timed by the database's clock).
 
 use super::*;
+use crate::store::sql::{self, Now, Values};
+use sqlx::QueryBuilder;
+
+/// The store's values for [`sql::push_transition`]: the database server's clock (one clock
+/// for every replica), PostgreSQL's `GREATEST`.
+const VALUES: Values<'static> = Values {
+    now: Now::Sql("boneset_now_ms()"),
+    greatest: "GREATEST",
+    worker: None,
+    lease_ms: None,
+    progress: None,
+};
 
 pub(super) async fn create_job(
     s: &PgStore,
@@ -206,20 +218,25 @@ pub(super) async fn claim(
 ) -> StoreResult<Option<Claim>> {
     // One statement: the row is locked, skipped by every other claimer, updated and
     // returned in a single short transaction.
-    let t = lifecycle::next(JobState::QUEUED, Event::Claim).map_err(refused)?;
-    let row = sqlx::query_as::<_, JobRow>(&format!(
-        "UPDATE jobs SET status = $3, attempt = attempt + 1, lease_owner = $1, \
-         lease_until = boneset_now_ms() + $2, started_at = COALESCE(started_at, boneset_now_ms()) \
-         WHERE seq = (SELECT seq FROM jobs WHERE status = $4 ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED) \
-         RETURNING {JOB_COLS}"
-    ))
-    .bind(worker)
-    .bind(lease_ms(lease))
-    .bind(t.status.as_str())
-    .bind(JobStatus::Queued.as_str())
-    .fetch_optional(&s.pool)
-    .await
-    .map_err(db_err)?;
+    let state = JobState::QUEUED;
+    let t = lifecycle::next(state, Event::Claim).map_err(refused)?;
+    let mut qb = QueryBuilder::new("UPDATE jobs SET ");
+    let v = Values {
+        worker: Some(worker),
+        lease_ms: Some(lease_ms(lease)),
+        ..VALUES
+    };
+    sql::push_transition(&mut qb, state, &t, v)?;
+    qb.push(" WHERE seq = (SELECT seq FROM jobs WHERE status = ")
+        .push_bind(state.status.as_str())
+        .push(format!(
+            " ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED) RETURNING {JOB_COLS}"
+        ));
+    let row = qb
+        .build_query_as::<JobRow>()
+        .fetch_optional(&s.pool)
+        .await
+        .map_err(db_err)?;
     match row {
         None => Ok(None),
         Some(r) => {
@@ -240,23 +257,29 @@ pub(super) async fn heartbeat(
     stage: Option<&str>,
     lease: Duration,
 ) -> StoreResult<Heartbeat> {
-    // The lease holder's heartbeat renews a running job's lease and changes nothing else.
-    let t = lifecycle::next(JobState::RUNNING, Event::Heartbeat).map_err(refused)?;
-    let row: Option<bool> = sqlx::query_scalar(
-        "UPDATE jobs SET status = $6, lease_until = boneset_now_ms() + $1, progress = GREATEST(progress, $2), \
-         stage = COALESCE($3, stage) WHERE id = $4 AND attempt = $5 AND status = $7 \
-         RETURNING cancel_requested",
-    )
-    .bind(lease_ms(lease))
-    .bind(progress.clamp(0.0, 1.0))
-    .bind(stage)
-    .bind(job_id)
-    .bind(attempt)
-    .bind(t.status.as_str())
-    .bind(JobStatus::Running.as_str())
-    .fetch_optional(&s.pool)
-    .await
-    .map_err(db_err)?;
+    // The lease holder's heartbeat: the lease renewed, the progress raised, and the stage.
+    let state = JobState::RUNNING;
+    let t = lifecycle::next(state, Event::Heartbeat).map_err(refused)?;
+    let mut qb = QueryBuilder::new("UPDATE jobs SET ");
+    let v = Values {
+        lease_ms: Some(lease_ms(lease)),
+        progress: Some(progress),
+        ..VALUES
+    };
+    sql::push_transition(&mut qb, state, &t, v)?;
+    qb.push(", stage = COALESCE(")
+        .push_bind(stage)
+        .push(", stage) WHERE id = ")
+        .push_bind(job_id)
+        .push(" AND attempt = ")
+        .push_bind(attempt);
+    sql::push_guard(&mut qb, state);
+    qb.push(" RETURNING cancel_requested");
+    let row: Option<bool> = qb
+        .build_query_scalar()
+        .fetch_optional(&s.pool)
+        .await
+        .map_err(db_err)?;
     Ok(match row {
         None => Heartbeat::Lost,
         Some(c) => Heartbeat::Renewed {
@@ -271,7 +294,8 @@ pub(super) async fn finish(
     attempt: i64,
     outcome: Outcome,
 ) -> StoreResult<bool> {
-    let t = lifecycle::next(JobState::RUNNING, Event::Finish(outcome.ending())).map_err(refused)?;
+    let state = JobState::RUNNING;
+    let t = lifecycle::next(state, Event::Finish(outcome.ending())).map_err(refused)?;
     let (error, result) = match &outcome {
         Outcome::Succeeded(body) => (None, Some(body)),
         Outcome::Failed(problem) => (Some(problem.to_string()), None),
@@ -279,19 +303,16 @@ pub(super) async fn finish(
     };
     let mut tx = s.pool.begin().await.map_err(db_err)?;
     // The fence: only the attempt holding the lease moves the job to a terminal status.
-    let updated = sqlx::query(
-        "UPDATE jobs SET status = $1, finished_at = boneset_now_ms(), error = $2, \
-         progress = CASE WHEN $1 = 'succeeded' THEN 1.0 ELSE progress END, lease_owner = NULL, lease_until = NULL \
-         WHERE id = $3 AND attempt = $4 AND status = $5",
-    )
-    .bind(t.status.as_str())
-    .bind(error)
-    .bind(job_id)
-    .bind(attempt)
-    .bind(JobStatus::Running.as_str())
-    .execute(&mut *tx)
-    .await
-    .map_err(db_err)?;
+    let mut qb = QueryBuilder::new("UPDATE jobs SET ");
+    sql::push_transition(&mut qb, state, &t, VALUES)?;
+    qb.push(", error = ")
+        .push_bind(error)
+        .push(" WHERE id = ")
+        .push_bind(job_id)
+        .push(" AND attempt = ")
+        .push_bind(attempt);
+    sql::push_guard(&mut qb, state);
+    let updated = qb.build().execute(&mut *tx).await.map_err(db_err)?;
     if updated.rows_affected() == 0 {
         return Ok(false);
     }
@@ -331,17 +352,14 @@ pub(super) async fn release(s: &PgStore, job_id: &str, attempt: i64) -> StoreRes
         lost_leases,
     };
     let t = lifecycle::next(state, Event::HandBack).map_err(refused)?;
-    sqlx::query(
-        "UPDATE jobs SET status = $1, finished_at = CASE WHEN $2 THEN boneset_now_ms() ELSE NULL END, \
-         lease_owner = NULL, lease_until = NULL WHERE id = $3 AND attempt = $4",
-    )
-    .bind(t.status.as_str())
-    .bind(t.finishes())
-    .bind(job_id)
-    .bind(attempt)
-    .execute(&mut *tx)
-    .await
-    .map_err(db_err)?;
+    let mut qb = QueryBuilder::new("UPDATE jobs SET ");
+    sql::push_transition(&mut qb, state, &t, VALUES)?;
+    qb.push(" WHERE id = ")
+        .push_bind(job_id)
+        .push(" AND attempt = ")
+        .push_bind(attempt);
+    sql::push_guard(&mut qb, state);
+    qb.build().execute(&mut *tx).await.map_err(db_err)?;
     if t.finishes() {
         insert_delivery_if_webhook(&mut tx, job_id).await?;
     }
@@ -380,18 +398,11 @@ pub(super) async fn request_cancel(
         Ok(t) => t,
         Err(_) => return Ok(CancelOutcome::AlreadyFinished(job)),
     };
-    sqlx::query(
-        "UPDATE jobs SET status = $1, cancel_requested = $2, \
-         finished_at = CASE WHEN $3 THEN boneset_now_ms() ELSE finished_at END WHERE id = $4 AND status = $5",
-    )
-    .bind(t.status.as_str())
-    .bind(t.cancel_requested)
-    .bind(t.finishes())
-    .bind(id)
-    .bind(job.status.as_str())
-    .execute(&mut *tx)
-    .await
-    .map_err(db_err)?;
+    let mut qb = QueryBuilder::new("UPDATE jobs SET ");
+    sql::push_transition(&mut qb, state, &t, VALUES)?;
+    qb.push(" WHERE id = ").push_bind(id);
+    sql::push_guard(&mut qb, state);
+    qb.build().execute(&mut *tx).await.map_err(db_err)?;
     if t.finishes() {
         insert_delivery_if_webhook(&mut tx, id).await?;
     }
@@ -429,19 +440,11 @@ pub(super) async fn requeue_expired(s: &PgStore, max_lost: i64) -> StoreResult<V
             lost_leases: lost,
         };
         let t = lifecycle::next(state, Event::LeaseExpired { max_lost }).map_err(refused)?;
-        let error = t.error.map(given_up_text).transpose()?;
-        sqlx::query(
-            "UPDATE jobs SET status = $1, lost_leases = $2, lease_owner = NULL, lease_until = NULL, \
-             error = $3, finished_at = CASE WHEN $4 THEN boneset_now_ms() ELSE NULL END WHERE id = $5",
-        )
-        .bind(t.status.as_str())
-        .bind(t.lost_leases)
-        .bind(error)
-        .bind(t.finishes())
-        .bind(&id)
-        .execute(&mut *tx)
-        .await
-        .map_err(db_err)?;
+        let mut qb = QueryBuilder::new("UPDATE jobs SET ");
+        sql::push_transition(&mut qb, state, &t, VALUES)?;
+        qb.push(" WHERE id = ").push_bind(&id);
+        sql::push_guard(&mut qb, state);
+        qb.build().execute(&mut *tx).await.map_err(db_err)?;
         if t.finishes() {
             insert_delivery_if_webhook(&mut tx, &id).await?;
         }

@@ -209,17 +209,18 @@ async fn ping(s: &PgStore) -> StoreResult<()> {
 
 async fn purge(s: &PgStore, cutoff_ms: i64) -> StoreResult<(u64, u64)> {
     let mut tx = s.pool.begin().await.map_err(db_err)?;
-    let mut shas: Vec<String> = sqlx::query_scalar(
+    let finished = sql::statuses(true);
+    let mut shas: Vec<String> = sqlx::query_scalar(&format!(
         "SELECT r.sha256 FROM results r JOIN jobs j ON j.id = r.job_id \
-         WHERE j.status IN ('succeeded', 'failed', 'canceled') AND j.finished_at < $1",
-    )
+         WHERE j.status IN ({finished}) AND j.finished_at < $1"
+    ))
     .bind(cutoff_ms)
     .fetch_all(&mut *tx)
     .await
     .map_err(db_err)?;
-    let jobs = sqlx::query(
-        "DELETE FROM jobs WHERE status IN ('succeeded', 'failed', 'canceled') AND finished_at < $1",
-    )
+    let jobs = sqlx::query(&format!(
+        "DELETE FROM jobs WHERE status IN ({finished}) AND finished_at < $1"
+    ))
     .bind(cutoff_ms)
     .execute(&mut *tx)
     .await

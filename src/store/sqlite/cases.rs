@@ -101,9 +101,10 @@ pub(super) async fn delete_case(s: &SqliteStore, tenant: &str, id: &str) -> Stor
     if exists.is_none() {
         return Ok(Deleted::NotFound);
     }
-    let busy: Option<i64> = sqlx::query_scalar(
-        "SELECT 1 FROM jobs WHERE case_id = ? AND status IN ('queued', 'running') LIMIT 1",
-    )
+    let busy: Option<i64> = sqlx::query_scalar(&format!(
+        "SELECT 1 FROM jobs WHERE case_id = ? AND status IN ({}) LIMIT 1",
+        sql::statuses(false)
+    ))
     .bind(id)
     .fetch_optional(&mut *tx)
     .await

@@ -3,6 +3,20 @@
 //! [`crate::lifecycle`] decides (fenced by the attempt number), and the result documents.
 
 use super::*;
+use crate::store::sql::{self, Now, Values};
+use sqlx::QueryBuilder;
+
+/// The store's values for [`sql::push_transition`]: the process's clock, SQLite's scalar
+/// `MAX`.
+fn values(now: i64) -> Values<'static> {
+    Values {
+        now: Now::Bound(now),
+        greatest: "MAX",
+        worker: None,
+        lease_ms: None,
+        progress: None,
+    }
+}
 
 pub(super) async fn create_job(
     s: &SqliteStore,
@@ -170,20 +184,23 @@ pub(super) async fn claim(
     worker: &str,
     lease: Duration,
 ) -> StoreResult<Option<Claim>> {
-    let now = now_ms();
-    let t = lifecycle::next(JobState::QUEUED, Event::Claim).map_err(refused)?;
-    let row = sqlx::query_as::<_, JobRow>(&format!(
-        "UPDATE jobs SET status = ?4, attempt = attempt + 1, lease_owner = ?1, lease_until = ?2, started_at = COALESCE(started_at, ?3) \
-         WHERE seq = (SELECT seq FROM jobs WHERE status = ?5 ORDER BY seq LIMIT 1) RETURNING {JOB_COLS}"
-    ))
-    .bind(worker)
-    .bind(now + lease_ms(lease))
-    .bind(now)
-    .bind(t.status.as_str())
-    .bind(JobStatus::Queued.as_str())
-    .fetch_optional(&s.writer)
-    .await
-    .map_err(db_err)?;
+    let state = JobState::QUEUED;
+    let t = lifecycle::next(state, Event::Claim).map_err(refused)?;
+    let mut qb = QueryBuilder::new("UPDATE jobs SET ");
+    let v = Values {
+        worker: Some(worker),
+        lease_ms: Some(lease_ms(lease)),
+        ..values(now_ms())
+    };
+    sql::push_transition(&mut qb, state, &t, v)?;
+    qb.push(" WHERE seq = (SELECT seq FROM jobs WHERE status = ")
+        .push_bind(state.status.as_str())
+        .push(format!(" ORDER BY seq LIMIT 1) RETURNING {JOB_COLS}"));
+    let row = qb
+        .build_query_as::<JobRow>()
+        .fetch_optional(&s.writer)
+        .await
+        .map_err(db_err)?;
     match row {
         None => Ok(None),
         Some(r) => {
@@ -204,22 +221,29 @@ pub(super) async fn heartbeat(
     stage: Option<&str>,
     lease: Duration,
 ) -> StoreResult<Heartbeat> {
-    // The lease holder's heartbeat renews a running job's lease and changes nothing else.
-    let t = lifecycle::next(JobState::RUNNING, Event::Heartbeat).map_err(refused)?;
-    let row: Option<i64> = sqlx::query_scalar(
-        "UPDATE jobs SET status = ?, lease_until = ?, progress = MAX(progress, ?), stage = COALESCE(?, stage) \
-         WHERE id = ? AND attempt = ? AND status = ? RETURNING cancel_requested",
-    )
-    .bind(t.status.as_str())
-    .bind(now_ms() + lease_ms(lease))
-    .bind(progress.clamp(0.0, 1.0))
-    .bind(stage)
-    .bind(job_id)
-    .bind(attempt)
-    .bind(JobStatus::Running.as_str())
-    .fetch_optional(&s.writer)
-    .await
-    .map_err(db_err)?;
+    // The lease holder's heartbeat: the lease renewed, the progress raised, and the stage.
+    let state = JobState::RUNNING;
+    let t = lifecycle::next(state, Event::Heartbeat).map_err(refused)?;
+    let mut qb = QueryBuilder::new("UPDATE jobs SET ");
+    let v = Values {
+        lease_ms: Some(lease_ms(lease)),
+        progress: Some(progress),
+        ..values(now_ms())
+    };
+    sql::push_transition(&mut qb, state, &t, v)?;
+    qb.push(", stage = COALESCE(")
+        .push_bind(stage)
+        .push(", stage) WHERE id = ")
+        .push_bind(job_id)
+        .push(" AND attempt = ")
+        .push_bind(attempt);
+    sql::push_guard(&mut qb, state);
+    qb.push(" RETURNING cancel_requested");
+    let row: Option<i64> = qb
+        .build_query_scalar()
+        .fetch_optional(&s.writer)
+        .await
+        .map_err(db_err)?;
     Ok(match row {
         None => Heartbeat::Lost,
         Some(c) => Heartbeat::Renewed {
@@ -234,27 +258,24 @@ pub(super) async fn finish(
     attempt: i64,
     outcome: Outcome,
 ) -> StoreResult<bool> {
-    let t = lifecycle::next(JobState::RUNNING, Event::Finish(outcome.ending())).map_err(refused)?;
+    let state = JobState::RUNNING;
+    let t = lifecycle::next(state, Event::Finish(outcome.ending())).map_err(refused)?;
     let (error, result) = match &outcome {
         Outcome::Succeeded(body) => (None, Some(body)),
         Outcome::Failed(problem) => (Some(problem.to_string()), None),
         Outcome::Canceled => (None, None),
     };
     let mut tx = s.writer.begin().await.map_err(db_err)?;
-    let updated = sqlx::query(
-        "UPDATE jobs SET status = ?, finished_at = ?, error = ?, progress = CASE WHEN ? = 'succeeded' THEN 1.0 ELSE progress END, \
-         lease_owner = NULL, lease_until = NULL WHERE id = ? AND attempt = ? AND status = ?",
-    )
-    .bind(t.status.as_str())
-    .bind(now_ms())
-    .bind(error)
-    .bind(t.status.as_str())
-    .bind(job_id)
-    .bind(attempt)
-    .bind(JobStatus::Running.as_str())
-    .execute(&mut *tx)
-    .await
-    .map_err(db_err)?;
+    let mut qb = QueryBuilder::new("UPDATE jobs SET ");
+    sql::push_transition(&mut qb, state, &t, values(now_ms()))?;
+    qb.push(", error = ")
+        .push_bind(error)
+        .push(" WHERE id = ")
+        .push_bind(job_id)
+        .push(" AND attempt = ")
+        .push_bind(attempt);
+    sql::push_guard(&mut qb, state);
+    let updated = qb.build().execute(&mut *tx).await.map_err(db_err)?;
     if updated.rows_affected() == 0 {
         return Ok(false);
     }
@@ -283,18 +304,14 @@ pub(super) async fn release(s: &SqliteStore, job_id: &str, attempt: i64) -> Stor
         return Ok(false);
     };
     let t = lifecycle::next(state, Event::HandBack).map_err(refused)?;
-    sqlx::query(
-        "UPDATE jobs SET status = ?1, finished_at = CASE WHEN ?2 THEN ?3 ELSE NULL END, lease_owner = NULL, lease_until = NULL \
-         WHERE id = ?4 AND attempt = ?5",
-    )
-    .bind(t.status.as_str())
-    .bind(t.finishes())
-    .bind(now_ms())
-    .bind(job_id)
-    .bind(attempt)
-    .execute(&mut *tx)
-    .await
-    .map_err(db_err)?;
+    let mut qb = QueryBuilder::new("UPDATE jobs SET ");
+    sql::push_transition(&mut qb, state, &t, values(now_ms()))?;
+    qb.push(" WHERE id = ")
+        .push_bind(job_id)
+        .push(" AND attempt = ")
+        .push_bind(attempt);
+    sql::push_guard(&mut qb, state);
+    qb.build().execute(&mut *tx).await.map_err(db_err)?;
     if t.finishes() {
         SqliteStore::insert_delivery_if_webhook(&mut tx, job_id).await?;
     }
@@ -329,19 +346,11 @@ pub(super) async fn request_cancel(
         Ok(t) => t,
         Err(_) => return Ok(CancelOutcome::AlreadyFinished(job)),
     };
-    sqlx::query(
-        "UPDATE jobs SET status = ?1, cancel_requested = ?2, finished_at = CASE WHEN ?3 THEN ?4 ELSE finished_at END \
-         WHERE id = ?5 AND status = ?6",
-    )
-    .bind(t.status.as_str())
-    .bind(t.cancel_requested)
-    .bind(t.finishes())
-    .bind(now_ms())
-    .bind(id)
-    .bind(job.status.as_str())
-    .execute(&mut *tx)
-    .await
-    .map_err(db_err)?;
+    let mut qb = QueryBuilder::new("UPDATE jobs SET ");
+    sql::push_transition(&mut qb, state, &t, values(now_ms()))?;
+    qb.push(" WHERE id = ").push_bind(id);
+    sql::push_guard(&mut qb, state);
+    qb.build().execute(&mut *tx).await.map_err(db_err)?;
     if t.finishes() {
         SqliteStore::insert_delivery_if_webhook(&mut tx, id).await?;
     }
@@ -378,20 +387,11 @@ pub(super) async fn requeue_expired(s: &SqliteStore, max_lost: i64) -> StoreResu
             lost_leases: lost,
         };
         let t = lifecycle::next(state, Event::LeaseExpired { max_lost }).map_err(refused)?;
-        let error = t.error.map(given_up_text).transpose()?;
-        sqlx::query(
-            "UPDATE jobs SET status = ?, lost_leases = ?, lease_owner = NULL, lease_until = NULL, error = ?, \
-             finished_at = CASE WHEN ? THEN ? ELSE NULL END WHERE id = ?",
-        )
-        .bind(t.status.as_str())
-        .bind(t.lost_leases)
-        .bind(error)
-        .bind(t.finishes())
-        .bind(now)
-        .bind(&id)
-        .execute(&mut *tx)
-        .await
-        .map_err(db_err)?;
+        let mut qb = QueryBuilder::new("UPDATE jobs SET ");
+        sql::push_transition(&mut qb, state, &t, values(now))?;
+        qb.push(" WHERE id = ").push_bind(&id);
+        sql::push_guard(&mut qb, state);
+        qb.build().execute(&mut *tx).await.map_err(db_err)?;
         if t.finishes() {
             SqliteStore::insert_delivery_if_webhook(&mut tx, &id).await?;
         }

@@ -167,9 +167,10 @@ async fn ping(s: &SqliteStore) -> StoreResult<()> {
 async fn purge(s: &SqliteStore, cutoff_ms: i64) -> StoreResult<(u64, u64)> {
     let _guard = s.blob_lock.lock().await;
     let mut tx = s.writer.begin().await.map_err(db_err)?;
-    let jobs = sqlx::query(
-        "DELETE FROM jobs WHERE status IN ('succeeded', 'failed', 'canceled') AND finished_at < ?",
-    )
+    let jobs = sqlx::query(&format!(
+        "DELETE FROM jobs WHERE status IN ({}) AND finished_at < ?",
+        sql::statuses(true)
+    ))
     .bind(cutoff_ms)
     .execute(&mut *tx)
     .await
