@@ -1,6 +1,6 @@
 //! Interactive adjustment (the paper's "user interaction in the optimisation", its answer to
 //! comminuted cases): the surgeon moves some fragments of a solution by hand and locks some,
-//! and the contact refinement ([`crate::refine::refine_locked`]) snaps the free ones back onto
+//! and the contact refinement (`refine::refine_locked`) snaps the free ones back onto
 //! their contacts with the locked ones held where they are. The answer says how well it fits:
 //! the refined transforms, each contact's residual and length, frem, and a per-fragment
 //! uncertainty from the contacts' geometry.

@@ -6,7 +6,7 @@
 //! - shaft axis `a`: principal axis of the shaft fragment's surface (area-weighted), pointing
 //!   proximally (towards the head's centre);
 //! - head sphere: a robust least-squares sphere through the head fragment's outer cortex (as
-//!   the engine finds it, [`crate::surface`]; re-fitted on the faces near it, so what is left
+//!   the engine finds it, `surface.rs`; re-fitted on the faces near it, so what is left
 //!   of fracture surfaces does not pull it); articular surface: the outer faces on that
 //!   sphere; head axis `h`: from the sphere's centre to their area centroid;
 //! - head-shaft (neck-shaft) angle: the angle between `h` and the distal shaft direction `-a`

@@ -188,7 +188,7 @@ pub fn prepare(
 
 /// As [`prepare`], and also the fragment prepared with its outer cortex on the other wall of
 /// a closed mesh when that wall has at least `min_other_mm2` of area; both from one analysis
-/// of the mesh ([`Surface::both_sides`]).
+/// of the mesh (`Surface::both_sides`).
 pub fn prepare_sides(
     case_index: usize,
     fragment: &Fragment,

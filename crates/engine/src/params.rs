@@ -71,7 +71,7 @@ pub struct Params {
     pub line_smoothing: f64,
     /// Bone lost along every fracture line (crushed cortex, impaction), mm per side: the
     /// width of the band between the clicked line and where the break ran. `null` (the
-    /// default): estimated from how the contacts fit ([`crate::bone_loss`]); a number: as
+    /// default): estimated from how the contacts fit (`bone_loss.rs`); a number: as
     /// stated, e.g. read off the CT; 0: none.
     pub bone_loss_mm: Option<f64>,
     /// Minimum matching interval length λ, points (paper: 10).
