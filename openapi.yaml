@@ -498,7 +498,7 @@ paths:
       operationId: getMeasures
       summary: Clinical measures of one solution
       description: |
-        Read off the reconstructed geometry (definitions in the README): head-shaft angle,
+        Read off the reconstructed geometry (definitions in docs/integrating.md): head-shaft angle,
         head retroversion (only when the shaft fragment reaches the elbow), the head's height
         above the greater tuberosity (only when a fragment has role `greater_tuberosity`), and
         each fragment's displacement from its uploaded (fractured) position. A measure that is

@@ -261,6 +261,16 @@ pub fn unmatched_length(
         .collect()
 }
 
+/// How far from f's nearest interior sample one of g's may lie to count as beneath f's
+/// cortex, mm: deeper than a fragment's wall is thick is another part of the bone.
+const PENETRATION_SEARCH_MM: f64 = 15.0;
+/// How deep below f's interior surface g's sample must lie, mm: less is the contact's own
+/// noise (two fracture faces that touch interleave by a fraction of a millimetre).
+const PENETRATION_MIN_DEPTH_MM: f64 = 1.0;
+/// How far sideways of f's sample's normal it may lie, mm ("nearly straight below"): wider
+/// would count a sample beside f's edge as beneath it.
+const PENETRATION_MAX_LATERAL_MM: f64 = 2.5;
+
 /// The largest fraction, over ordered fragment pairs (g in one set, f in the other), of g's
 /// interior surface samples that lie beneath f's outer cortex: 1-15 mm deep, nearly straight
 /// below one of f's interior samples. A correct reduction leaves fragments side by side.
@@ -281,7 +291,10 @@ pub fn interpenetration(
                 for s in samples.iter().filter(|s| s.interior) {
                     total += 1;
                     let x = rel * s.point;
-                    let Some((k, _)) = frags[f].sample_index.nearest_within(&x, 15.0) else {
+                    let Some((k, _)) = frags[f]
+                        .sample_index
+                        .nearest_within(&x, PENETRATION_SEARCH_MM)
+                    else {
                         continue;
                     };
                     let t = &frags[f].surface.samples[k];
@@ -291,7 +304,7 @@ pub fn interpenetration(
                     let off = x - t.point;
                     let depth = -off.dot(&t.normal);
                     let lateral = (off + t.normal * depth).norm();
-                    if depth > 1.0 && lateral < 2.5 {
+                    if depth > PENETRATION_MIN_DEPTH_MM && lateral < PENETRATION_MAX_LATERAL_MM {
                         inside += 1;
                     }
                 }

@@ -132,13 +132,13 @@ pub fn select(case: &Case, params: &Params) -> Result<Selection, EngineError> {
             .filter(|&&i| roles[i] != Role::Shaft && case.fragments[i].role.is_none())
             .filter_map(|&i| {
                 let s = fit_sphere(&case.fragments[i].mesh.vertices)?;
-                (15.0..=40.0)
+                HEAD_RADIUS_MM
                     .contains(&s.radius)
                     .then_some((i, s.rms / s.radius))
             })
             .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
         if let Some((h, rel)) = best {
-            if rel < 0.08 {
+            if rel < HEAD_MAX_RELATIVE_RMS {
                 roles[h] = Role::Head;
                 warnings.push(Warning::new(
                     crate::result::WarningCode::RoleInferred,
@@ -174,6 +174,14 @@ pub fn select(case: &Case, params: &Params) -> Result<Selection, EngineError> {
 /// A closed fragment's other wall is tried as its outer cortex (the pipeline's stage 3b) only
 /// when at least this much of it lies away from the line, mm² (a sliver's side says nothing).
 pub const MIN_OTHER_SIDE_MM2: f64 = 40.0;
+
+/// Radii of the sphere fitted to a fragment that may be the humeral head, mm: generously
+/// around an adult head's, so that a fragment of the shaft or a tuberosity (a flatter or a
+/// tighter curve) is not taken for it.
+const HEAD_RADIUS_MM: std::ops::RangeInclusive<f64> = 15.0..=40.0;
+/// The largest RMS of that fit relative to its radius for the fragment to be the head: a
+/// head is a sphere to within a few per cent, fragments of other parts are not.
+const HEAD_MAX_RELATIVE_RMS: f64 = 0.08;
 
 /// Resample and orient the fragment's lines, analyse its surface, build its scale spaces.
 pub fn prepare(

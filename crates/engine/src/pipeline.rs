@@ -93,6 +93,9 @@ pub(crate) fn run(
 /// Matching intervals (points) of the second search after an unexplained stretch: three
 /// quarters of the default.
 const RETRY_MIN_INTERVAL: usize = 15;
+/// The most fragments the merge-order search takes: the number of merge trees grows faster
+/// than exponentially with it, and the phantom's and the real humeri's plans have at most 8.
+const MAX_FRAGMENTS: usize = 12;
 
 /// One reconstruction with `params`, and the ranking score of its best solution.
 fn run_once(
@@ -105,9 +108,9 @@ fn run_once(
     params.validate().map_err(EngineError::BadParameters)?;
     let selection = select(case, params)?;
     let n = selection.included.len();
-    if n > 12 {
+    if n > MAX_FRAGMENTS {
         return Err(EngineError::TooManyFragments(format!(
-            "{n} fragments take part; the search handles at most 12. Raise min_fragment_area \
+            "{n} fragments take part; the search handles at most {MAX_FRAGMENTS}. Raise min_fragment_area \
              or leave small fragments out"
         )));
     }

@@ -441,8 +441,54 @@ impl Source for Ascii<'_> {
     }
 }
 
+/// Where the mesh is in a PLY's elements: which element holds the vertices and which the
+/// faces, which vertex property is which axis, and which face property the vertex indices.
+struct Layout {
+    /// The `vertex` element's index.
+    vi: usize,
+    /// The `face` element's index.
+    fi: usize,
+    /// Per vertex property, the axis it is (x, y, z), if any.
+    axis_of: Vec<Option<usize>>,
+    /// The `face` element's index list property.
+    index_prop: usize,
+}
+
 pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, MeshError> {
     let h = parse_header(file, bytes)?;
+    let layout = layout(file, bytes, &h, limits)?;
+    let mut src: Box<dyn Source> = match h.enc {
+        Encoding::Ascii => Box::new(Ascii {
+            file,
+            b: bytes,
+            pos: h.body,
+            line: h.lines + 1,
+        }),
+        enc => Box::new(Binary {
+            file,
+            b: bytes,
+            pos: h.body,
+            big: enc == Encoding::Be,
+        }),
+    };
+    let mesh = read_body(file, &h, &layout, src.as_mut(), limits)?;
+    if let Some(what) = src.leftover() {
+        return Err(MeshError::new(
+            file,
+            src.place(),
+            MeshErrorKind::Malformed,
+            format!(
+                "{what} follow the last element the header declares: the header's element \
+                 counts do not match the data"
+            ),
+        ));
+    }
+    Ok(mesh)
+}
+
+/// The header's [`Layout`], checked before anything is allocated: the elements and properties
+/// a mesh needs, the counts within `limits`, and enough bytes after the header for them.
+fn layout(file: &str, bytes: &[u8], h: &Header, limits: &Limits) -> Result<Layout, MeshError> {
     let unsupported = |line: usize, msg: String| {
         MeshError::new(file, Place::Line(line), MeshErrorKind::Unsupported, msg)
     };
@@ -486,6 +532,25 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, Me
                 .into(),
         ));
     };
+    check_counts(file, bytes, h, ve, fe, limits)?;
+    Ok(Layout {
+        vi,
+        fi,
+        axis_of,
+        index_prop,
+    })
+}
+
+/// The declared vertex and face counts within `limits`, and enough bytes after the header
+/// for every element: checked before the vertices and faces are allocated.
+fn check_counts(
+    file: &str,
+    bytes: &[u8],
+    h: &Header,
+    ve: &Element,
+    fe: &Element,
+    limits: &Limits,
+) -> Result<(), MeshError> {
     if ve.count > limits.max_vertices_per_mesh() as u64 {
         return Err(limit_error(
             file,
@@ -525,24 +590,27 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, Me
             ),
         ));
     }
-    let nv = ve.count as usize;
+    Ok(())
+}
+
+/// Every element of the body in the header's order: the vertices and the faces (polygons
+/// split into fans), other elements and properties skipped.
+fn read_body(
+    file: &str,
+    h: &Header,
+    layout: &Layout,
+    src: &mut dyn Source,
+    limits: &Limits,
+) -> Result<Mesh, MeshError> {
+    let Layout {
+        vi,
+        fi,
+        ref axis_of,
+        index_prop,
+    } = *layout;
+    let nv = h.elements[vi].count as usize;
     let mut vertices = Vec::with_capacity(nv);
-    let mut triangles = Vec::with_capacity(fe.count as usize);
-    let mut src: Box<dyn Source> = match h.enc {
-        Encoding::Ascii => Box::new(Ascii {
-            file,
-            b: bytes,
-            pos: h.body,
-            line: h.lines + 1,
-        }),
-        enc => Box::new(Binary {
-            file,
-            b: bytes,
-            pos: h.body,
-            big: enc == Encoding::Be,
-        }),
-    };
-    let src = src.as_mut();
+    let mut triangles = Vec::with_capacity(h.elements[fi].count as usize);
     let mut poly: Vec<u32> = Vec::new();
     for (ei, el) in h.elements.iter().enumerate() {
         if el.props.is_empty() {
@@ -567,21 +635,7 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, Me
                     }
                     Kind::List { count, item: it } => {
                         let place = src.place();
-                        let n = match src.read(count, &what)? {
-                            Num::Int(n) if n >= 0 => n as u64,
-                            other => {
-                                return Err(MeshError::new(
-                                    file,
-                                    place,
-                                    MeshErrorKind::Malformed,
-                                    format!(
-                                        "{}: list length {} is negative",
-                                        what(),
-                                        other.as_f64()
-                                    ),
-                                ))
-                            }
-                        };
+                        let n = list_len(file, src, count, &what)?;
                         if ei != fi || pi != index_prop {
                             src.skip(n, it, &what)?;
                             continue;
@@ -594,42 +648,8 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, Me
                                 format!("face {item} has {n} vertices, a face needs at least 3"),
                             ));
                         }
-                        poly.clear();
-                        for _ in 0..n {
-                            let place = src.place();
-                            let idx = match src.read(it, &what)? {
-                                Num::Int(i) => i,
-                                Num::Float(f) => f as i64,
-                            };
-                            if idx < 0 || idx as u64 >= nv as u64 {
-                                return Err(MeshError::new(
-                                    file,
-                                    place,
-                                    MeshErrorKind::IndexOutOfRange,
-                                    format!(
-                                        "face {item} refers to vertex {idx}, but the file has \
-                                         {nv} vertices (indices 0 to {})",
-                                        nv as i64 - 1
-                                    ),
-                                ));
-                            }
-                            poly.push(idx as u32);
-                        }
-                        for k in 1..poly.len() - 1 {
-                            if triangles.len() >= limits.max_triangles_per_mesh {
-                                return Err(limit_error(
-                                    file,
-                                    place,
-                                    format!(
-                                        "more than {} triangles after splitting polygons",
-                                        limits.max_triangles_per_mesh
-                                    ),
-                                    LimitName::MaxTrianglesPerMesh,
-                                    limits.max_triangles_per_mesh as u64,
-                                ));
-                            }
-                            triangles.push([poly[0], poly[k], poly[k + 1]]);
-                        }
+                        read_polygon(file, src, n, it, nv, item, &what, &mut poly)?;
+                        push_fan(file, place, &poly, &mut triangles, limits)?;
                     }
                 }
             }
@@ -638,19 +658,90 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, Me
             }
         }
     }
-    if let Some(what) = src.leftover() {
-        return Err(MeshError::new(
-            file,
-            src.place(),
-            MeshErrorKind::Malformed,
-            format!(
-                "{what} follow the last element the header declares: the header's element \
-                 counts do not match the data"
-            ),
-        ));
-    }
     Ok(Mesh {
         vertices,
         triangles,
     })
+}
+
+/// The length of the list that starts here.
+fn list_len(
+    file: &str,
+    src: &mut dyn Source,
+    count: Scalar,
+    what: &dyn Fn() -> String,
+) -> Result<u64, MeshError> {
+    let place = src.place();
+    match src.read(count, what)? {
+        Num::Int(n) if n >= 0 => Ok(n as u64),
+        other => Err(MeshError::new(
+            file,
+            place,
+            MeshErrorKind::Malformed,
+            format!("{}: list length {} is negative", what(), other.as_f64()),
+        )),
+    }
+}
+
+/// The `n` vertex indices of face `item` into `poly`, each checked against the `nv`
+/// vertices.
+#[allow(clippy::too_many_arguments)]
+fn read_polygon(
+    file: &str,
+    src: &mut dyn Source,
+    n: u64,
+    it: Scalar,
+    nv: usize,
+    item: u64,
+    what: &dyn Fn() -> String,
+    poly: &mut Vec<u32>,
+) -> Result<(), MeshError> {
+    poly.clear();
+    for _ in 0..n {
+        let place = src.place();
+        let idx = match src.read(it, what)? {
+            Num::Int(i) => i,
+            Num::Float(f) => f as i64,
+        };
+        if idx < 0 || idx as u64 >= nv as u64 {
+            return Err(MeshError::new(
+                file,
+                place,
+                MeshErrorKind::IndexOutOfRange,
+                format!(
+                    "face {item} refers to vertex {idx}, but the file has \
+                     {nv} vertices (indices 0 to {})",
+                    nv as i64 - 1
+                ),
+            ));
+        }
+        poly.push(idx as u32);
+    }
+    Ok(())
+}
+
+/// Face `poly` as a fan of triangles into `triangles`, while they stay within `limits`.
+fn push_fan(
+    file: &str,
+    place: Place,
+    poly: &[u32],
+    triangles: &mut Vec<[u32; 3]>,
+    limits: &Limits,
+) -> Result<(), MeshError> {
+    for k in 1..poly.len() - 1 {
+        if triangles.len() >= limits.max_triangles_per_mesh {
+            return Err(limit_error(
+                file,
+                place,
+                format!(
+                    "more than {} triangles after splitting polygons",
+                    limits.max_triangles_per_mesh
+                ),
+                LimitName::MaxTrianglesPerMesh,
+                limits.max_triangles_per_mesh as u64,
+            ));
+        }
+        triangles.push([poly[0], poly[k], poly[k + 1]]);
+    }
+    Ok(())
 }
