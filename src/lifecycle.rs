@@ -1,13 +1,18 @@
 //! The job lifecycle, decided in one place: from what the store knows of a job (its status,
 //! whether the client asked it to stop, the leases it lost) and what happened (a claim, a
 //! heartbeat, the end of a run, a hand-back, a cancel request, an expired lease), the next
-//! state and everything that goes with it. Pure: the stores persist what [`next`] decides
-//! (fenced by the attempt number, in one transaction) and decide nothing themselves.
+//! state and everything that goes with it: status, cancel request, lost leases, the lease
+//! (taken, renewed, cleared), the progress (raised by a heartbeat, complete on success) and
+//! why a job was given up. Pure: the stores persist what [`next`] decides (fenced by the
+//! attempt number, in one transaction), all of it and through one function for both backends
+//! (`store::sql::push_transition`), and decide nothing themselves. Which statuses are
+//! finished ([`JobStatus::is_terminal`]) is said here too; retention and case deletion ask.
 //!
 //! A domain module below the stores ([`crate::store`] persists its decisions) and the job
-//! runner ([`crate::jobs`], which sees them through the store), depending on neither: it has
-//! its own [`JobStatus`] (re-exported as `store::JobStatus`) and [`Problem`] for the error it
-//! decides.
+//! runner ([`crate::jobs`], which sees them through the store), depending on nothing of the
+//! service: it has its own [`JobStatus`] (re-exported as `store::JobStatus`) and says why it
+//! gave a job up as a [`GivenUp`], which the store writes as the job's problem document.
+//! No SQL, no HTTP.
 //!
 //! ```text
 //! queued --claim--> running --finish--> succeeded | failed | canceled
@@ -17,8 +22,6 @@
 //!   \--cancel--> canceled        running --cancel--> running, cancel requested
 //! ```
 
-use crate::problem::Problem;
-use axum::http::StatusCode;
 use serde::{Deserialize, Serialize};
 
 /// The lifecycle of a job: `queued -> running -> succeeded | failed | canceled`, and
@@ -146,7 +149,21 @@ pub enum Lease {
     Clear,
 }
 
-/// The decision: what the store writes for an event that applies.
+/// What becomes of the job's progress (0.0-1.0, what clients are shown).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Progress {
+    /// Unchanged.
+    Keep,
+    /// Raised to what the worker reports, never lowered (a heartbeat that arrives late
+    /// does not move the bar back).
+    Raise,
+    /// Complete: 1.0 (a job that succeeded, whatever its last heartbeat said).
+    Complete,
+}
+
+/// The decision: what the store writes for an event that applies. A store writes all of it
+/// (`store::sql::push_transition` turns it into SQL for both backends), and only if the job
+/// is still in the status the decision was made on.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Transition {
     /// The next status.
@@ -157,8 +174,10 @@ pub struct Transition {
     pub lost_leases: i64,
     /// The lease.
     pub lease: Lease,
-    /// The problem document to store as the job's error (a job given up), if any.
-    pub error: Option<Problem>,
+    /// The progress.
+    pub progress: Progress,
+    /// Why the job was given up (it fails with this as its error), if it was.
+    pub error: Option<GivenUp>,
 }
 
 impl Transition {
@@ -179,9 +198,20 @@ impl Transition {
             cancel_requested: state.cancel_requested,
             lost_leases: state.lost_leases,
             lease,
+            progress: Progress::Keep,
             error: None,
         }
     }
+}
+
+/// Why the lifecycle gave a job up; the store writes it as the job's error document.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GivenUp {
+    /// Its worker stopped (crash, restart) this many times without finishing it.
+    WorkerLost {
+        /// Leases lost.
+        times: i64,
+    },
 }
 
 /// Why an event does not apply to the job; the store writes nothing.
@@ -214,14 +244,20 @@ pub fn next(state: JobState, event: Event) -> Result<Transition, Refused> {
         }),
         Event::Cancel => Ok(Transition::keeping(state, Canceled, Lease::Keep)),
         _ if !running => Err(Refused::NotRunning),
-        Event::Heartbeat => Ok(Transition::keeping(state, Running, Lease::Renew)),
+        Event::Heartbeat => Ok(Transition {
+            progress: Progress::Raise,
+            ..Transition::keeping(state, Running, Lease::Renew)
+        }),
         Event::Finish(ending) => {
-            let status = match ending {
-                Ending::Succeeded => Succeeded,
-                Ending::Failed => Failed,
-                Ending::Canceled => Canceled,
+            let (status, progress) = match ending {
+                Ending::Succeeded => (Succeeded, Progress::Complete),
+                Ending::Failed => (Failed, Progress::Keep),
+                Ending::Canceled => (Canceled, Progress::Keep),
             };
-            Ok(Transition::keeping(state, status, Lease::Clear))
+            Ok(Transition {
+                progress,
+                ..Transition::keeping(state, status, Lease::Clear)
+            })
         }
         // Handed back with a cancel request pending: nobody would run it for the client.
         Event::HandBack if state.cancel_requested => {
@@ -233,7 +269,7 @@ pub fn next(state: JobState, event: Event) -> Result<Transition, Refused> {
             let (status, error) = if state.cancel_requested {
                 (Canceled, None)
             } else if lost >= max_lost {
-                (Failed, Some(worker_lost(lost)))
+                (Failed, Some(GivenUp::WorkerLost { times: lost }))
             } else {
                 (Queued, None)
             };
@@ -245,19 +281,6 @@ pub fn next(state: JobState, event: Event) -> Result<Transition, Refused> {
             })
         }
     }
-}
-
-/// The error of a job whose worker stopped `times` times without finishing it.
-pub fn worker_lost(times: i64) -> Problem {
-    Problem::new(
-        StatusCode::INTERNAL_SERVER_ERROR,
-        "worker-lost",
-        "The job's worker stopped repeatedly",
-        format!(
-            "the worker running this job stopped {times} times without finishing (crash or \
-             restart); the job was given up"
-        ),
-    )
 }
 
 #[cfg(test)]
@@ -276,14 +299,15 @@ mod tests {
     }
 
     /// What the table expects: refused, or (status, cancel requested, lost leases, lease,
-    /// given up with worker-lost).
-    type Want = Result<(JobStatus, bool, i64, Lease, bool), Refused>;
+    /// progress, given up with worker-lost).
+    type Want = Result<(JobStatus, bool, i64, Lease, Progress, bool), Refused>;
 
     /// Every status, with and without a cancel request, with no lost lease and one short of
     /// the limit, against every event: the whole lifecycle as a table.
     #[test]
     fn every_state_and_event() {
         use Lease::{Clear, Keep, Renew, Take};
+        use Progress::{Complete, Keep as Same, Raise};
         use Refused::{Finished, NotQueued, NotRunning};
         let events = [
             Event::Claim,
@@ -303,35 +327,43 @@ mod tests {
                     for event in events {
                         let want: Want = match (status, event) {
                             (Succeeded | Failed | Canceled, _) => Err(Finished),
-                            (Queued, Event::Claim) => Ok((Running, cancel, lost, Take, false)),
+                            (Queued, Event::Claim) => {
+                                Ok((Running, cancel, lost, Take, Same, false))
+                            }
                             (Running, Event::Claim) => Err(NotQueued),
-                            (Queued, Event::Cancel) => Ok((Canceled, cancel, lost, Keep, false)),
-                            (Running, Event::Cancel) => Ok((Running, true, lost, Keep, false)),
+                            (Queued, Event::Cancel) => {
+                                Ok((Canceled, cancel, lost, Keep, Same, false))
+                            }
+                            (Running, Event::Cancel) => {
+                                Ok((Running, true, lost, Keep, Same, false))
+                            }
                             (Queued, _) => Err(NotRunning),
                             (Running, Event::Heartbeat) => {
-                                Ok((Running, cancel, lost, Renew, false))
+                                Ok((Running, cancel, lost, Renew, Raise, false))
                             }
                             (Running, Event::Finish(Ending::Succeeded)) => {
-                                Ok((Succeeded, cancel, lost, Clear, false))
+                                Ok((Succeeded, cancel, lost, Clear, Complete, false))
                             }
                             (Running, Event::Finish(Ending::Failed)) => {
-                                Ok((Failed, cancel, lost, Clear, false))
+                                Ok((Failed, cancel, lost, Clear, Same, false))
                             }
                             (Running, Event::Finish(Ending::Canceled)) => {
-                                Ok((Canceled, cancel, lost, Clear, false))
+                                Ok((Canceled, cancel, lost, Clear, Same, false))
                             }
                             (Running, Event::HandBack) if cancel => {
-                                Ok((Canceled, cancel, lost, Clear, false))
+                                Ok((Canceled, cancel, lost, Clear, Same, false))
                             }
-                            (Running, Event::HandBack) => Ok((Queued, cancel, lost, Clear, false)),
+                            (Running, Event::HandBack) => {
+                                Ok((Queued, cancel, lost, Clear, Same, false))
+                            }
                             (Running, Event::LeaseExpired { .. }) if cancel => {
-                                Ok((Canceled, cancel, lost + 1, Clear, false))
+                                Ok((Canceled, cancel, lost + 1, Clear, Same, false))
                             }
                             (Running, Event::LeaseExpired { .. }) if lost + 1 >= MAX_LOST => {
-                                Ok((Failed, cancel, lost + 1, Clear, true))
+                                Ok((Failed, cancel, lost + 1, Clear, Same, true))
                             }
                             (Running, Event::LeaseExpired { .. }) => {
-                                Ok((Queued, cancel, lost + 1, Clear, false))
+                                Ok((Queued, cancel, lost + 1, Clear, Same, false))
                             }
                         };
                         let got = next(s, event).map(|t| {
@@ -340,6 +372,7 @@ mod tests {
                                 t.cancel_requested,
                                 t.lost_leases,
                                 t.lease,
+                                t.progress,
                                 t.error.is_some(),
                             )
                         });
@@ -400,14 +433,7 @@ mod tests {
                 } else {
                     assert_eq!(t.status, Failed);
                     assert!(t.finishes());
-                    let p = t.error.expect("the worker-lost problem");
-                    assert_eq!(p.slug(), "worker-lost");
-                    assert_eq!(p.status, 500);
-                    assert!(
-                        p.detail.contains(&format!("stopped {k} times")),
-                        "{}",
-                        p.detail
-                    );
+                    assert_eq!(t.error, Some(GivenUp::WorkerLost { times: k }));
                 }
             }
             let t = next(
@@ -416,20 +442,5 @@ mod tests {
             );
             assert_eq!(t.unwrap().status, Canceled);
         }
-    }
-
-    /// The stored error is a problem document with the four members of RFC 9457.
-    #[test]
-    fn worker_lost_is_a_problem_document() {
-        let v = serde_json::to_value(worker_lost(3)).unwrap();
-        assert_eq!(v["type"], "urn:boneset:problem:worker-lost");
-        assert_eq!(v["title"], "The job's worker stopped repeatedly");
-        assert_eq!(v["status"], 500);
-        assert_eq!(
-            v["detail"],
-            "the worker running this job stopped 3 times without finishing (crash or restart); \
-             the job was given up"
-        );
-        assert_eq!(v.as_object().unwrap().len(), 4);
     }
 }

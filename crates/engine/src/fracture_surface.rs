@@ -191,11 +191,6 @@ fn kind_name(kind: MeshKind) -> &'static str {
     }
 }
 
-/// Length of a polyline, mm.
-pub fn line_length_of(points: &[Point3<f64>], closed: bool) -> f64 {
-    line_length(points, closed)
-}
-
 fn line_length(points: &[Point3<f64>], closed: bool) -> f64 {
     let mut s: f64 = points.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
     if closed && points.len() > 2 {

@@ -48,13 +48,6 @@ pub struct PreparedFragment {
     pub bone_loss_mm: f64,
 }
 
-impl PreparedFragment {
-    /// Total fracture line length, mm.
-    pub fn line_length(&self, r_fl: f64) -> f64 {
-        self.line_points.len() as f64 * r_fl
-    }
-}
-
 /// Which fragments take part, and which is the reference.
 pub struct Selection {
     /// Case indices of the fragments that take part, in case order.
@@ -139,13 +132,13 @@ pub fn select(case: &Case, params: &Params) -> Result<Selection, EngineError> {
             .filter(|&&i| roles[i] != Role::Shaft && case.fragments[i].role.is_none())
             .filter_map(|&i| {
                 let s = fit_sphere(&case.fragments[i].mesh.vertices)?;
-                (15.0..=40.0)
+                HEAD_RADIUS_MM
                     .contains(&s.radius)
                     .then_some((i, s.rms / s.radius))
             })
             .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
         if let Some((h, rel)) = best {
-            if rel < 0.08 {
+            if rel < HEAD_MAX_RELATIVE_RMS {
                 roles[h] = Role::Head;
                 warnings.push(Warning::new(
                     crate::result::WarningCode::RoleInferred,
@@ -182,6 +175,14 @@ pub fn select(case: &Case, params: &Params) -> Result<Selection, EngineError> {
 /// when at least this much of it lies away from the line, mm² (a sliver's side says nothing).
 pub const MIN_OTHER_SIDE_MM2: f64 = 40.0;
 
+/// Radii of the sphere fitted to a fragment that may be the humeral head, mm: generously
+/// around an adult head's, so that a fragment of the shaft or a tuberosity (a flatter or a
+/// tighter curve) is not taken for it.
+const HEAD_RADIUS_MM: std::ops::RangeInclusive<f64> = 15.0..=40.0;
+/// The largest RMS of that fit relative to its radius for the fragment to be the head: a
+/// head is a sphere to within a few per cent, fragments of other parts are not.
+const HEAD_MAX_RELATIVE_RMS: f64 = 0.08;
+
 /// Resample and orient the fragment's lines, analyse its surface, build its scale spaces.
 pub fn prepare(
     case_index: usize,
@@ -195,7 +196,7 @@ pub fn prepare(
 
 /// As [`prepare`], and also the fragment prepared with its outer cortex on the other wall of
 /// a closed mesh when that wall has at least `min_other_mm2` of area; both from one analysis
-/// of the mesh ([`Surface::both_sides`]).
+/// of the mesh (`Surface::both_sides`).
 pub fn prepare_sides(
     case_index: usize,
     fragment: &Fragment,

@@ -4,6 +4,9 @@
 
 use serde::{Deserialize, Serialize};
 
+/// Largest bone-loss width per side a job may state (`bone_loss_mm`), mm.
+pub const MAX_BONE_LOSS_MM: f64 = 3.0;
+
 /// How merge orders are searched (section 2.7).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -68,7 +71,7 @@ pub struct Params {
     pub line_smoothing: f64,
     /// Bone lost along every fracture line (crushed cortex, impaction), mm per side: the
     /// width of the band between the clicked line and where the break ran. `null` (the
-    /// default): estimated from how the contacts fit ([`crate::bone_loss`]); a number: as
+    /// default): estimated from how the contacts fit (`bone_loss.rs`); a number: as
     /// stated, e.g. read off the CT; 0: none.
     pub bone_loss_mm: Option<f64>,
     /// Minimum matching interval length λ, points (paper: 10).
@@ -202,7 +205,7 @@ impl Params {
             return bad("line_smoothing", "must be in 0..=20 mm");
         }
         if let Some(mm) = self.bone_loss_mm {
-            if !(mm.is_finite() && (0.0..=crate::bone_loss::MAX_MM).contains(&mm)) {
+            if !(mm.is_finite() && (0.0..=MAX_BONE_LOSS_MM).contains(&mm)) {
                 return bad(
                     "bone_loss_mm",
                     "must be null (estimate it) or in 0..=3 mm per side",
