@@ -585,9 +585,11 @@ fn smoothed_normals(faces: &FaceGeometry, radius: f64) -> Vec<Vector3<f64>> {
         .into_par_iter()
         .map(|t| {
             let mut n = Vector3::zeros();
-            for u in faces.index.within(&faces.centroids[t], radius) {
+            // A visit, not a list: one allocation per face cost a third of the time.
+            faces.index.any_within(&faces.centroids[t], radius, |u| {
                 n += faces.normals[u] * faces.areas[u];
-            }
+                false
+            });
             n.try_normalize(1e-12).unwrap_or(faces.normals[t])
         })
         .collect()

@@ -484,6 +484,9 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
     };
     Params::default().with_overrides(&base)?;
     let (bones, names) = load_sources(&args.sources)?;
+    if args.lines != Lines::Clicked && !args.conditions {
+        return Err("--lines found|both needs --conditions".into());
+    }
     if args.list_conditions {
         println!("{}", conditions::describe());
         return Ok(());
