@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Write the small seed inputs of the fuzz targets to fuzz/seeds/<target>/ (committed)."""
-import json, os, struct
+import gzip, json, os, struct
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 V = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)]
@@ -95,3 +95,54 @@ case += b"\n--part a.stl\n" + stl_binary() + b"\n--part b.ply\n" + ply("ascii") 
 put("case", "three.case", case)
 put("case", "two-ascii.case", manifest(["a.stl", "b.ply"]).encode() + b"\n--part a.stl\n" + stl_ascii().encode()
     + b"\n--part b.ply\n" + ply("binary_little_endian"))
+
+
+def label_grid(n=(10, 8, 6)):
+    """Two boxes of labels 1 (4 x 6 x 4 voxels) and 2 (3 x 6 x 4) in a grid of n voxels, i
+    fastest: large enough not to be noise at 1 x 1 x 2.5 mm."""
+    out = bytearray()
+    for k in range(n[2]):
+        for j in range(n[1]):
+            for i in range(n[0]):
+                inside = 1 <= j <= 6 and 1 <= k <= 4
+                out.append(1 if inside and 1 <= i <= 4 else 2 if inside and 6 <= i <= 8 else 0)
+    return bytes(out)
+
+
+def nrrd_seed(encoding):
+    data = label_grid()
+    head = ("NRRD0004\ntype: uint8\ndimension: 3\nsizes: 10 8 6\nspace: left-posterior-superior\n"
+            "space directions: (1,0,0) (0,1,0.1) (0,0,2.5)\nspace origin: (-10,5,30)\n"
+            "encoding: %s\nSegment0_Name:=shaft\nSegment0_LabelValue:=1\nSegment1_Name:=head\n"
+            "Segment1_LabelValue:=2\n\n" % encoding).encode()
+    if encoding == "gzip":
+        return head + gzip.compress(data, mtime=0)
+    if encoding == "ascii":
+        return head + " ".join(str(b) for b in data).encode()
+    return head + data
+
+
+def nifti_seed(compress):
+    """A NIfTI-1 header (uint8, sform and qform) and the label grid."""
+    h = bytearray(352)
+    struct.pack_into("<i", h, 0, 348)
+    struct.pack_into("<8h", h, 40, 3, 10, 8, 6, 1, 1, 1, 1)
+    struct.pack_into("<hh", h, 70, 2, 8)  # datatype uint8, bitpix
+    struct.pack_into("<8f", h, 76, 1, 1, 1, 2.5, 1, 1, 1, 1)
+    struct.pack_into("<f", h, 108, 352.0)  # vox_offset
+    struct.pack_into("<B", h, 123, 2)  # xyzt_units: mm
+    struct.pack_into("<hh", h, 252, 1, 1)  # qform_code, sform_code
+    struct.pack_into("<6f", h, 256, 0, 0, 0, -10, 5, 30)
+    struct.pack_into("<12f", h, 280, 1, 0, 0, -10, 0, 1, 0, 5, 0, 0, 2.5, 30)
+    h[344:348] = b"n+1\0"
+    data = bytes(h) + label_grid()
+    return gzip.compress(data, mtime=0) if compress else data
+
+
+put("volume", "raw.nrrd", nrrd_seed("raw"))
+put("volume", "gzip.seg.nrrd", nrrd_seed("gzip"))
+put("volume", "ascii.nrrd", nrrd_seed("ascii"))
+put("volume", "labels.nii", nifti_seed(False))
+put("volume", "labels.nii.gz", nifti_seed(True))
+vcase = json.dumps({"format": "boneset-case/1", "units": "mm", "volume": "v.seg.nrrd"}).encode()
+put("case", "volume.case", vcase + b"\n--part v.seg.nrrd\n" + nrrd_seed("gzip"))

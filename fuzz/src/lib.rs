@@ -15,6 +15,7 @@ pub fn limits() -> Limits {
         max_total_points: 10_000,
         max_mesh_bytes: 1 << 20,
         max_manifest_bytes: 1 << 20,
+        max_volume_voxels: 1 << 18,
     }
 }
 
@@ -40,7 +41,10 @@ pub fn check_case(c: &Case, l: &Limits) {
     assert!(!c.fragments.is_empty() && c.fragments.len() <= l.max_fragments);
     for f in &c.fragments {
         check_mesh(&f.mesh, l);
-        assert!(!f.fracture_lines.is_empty(), "fragment without lines");
+        assert!(
+            !f.fracture_lines.is_empty() || c.fragments.iter().all(|f| f.fracture_lines.is_empty()),
+            "fragment without lines in a case of annotated meshes"
+        );
         for line in &f.fracture_lines {
             assert!(
                 line.points.len() <= l.max_points_per_line,
@@ -72,7 +76,7 @@ pub fn split_parts(data: &[u8]) -> Option<(Vec<u8>, Parts)> {
     for c in &chunks[1..] {
         let nl = c.iter().position(|&b| b == b'\n').unwrap_or(c.len());
         let name = std::str::from_utf8(&c[..nl]).ok()?;
-        boneset_io::check_mesh_name(name).ok()?;
+        boneset_io::check_part_name(name).ok()?;
         let body = c.get(nl + 1..).unwrap_or_default().to_vec();
         if files.insert(name.to_string(), body).is_some() {
             return None; // the handler answers duplicate_part

@@ -6,7 +6,9 @@ use crate::error::{limit_detail, CaseError, LIMIT_ADVICE_CASE};
 use crate::limits::{LimitName, Limits};
 use crate::manifest::{parse_manifest, write_manifest, Manifest, MANIFEST_FILE};
 use crate::mesh::read_mesh;
-use boneset_engine::{Case, FractureLineInput, Fragment, Mesh};
+use crate::volume::{label_meshes, read_volume, LabelVolume, VolumeError, VolumeErrorKind};
+use crate::volume::{VolumeFormat, WorldFrame};
+use boneset_engine::{Case, FractureLineInput, Fragment, Mesh, Role};
 use nalgebra::Point3;
 use rayon::prelude::*;
 use std::borrow::Cow;
@@ -25,8 +27,27 @@ pub struct LoadedCase {
     /// The manifest's `parameters` overrides (an empty object when absent), for
     /// [`boneset_engine::Params::with_overrides`]; already checked to apply cleanly.
     pub parameters: serde_json::Value,
-    /// The parsed manifest.
+    /// The parsed manifest. For a volume case its fragments are the ones assembled: named
+    /// (from the volume's segment names, else `label-<value>`), and every label of the
+    /// volume listed when case.json lists none.
     pub manifest: Manifest,
+    /// What the volume was, for a volume case.
+    pub volume: Option<VolumeSummary>,
+}
+
+/// The labelled volume a case was made from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VolumeSummary {
+    /// Its file name.
+    pub file: String,
+    /// Its format.
+    pub format: VolumeFormat,
+    /// The world frame the fragment meshes (and so the reconstruction) are in.
+    pub frame: WorldFrame,
+    /// Voxels along i, j, k.
+    pub dims: [usize; 3],
+    /// Voxel spacing along i, j, k, mm.
+    pub spacing: [f64; 3],
 }
 
 /// Build a case from the bytes of `case.json` and its meshes (file name -> bytes), as uploaded.
@@ -44,6 +65,14 @@ pub fn build_case(
     limits: &Limits,
 ) -> Result<LoadedCase, CaseError> {
     let manifest = parse_manifest(manifest_bytes, limits)?;
+    if let Some(volume) = manifest.volume.clone() {
+        check_volume_parts(&volume, meshes.keys().map(String::as_str))?;
+        let bytes = meshes.get(&volume).ok_or_else(|| CaseError::Io {
+            path: volume.clone(),
+            message: "volume vanished".into(),
+        })?;
+        return assemble_volume(manifest_bytes, manifest, limits, bytes);
+    }
     check_parts(&manifest, meshes.keys().map(String::as_str))?;
     assemble(manifest_bytes, manifest, limits, |name| {
         // check_parts guarantees presence; keep the lookup total anyway.
@@ -88,10 +117,37 @@ pub fn load_case_dir(dir: &Path, limits: &Limits) -> Result<LoadedCase, CaseErro
             },
         })?;
     let manifest = parse_manifest(&manifest_bytes, limits)?;
+    if let Some(volume) = manifest.volume.clone() {
+        let path = dir.join(&volume);
+        let bytes = read_bounded(&path, limits.max_mesh_bytes).map_err(|e| match e {
+            ReadError::Io(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                CaseError::MissingVolume {
+                    volume: volume.clone(),
+                    where_: format!("does not exist at `{}`", path.display()),
+                    hint: "put the volume file beside case.json, or correct the name".into(),
+                }
+            }
+            ReadError::Io(e) => io_error(&path, &e),
+            ReadError::TooLarge(len) => CaseError::LimitExceeded {
+                limit: LimitName::MaxMeshBytes,
+                max: limits.max_mesh_bytes,
+                detail: limit_detail(
+                    format!("a file of {len} bytes"),
+                    LimitName::MaxMeshBytes,
+                    limits.max_mesh_bytes,
+                    crate::error::LIMIT_ADVICE_MESH,
+                ),
+                fragment: None,
+                part: Some(volume.clone()),
+                place: String::new(),
+            },
+        })?;
+        return assemble_volume(&manifest_bytes, manifest, limits, &bytes);
+    }
     let fragment_of: BTreeMap<String, String> = manifest
         .fragments
         .iter()
-        .map(|f| (f.mesh.clone(), f.id.clone()))
+        .map(|f| (mesh_name(f).to_string(), f.id.clone()))
         .collect();
     assemble(&manifest_bytes, manifest, limits, |name| {
         let path = dir.join(name);
@@ -145,9 +201,13 @@ pub fn write_case_dir(
         max_total_points: usize::MAX,
         max_mesh_bytes: u64::MAX,
         max_manifest_bytes: u64::MAX,
+        max_volume_voxels: 1 << 36,
     };
     let checked = parse_manifest(&bytes, &unbounded)?;
-    check_parts(&checked, meshes.keys().map(String::as_str))?;
+    match &checked.volume {
+        Some(v) => check_volume_parts(v, meshes.keys().map(String::as_str))?,
+        None => check_parts(&checked, meshes.keys().map(String::as_str))?,
+    }
     std::fs::create_dir_all(dir).map_err(|e| io_error(dir, &e))?;
     for (name, data) in meshes {
         let path = dir.join(name);
@@ -199,16 +259,50 @@ impl Fnv {
     }
 }
 
+/// A mesh case's fragment's mesh name (always present once parsed).
+fn mesh_name(f: &crate::manifest::FragmentSpec) -> &str {
+    f.mesh.as_deref().unwrap_or_default()
+}
+
+/// The volume supplied, nothing else supplied.
+fn check_volume_parts<'a>(
+    volume: &str,
+    supplied: impl Iterator<Item = &'a str> + Clone,
+) -> Result<(), CaseError> {
+    if !supplied.clone().any(|p| p == volume) {
+        let others: Vec<&str> = supplied.clone().collect();
+        return Err(CaseError::MissingVolume {
+            volume: volume.to_string(),
+            where_: "was not uploaded".into(),
+            hint: if others.is_empty() {
+                "upload a part with exactly this name".into()
+            } else {
+                format!(
+                    "uploaded parts: {} (names are case-sensitive)",
+                    others.join(", ")
+                )
+            },
+        });
+    }
+    if let Some(part) = supplied.into_iter().find(|p| *p != volume) {
+        return Err(CaseError::ExtraPart {
+            part: part.to_string(),
+            named: volume.to_string(),
+        });
+    }
+    Ok(())
+}
+
 /// Every fragment's mesh supplied, nothing else supplied.
 fn check_parts<'a>(
     manifest: &Manifest,
     supplied: impl Iterator<Item = &'a str> + Clone,
 ) -> Result<(), CaseError> {
-    let named: BTreeSet<&str> = manifest.fragments.iter().map(|f| f.mesh.as_str()).collect();
+    let named: BTreeSet<&str> = manifest.fragments.iter().map(mesh_name).collect();
     let unused: Vec<&str> = supplied.clone().filter(|p| !named.contains(p)).collect();
     let supplied: BTreeSet<&str> = supplied.collect();
     for f in &manifest.fragments {
-        if !supplied.contains(f.mesh.as_str()) {
+        if !supplied.contains(mesh_name(f)) {
             let hint = if unused.is_empty() {
                 "upload a part with exactly this name".to_string()
             } else {
@@ -219,7 +313,7 @@ fn check_parts<'a>(
             };
             return Err(CaseError::MissingMesh {
                 fragment: f.id.clone(),
-                mesh: f.mesh.clone(),
+                mesh: mesh_name(f).to_string(),
                 where_: "was not uploaded".into(),
                 hint,
             });
@@ -252,8 +346,8 @@ fn assemble<'m>(
         .fragments
         .par_iter()
         .map(|spec| {
-            let bytes = mesh_bytes(&spec.mesh)?;
-            let mesh = read_mesh(&spec.mesh, &bytes, limits)
+            let bytes = mesh_bytes(mesh_name(spec))?;
+            let mesh = read_mesh(mesh_name(spec), &bytes, limits)
                 .map_err(|e| CaseError::from_mesh(&spec.id, e))?;
             Ok((mesh, need_hash.then_some(bytes)))
         })
@@ -265,7 +359,7 @@ fn assemble<'m>(
     for (spec, read) in manifest.fragments.iter().zip(read) {
         let (mesh, bytes) = read?;
         if let Some(bytes) = bytes {
-            hash.part(spec.mesh.as_bytes());
+            hash.part(mesh_name(spec).as_bytes());
             hash.part(&bytes);
         }
         total_triangles += mesh.triangles.len();
@@ -280,29 +374,13 @@ fn assemble<'m>(
                     crate::error::LIMIT_ADVICE_MESH,
                 ),
                 fragment: Some(spec.id.clone()),
-                part: Some(spec.mesh.clone()),
+                part: Some(mesh_name(spec).to_string()),
                 place: String::new(),
             });
         }
         let i = fragments.len();
-        check_lines_near_mesh(i, spec, &mesh)?;
-        fragments.push(Fragment {
-            id: spec.id.clone(),
-            role: spec.role,
-            mesh,
-            fracture_lines: spec
-                .fracture_lines
-                .iter()
-                .map(|l| FractureLineInput {
-                    points: l
-                        .points
-                        .iter()
-                        .map(|p| Point3::new(p[0], p[1], p[2]))
-                        .collect(),
-                    closed: l.closed,
-                })
-                .collect(),
-        });
+        check_lines_near_mesh(i, spec, mesh_name(spec), &mesh)?;
+        fragments.push(engine_fragment(spec, mesh));
     }
     let id = manifest
         .case_id
@@ -313,12 +391,237 @@ fn assemble<'m>(
         case: Case { id, fragments },
         parameters,
         manifest,
+        volume: None,
     })
+}
+
+/// The engine's fragment of a validated spec and its mesh.
+fn engine_fragment(spec: &crate::manifest::FragmentSpec, mesh: Mesh) -> Fragment {
+    Fragment {
+        id: spec.id.clone(),
+        role: spec.role,
+        mesh,
+        fracture_lines: spec
+            .fracture_lines
+            .iter()
+            .map(|l| FractureLineInput {
+                points: l
+                    .points
+                    .iter()
+                    .map(|p| Point3::new(p[0], p[1], p[2]))
+                    .collect(),
+                closed: l.closed,
+            })
+            .collect(),
+    }
+}
+
+/// A volume case: the volume read, its fragments named and meshed (in parallel), each
+/// checked like an uploaded mesh. The content id hashes the manifest and the volume.
+fn assemble_volume(
+    manifest_bytes: &[u8],
+    mut manifest: Manifest,
+    limits: &Limits,
+    bytes: &[u8],
+) -> Result<LoadedCase, CaseError> {
+    let file = manifest.volume.clone().unwrap_or_default();
+    let volume = read_volume(&file, bytes, limits).map_err(CaseError::from_volume)?;
+    let listed = !manifest.fragments.is_empty();
+    if !listed {
+        manifest.fragments = volume_fragments(&file, &volume, limits)?;
+    }
+    name_fragments(&mut manifest.fragments, &volume);
+    let wanted: Vec<u16> = manifest
+        .fragments
+        .iter()
+        .map(|f| f.label.unwrap_or_default())
+        .collect();
+    let meshes = label_meshes(&volume, &wanted);
+    let mut total_triangles = 0usize;
+    let mut fragments = Vec::with_capacity(meshes.len());
+    for (i, (spec, mesh)) in manifest.fragments.iter().zip(meshes).enumerate() {
+        let (mesh, _stats) = mesh.map_err(|fault| CaseError::BadLabel {
+            path: if listed {
+                format!("fragments[{i}].label")
+            } else {
+                String::new()
+            },
+            fragment: spec.id.clone(),
+            volume: file.clone(),
+            fault,
+        })?;
+        let n = mesh.triangles.len();
+        total_triangles += n;
+        let over = if n > limits.max_triangles_per_mesh {
+            Some((
+                LimitName::MaxTrianglesPerMesh,
+                limits.max_triangles_per_mesh,
+                n,
+            ))
+        } else if total_triangles > limits.max_total_triangles {
+            Some((
+                LimitName::MaxTotalTriangles,
+                limits.max_total_triangles,
+                total_triangles,
+            ))
+        } else {
+            None
+        };
+        if let Some((limit, max, found)) = over {
+            return Err(CaseError::LimitExceeded {
+                limit,
+                max: max as u64,
+                detail: limit_detail(
+                    format!(
+                        "the surface of label {} has {found} triangles (up to this fragment)",
+                        wanted[i]
+                    ),
+                    limit,
+                    max as u64,
+                    "resample the volume to coarser voxels, or ask the operator to raise the limit",
+                ),
+                fragment: Some(spec.id.clone()),
+                part: Some(file.clone()),
+                place: String::new(),
+            });
+        }
+        check_lines_near_mesh(i, spec, &file, &mesh)?;
+        fragments.push(engine_fragment(spec, mesh));
+    }
+    let id = manifest
+        .case_id
+        .clone()
+        .unwrap_or_else(|| content_case_id(manifest_bytes, [(file.as_str(), bytes)]));
+    let parameters = serde_json::Value::Object(manifest.parameters.clone().unwrap_or_default());
+    let summary = VolumeSummary {
+        file,
+        format: volume.format,
+        frame: volume.frame,
+        dims: volume.dims,
+        spacing: volume.spacing(),
+    };
+    Ok(LoadedCase {
+        case: Case { id, fragments },
+        parameters,
+        manifest,
+        volume: Some(summary),
+    })
+}
+
+/// The fragments of a volume whose case.json lists none: the header's segments when it
+/// names any, else every label present.
+fn volume_fragments(
+    file: &str,
+    volume: &LabelVolume,
+    limits: &Limits,
+) -> Result<Vec<crate::manifest::FragmentSpec>, CaseError> {
+    let mut labels: Vec<u16> = volume.segments.iter().map(|s| s.label).collect();
+    labels.dedup();
+    if labels.is_empty() {
+        labels = volume
+            .present_labels()
+            .into_iter()
+            .map(|(l, _)| l)
+            .collect();
+    }
+    if labels.is_empty() {
+        return Err(CaseError::BadVolume {
+            error: VolumeError::new(
+                file,
+                "",
+                VolumeErrorKind::NoLabels,
+                "every voxel is 0 (background): the volume holds no fragments",
+            ),
+        });
+    }
+    if labels.len() > limits.max_fragments {
+        return Err(CaseError::LimitExceeded {
+            limit: LimitName::MaxFragments,
+            max: limits.max_fragments as u64,
+            detail: limit_detail(
+                format!("{} labels", labels.len()),
+                LimitName::MaxFragments,
+                limits.max_fragments as u64,
+                "list the fragments' labels in case.json, or ask the operator to raise the limit",
+            ),
+            fragment: None,
+            part: Some(file.to_string()),
+            place: String::new(),
+        });
+    }
+    Ok(labels
+        .into_iter()
+        .map(|l| crate::manifest::FragmentSpec {
+            id: String::new(),
+            mesh: None,
+            label: Some(l),
+            role: None,
+            fracture_lines: Vec::new(),
+        })
+        .collect())
+}
+
+/// Ids and roles of volume fragments that case.json leaves out: from the segment's name
+/// (characters outside `[A-Za-z0-9_.-]` become `_`), else `label-<value>`; an id already
+/// taken gets `-<value>` appended.
+fn name_fragments(fragments: &mut [crate::manifest::FragmentSpec], volume: &LabelVolume) {
+    let mut taken: BTreeSet<String> = fragments
+        .iter()
+        .filter(|f| !f.id.is_empty())
+        .map(|f| f.id.clone())
+        .collect();
+    for f in fragments.iter_mut() {
+        let label = f.label.unwrap_or_default();
+        let name = volume.segment_name(label);
+        if f.role.is_none() {
+            f.role = name.and_then(role_from_name);
+        }
+        if !f.id.is_empty() {
+            continue;
+        }
+        let mut id: String = name
+            .unwrap_or_default()
+            .chars()
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-') {
+                    c
+                } else {
+                    '_'
+                }
+            })
+            .take(56)
+            .collect();
+        if id.is_empty() || id.chars().all(|c| c == '_') {
+            id = format!("label-{label}");
+        }
+        if taken.contains(&id) {
+            id = format!("{id}-{label}");
+        }
+        taken.insert(id.clone());
+        f.id = id;
+    }
+}
+
+/// The role a segment name implies (`Humerus shaft`, `greater tuberosity`, `Head`, ...).
+fn role_from_name(name: &str) -> Option<Role> {
+    let n = name.to_ascii_lowercase();
+    if n.contains("shaft") || n.contains("diaphys") {
+        Some(Role::Shaft)
+    } else if n.contains("greater") {
+        Some(Role::GreaterTuberosity)
+    } else if n.contains("lesser") {
+        Some(Role::LesserTuberosity)
+    } else if n.contains("head") {
+        Some(Role::Head)
+    } else {
+        None
+    }
 }
 
 fn check_lines_near_mesh(
     i: usize,
     spec: &crate::manifest::FragmentSpec,
+    mesh_file: &str,
     mesh: &Mesh,
 ) -> Result<(), CaseError> {
     // Bounding box of the vertices the triangles use (stray unused vertices do not count).
@@ -347,7 +650,7 @@ fn check_lines_near_mesh(
                 return Err(CaseError::LineOffMesh {
                     path: format!("fragments[{i}].fracture_lines[{j}].points[{k}]"),
                     fragment: spec.id.clone(),
-                    mesh: spec.mesh.clone(),
+                    mesh: mesh_file.to_string(),
                     point: *p,
                     distance_mm: d,
                     tolerance_mm: LINE_TOLERANCE_MM,

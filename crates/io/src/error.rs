@@ -5,6 +5,7 @@
 //! the `detail` a person reads and says what to do.
 
 use crate::limits::{BadLimits, LimitName};
+use crate::volume::{LabelFault, VolumeError, VolumeErrorKind};
 use std::fmt;
 
 /// Where in a mesh file a problem is.
@@ -393,6 +394,66 @@ pub enum CaseError {
         tolerance_mm: f64,
     },
 
+    /// A volume name that is not a plain file name with a volume extension.
+    #[error("case.json at `{path}`: volume name {found} {reason}")]
+    BadVolumeName {
+        /// JSON path of the name (`volume`).
+        path: String,
+        /// The name (quoted, control characters escaped).
+        found: String,
+        /// What is wrong and what to do.
+        reason: String,
+    },
+
+    /// Two fragments name the same label of the volume.
+    #[error("case.json at `{path}`: fragment `{fragment}` names label {label}, which fragment `{other}` already uses; every fragment needs its own label")]
+    DuplicateLabel {
+        /// JSON path of the second label.
+        path: String,
+        /// The fragment naming it second.
+        fragment: String,
+        /// The label.
+        label: u16,
+        /// The fragment naming it first.
+        other: String,
+    },
+
+    /// The manifest names a volume that was not supplied.
+    #[error("case.json names volume `{volume}`, which {where_}; {hint}")]
+    MissingVolume {
+        /// The volume's file name.
+        volume: String,
+        /// "was not uploaded" or "does not exist at `<path>`".
+        where_: String,
+        /// What was supplied instead.
+        hint: String,
+    },
+
+    /// The labelled volume could not be read.
+    #[error("{error}")]
+    BadVolume {
+        /// The reader's error, with file and place.
+        error: VolumeError,
+    },
+
+    /// A fragment's label gives no fragment surface: empty, noise, mostly the volume's
+    /// border, or two separate parts ([`CaseError::kind`] is the fault's code).
+    #[error(
+        "case.json{}: fragment `{fragment}`, volume `{volume}`: {fault}",
+        at(path)
+    )]
+    BadLabel {
+        /// JSON path of the fragment's `label` (empty when the fragments come from the
+        /// volume itself).
+        path: String,
+        /// The fragment.
+        fragment: String,
+        /// The volume's file name.
+        volume: String,
+        /// What is wrong with the label.
+        fault: LabelFault,
+    },
+
     /// A file could not be read or written.
     #[error("`{path}`: {message}")]
     Io {
@@ -420,9 +481,16 @@ fn frag(fragment: &Option<String>) -> String {
 
 fn where_limit(fragment: &Option<String>, part: &Option<String>, place: &str) -> String {
     let mut s = frag(fragment);
+    let what = |p: &str| {
+        if crate::volume::is_volume_name(p) {
+            "volume"
+        } else {
+            "mesh"
+        }
+    };
     match (part, place.is_empty()) {
-        (Some(p), true) => s.push_str(&format!("mesh `{p}`: ")),
-        (Some(p), false) => s.push_str(&format!("mesh `{p}`, {place}: ")),
+        (Some(p), true) => s.push_str(&format!("{} `{p}`: ", what(p))),
+        (Some(p), false) => s.push_str(&format!("{} `{p}`, {place}: ", what(p))),
         (None, true) => {}
         (None, false) => s.push_str(&format!("at `{place}`: ")),
     }
@@ -466,6 +534,11 @@ impl CaseError {
             CaseError::ExtraPart { .. } => "extra_part",
             CaseError::BadMesh { .. } => "bad_mesh",
             CaseError::LineOffMesh { .. } => "line_off_mesh",
+            CaseError::BadVolumeName { .. } => "bad_volume_name",
+            CaseError::DuplicateLabel { .. } => "duplicate_label",
+            CaseError::MissingVolume { .. } => "missing_volume",
+            CaseError::BadVolume { .. } => "bad_volume",
+            CaseError::BadLabel { fault, .. } => fault.code(),
             CaseError::Io { .. } => "io_error",
         }
     }
@@ -486,7 +559,9 @@ impl CaseError {
             | CaseError::TooFewPoints { fragment, .. }
             | CaseError::MissingMesh { fragment, .. }
             | CaseError::BadMesh { fragment, .. }
-            | CaseError::LineOffMesh { fragment, .. } => Some(fragment),
+            | CaseError::LineOffMesh { fragment, .. }
+            | CaseError::DuplicateLabel { fragment, .. }
+            | CaseError::BadLabel { fragment, .. } => Some(fragment),
             _ => None,
         }
     }
@@ -501,6 +576,10 @@ impl CaseError {
             CaseError::ExtraPart { part, .. } => Some(part),
             CaseError::LimitExceeded { part, .. } => part.as_deref(),
             CaseError::BadMesh { error, .. } => Some(&error.file),
+            CaseError::MissingVolume { volume, .. } | CaseError::BadLabel { volume, .. } => {
+                Some(volume)
+            }
+            CaseError::BadVolume { error } => Some(&error.file),
             _ => None,
         }
     }
@@ -521,7 +600,10 @@ impl CaseError {
             | CaseError::TooFewPoints { path, .. }
             | CaseError::BadPoint { path, .. }
             | CaseError::NonFinite { path, .. }
-            | CaseError::LineOffMesh { path, .. } => Some(path),
+            | CaseError::LineOffMesh { path, .. }
+            | CaseError::BadVolumeName { path, .. }
+            | CaseError::DuplicateLabel { path, .. } => Some(path),
+            CaseError::BadLabel { path, .. } if !path.is_empty() => Some(path),
             CaseError::BadFormat { .. } => Some("format"),
             CaseError::BadUnits { .. } => Some("units"),
             CaseError::NoFragments => Some("fragments"),
@@ -535,6 +617,24 @@ impl CaseError {
     pub fn mesh_error(&self) -> Option<&MeshError> {
         match self {
             CaseError::BadMesh { error, .. } => Some(error),
+            _ => None,
+        }
+    }
+
+    /// The volume reader's error, for [`CaseError::BadVolume`] (its `kind.code()` refines
+    /// `bad_volume`).
+    pub fn volume_error(&self) -> Option<&VolumeError> {
+        match self {
+            CaseError::BadVolume { error } => Some(error),
+            _ => None,
+        }
+    }
+
+    /// The label of the volume the error is about, when it is about one.
+    pub fn label(&self) -> Option<u16> {
+        match self {
+            CaseError::BadLabel { fault, .. } => Some(fault.label()),
+            CaseError::DuplicateLabel { label, .. } => Some(*label),
             _ => None,
         }
     }
@@ -571,6 +671,23 @@ impl CaseError {
                 fragment: fragment.to_string(),
                 error,
             },
+        }
+    }
+}
+
+impl CaseError {
+    /// A volume reader's error as a case error, keeping limit violations as such.
+    pub(crate) fn from_volume(error: VolumeError) -> CaseError {
+        match error.kind {
+            VolumeErrorKind::LimitExceeded { limit, max } => CaseError::LimitExceeded {
+                limit,
+                max,
+                detail: error.detail,
+                fragment: None,
+                place: error.place,
+                part: Some(error.file),
+            },
+            _ => CaseError::BadVolume { error },
         }
     }
 }

@@ -28,11 +28,16 @@ pub struct Limits {
     pub max_points_per_line: usize,
     /// Fracture line points over the whole case.
     pub max_total_points: usize,
-    /// Size of one mesh file, bytes.
+    /// Size of one mesh or volume file, bytes.
     pub max_mesh_bytes: u64,
     /// Size of `case.json`, bytes.
     pub max_manifest_bytes: u64,
+    /// Voxels of a labelled volume (checked on its header, before the voxels are decoded).
+    pub max_volume_voxels: u64,
 }
+
+/// The default [`Limits::max_volume_voxels`]: a CT of 512 x 512 x 1000 voxels.
+pub const DEFAULT_MAX_VOLUME_VOXELS: u64 = 512 * 512 * 1000;
 
 impl Default for Limits {
     /// Generous for real CT segmentations (a fragment is typically 10^4-10^5 triangles and a
@@ -46,6 +51,7 @@ impl Default for Limits {
             max_total_points: 1_000_000,
             max_mesh_bytes: 256 * 1024 * 1024,
             max_manifest_bytes: 64 * 1024 * 1024,
+            max_volume_voxels: DEFAULT_MAX_VOLUME_VOXELS,
         }
     }
 }
@@ -67,6 +73,8 @@ pub enum LimitName {
     MaxMeshBytes,
     /// [`Limits::max_manifest_bytes`].
     MaxManifestBytes,
+    /// [`Limits::max_volume_voxels`].
+    MaxVolumeVoxels,
 }
 
 impl LimitName {
@@ -80,6 +88,7 @@ impl LimitName {
             LimitName::MaxTotalPoints => "max_total_points",
             LimitName::MaxMeshBytes => "max_mesh_bytes",
             LimitName::MaxManifestBytes => "max_manifest_bytes",
+            LimitName::MaxVolumeVoxels => "max_volume_voxels",
         }
     }
 }
@@ -111,7 +120,7 @@ impl Limits {
     pub fn validate(&self) -> Result<(), BadLimits> {
         // Vertex indices are u32 and a mesh may hold 3 vertices per triangle.
         let max_tri = u64::from(u32::MAX / 3);
-        let checks: [(&'static str, u64, u64, u64); 7] = [
+        let checks: [(&'static str, u64, u64, u64); 8] = [
             ("max_fragments", self.max_fragments as u64, 1, u64::MAX),
             (
                 "max_triangles_per_mesh",
@@ -139,6 +148,8 @@ impl Limits {
             ),
             ("max_mesh_bytes", self.max_mesh_bytes, 1, u64::MAX),
             ("max_manifest_bytes", self.max_manifest_bytes, 1, u64::MAX),
+            // Labels are decoded into memory: 2 bytes per voxel, indexed by usize.
+            ("max_volume_voxels", self.max_volume_voxels, 1, 1 << 36),
         ];
         for (limit, value, lo, hi) in checks {
             if value < lo || value > hi {
@@ -149,6 +160,8 @@ impl Limits {
                 };
                 let why = if value < lo {
                     "admits no valid case"
+                } else if limit == "max_volume_voxels" {
+                    "is more voxels than one server can hold in memory"
                 } else {
                     "exceeds what 32-bit vertex indices can address"
                 };

@@ -35,8 +35,9 @@ const TOP_KEYS: &[&str] = &[
     "fragments",
     "parameters",
     "study",
+    "volume",
 ];
-const FRAGMENT_KEYS: &[&str] = &["id", "mesh", "role", "fracture_lines"];
+const FRAGMENT_KEYS: &[&str] = &["id", "mesh", "label", "role", "fracture_lines"];
 const LINE_KEYS: &[&str] = &["points", "closed"];
 
 /// A parsed and validated `case.json`.
@@ -54,7 +55,13 @@ pub struct Manifest {
     /// characters). It may hold patient data: never log it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub name: Option<String>,
-    /// The fragments, in the manifest's order.
+    /// The labelled volume (file name) whose labels are the fragments, instead of one mesh
+    /// per fragment.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub volume: Option<String>,
+    /// The fragments, in the manifest's order. In a volume case without `fragments` in
+    /// case.json this is empty: every label of the volume is a fragment (see
+    /// [`crate::build_case`], whose [`crate::LoadedCase::manifest`] lists them).
     pub fragments: Vec<FragmentSpec>,
     /// Parameter overrides, already checked against the engine's parameters.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -64,17 +71,26 @@ pub struct Manifest {
     pub study: Option<StudyContext>,
 }
 
-/// One fragment of a manifest.
+/// One fragment of a manifest: a mesh file, or a label of the case's volume.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct FragmentSpec {
-    /// Unique id, `[A-Za-z0-9_.-]{1,64}`.
+    /// Unique id, `[A-Za-z0-9_.-]{1,64}`. Empty for a volume fragment whose case.json gives
+    /// none: case assembly names it from the volume's segment name, else `label-<value>`.
+    #[serde(skip_serializing_if = "String::is_empty")]
     pub id: String,
-    /// File name of the mesh (a plain name ending in .stl, .ply or .obj).
-    pub mesh: String,
+    /// File name of the mesh (a plain name ending in .stl, .ply or .obj); `None` in a volume
+    /// case.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mesh: Option<String>,
+    /// The fragment's voxel value in the case's volume (1-65535); `None` in a mesh case.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub label: Option<u16>,
     /// Anatomical role, when given.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub role: Option<Role>,
-    /// At least one fracture line.
+    /// At least one fracture line for a mesh; none or more for a volume label (in the
+    /// volume's world coordinates).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
     pub fracture_lines: Vec<FractureLineSpec>,
 }
 
@@ -95,6 +111,7 @@ impl Manifest {
             units: CASE_UNITS.to_string(),
             case_id: None,
             name: None,
+            volume: None,
             fragments,
             parameters: None,
             study: None,
@@ -153,9 +170,45 @@ pub fn check_id(id: &str) -> Result<(), String> {
 /// Check a mesh file name: a plain file name (no directories, no `..`, no control characters)
 /// with extension .stl, .ply or .obj. Returns what is wrong and what to do.
 pub fn check_mesh_name(name: &str) -> Result<(), String> {
-    const PLAIN: &str = "give a plain file name such as `shaft.stl`";
+    check_plain_name(name, "shaft.stl")?;
+    let ext = name.rsplit_once('.').map(|(_, e)| e).unwrap_or("");
+    if !MESH_EXTENSIONS.iter().any(|e| e.eq_ignore_ascii_case(ext)) {
+        return Err(if ext.is_empty() {
+            "has no extension; name the file .stl, .ply or .obj after its format".into()
+        } else {
+            format!("has the unsupported extension `.{ext}`; supported are .stl, .ply and .obj")
+        });
+    }
+    Ok(())
+}
+
+/// Check a volume file name: a plain file name (as for meshes) ending in .nii, .nii.gz or
+/// .nrrd (.seg.nrrd included). Returns what is wrong and what to do.
+pub fn check_volume_name(name: &str) -> Result<(), String> {
+    check_plain_name(name, "fracture.seg.nrrd")?;
+    if !crate::volume::is_volume_name(name) {
+        return Err(
+            "does not end in .nii, .nii.gz or .nrrd; name the volume after its format".into(),
+        );
+    }
+    Ok(())
+}
+
+/// Check the name of an uploaded part other than the manifest: a mesh or a volume name.
+pub fn check_part_name(name: &str) -> Result<(), String> {
+    if crate::volume::is_volume_name(name) {
+        check_volume_name(name)
+    } else {
+        check_mesh_name(name)
+            .map_err(|e| format!("{e} (or .nii, .nii.gz, .nrrd for a labelled volume)"))
+    }
+}
+
+/// The checks every file name of a case passes; `example` is shown in the advice.
+fn check_plain_name(name: &str, example: &str) -> Result<(), String> {
+    let plain = format!("give a plain file name such as `{example}`");
     if name.is_empty() {
-        return Err(format!("is empty; {PLAIN}"));
+        return Err(format!("is empty; {plain}"));
     }
     if name.len() > 255 {
         return Err(format!(
@@ -164,32 +217,24 @@ pub fn check_mesh_name(name: &str) -> Result<(), String> {
         ));
     }
     if name.chars().any(char::is_control) {
-        return Err(format!("contains a control character; {PLAIN}"));
+        return Err(format!("contains a control character; {plain}"));
     }
     if name.contains(['/', '\\']) {
         return Err(format!(
-            "contains a path separator; {PLAIN} (the mesh must sit beside case.json)"
+            "contains a path separator; {plain} (the file must sit beside case.json)"
         ));
     }
     if name.contains(':') {
-        return Err(format!("contains `:` (a drive or stream name); {PLAIN}"));
+        return Err(format!("contains `:` (a drive or stream name); {plain}"));
     }
     if name.contains("..") {
-        return Err(format!("contains `..`; {PLAIN}"));
+        return Err(format!("contains `..`; {plain}"));
     }
     if name.starts_with('.') {
-        return Err(format!("starts with `.` (a hidden file); {PLAIN}"));
+        return Err(format!("starts with `.` (a hidden file); {plain}"));
     }
     if name.trim() != name {
-        return Err(format!("starts or ends with white space; {PLAIN}"));
-    }
-    let ext = name.rsplit_once('.').map(|(_, e)| e).unwrap_or("");
-    if !MESH_EXTENSIONS.iter().any(|e| e.eq_ignore_ascii_case(ext)) {
-        return Err(if ext.is_empty() {
-            "has no extension; name the file .stl, .ply or .obj after its format".into()
-        } else {
-            format!("has the unsupported extension `.{ext}`; supported are .stl, .ply and .obj")
-        });
+        return Err(format!("starts or ends with white space; {plain}"));
     }
     Ok(())
 }
@@ -440,6 +485,7 @@ struct RawTop {
     fragments: Option<Result<Vec<Result<RawFragment, &'static str>>, &'static str>>,
     parameters: Option<Value>,
     study: Option<Value>,
+    volume: Option<Leaf>,
     keys: KeyNotes,
 }
 
@@ -492,6 +538,10 @@ impl<'de> Visitor<'de> for TopSeed<'_, '_> {
                 "study" => {
                     raw.keys.dup(&raw.study, &key);
                     raw.study = Some(map.next_value::<Value>().map_err(note)?);
+                }
+                "volume" => {
+                    raw.keys.dup(&raw.volume, &key);
+                    raw.volume = Some(map.next_value_seed(LeafSeed).map_err(note)?);
                 }
                 _ => {
                     if raw.keys.unknown.is_none() {
@@ -593,6 +643,7 @@ impl<'de> Visitor<'de> for FragmentsSeed<'_, '_> {
 struct RawFragment {
     id: Option<Leaf>,
     mesh: Option<Leaf>,
+    label: Option<Leaf>,
     role: Option<Leaf>,
     lines: Option<Result<Vec<Result<RawLine, &'static str>>, &'static str>>,
     keys: KeyNotes,
@@ -634,6 +685,10 @@ impl<'de> Visitor<'de> for FragmentSeed<'_, '_> {
                 "mesh" => {
                     raw.keys.dup(&raw.mesh, &key);
                     raw.mesh = Some(map.next_value_seed(LeafSeed).map_err(note)?);
+                }
+                "label" => {
+                    raw.keys.dup(&raw.label, &key);
+                    raw.label = Some(map.next_value_seed(LeafSeed).map_err(note)?);
                 }
                 "role" => {
                     raw.keys.dup(&raw.role, &key);
@@ -985,7 +1040,27 @@ fn validate(raw: RawTop) -> Result<Manifest, CaseError> {
             })
         }
     };
+    let volume = match raw.volume {
+        None => None,
+        Some(Leaf::Str(s)) => {
+            check_volume_name(&s).map_err(|reason| CaseError::BadVolumeName {
+                path: "volume".into(),
+                found: quote(&s),
+                reason,
+            })?;
+            Some(s)
+        }
+        Some(other) => {
+            return Err(CaseError::BadVolumeName {
+                path: "volume".into(),
+                found: other.describe(),
+                reason: "is not a string; give the volume's file name".into(),
+            })
+        }
+    };
     let raw_fragments = match raw.fragments {
+        // A volume alone: every label is a fragment.
+        None if volume.is_some() => Vec::new(),
         None => return Err(missing("fragments")),
         Some(Err(found)) => {
             return Err(CaseError::BadValue {
@@ -1001,9 +1076,14 @@ fn validate(raw: RawTop) -> Result<Manifest, CaseError> {
     let mut fragments = Vec::with_capacity(raw_fragments.len());
     let mut ids: HashMap<String, usize> = HashMap::new();
     let mut meshes: HashMap<String, String> = HashMap::new();
+    let mut labels: HashMap<u16, String> = HashMap::new();
     for (i, rf) in raw_fragments.into_iter().enumerate() {
-        let f = validate_fragment(i, rf, &mut ids, &mut meshes)?;
-        fragments.push(f);
+        let seen = Seen {
+            ids: &mut ids,
+            meshes: &mut meshes,
+            labels: &mut labels,
+        };
+        fragments.push(validate_fragment(i, rf, volume.is_some(), seen)?);
     }
     let parameters = match raw.parameters {
         None => None,
@@ -1032,6 +1112,7 @@ fn validate(raw: RawTop) -> Result<Manifest, CaseError> {
         units,
         case_id,
         name,
+        volume,
         fragments,
         parameters,
         study,
@@ -1049,12 +1130,27 @@ fn json_kind(v: &Value) -> &'static str {
     }
 }
 
+/// What earlier fragments used: ids (to their index), mesh names (lower case) and labels (to
+/// their fragment).
+struct Seen<'a> {
+    ids: &'a mut HashMap<String, usize>,
+    meshes: &'a mut HashMap<String, String>,
+    labels: &'a mut HashMap<u16, String>,
+}
+
+/// One fragment: of a mesh case (`id`, `mesh`), or of a volume case (`label`, optional
+/// `id`, no `mesh`).
 fn validate_fragment(
     i: usize,
     rf: Result<RawFragment, &'static str>,
-    ids: &mut HashMap<String, usize>,
-    meshes: &mut HashMap<String, String>,
+    volume: bool,
+    seen: Seen<'_>,
 ) -> Result<FragmentSpec, CaseError> {
+    let Seen {
+        ids,
+        meshes,
+        labels,
+    } = seen;
     let here = format!("fragments[{i}]");
     let rf = rf.map_err(|found| CaseError::BadValue {
         path: here.clone(),
@@ -1082,6 +1178,8 @@ fn validate_fragment(
         });
     }
     let id = match rf.id {
+        // Named from the volume at assembly.
+        None if volume => String::new(),
         None => {
             return Err(CaseError::MissingField {
                 path: here,
@@ -1112,9 +1210,76 @@ fn validate_fragment(
             first,
         });
     }
-    ids.insert(id.clone(), i);
-    let fragment = Some(id.clone());
+    if !id.is_empty() {
+        ids.insert(id.clone(), i);
+    }
+    let fragment = (!id.is_empty()).then(|| id.clone());
+    let label = match (volume, rf.label) {
+        (false, None) => None,
+        (false, Some(_)) => {
+            return Err(CaseError::BadValue {
+                path: format!("{here}.label"),
+                fragment,
+                expected: "no `label` in a case of meshes (a label names a voxel value of the case's `volume`)".into(),
+                found: "a `label`".into(),
+            })
+        }
+        (true, None) => {
+            return Err(CaseError::MissingField {
+                path: here,
+                fragment,
+                key: "label",
+            })
+        }
+        (true, Some(Leaf::Num(n)))
+            if n.fract() == 0.0 && (1.0..=f64::from(crate::volume::MAX_LABEL_VALUE)).contains(&n) =>
+        {
+            Some(n as u16)
+        }
+        (true, Some(other)) => {
+            return Err(CaseError::BadValue {
+                path: format!("{here}.label"),
+                fragment,
+                expected: format!(
+                    "a whole number 1 to {} (the fragment's voxel value in the volume; 0 is the background)",
+                    crate::volume::MAX_LABEL_VALUE
+                ),
+                found: other.describe(),
+            })
+        }
+    };
+    if let Some(l) = label {
+        if let Some(other) = labels.get(&l) {
+            return Err(CaseError::DuplicateLabel {
+                path: format!("{here}.label"),
+                fragment: if id.is_empty() {
+                    format!("label-{l}")
+                } else {
+                    id
+                },
+                label: l,
+                other: other.clone(),
+            });
+        }
+        labels.insert(
+            l,
+            if id.is_empty() {
+                format!("fragments[{i}]")
+            } else {
+                id.clone()
+            },
+        );
+    }
     let mesh = match rf.mesh {
+        None if volume => None,
+        Some(_) if volume => return Err(CaseError::BadValue {
+            path: format!("{here}.mesh"),
+            fragment,
+            expected:
+                "no `mesh` in a volume case (its fragments are the volume's labels: give `label`)"
+                    .into(),
+            found: "a `mesh`".into(),
+        }),
         None => {
             return Err(CaseError::MissingField {
                 path: here,
@@ -1122,7 +1287,7 @@ fn validate_fragment(
                 key: "mesh",
             })
         }
-        Some(Leaf::Str(s)) => s,
+        Some(Leaf::Str(s)) => Some(s),
         Some(other) => {
             return Err(CaseError::BadMeshName {
                 path: format!("{here}.mesh"),
@@ -1132,21 +1297,23 @@ fn validate_fragment(
             })
         }
     };
-    check_mesh_name(&mesh).map_err(|reason| CaseError::BadMeshName {
-        path: format!("{here}.mesh"),
-        fragment: fragment.clone(),
-        found: quote(&mesh),
-        reason,
-    })?;
-    if let Some(other) = meshes.get(&mesh.to_lowercase()) {
-        return Err(CaseError::DuplicateMesh {
+    if let Some(mesh) = &mesh {
+        check_mesh_name(mesh).map_err(|reason| CaseError::BadMeshName {
             path: format!("{here}.mesh"),
-            fragment: id,
-            mesh,
-            other: other.clone(),
-        });
+            fragment: fragment.clone(),
+            found: quote(mesh),
+            reason,
+        })?;
+        if let Some(other) = meshes.get(&mesh.to_lowercase()) {
+            return Err(CaseError::DuplicateMesh {
+                path: format!("{here}.mesh"),
+                fragment: id,
+                mesh: mesh.clone(),
+                other: other.clone(),
+            });
+        }
+        meshes.insert(mesh.to_lowercase(), id.clone());
     }
-    meshes.insert(mesh.to_lowercase(), id.clone());
     let role = match rf.role {
         None => None,
         Some(Leaf::Str(s)) if s == "shaft" => Some(Role::Shaft),
@@ -1165,6 +1332,8 @@ fn validate_fragment(
     };
     let lines_path = format!("{here}.fracture_lines");
     let raw_lines = match rf.lines {
+        // The engine finds a volume fragment's lines.
+        None if volume => Vec::new(),
         None => {
             return Err(CaseError::MissingField {
                 path: here,
@@ -1180,7 +1349,7 @@ fn validate_fragment(
                 found: found.into(),
             })
         }
-        Some(Ok(v)) if v.is_empty() => {
+        Some(Ok(v)) if v.is_empty() && !volume => {
             return Err(CaseError::NoFractureLines {
                 path: lines_path,
                 fragment: id,
@@ -1283,6 +1452,7 @@ fn validate_fragment(
     Ok(FragmentSpec {
         id,
         mesh,
+        label,
         role,
         fracture_lines,
     })

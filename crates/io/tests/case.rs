@@ -78,7 +78,10 @@ fn builds_a_mixed_format_case() {
     let order: Vec<(&str, &[u8])> = m
         .fragments
         .iter()
-        .map(|f| (f.mesh.as_str(), meshes[&f.mesh].as_slice()))
+        .map(|f| {
+            let name = f.mesh.as_deref().unwrap();
+            (name, meshes[name].as_slice())
+        })
         .collect();
     assert_eq!(content_case_id(&bytes, order), case.id);
     let mut other = meshes.clone();
@@ -244,7 +247,7 @@ fn case_directory_round_trip() {
 fn write_case_dir_refuses_what_could_not_be_read_back() {
     let dir = common::temp_dir("case-dir-refuse");
     let (mut m, meshes) = upload();
-    m.fragments[1].mesh = "../escape.ply".into();
+    m.fragments[1].mesh = Some("../escape.ply".into());
     let e = write_case_dir(&dir, &m, &meshes).unwrap_err();
     assert_eq!(e.kind(), "bad_mesh_name");
     assert!(!dir.parent().unwrap().join("escape.ply").exists());

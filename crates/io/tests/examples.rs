@@ -66,7 +66,7 @@ fn check(case_dir: &Path, expected: &[(&str, Role, &str)]) {
             .iter()
             .find(|s| s.id == *id)
             .unwrap();
-        assert_eq!(spec.mesh, *mesh);
+        assert_eq!(spec.mesh.as_deref(), Some(*mesh));
         formats.insert(mesh.rsplit('.').next().unwrap().to_string());
         let declared = declared_triangles(&case_dir.join(mesh));
         assert_eq!(

@@ -4,7 +4,7 @@
 //! allocating what they promise. Inputs that crash a fuzz target go here, bytes inline,
 //! with the fix.
 
-use boneset_io::{build_case, parse_manifest, read_mesh, Limits};
+use boneset_io::{build_case, label_mesh, parse_manifest, read_mesh, read_volume, Limits};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -63,10 +63,20 @@ fn every_fuzz_seed_is_accepted() {
     for (name, bytes) in seeds("manifest") {
         parse_manifest(&bytes, &l).unwrap_or_else(|e| panic!("{name}: {e}"));
     }
+    for (name, bytes) in seeds("volume") {
+        let v = read_volume(&name, &bytes, &l).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let labels: Vec<u16> = v.present_labels().iter().map(|p| p.0).collect();
+        assert_eq!(labels, [1, 2], "{name}");
+        for label in labels {
+            label_mesh(&v, label).unwrap_or_else(|e| panic!("{name}: {e}"));
+        }
+    }
     for (name, bytes) in seeds("case") {
         let (manifest, files) = split(&bytes);
         let c = build_case(&manifest, &files, &l).unwrap_or_else(|e| panic!("{name}: {e}"));
-        assert_eq!(c.case.fragments.len(), files.len(), "{name}");
+        // A volume seed holds two labelled fragments in its one part.
+        let want = if c.volume.is_some() { 2 } else { files.len() };
+        assert_eq!(c.case.fragments.len(), want, "{name}");
     }
 }
 

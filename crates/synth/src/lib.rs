@@ -772,7 +772,8 @@ impl SynthCase {
             .iter()
             .map(|f| FragmentSpec {
                 id: f.id.clone(),
-                mesh: self.mesh_file(&f.id).to_string(),
+                mesh: Some(self.mesh_file(&f.id).to_string()),
+                label: None,
                 role: f.role,
                 fracture_lines: f
                     .fracture_lines

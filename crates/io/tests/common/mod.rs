@@ -56,7 +56,8 @@ pub fn ring(o: [f64; 3], s: f64, n: usize) -> Vec<[f64; 3]> {
 pub fn fragment(id: &str, mesh: &str, o: [f64; 3]) -> FragmentSpec {
     FragmentSpec {
         id: id.into(),
-        mesh: mesh.into(),
+        mesh: Some(mesh.into()),
+        label: None,
         role: None,
         fracture_lines: vec![FractureLineSpec {
             points: ring(o, 20.0, 24),
