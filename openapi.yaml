@@ -67,33 +67,62 @@ paths:
         (ASCII or binary) and OBJ. The whole case is validated before anything is stored; a
         rejected upload leaves nothing behind and is answered with a problem document naming
         the `fault`, the `fragment` and the `part`.
+
+        A case may instead be one labelled volume (a segmentation): `case.json` names it in
+        `volume` and each fragment gives its `label` (the voxel value, 1-65535) and optionally
+        its `id` and `role`, no `mesh`; without `fragments` every label is a fragment. The
+        volume is one more part, named by its file name: NIfTI-1 (`.nii`, `.nii.gz`), NRRD
+        (`.nrrd`, `.seg.nrrd`; raw, gzip or ASCII encoding) or a DICOM Segmentation (`.dcm`,
+        SEG, BINARY or FRACTIONAL, uncompressed; a label is a segment number). A volume sent
+        ALONE, without a `manifest` part, is a case too: every label (every segment) a
+        fragment. At most 512 x 512 x 1000 voxels by default (`limit_exceeded`, checked on
+        the header). Each label becomes a closed surface at the volume's resolution (surface
+        nets, smoothed within one voxel), in the volume's WORLD coordinates, which are then
+        the frame of the reconstruction's transforms (stated in the result's `frame`): for
+        NIfTI the sform (else the qform) frame, RAS+ (x to the patient's right, y anterior, z
+        superior; a file with neither is taken in its voxel axes, in mm); for NRRD its `space
+        directions` and `space origin` in its `space` (3D Slicer writes LPS+, DICOM patient
+        coordinates); for a SEG DICOM patient coordinates (LPS+) of its Frame of Reference,
+        each frame placed by its Image Position (Patient). Ids and roles missing from
+        case.json come from Slicer's segment names (`SegmentN_Name`) or the SEG's Segment
+        Labels (a role when the name says `shaft`, `head`, `greater` or `lesser`), else the
+        id is `label-<value>`. A SEG's Study Instance UID, Frame of Reference UID, patient
+        and accession attributes and study date become the case's `study` (fields case.json
+        gives win), so the DICOM export and the STOW-RS push land in the CT's study. A SEG
+        whose segment skips slices (`volume_fault: missing_frames`), with segments that
+        share voxels (`overlapping_segments`), frames off one slice grid or compressed pixel
+        data (`unsupported`) is refused. A label without voxels
+        (`empty_label`), of a few voxels of noise (`noise_label`), whose surface is mostly the
+        volume's border (`label_at_edge`) or made of two large separate parts
+        (`split_label`) is refused with `fragment`, `label` and `part` (the volume) named.
+        `GET /v1/cases/{id}/fragments/{fragment}/mesh.stl` returns each extracted surface.
       requestBody:
         required: true
         content:
           multipart/form-data:
             schema:
               type: object
-              required: [manifest]
               properties:
                 manifest:
                   type: string
                   format: binary
                   description: |
-                    case.json (`boneset-case/1`). It may carry an optional `study` object, the
+                    case.json (`boneset-case/1`); required unless the upload is one labelled
+                    volume alone. It may carry an optional `study` object, the
                     DICOM identifiers of the CT the meshes were segmented from (schema
                     `StudyContext`): the DICOM export then goes into a new series of that study.
                     They are stored with the case, deleted with it, returned only to its tenant
                     (inside its DICOM exports) and never logged.
                 labels:
                   $ref: '#/components/schemas/Labels'
-              # Part names are plain mesh file names (boneset_io::check_mesh_name); others
-              # are refused with 422 `bad_part_name`, control characters with 400.
+              # Part names are plain mesh or volume file names (boneset_io::check_part_name);
+              # others are refused with 422 `bad_part_name`, control characters with 400.
               propertyNames:
-                pattern: '^(manifest|labels|[A-Za-z0-9_][A-Za-z0-9_ .-]{0,250}[.]([Ss][Tt][Ll]|[Pp][Ll][Yy]|[Oo][Bb][Jj]))$'
+                pattern: '^(manifest|labels|[A-Za-z0-9_][A-Za-z0-9_ .-]{0,250}[.]([Ss][Tt][Ll]|[Pp][Ll][Yy]|[Oo][Bb][Jj]|[Nn][Ii][Ii]|[Nn][Ii][Ii][.][Gg][Zz]|[Nn][Rr][Rr][Dd]|[Dd][Cc][Mm]))$'
               additionalProperties:
                 type: string
                 format: binary
-                description: A mesh, the part named by its file name.
+                description: A mesh or the labelled volume, the part named by its file name.
             encoding:
               labels:
                 contentType: application/json
@@ -149,6 +178,36 @@ paths:
         '401': { $ref: '#/components/responses/Unauthorized' }
         '404': { $ref: '#/components/responses/Problem' }
         '409': { $ref: '#/components/responses/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
+  /v1/cases/{id}/fragments/{fragment}/mesh.stl:
+    parameters:
+      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/CaseFragment'
+    get:
+      tags: [cases]
+      operationId: getCaseFragmentStl
+      summary: One fragment's surface as the engine reads it, binary STL
+      description: |
+        The fragment's mesh in the case's own coordinates: the uploaded mesh as read, or, for
+        a volume case, the surface extracted from its label, in the volume's world frame (see
+        `uploadCase`), so a client sees exactly what was reconstructed. Streamed;
+        `Content-Length` is exact.
+      parameters:
+        - $ref: '#/components/parameters/IfNoneMatch'
+      responses:
+        '200':
+          description: The fragment's surface.
+          headers:
+            ETag: { schema: { type: string } }
+            Content-Disposition:
+              description: '`attachment; filename="<case>-<fragment>.stl"`'
+              schema: { type: string }
+          content:
+            model/stl:
+              schema: { type: string, format: binary }
+        '304': { description: Not modified. }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs:
     get:
@@ -670,6 +729,12 @@ components:
       required: true
       description: A fragment id of the solution.
       schema: { type: string }
+    CaseFragment:
+      name: fragment
+      in: path
+      required: true
+      description: A fragment id of the case.
+      schema: { type: string }
     PageSize:
       name: page_size
       in: query
@@ -770,9 +835,11 @@ components:
           properties:
             fault: { type: string, description: 'Stable code of the fault (e.g. `missing_mesh`, `bad_mesh`, `non_finite`, `too_few_points`).' }
             fragment: { type: string }
-            part: { type: string, description: The multipart part (mesh file name, or `manifest`). }
+            part: { type: string, description: 'The multipart part (mesh or volume file name, or `manifest`).' }
             path: { type: string, description: JSON path in case.json. }
             mesh_fault: { type: string }
+            volume_fault: { type: string, description: 'Refines `bad_volume`: `unknown_format`, `truncated`, `malformed`, `unsupported`, `bad_affine`, `bad_label_value`, `no_labels`, `missing_frames`, `overlapping_segments`, `limit_exceeded`.' }
+            label: { type: integer, description: 'The voxel value at fault (`empty_label`, `noise_label`, `label_at_edge`, `split_label`, `duplicate_label`).' }
     Status:
       type: object
       required: [status]
@@ -1000,6 +1067,27 @@ components:
             residuals:
               type: array
               items: { type: array, items: { type: number }, minItems: 2, maxItems: 2 }
+        frame:
+          type: object
+          description: >-
+            The frame of the fragments' input coordinates: what every transform maps from
+            and every point of this document is in. `source: meshes`: the uploaded meshes'
+            own coordinates, used as given (`axes: unspecified`). `source: volume`: the
+            world coordinates of the case's labelled volume (`volume` its file name), with
+            `axes` `RAS` (+x to the patient's right, +y anterior, +z superior; NIfTI's
+            sform/qform, NRRD `right-anterior-superior`), `LPS` (+x left, +y posterior, +z
+            superior: DICOM patient coordinates, the frame of a DICOM SEG and of 3D Slicer's
+            `.seg.nrrd`) or `unspecified` (a volume without an anatomical orientation: its
+            voxel axes scaled to mm). `frame_of_reference_uid` is the DICOM Frame of
+            Reference of these coordinates when the case gives it (a SEG's, or
+            `study.frame_of_reference_uid`).
+          required: [source, axes, units]
+          properties:
+            source: { enum: [meshes, volume] }
+            axes: { enum: [RAS, LPS, unspecified] }
+            units: { const: mm }
+            frame_of_reference_uid: { type: string }
+            volume: { type: string }
     Origin:
       type: object
       description: Where a saved adjustment came from (absent on the engine's own solutions).

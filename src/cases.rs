@@ -45,6 +45,12 @@ pub fn case_problem(e: &CaseError) -> Problem {
     if let Some(m) = e.mesh_error() {
         p = p.with("mesh_fault", m.kind.code());
     }
+    if let Some(v) = e.volume_error() {
+        p = p.with("volume_fault", v.kind.code());
+    }
+    if let Some(l) = e.label() {
+        p = p.with("label", l);
+    }
     if let Some((limit, max)) = e.limit() {
         p = p.with("limit", json!({ "name": limit.as_str(), "max": max }));
     }

@@ -78,6 +78,10 @@ pub struct ServeArgs {
     /// Points per fracture line.
     #[arg(long, env = "BONESET_MAX_LINE_POINTS", default_value_t = 100_000)]
     pub max_line_points: usize,
+    /// Voxels of a labelled volume (checked on its header, before any voxel is read); the
+    /// default is 512 x 512 x 1000.
+    #[arg(long, env = "BONESET_MAX_VOLUME_VOXELS", default_value_t = boneset_io::DEFAULT_MAX_VOLUME_VOXELS)]
+    pub max_volume_voxels: u64,
     /// Lease of a running job, seconds; a worker that stops heartbeating loses the job
     /// after this long and it runs again.
     #[arg(long, env = "BONESET_LEASE_SECONDS", default_value_t = 30)]
@@ -238,6 +242,7 @@ impl Config {
             max_points_per_line: args.max_line_points,
             max_mesh_bytes: args.max_body_bytes as u64,
             max_manifest_bytes: (args.max_body_bytes as u64).min(64 * 1024 * 1024),
+            max_volume_voxels: args.max_volume_voxels,
             ..boneset_io::Limits::default()
         };
         limits.validate().map_err(|e| e.to_string())?;

@@ -81,8 +81,9 @@ fn reconstruct(a: ReconstructArgs) -> Result<(), String> {
     let sink = StderrProgress {
         last: Mutex::new(None),
     };
-    let result = boneset_engine::reconstruct(&loaded.case, &params, &sink, &CancelToken::new())
+    let mut result = boneset_engine::reconstruct(&loaded.case, &params, &sink, &CancelToken::new())
         .map_err(|e| e.to_string())?;
+    result.frame = Some(loaded.frame());
     let triangles: usize = loaded
         .case
         .fragments

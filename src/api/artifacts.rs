@@ -389,6 +389,83 @@ async fn download(
     Ok(res)
 }
 
+/// `GET /v1/cases/{id}/fragments/{fragment}/mesh.stl`: one fragment's surface exactly as the
+/// engine gets it (the uploaded mesh, or the surface extracted from the case's labelled
+/// volume), in the case's own coordinates (a volume's world frame), binary STL.
+pub async fn case_fragment_stl(
+    State(st): State<AppState>,
+    caller: Caller,
+    ApiPath((id, fragment)): ApiPath<(String, String)>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    let case = st
+        .rt
+        .store
+        .get_case(&caller.tenant, &id)
+        .await?
+        .ok_or_else(|| Problem::not_found("case", &id))?;
+    if !case.fragments.contains(&fragment) {
+        return Err(Problem::new(
+            StatusCode::NOT_FOUND,
+            "not-found",
+            "Not found",
+            format!(
+                "case `{id}` has no fragment `{fragment}`; its fragments are {}",
+                case.fragments
+                    .iter()
+                    .map(|k| format!("`{k}`"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        ));
+    }
+    // The surface depends only on the stored (immutable) bytes.
+    let mut key = format!("case-mesh/1 {} {fragment}", case.manifest.sha256);
+    for f in &case.files {
+        key.push(' ');
+        key.push_str(&f.sha256);
+    }
+    let etag = format!("\"{}\"", sha256_hex(key.as_bytes()));
+    let mut res = if etag_matches(&headers, &etag) {
+        StatusCode::NOT_MODIFIED.into_response()
+    } else {
+        let only = fragment.clone();
+        let mesh = with_case(&st, &case, move |case| {
+            case.fragments
+                .into_iter()
+                .find(|f| f.id == only)
+                .map(|f| f.mesh)
+                .ok_or_else(Problem::internal)
+        })
+        .await?;
+        let format = ModelFormat::Stl;
+        let length = format.content_length(&mesh);
+        let mut res = Response::new(stream(mesh, format));
+        if let Some(n) = length {
+            res.headers_mut()
+                .insert(header::CONTENT_LENGTH, HeaderValue::from(n));
+        }
+        tracing::info!(target: "audit", action = "case_mesh.read", case_id = %id, tenant = %caller.tenant, "case fragment mesh read");
+        res
+    };
+    let h = res.headers_mut();
+    h.insert(
+        header::ETAG,
+        HeaderValue::from_str(&etag).expect("hex is a valid header"),
+    );
+    h.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static(ModelFormat::Stl.content_type()),
+    );
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static(IMMUTABLE));
+    h.insert(
+        header::CONTENT_DISPOSITION,
+        HeaderValue::from_str(&format!("attachment; filename=\"{id}-{fragment}.stl\""))
+            .map_err(|_| Problem::internal())?,
+    );
+    Ok(res)
+}
+
 /// The document of `GET /v1/jobs/{id}/solutions/{rank}/measures`.
 #[derive(Debug, Serialize)]
 pub struct MeasuresDocument {

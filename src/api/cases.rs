@@ -14,6 +14,7 @@ use axum::extract::{FromRequest, Multipart, Request, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
+use serde::Deserialize;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 
@@ -84,7 +85,7 @@ async fn read_parts(req: Request, st: &AppState) -> Result<(CaseBytes, Option<Ve
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
                 "unsupported-media-type",
                 "Unsupported media type",
-                "upload a case as multipart/form-data: a part `manifest` (case.json) and one part per mesh, named by its file name",
+                "upload a case as multipart/form-data: a part `manifest` (case.json) and one part per mesh (or the labelled volume), named by its file name",
             )
         } else {
             Problem::bad_request(rej.body_text())
@@ -102,7 +103,7 @@ async fn read_parts(req: Request, st: &AppState) -> Result<(CaseBytes, Option<Ve
             return Err(upload_problem(
                 "unnamed_part",
                 None,
-                "every part needs a name: `manifest` or the mesh's file name".into(),
+                "every part needs a name: `manifest`, or the mesh's or volume's file name".into(),
             ));
         };
         let data = field
@@ -129,7 +130,7 @@ async fn read_parts(req: Request, st: &AppState) -> Result<(CaseBytes, Option<Ve
             }
             continue;
         }
-        if let Err(why) = boneset_io::check_mesh_name(&name) {
+        if let Err(why) = boneset_io::check_part_name(&name) {
             return Err(upload_problem(
                 "bad_part_name",
                 Some(&name),
@@ -144,13 +145,22 @@ async fn read_parts(req: Request, st: &AppState) -> Result<(CaseBytes, Option<Ve
             ));
         }
     }
-    let manifest = manifest.ok_or_else(|| {
-        upload_problem(
-            "missing_manifest",
-            Some(MANIFEST_PART),
-            "no part `manifest`: send case.json in a part named `manifest`".into(),
-        )
-    })?;
+    let manifest = match manifest {
+        Some(m) => m,
+        // A labelled volume alone (a DICOM SEG as the PACS has it) is a case: every label a
+        // fragment, named by its segment. The manifest written for it is stored like an
+        // uploaded one, so the case reads back the same.
+        None if files.len() == 1 && files.keys().all(|n| boneset_io::is_volume_name(n)) => {
+            boneset_io::volume_manifest(files.keys().next().map(String::as_str).unwrap_or_default())
+        }
+        None => {
+            return Err(upload_problem(
+                "missing_manifest",
+                Some(MANIFEST_PART),
+                "no part `manifest`: send case.json in a part named `manifest` (only a labelled volume sent alone needs none)".into(),
+            ))
+        }
+    };
     Ok((CaseBytes { manifest, files }, labels))
 }
 
@@ -181,7 +191,9 @@ fn case_document(c: &CaseRecord) -> Value {
     })
 }
 
-/// `POST /v1/cases`: validate the whole case, then store it; `201` with the case.
+/// `POST /v1/cases`: validate the whole case, then store it; `201` with the case. A
+/// multipart upload of the case's files, or (`application/json`) the UIDs of a DICOM SEG
+/// series to retrieve from the tenant's archive ([`from_archive`]).
 pub async fn upload(
     State(st): State<AppState>,
     caller: Caller,
@@ -197,6 +209,19 @@ pub async fn upload(
             5,
         ));
     };
+    let json = req
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| {
+            v.split(';')
+                .next()
+                .is_some_and(|m| m.trim().eq_ignore_ascii_case("application/json"))
+        });
+    if json {
+        let (bytes, labels) = from_archive(req, &st, &caller).await?;
+        return store_case(&st, &caller, bytes, labels).await;
+    }
     let read = read_parts(req, &st)
         .await
         .and_then(|(bytes, labels)| Ok((bytes, upload_labels(labels.as_deref())?)));
@@ -213,6 +238,16 @@ pub async fn upload(
             return Ok(res);
         }
     };
+    store_case(&st, &caller, bytes, labels).await
+}
+
+/// Validate a case's bytes off the async threads, then store it; `201` with the case.
+async fn store_case(
+    st: &AppState,
+    caller: &Caller,
+    bytes: CaseBytes,
+    labels: Labels,
+) -> Result<Response, Problem> {
     let limits = st.cfg.limits;
     let (bytes, built) = tokio::task::spawn_blocking(move || {
         let r = build(&bytes, &limits);
@@ -251,6 +286,174 @@ pub async fn upload(
         Json(case_document(&record)),
     )
         .into_response())
+}
+
+/// The JSON body of `POST /v1/cases` that names a series in the archive.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ArchiveCase {
+    dicomweb: ArchiveSeries,
+    #[serde(default)]
+    labels: Option<Value>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ArchiveSeries {
+    study_instance_uid: String,
+    series_instance_uid: String,
+}
+
+/// Largest JSON body naming a series (two UIDs and labels).
+const ARCHIVE_REQUEST_MAX: usize = 64 * 1024;
+
+/// The file name the retrieved SEG is stored under (the case's only part).
+pub const RETRIEVED_SEG: &str = "segmentation.dcm";
+
+/// `POST /v1/cases` with `{"dicomweb": {"study_instance_uid", "series_instance_uid"}}`: the
+/// series retrieved by WADO-RS from the tenant's archive (the push's endpoint), its one SEG
+/// instance made the case's only file, with the manifest of a volume alone. Nothing is stored
+/// before the whole series is in and the case is valid, so a retrieval cut off (by the
+/// archive, the network or a restart of this service) leaves no case: the request fails and
+/// is repeated, never half a case.
+async fn from_archive(
+    req: Request,
+    st: &AppState,
+    caller: &Caller,
+) -> Result<(CaseBytes, Labels), Problem> {
+    let body = axum::body::to_bytes(req.into_body(), ARCHIVE_REQUEST_MAX)
+        .await
+        .map_err(|_| {
+            Problem::bad_request(format!(
+                "the JSON body could not be read (at most {ARCHIVE_REQUEST_MAX} bytes)"
+            ))
+        })?;
+    let ask: ArchiveCase = serde_json::from_slice(&body).map_err(|e| {
+        Problem::invalid(
+            "dicomweb",
+            format!("expected {{\"dicomweb\": {{\"study_instance_uid\": \"...\", \"series_instance_uid\": \"...\"}}, \"labels\": {{...}}}}: {e}"),
+        )
+    })?;
+    for (field, uid) in [
+        (
+            "dicomweb.study_instance_uid",
+            &ask.dicomweb.study_instance_uid,
+        ),
+        (
+            "dicomweb.series_instance_uid",
+            &ask.dicomweb.series_instance_uid,
+        ),
+    ] {
+        boneset_io::check_uid(uid).map_err(|why| {
+            Problem::invalid(field, format!("`{field}` is not a DICOM UID: {why}"))
+        })?;
+    }
+    let labels = match &ask.labels {
+        Some(v) => super::labels::parse(v, LABELS_PART)?,
+        None => Labels::new(),
+    };
+    let (study, series) = (
+        &ask.dicomweb.study_instance_uid,
+        &ask.dicomweb.series_instance_uid,
+    );
+    let started = std::time::Instant::now();
+    let instances = crate::jobs::wado::retrieve_series(
+        &st.rt.cfg.dicomweb,
+        &caller.tenant,
+        study,
+        series,
+        st.cfg.args.max_body_bytes as u64,
+    )
+    .await
+    .map_err(|e| archive_problem(&e, study, series))?;
+    let (segs, others): (Vec<Vec<u8>>, Vec<Vec<u8>>) =
+        instances.into_iter().partition(|b| is_segmentation(b));
+    tracing::info!(
+        instances = segs.len() + others.len(),
+        segmentations = segs.len(),
+        ms = started.elapsed().as_millis() as u64,
+        "series retrieved from the archive"
+    );
+    let seg = match <[Vec<u8>; 1]>::try_from(segs) {
+        Ok([seg]) => seg,
+        Err(segs) => {
+            return Err(Problem::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "invalid-case",
+                "The case is not valid",
+                if segs.is_empty() {
+                    format!(
+                        "series {series} holds {} instances and no Segmentation (SEG, SOP class {}); name the SEG's series, not the CT's",
+                        others.len(),
+                        boneset_io::SEGMENTATION_STORAGE
+                    )
+                } else {
+                    format!(
+                        "series {series} holds {} Segmentation instances; a case is one SEG: store each in its own series",
+                        segs.len()
+                    )
+                },
+            )
+            .with("fault", if segs.is_empty() { "no_segmentation" } else { "several_segmentations" }))
+        }
+    };
+    let bytes = CaseBytes {
+        manifest: boneset_io::volume_manifest(RETRIEVED_SEG),
+        files: BTreeMap::from([(RETRIEVED_SEG.to_string(), seg)]),
+    };
+    Ok((bytes, labels))
+}
+
+/// Whether a PS3.10 file is a Segmentation (its file meta's Media Storage SOP Class).
+fn is_segmentation(bytes: &[u8]) -> bool {
+    let body = if bytes.get(128..132) == Some(b"DICM") {
+        &bytes[128..]
+    } else {
+        bytes
+    };
+    dicom_object::OpenFileOptions::new()
+        .read_preamble(dicom_object::file::ReadPreamble::Never)
+        .read_until(dicom_dictionary_std::tags::PATIENT_NAME)
+        .from_reader(body)
+        .is_ok_and(|o| {
+            o.meta()
+                .media_storage_sop_class_uid()
+                .trim_end_matches('\0')
+                == boneset_io::SEGMENTATION_STORAGE
+        })
+}
+
+fn archive_problem(e: &crate::jobs::wado::RetrieveError, study: &str, series: &str) -> Problem {
+    use crate::jobs::wado::RetrieveError as E;
+    let what = format!("series {series} of study {study}");
+    match e {
+        E::NoArchive => Problem::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "no-archive",
+            "No archive is configured",
+            format!("{e}: ask the operator to give this tenant a DICOMweb endpoint, or upload the SEG as a file"),
+        ),
+        E::NotFound => Problem::new(
+            StatusCode::NOT_FOUND,
+            "not-found",
+            "Not found",
+            format!("the archive has no {what}"),
+        ),
+        E::TooLarge(max) => Problem::too_large(*max as usize),
+        E::Unavailable(_) => Problem::new(
+            StatusCode::BAD_GATEWAY,
+            "archive-unavailable",
+            "The archive is unavailable",
+            format!("retrieving {what}: {e}; nothing was stored, retry later"),
+        )
+        .retry_after(30),
+        E::Refused(_) => Problem::new(
+            StatusCode::BAD_GATEWAY,
+            "archive-refused",
+            "The archive refused the retrieval",
+            format!("retrieving {what}: {e}; nothing was stored"),
+        ),
+    }
 }
 
 /// `GET /v1/cases/{id}`.

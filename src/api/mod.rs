@@ -87,6 +87,7 @@ pub fn router(state: AppState) -> Router {
     Router::new()
         .route("/v1/cases", post(cases::upload).get(listing::cases))
         .route("/v1/cases/{id}", get(cases::get).delete(cases::delete))
+        .route("/v1/cases/{id}/fragments/{fragment}/mesh.stl", get(artifacts::case_fragment_stl))
         .route("/v1/jobs", post(jobs::create).get(listing::jobs))
         .route("/v1/jobs/{id}", get(jobs::get).delete(jobs::delete))
         .route("/v1/jobs/{id}/cancel", post(jobs::cancel))

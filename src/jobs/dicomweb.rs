@@ -53,6 +53,10 @@ impl std::fmt::Debug for Credentials {
 pub struct Endpoint {
     /// The STOW-RS URL (e.g. `https://pacs.example.org/dicom-web/studies`).
     pub url: String,
+    /// The studies resource that series are retrieved from by WADO-RS (`POST /v1/cases`
+    /// with `dicomweb`): the entry's `wado_url`, else its `stow_url` (the same resource in
+    /// PS3.18).
+    pub retrieve_url: String,
     /// Credentials, if the archive needs them.
     pub credentials: Option<Credentials>,
 }
@@ -84,6 +88,8 @@ struct EndpointEntry {
     tenant: String,
     stow_url: String,
     #[serde(default)]
+    wado_url: Option<String>,
+    #[serde(default)]
     bearer_token: Option<String>,
     #[serde(default)]
     basic: Option<BasicEntry>,
@@ -97,8 +103,8 @@ struct BasicEntry {
 }
 
 /// Read the endpoints file: `{"endpoints": [{"tenant": "...", "stow_url": "https://...",
-/// "bearer_token": "..." | "basic": {"username": "...", "password": "..."}}]}`. Errors
-/// never repeat a credential.
+/// "wado_url": "https://..." (optional), "bearer_token": "..." | "basic": {"username":
+/// "...", "password": "..."}}]}`. Errors never repeat a credential.
 pub fn load_endpoints(
     path: &std::path::Path,
     allow_private: bool,
@@ -114,6 +120,11 @@ pub fn load_endpoints(
         check_url(&e.stow_url, allow_private).map_err(|why| {
             format!("{who}: stow_url {why} (set BONESET_DICOMWEB_ALLOW_PRIVATE for an archive on a private network)")
         })?;
+        if let Some(w) = &e.wado_url {
+            check_url(w, allow_private).map_err(|why| {
+                format!("{who}: wado_url {why} (set BONESET_DICOMWEB_ALLOW_PRIVATE for an archive on a private network)")
+            })?;
+        }
         let credentials = match (e.bearer_token, e.basic) {
             (Some(_), Some(_)) => {
                 return Err(format!("{who}: give `bearer_token` or `basic`, not both"))
@@ -137,6 +148,7 @@ pub fn load_endpoints(
             .insert(
                 e.tenant.clone(),
                 Endpoint {
+                    retrieve_url: e.wado_url.unwrap_or_else(|| e.stow_url.clone()),
                     url: e.stow_url,
                     credentials,
                 },

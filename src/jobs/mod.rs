@@ -18,6 +18,7 @@ pub mod dicomweb;
 pub mod doc;
 pub mod failpoint;
 pub mod hub;
+pub mod wado;
 pub mod webhook;
 
 use crate::metrics::Metrics;
@@ -524,8 +525,11 @@ fn engine_run(
             std::thread::sleep(Duration::from_millis(20));
         }
     }
-    let mut case = match crate::cases::build(bytes, limits) {
-        Ok(c) => c.case,
+    let (mut case, frame) = match crate::cases::build(bytes, limits) {
+        Ok(c) => {
+            let frame = c.frame();
+            (c.case, frame)
+        }
         Err(p) => return RunEnd::Failed(p),
     };
     case.id = case_id.to_string();
@@ -545,7 +549,11 @@ fn engine_run(
         pause,
     };
     match boneset_engine::reconstruct(&case, &params, &sink, &ch.cancel) {
-        Ok(r) => RunEnd::Done(serde_json::to_string(&r).expect("the result serialises")),
+        Ok(mut r) => {
+            // The engine knows meshes only; which frame they are in is the case's to say.
+            r.frame = Some(frame);
+            RunEnd::Done(serde_json::to_string(&r).expect("the result serialises"))
+        }
         Err(EngineError::Cancelled) => RunEnd::Cancelled,
         Err(e) => RunEnd::Failed(engine_problem(&e)),
     }

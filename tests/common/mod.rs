@@ -540,3 +540,59 @@ pub fn shared_example(name: &str) -> Option<PathBuf> {
         .join("case");
     p.exists().then_some(p)
 }
+
+/// Run a fixture script of tests/support (`make_volumes.py`, `make_segs.py`: files written by
+/// the formats' reference libraries) into a fresh directory, once per test process and
+/// script; `None` after SKIPPED when python3 or the libraries are missing (a failure with
+/// BONESET_REQUIRE_TOOLS=1). Returns the directory, holding the files and expected.json.
+pub fn python_fixtures(script: &str) -> Option<(PathBuf, Value)> {
+    use std::collections::HashMap;
+    use std::sync::{Mutex, OnceLock};
+    static MADE: OnceLock<Mutex<HashMap<String, Option<(PathBuf, Value)>>>> = OnceLock::new();
+    let mut made = MADE.get_or_init(Default::default).lock().unwrap();
+    made.entry(script.to_string())
+        .or_insert_with(|| {
+            let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("tests/support")
+                .join(script);
+            let out = std::env::temp_dir().join(format!(
+                "boneset-{}-{}",
+                script.trim_end_matches(".py"),
+                std::process::id()
+            ));
+            let why = match Command::new("python3").arg(&path).arg(&out).output() {
+                Err(e) => format!("python3 cannot be run ({e})"),
+                Ok(o) if !o.status.success() => format!(
+                    "{} failed (pip install nibabel pynrrd highdicom): {}",
+                    path.display(),
+                    String::from_utf8_lossy(&o.stderr)
+                        .lines()
+                        .last()
+                        .unwrap_or("")
+                ),
+                Ok(_) => {
+                    let e = std::fs::read(out.join("expected.json")).expect("expected.json");
+                    return Some((out, serde_json::from_slice(&e).expect("expected.json")));
+                }
+            };
+            if std::env::var("BONESET_REQUIRE_TOOLS").as_deref() == Ok("1") {
+                panic!("{why}, and BONESET_REQUIRE_TOOLS=1 says the fixtures must be made");
+            }
+            eprintln!("\n*** SKIPPED: {why} ***\n");
+            None
+        })
+        .clone()
+}
+
+/// Triangles of a binary STL (asserting its size matches its count).
+pub fn binary_stl_triangles(stl: &[u8]) -> Vec<[[f32; 3]; 3]> {
+    let n = u32::from_le_bytes(stl[80..84].try_into().unwrap()) as usize;
+    assert_eq!(stl.len(), 84 + 50 * n, "binary STL size");
+    (0..n)
+        .map(|i| {
+            let rec = &stl[84 + 50 * i..84 + 50 * (i + 1)];
+            let f = |k: usize| f32::from_le_bytes(rec[12 + 4 * k..16 + 4 * k].try_into().unwrap());
+            [[f(0), f(1), f(2)], [f(3), f(4), f(5)], [f(6), f(7), f(8)]]
+        })
+        .collect()
+}

@@ -45,8 +45,8 @@ pub use case::{Case, FractureLineInput, Fragment, Mesh, Role};
 pub use params::{Orientation, Params, Ranking, SearchMode, SignVector};
 pub use progress::{CancelToken, NoProgress, ProgressSink, Stage};
 pub use result::{
-    BoneLoss, BoneLossSource, Contact, Excluded, Reconstruction, Solution, Stats, Stretch,
-    Uncertainty, Warning, WarningCode, RESULT_FORMAT,
+    BoneLoss, BoneLossSource, Contact, CoordinateFrame, Excluded, FrameSource, Reconstruction,
+    Solution, Stats, Stretch, Uncertainty, Warning, WarningCode, RESULT_FORMAT,
 };
 pub use surface::MeshKind;
 

@@ -353,6 +353,7 @@ fn run_once(
                 .map(|f| (f.id.clone(), f.surface.kind))
                 .collect(),
             bone_loss: loss.reported,
+            frame: None,
         },
         best_score,
     ))

@@ -34,6 +34,43 @@ pub struct Reconstruction {
     /// The bone lost along the fracture lines that every solution assumes.
     #[serde(default)]
     pub bone_loss: BoneLoss,
+    /// The coordinate frame of the fragments' input coordinates, which the transforms map
+    /// from and every point of the document is in. The engine does not know it (its input is
+    /// meshes); the CLI and the service fill it in from the case. `None` in results from
+    /// before it was stated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame: Option<CoordinateFrame>,
+}
+
+/// What the fragments' input coordinates are: the frame the transforms map from.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CoordinateFrame {
+    /// Where the fragment surfaces came from: `meshes` (uploaded, used as given) or `volume`
+    /// (extracted from a labelled volume, in its world coordinates).
+    pub source: FrameSource,
+    /// The anatomical axes: `RAS` (+x right, +y anterior, +z superior: NIfTI), `LPS` (+x
+    /// left, +y posterior, +z superior: DICOM patient coordinates), or `unspecified` (the
+    /// uploaded meshes' own axes, or a volume without an anatomical orientation).
+    pub axes: String,
+    /// Always `mm`.
+    pub units: String,
+    /// The DICOM Frame of Reference UID of these coordinates, when the case gives it (a
+    /// SEG's, or the manifest's `study.frame_of_reference_uid`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame_of_reference_uid: Option<String>,
+    /// The labelled volume's file name, for a volume case.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub volume: Option<String>,
+}
+
+/// Where a case's fragment surfaces came from (see [`CoordinateFrame::source`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameSource {
+    /// Meshes uploaded by the client.
+    Meshes,
+    /// Surfaces extracted from a labelled volume.
+    Volume,
 }
 
 /// The bone lost along the fracture lines (crushed cortex, impaction) that the solutions

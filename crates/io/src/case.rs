@@ -6,9 +6,10 @@ use crate::error::{limit_detail, CaseError, LIMIT_ADVICE_CASE};
 use crate::limits::{LimitName, Limits};
 use crate::manifest::{parse_manifest, write_manifest, Manifest, MANIFEST_FILE};
 use crate::mesh::read_mesh;
+use crate::study::StudyContext;
 use crate::volume::{label_meshes, read_volume, LabelVolume, VolumeError, VolumeErrorKind};
 use crate::volume::{VolumeFormat, WorldFrame};
-use boneset_engine::{Case, FractureLineInput, Fragment, Mesh, Role};
+use boneset_engine::{Case, CoordinateFrame, FractureLineInput, Fragment, FrameSource, Mesh, Role};
 use nalgebra::Point3;
 use rayon::prelude::*;
 use std::borrow::Cow;
@@ -33,6 +34,35 @@ pub struct LoadedCase {
     pub manifest: Manifest,
     /// What the volume was, for a volume case.
     pub volume: Option<VolumeSummary>,
+}
+
+impl LoadedCase {
+    /// The frame of the case's coordinates, for the result document: a volume case's world
+    /// frame (its axes and file), or the uploaded meshes' own coordinates; with the Frame of
+    /// Reference UID of the manifest's `study` when given.
+    pub fn frame(&self) -> CoordinateFrame {
+        let frame_of_reference_uid = self
+            .manifest
+            .study
+            .as_ref()
+            .and_then(|s| s.frame_of_reference_uid.clone());
+        match &self.volume {
+            Some(v) => CoordinateFrame {
+                source: FrameSource::Volume,
+                axes: v.frame.as_str().to_string(),
+                units: "mm".into(),
+                frame_of_reference_uid,
+                volume: Some(v.file.clone()),
+            },
+            None => CoordinateFrame {
+                source: FrameSource::Meshes,
+                axes: WorldFrame::Unspecified.as_str().to_string(),
+                units: "mm".into(),
+                frame_of_reference_uid,
+                volume: None,
+            },
+        }
+    }
 }
 
 /// The labelled volume a case was made from.
@@ -426,6 +456,10 @@ fn assemble_volume(
 ) -> Result<LoadedCase, CaseError> {
     let file = manifest.volume.clone().unwrap_or_default();
     let volume = read_volume(&file, bytes, limits).map_err(CaseError::from_volume)?;
+    if let Some(from_volume) = &volume.study {
+        // A SEG knows its CT's study; what case.json states explicitly wins, field by field.
+        manifest.study = Some(merge_study(manifest.study.take(), from_volume));
+    }
     let listed = !manifest.fragments.is_empty();
     if !listed {
         manifest.fragments = volume_fragments(&file, &volume, limits)?;
@@ -506,6 +540,21 @@ fn assemble_volume(
         manifest,
         volume: Some(summary),
     })
+}
+
+/// The study context of case.json completed by the volume's (a SEG's): a field case.json
+/// gives is kept, a missing one is taken from the volume.
+fn merge_study(given: Option<StudyContext>, from_volume: &StudyContext) -> StudyContext {
+    let g = given.unwrap_or_default();
+    let v = from_volume.clone();
+    StudyContext {
+        study_instance_uid: g.study_instance_uid.or(v.study_instance_uid),
+        frame_of_reference_uid: g.frame_of_reference_uid.or(v.frame_of_reference_uid),
+        patient_id: g.patient_id.or(v.patient_id),
+        patient_name: g.patient_name.or(v.patient_name),
+        accession_number: g.accession_number.or(v.accession_number),
+        study_date: g.study_date.or(v.study_date),
+    }
 }
 
 /// The fragments of a volume whose case.json lists none: the header's segments when it

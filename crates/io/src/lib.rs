@@ -43,9 +43,9 @@ pub use limits::{
     BadLimits, LimitName, Limits, DEFAULT_MAX_VOLUME_VOXELS, MAX_COORDINATE_MM, MIN_LINE_POINTS,
 };
 pub use manifest::{
-    check_id, check_mesh_name, check_part_name, check_volume_name, parse_manifest, write_manifest,
-    FractureLineSpec, FragmentSpec, Manifest, CASE_FORMAT, CASE_UNITS, MANIFEST_FILE,
-    MAX_NAME_CHARS, MESH_EXTENSIONS,
+    check_id, check_mesh_name, check_part_name, check_volume_name, parse_manifest, volume_manifest,
+    write_manifest, FractureLineSpec, FragmentSpec, Manifest, CASE_FORMAT, CASE_UNITS,
+    MANIFEST_FILE, MAX_NAME_CHARS, MESH_EXTENSIONS,
 };
 pub use mesh::{
     detect_format, read_mesh, read_mesh_file, weld_exact, MeshFormat, MIN_MESH_AREA_MM2,
@@ -55,6 +55,7 @@ pub use study::{check_uid, StudyContext, STUDY_KEYS};
 pub use volume::{
     detect_volume_format, is_volume_name, label_mesh, label_meshes, read_volume, LabelFault,
     LabelStats, LabelVolume, Segment, VolumeError, VolumeErrorKind, VolumeFormat, WorldFrame,
-    MAX_EDGE_SHARE, MAX_LABEL_VALUE, MIN_LABEL_MM3, MIN_LABEL_VOXELS, VOLUME_EXTENSIONS,
+    MAX_EDGE_SHARE, MAX_LABEL_VALUE, MIN_LABEL_MM3, MIN_LABEL_VOXELS, SEGMENTATION_STORAGE,
+    VOLUME_EXTENSIONS,
 };
 pub use write::{encode_mesh, write_mesh};

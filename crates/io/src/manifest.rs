@@ -182,16 +182,27 @@ pub fn check_mesh_name(name: &str) -> Result<(), String> {
     Ok(())
 }
 
-/// Check a volume file name: a plain file name (as for meshes) ending in .nii, .nii.gz or
-/// .nrrd (.seg.nrrd included). Returns what is wrong and what to do.
+/// Check a volume file name: a plain file name (as for meshes) ending in .nii, .nii.gz,
+/// .nrrd (.seg.nrrd included) or .dcm (a DICOM SEG). Returns what is wrong and what to do.
 pub fn check_volume_name(name: &str) -> Result<(), String> {
     check_plain_name(name, "fracture.seg.nrrd")?;
     if !crate::volume::is_volume_name(name) {
         return Err(
-            "does not end in .nii, .nii.gz or .nrrd; name the volume after its format".into(),
+            "does not end in .nii, .nii.gz, .nrrd or .dcm (a DICOM SEG); name the volume after its format".into(),
         );
     }
     Ok(())
+}
+
+/// The case.json of a labelled volume sent alone (`{"format": "boneset-case/1", "units":
+/// "mm", "volume": name}`): every label a fragment, named and given roles by the volume's
+/// segment names (a DICOM SEG's segment labels), so a SEG alone is a case. The service
+/// stores these bytes as the case's manifest, so the case is rebuilt the same way.
+pub fn volume_manifest(name: &str) -> Vec<u8> {
+    let m = serde_json::json!({"format": CASE_FORMAT, "units": CASE_UNITS, "volume": name});
+    let mut out = serde_json::to_vec_pretty(&m).unwrap_or_default();
+    out.push(b'\n');
+    out
 }
 
 /// Check the name of an uploaded part other than the manifest: a mesh or a volume name.
@@ -200,7 +211,7 @@ pub fn check_part_name(name: &str) -> Result<(), String> {
         check_volume_name(name)
     } else {
         check_mesh_name(name)
-            .map_err(|e| format!("{e} (or .nii, .nii.gz, .nrrd for a labelled volume)"))
+            .map_err(|e| format!("{e} (or .nii, .nii.gz, .nrrd, .dcm for a labelled volume)"))
     }
 }
 

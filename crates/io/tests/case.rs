@@ -341,6 +341,7 @@ fn result_document_round_trip() {
         stats: Stats::default(),
         mesh_kinds: Default::default(),
         bone_loss: Default::default(),
+        frame: None,
     };
     let bytes = write_result(&r);
     assert_eq!(read_result(&bytes).unwrap(), r);

@@ -692,6 +692,7 @@ mod tests {
             format: VolumeFormat::Nrrd,
             labels,
             segments: Vec::new(),
+            study: None,
         }
     }
 

@@ -1,7 +1,10 @@
 //! Labelled volumes (segmentations) as case input: NIfTI-1 (`.nii`, `.nii.gz`) and NRRD
-//! (`.nrrd`, `.seg.nrrd`, raw, gzip or ASCII) label maps read into a [`LabelVolume`], and each
-//! label's surface extracted as a fragment [`Mesh`] in the volume's world coordinates
-//! ([`label_mesh`]).
+//! (`.nrrd`, `.seg.nrrd`, raw, gzip or ASCII) label maps and DICOM Segmentation objects
+//! (`.dcm`, BINARY or FRACTIONAL) read into a [`LabelVolume`], and each label's surface
+//! extracted as a fragment [`Mesh`] in the volume's world coordinates ([`label_mesh`]).
+//!
+//! A SEG's data set is parsed by dicom-object (the dicom-rs family the DICOM export uses);
+//! its frames are placed on one slice grid here (see `seg.rs`).
 //!
 //! The NIfTI header is parsed by the `nifti` crate; the voxels are decoded here, after the
 //! dimensions are checked against [`Limits::max_volume_voxels`], so a hostile header cannot
@@ -11,9 +14,11 @@
 mod mesher;
 mod nifti1;
 mod nrrd;
+mod seg;
 
 use crate::error::limit_detail;
 use crate::limits::{LimitName, Limits};
+use crate::study::StudyContext;
 use boneset_engine::Mesh;
 use nalgebra::{Matrix4, Point3, Vector3};
 use std::fmt;
@@ -22,8 +27,11 @@ pub use mesher::{
     label_mesh, LabelFault, LabelStats, MAX_EDGE_SHARE, MIN_LABEL_MM3, MIN_LABEL_VOXELS,
 };
 
-/// Volume file name endings accepted (compared case-insensitively; `.seg.nrrd` is an `.nrrd`).
-pub const VOLUME_EXTENSIONS: [&str; 3] = ["nii", "nii.gz", "nrrd"];
+pub use seg::SEGMENTATION_STORAGE;
+
+/// Volume file name endings accepted (compared case-insensitively; `.seg.nrrd` is an `.nrrd`;
+/// `.dcm` a DICOM SEG).
+pub const VOLUME_EXTENSIONS: [&str; 4] = ["nii", "nii.gz", "nrrd", "dcm"];
 
 /// Largest accepted voxel value: labels are stored as `u16` (DICOM SEG segment numbers are
 /// too), which also bounds the memory of a volume to 2 bytes per voxel.
@@ -36,6 +44,8 @@ pub enum VolumeFormat {
     Nifti1,
     /// NRRD with its data attached (raw, gzip or ASCII encoding).
     Nrrd,
+    /// DICOM Segmentation (SEG), BINARY or FRACTIONAL, native pixel data.
+    DicomSeg,
 }
 
 impl VolumeFormat {
@@ -44,6 +54,7 @@ impl VolumeFormat {
         match self {
             VolumeFormat::Nifti1 => "NIfTI-1",
             VolumeFormat::Nrrd => "NRRD",
+            VolumeFormat::DicomSeg => "DICOM SEG",
         }
     }
 }
@@ -100,6 +111,8 @@ pub struct LabelVolume {
     pub labels: Vec<u16>,
     /// Segments named by the header (empty when the format or file has none).
     pub segments: Vec<Segment>,
+    /// The source CT's study context, from a DICOM SEG (`None` for NIfTI and NRRD).
+    pub study: Option<StudyContext>,
 }
 
 impl LabelVolume {
@@ -163,6 +176,10 @@ pub enum VolumeErrorKind {
     BadLabelValue,
     /// No voxel is labelled (every voxel is 0), and case.json lists no fragments.
     NoLabels,
+    /// A DICOM SEG segment's frames skip slices between its first and last.
+    MissingFrames,
+    /// Voxels claimed by two segments of a DICOM SEG.
+    OverlappingSegments,
     /// A [`Limits`] bound is exceeded.
     LimitExceeded {
         /// The [`Limits`] field.
@@ -185,6 +202,8 @@ impl VolumeErrorKind {
             VolumeErrorKind::BadAffine => "bad_affine",
             VolumeErrorKind::BadLabelValue => "bad_label_value",
             VolumeErrorKind::NoLabels => "no_labels",
+            VolumeErrorKind::MissingFrames => "missing_frames",
+            VolumeErrorKind::OverlappingSegments => "overlapping_segments",
             VolumeErrorKind::LimitExceeded { .. } => "limit_exceeded",
             VolumeErrorKind::BadLimits => "bad_limits",
         }
@@ -232,7 +251,8 @@ impl fmt::Display for VolumeError {
 
 impl std::error::Error for VolumeError {}
 
-/// Whether `name` ends in a volume extension (`.nii`, `.nii.gz`, `.nrrd`), case-insensitively.
+/// Whether `name` ends in a volume extension (`.nii`, `.nii.gz`, `.nrrd`, `.dcm`),
+/// case-insensitively.
 pub fn is_volume_name(name: &str) -> bool {
     let lower = name.to_ascii_lowercase();
     VOLUME_EXTENSIONS
@@ -244,6 +264,9 @@ pub fn is_volume_name(name: &str) -> bool {
 pub fn detect_volume_format(bytes: &[u8]) -> Option<VolumeFormat> {
     if bytes.starts_with(b"NRRD000") {
         return Some(VolumeFormat::Nrrd);
+    }
+    if seg::looks_like_dicom(bytes) {
+        return Some(VolumeFormat::DicomSeg);
     }
     if bytes.starts_with(&[0x1f, 0x8b]) || nifti1::looks_like_nifti(bytes) {
         return Some(VolumeFormat::Nifti1);
@@ -272,12 +295,13 @@ pub fn read_volume(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
     let volume = match detect_volume_format(bytes) {
         Some(VolumeFormat::Nrrd) => nrrd::read(file, bytes, limits)?,
         Some(VolumeFormat::Nifti1) => nifti1::read(file, bytes, limits)?,
+        Some(VolumeFormat::DicomSeg) => seg::read(file, bytes, limits)?,
         None => {
             return Err(VolumeError::new(
                 file,
                 "",
                 VolumeErrorKind::UnknownFormat,
-                "neither NIfTI-1 (.nii, .nii.gz) nor NRRD (.nrrd, .seg.nrrd); export the segmentation as a label map in one of these",
+                "neither NIfTI-1 (.nii, .nii.gz), NRRD (.nrrd, .seg.nrrd) nor a DICOM file (.dcm, a SEG); export the segmentation as a label map in one of these",
             ))
         }
     };

@@ -156,6 +156,7 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
         format: VolumeFormat::Nifti1,
         labels,
         segments: Vec::new(),
+        study: None,
     })
 }
 

@@ -529,6 +529,7 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
         format: VolumeFormat::Nrrd,
         labels,
         segments: segments(&h.keys),
+        study: None,
     })
 }
 

@@ -107,3 +107,44 @@ pub fn stl_bytes(header: &[u8], tris: &[[[f32; 3]; 3]]) -> Vec<u8> {
     }
     b
 }
+
+/// Signed volume enclosed by a mesh (positive when it is closed and wound outwards).
+pub fn signed_volume(m: &Mesh) -> f64 {
+    m.triangles
+        .iter()
+        .map(|t| {
+            let [a, b, c] = t.map(|i| m.vertices[i as usize].coords);
+            a.dot(&b.cross(&c)) / 6.0
+        })
+        .sum()
+}
+
+/// Every edge in exactly two triangles, once in each direction: closed, manifold, oriented.
+pub fn assert_closed_oriented(m: &Mesh, what: &str) {
+    let mut edges: std::collections::HashMap<(u32, u32), usize> = Default::default();
+    for t in &m.triangles {
+        for e in 0..3 {
+            *edges.entry((t[e], t[(e + 1) % 3])).or_default() += 1;
+        }
+    }
+    for (&(a, b), &n) in &edges {
+        assert_eq!(n, 1, "{what}: directed edge {a}->{b} used {n} times");
+        assert_eq!(
+            edges.get(&(b, a)),
+            Some(&1),
+            "{what}: edge {a}-{b} is a border"
+        );
+    }
+}
+
+/// Area-weighted centroid of a closed surface.
+pub fn surface_centroid(m: &Mesh) -> nalgebra::Vector3<f64> {
+    let (mut sum, mut area) = (nalgebra::Vector3::zeros(), 0.0);
+    for t in &m.triangles {
+        let [a, b, c] = t.map(|i| m.vertices[i as usize].coords);
+        let w = (b - a).cross(&(c - a)).norm() * 0.5;
+        sum += (a + b + c) / 3.0 * w;
+        area += w;
+    }
+    sum / area
+}
