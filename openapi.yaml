@@ -96,6 +96,19 @@ paths:
         volume's border (`label_at_edge`) or made of two large separate parts
         (`split_label`) is refused with `fragment`, `label` and `part` (the volume) named.
         `GET /v1/cases/{id}/fragments/{fragment}/mesh.stl` returns each extracted surface.
+
+        FROM THE ARCHIVE: with `Content-Type: application/json` and `{"dicomweb":
+        {"study_instance_uid": ..., "series_instance_uid": ...}}` (optionally `labels`) the
+        service retrieves that series by WADO-RS from the tenant's configured archive (the
+        endpoint of the STOW-RS push, `wado_url` else `stow_url` in BONESET_DICOMWEB_FILE,
+        with its credentials) and makes its one SEG instance the case, as if it had been
+        uploaded alone (stored as `segmentation.dcm`). The answer comes once the series is
+        retrieved and the case stored: nothing is stored before, so a retrieval cut off (the
+        archive, the network, a restart of the service) leaves no case and the request
+        fails; repeat it. `404` when the archive has no such series, `422` (`fault`
+        `no_segmentation`, `several_segmentations`; type `no-archive` for a tenant without
+        an archive), `502` when the archive is unreachable (`archive-unavailable`, with
+        `Retry-After`) or refuses (`archive-refused`: credentials, not multipart DICOM).
       requestBody:
         required: true
         content:
@@ -126,6 +139,8 @@ paths:
             encoding:
               labels:
                 contentType: application/json
+          application/json:
+            schema: { $ref: '#/components/schemas/CaseFromArchive' }
       responses:
         '201':
           description: The case was stored.
@@ -148,8 +163,10 @@ paths:
         '400': { $ref: '#/components/responses/Problem' }
         '401': { $ref: '#/components/responses/Unauthorized' }
         '413': { $ref: '#/components/responses/Problem' }
+        '404': { $ref: '#/components/responses/Problem' }
         '415': { $ref: '#/components/responses/Problem' }
         '422': { $ref: '#/components/responses/InvalidCase' }
+        '502': { $ref: '#/components/responses/Problem' }
         '503': { $ref: '#/components/responses/Busy' }
         '507': { $ref: '#/components/responses/Full' }
         default: { $ref: '#/components/responses/Problem' }
@@ -1001,6 +1018,20 @@ components:
         sop_instance_uids: { type: array, items: { type: string } }
         last_attempt_at: { type: string, format: date-time }
         next_attempt_at: { type: string, format: date-time }
+    CaseFromArchive:
+      type: object
+      description: A DICOM SEG series to retrieve from the tenant's archive by WADO-RS.
+      additionalProperties: false
+      required: [dicomweb]
+      properties:
+        dicomweb:
+          type: object
+          additionalProperties: false
+          required: [study_instance_uid, series_instance_uid]
+          properties:
+            study_instance_uid: { type: string, maxLength: 64, pattern: '^(0|[1-9][0-9]*)([.](0|[1-9][0-9]*))*$' }
+            series_instance_uid: { type: string, maxLength: 64, pattern: '^(0|[1-9][0-9]*)([.](0|[1-9][0-9]*))*$' }
+        labels: { $ref: '#/components/schemas/Labels' }
     StudyContext:
       type: object
       description: |

@@ -139,10 +139,62 @@ def nifti_seed(compress):
     return gzip.compress(data, mtime=0) if compress else data
 
 
+def seg_seed():
+    """A DICOM SEG (BINARY) of the label grid by highdicom over a 6-slice CT made with pydicom
+    (needs numpy, pydicom and highdicom; the seed is committed, so only to remake it)."""
+    import io
+    import highdicom as hd
+    import numpy as np
+    import pydicom
+    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.sr.codedict import codes
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    ct = []
+    for k in range(6):
+        ds = Dataset()
+        ds.file_meta = FileMetaDataset()
+        ds.file_meta.MediaStorageSOPClassUID = pydicom.uid.CTImageStorage
+        ds.file_meta.MediaStorageSOPInstanceUID = generate_uid(entropy_srcs=["seed", str(k)])
+        ds.file_meta.TransferSyntaxUID = ExplicitVRLittleEndian
+        ds.SOPClassUID = ds.file_meta.MediaStorageSOPClassUID
+        ds.SOPInstanceUID = ds.file_meta.MediaStorageSOPInstanceUID
+        ds.PatientName, ds.PatientID, ds.PatientBirthDate, ds.PatientSex = "Seed^Fuzz", "S1", "", ""
+        ds.StudyInstanceUID, ds.StudyID, ds.AccessionNumber = "1.2.3.4", "1", "A1"
+        ds.StudyDate, ds.StudyTime, ds.ReferringPhysicianName = "20260101", "000000", ""
+        ds.SeriesInstanceUID, ds.SeriesNumber, ds.Modality = "1.2.3.4.1", 1, "CT"
+        ds.Manufacturer, ds.InstanceNumber = "seed", k + 1
+        ds.FrameOfReferenceUID, ds.PositionReferenceIndicator = "1.2.3.4.2", ""
+        ds.ImageOrientationPatient = [1, 0, 0, 0, 1, 0]
+        ds.ImagePositionPatient = [-10, 5, 30 + 2.5 * k]
+        ds.PixelSpacing, ds.SliceThickness, ds.SpacingBetweenSlices = [1, 1], 2.5, 2.5
+        ds.Rows, ds.Columns, ds.SamplesPerPixel = 8, 10, 1
+        ds.PhotometricInterpretation = "MONOCHROME2"
+        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 0
+        ds.PixelData = bytes(160)
+        ct.append(ds)
+    grid = np.frombuffer(label_grid(), dtype=np.uint8).reshape(6, 8, 10)
+    masks = np.stack([grid == 1, grid == 2], axis=-1).astype(np.uint8)
+    desc = [hd.seg.SegmentDescription(
+        segment_number=n, segment_label=label, segmented_property_category=codes.SCT.Tissue,
+        segmented_property_type=codes.SCT.Bone,
+        algorithm_type=hd.seg.SegmentAlgorithmTypeValues.MANUAL) for n, label in
+        [(1, "shaft"), (2, "head")]]
+    seg = hd.seg.Segmentation(
+        source_images=ct, pixel_array=masks, segmentation_type="BINARY",
+        segment_descriptions=desc, series_instance_uid="1.2.3.4.3", series_number=2,
+        sop_instance_uid="1.2.3.4.3.1", instance_number=1, manufacturer="seed",
+        manufacturer_model_name="seed", software_versions="1", device_serial_number="1")
+    out = io.BytesIO()
+    seg.save_as(out)
+    return out.getvalue()
+
+
 put("volume", "raw.nrrd", nrrd_seed("raw"))
 put("volume", "gzip.seg.nrrd", nrrd_seed("gzip"))
 put("volume", "ascii.nrrd", nrrd_seed("ascii"))
 put("volume", "labels.nii", nifti_seed(False))
 put("volume", "labels.nii.gz", nifti_seed(True))
+put("volume", "binary.seg.dcm", seg_seed())
 vcase = json.dumps({"format": "boneset-case/1", "units": "mm", "volume": "v.seg.nrrd"}).encode()
 put("case", "volume.case", vcase + b"\n--part v.seg.nrrd\n" + nrrd_seed("gzip"))

@@ -371,11 +371,21 @@ async fn upload_that_is_not_multipart_is_415() {
     let c = client();
     let r = c
         .post(s.url("/v1/cases"))
-        .json(&json!({"manifest": {}}))
+        .header("content-type", "text/plain")
+        .body("{\"manifest\": {}}")
         .send()
         .await
         .unwrap();
     problem(r, 415).await;
+    // JSON is the request to pull a SEG from the archive: anything else in it is refused.
+    let r = c
+        .post(s.url("/v1/cases"))
+        .json(&json!({"manifest": {}}))
+        .send()
+        .await
+        .unwrap();
+    let p = problem(r, 422).await;
+    assert_eq!(p["field"], "dicomweb", "{p}");
     assert_eq!(s.blob_count(), 0);
 }
 

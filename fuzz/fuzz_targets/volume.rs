@@ -1,4 +1,4 @@
-//! The volume readers (NIfTI-1, NRRD) and the label mesher on arbitrary bytes: no panic, no
+//! The volume readers (NIfTI-1, NRRD, DICOM SEG) and the label mesher on arbitrary bytes: no panic, no
 //! allocation beyond the limits, and every accepted volume's labels mesh to valid surfaces.
 #![no_main]
 

@@ -85,7 +85,7 @@ async fn read_parts(req: Request, st: &AppState) -> Result<(CaseBytes, Option<Ve
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
                 "unsupported-media-type",
                 "Unsupported media type",
-                "upload a case as multipart/form-data: a part `manifest` (case.json) and one part per mesh (or the labelled volume), named by its file name",
+                "upload a case as multipart/form-data: a part `manifest` (case.json) and one part per mesh (or the labelled volume), named by its file name; or send application/json naming a SEG series in the archive ({\"dicomweb\": {\"study_instance_uid\": ..., \"series_instance_uid\": ...}})",
             )
         } else {
             Problem::bad_request(rej.body_text())

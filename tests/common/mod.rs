@@ -548,7 +548,9 @@ pub fn shared_example(name: &str) -> Option<PathBuf> {
 pub fn python_fixtures(script: &str) -> Option<(PathBuf, Value)> {
     use std::collections::HashMap;
     use std::sync::{Mutex, OnceLock};
-    static MADE: OnceLock<Mutex<HashMap<String, Option<(PathBuf, Value)>>>> = OnceLock::new();
+    /// Per script: the directory and expected.json, or `None` when they cannot be made.
+    type Made = HashMap<String, Option<(PathBuf, Value)>>;
+    static MADE: OnceLock<Mutex<Made>> = OnceLock::new();
     let mut made = MADE.get_or_init(Default::default).lock().unwrap();
     made.entry(script.to_string())
         .or_insert_with(|| {
