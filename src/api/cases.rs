@@ -193,7 +193,7 @@ fn case_document(c: &CaseRecord) -> Value {
 
 /// `POST /v1/cases`: validate the whole case, then store it; `201` with the case. A
 /// multipart upload of the case's files, or (`application/json`) the UIDs of a DICOM SEG
-/// series to retrieve from the tenant's archive ([`from_archive`]).
+/// series to retrieve from the tenant's archive (by WADO-RS, see `from_archive`).
 pub async fn upload(
     State(st): State<AppState>,
     caller: Caller,
@@ -432,7 +432,8 @@ fn archive_problem(e: &crate::jobs::wado::RetrieveError, study: &str, series: &s
             "no-archive",
             "No archive is configured",
             format!("{e}: ask the operator to give this tenant a DICOMweb endpoint, or upload the SEG as a file"),
-        ),
+        )
+        .with("fault", "no_archive"),
         E::NotFound => Problem::new(
             StatusCode::NOT_FOUND,
             "not-found",
