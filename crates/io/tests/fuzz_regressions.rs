@@ -176,3 +176,62 @@ fn lying_headers_are_refused_quickly() {
         println!("{what}: {} ({e})", e.kind.code());
     }
 }
+
+/// A DICOM SEG whose element headers lie (found by the volume target: a sequence item's OB
+/// value declaring 4 GB made dicom-parser reserve it) and one nested past any SEG's depth:
+/// refused as malformed by the header walk before dicom-object parses, quickly.
+#[test]
+fn lying_dicom_headers_are_refused_before_parsing() {
+    let l = Limits::default();
+    let (_, seg) = seeds("volume")
+        .into_iter()
+        .find(|(n, _)| n.ends_with(".dcm"))
+        .expect("the SEG seed");
+    assert!(read_volume("seg.dcm", &seg, &l).is_ok());
+    let mut lied = 0;
+    for vr in [&b"OB\0\0"[..], b"OW\0\0", b"SQ\0\0", b"UN\0\0", b"UT\0\0"] {
+        let at: Vec<usize> = seg
+            .windows(4)
+            .enumerate()
+            .filter(|(_, w)| *w == vr)
+            .map(|(i, _)| i)
+            .collect();
+        for i in at {
+            for len in [0xFFFF_FFF0u32, 0x7FFF_FFFF, seg.len() as u32] {
+                let mut bad = seg.clone();
+                bad[i + 4..i + 8].copy_from_slice(&len.to_le_bytes());
+                let t = Instant::now();
+                let r = read_volume("seg.dcm", &bad, &l);
+                assert!(t.elapsed() < Duration::from_secs(2), "{vr:?} at {i}");
+                if let Err(e) = r {
+                    assert!(
+                        matches!(e.kind.code(), "malformed" | "truncated" | "unsupported"),
+                        "{e}"
+                    );
+                    // The walk's words: it, not the parser, saw the lie.
+                    if e.detail.contains("left in its container") {
+                        lied += 1;
+                    }
+                }
+            }
+        }
+    }
+    assert!(lied > 10, "only {lied} lying lengths were tried");
+
+    // 200 nested sequences of undefined length in an explicit VR little endian file.
+    let mut deep = b"DICM".to_vec();
+    let ts = b"1.2.840.10008.1.2.1\0";
+    deep.extend_from_slice(&[0x02, 0x00, 0x10, 0x00, b'U', b'I']);
+    deep.extend_from_slice(&(ts.len() as u16).to_le_bytes());
+    deep.extend_from_slice(ts);
+    for _ in 0..200 {
+        // (0062,0002) SQ, undefined length, then an item of undefined length.
+        deep.extend_from_slice(&[
+            0x62, 0x00, 0x02, 0x00, b'S', b'Q', 0, 0, 0xFF, 0xFF, 0xFF, 0xFF,
+        ]);
+        deep.extend_from_slice(&[0xFE, 0xFF, 0x00, 0xE0, 0xFF, 0xFF, 0xFF, 0xFF]);
+    }
+    let e = read_volume("deep.dcm", &deep, &l).unwrap_err();
+    assert_eq!(e.kind.code(), "malformed", "{e}");
+    assert!(e.detail.contains("nest deeper"), "{e}");
+}

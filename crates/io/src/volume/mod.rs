@@ -11,6 +11,7 @@
 //! make us allocate gigabytes. No maintained Rust crate reads NRRD: that reader is written
 //! here, with the same checks, and fuzzed like the mesh readers.
 
+mod dicom_scan;
 mod mesher;
 mod nifti1;
 mod nrrd;

@@ -35,7 +35,10 @@ pub const SEGMENTATION_STORAGE: &str = "1.2.840.10008.5.1.4.1.1.66.4";
 /// Transfer syntaxes whose pixel data is native (uncompressed) and little endian, which
 /// dicom-object decodes without optional features: implicit and explicit VR little endian.
 /// (Explicit big endian is retired, and its OW pixel data would need swapping.)
-const NATIVE_SYNTAXES: [&str; 2] = ["1.2.840.10008.1.2", "1.2.840.10008.1.2.1"];
+const NATIVE_SYNTAXES: [&str; 2] = [
+    super::dicom_scan::IMPLICIT_LE,
+    super::dicom_scan::EXPLICIT_LE,
+];
 
 /// Whether bytes look like a DICOM file (Part 10: `DICM` at offset 128, or at 0 when the
 /// preamble was left off).
@@ -130,8 +133,21 @@ pub(crate) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
     } else {
         bytes
     };
-    // dicom-object's parser is not written against hostile input; a panic inside it is a
-    // malformed file here, not a failed request.
+    // The element lengths and nesting are checked before dicom-object parses (see
+    // dicom_scan), and the transfer syntax is known before any value is read.
+    let ts = super::dicom_scan::check(body)
+        .map_err(|why| c.malformed("", format!("not a readable DICOM file: {why}")))?;
+    if !NATIVE_SYNTAXES.contains(&ts.as_str()) {
+        return Err(c.err(
+            "transfer syntax",
+            VolumeErrorKind::Unsupported,
+            format!(
+                "the pixel data is in transfer syntax {ts} (compressed, deflated or big endian); store the SEG uncompressed (Explicit VR Little Endian, 1.2.840.10008.1.2.1)"
+            ),
+        ));
+    }
+    // A panic inside the parser on a file that passed the walk is a malformed file here,
+    // not a failed request.
     let parsed = std::panic::catch_unwind(|| {
         OpenFileOptions::new()
             .read_preamble(ReadPreamble::Never)
@@ -152,11 +168,6 @@ pub(crate) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
             ))
         }
     };
-    let ts = obj
-        .meta()
-        .transfer_syntax()
-        .trim_end_matches('\0')
-        .to_string();
     let sop_class = opt_str(&obj, tags::SOP_CLASS_UID).unwrap_or_else(|| {
         obj.meta()
             .media_storage_sop_class_uid()
@@ -169,15 +180,6 @@ pub(crate) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
             VolumeErrorKind::Unsupported,
             format!(
                 "the DICOM object is of SOP class {sop_class}, not Segmentation Storage ({SEGMENTATION_STORAGE}); send the segmentation (SEG), not the images"
-            ),
-        ));
-    }
-    if !NATIVE_SYNTAXES.contains(&ts.as_str()) {
-        return Err(c.err(
-            "transfer syntax",
-            VolumeErrorKind::Unsupported,
-            format!(
-                "the pixel data is in transfer syntax {ts} (compressed or deflated); store the SEG uncompressed (Explicit VR Little Endian, 1.2.840.10008.1.2.1)"
             ),
         ));
     }
@@ -312,7 +314,9 @@ pub(crate) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
             between = measures
                 .and_then(|i| opt_floats(i, tags::SPACING_BETWEEN_SLICES))
                 .and_then(|v| v.first().copied())
-                .filter(|x| x.is_finite() && *x > 0.0);
+                // Voxels between 1 µm and 1 m, as check_affine wants; others are ignored
+                // and the step is taken from the frames.
+                .filter(|x| (1e-3..=1e3).contains(x));
         }
         let position = first_item(group, tags::PLANE_POSITION_SEQUENCE)
             .and_then(|i| opt_floats(i, tags::IMAGE_POSITION_PATIENT))
@@ -410,7 +414,13 @@ pub(crate) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
             ));
         }
     }
-    let slices = slice_of.iter().max().copied().unwrap_or(0) + 1;
+    // Saturating: a stack absurdly deep is refused by the voxel limit below, not overflowed.
+    let slices = slice_of
+        .iter()
+        .max()
+        .copied()
+        .unwrap_or(0)
+        .saturating_add(1);
 
     // Missing frames: a segment's frames must cover every slice between its first and last.
     let mut per_segment: BTreeMap<u16, Vec<usize>> = BTreeMap::new();
@@ -434,7 +444,7 @@ pub(crate) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
     }
 
     // One empty slice before and after the stack (see the module doc).
-    let dims = [cols, rows, slices + 2];
+    let dims = [cols, rows, slices.saturating_add(2)];
     let total = checked_voxels(file, "Rows x Columns x slices", dims, limits)?;
     let frame_pixels = rows * cols;
     let pixel_bits =
