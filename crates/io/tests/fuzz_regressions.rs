@@ -197,9 +197,19 @@ fn lying_dicom_headers_are_refused_before_parsing() {
             .map(|(i, _)| i)
             .collect();
         for i in at {
-            for len in [0xFFFF_FFF0u32, 0x7FFF_FFFF, seg.len() as u32] {
+            // An unknown VR has the 4-byte length form, as dicom-parser reads it (UN): the
+            // fuzzer's second find was an OB turned into two other letters.
+            for (len, unknown) in [
+                (0xFFFF_FFF0u32, false),
+                (0x7FFF_FFFF, false),
+                (seg.len() as u32, false),
+                (0xFFFE_0002, true),
+            ] {
                 let mut bad = seg.clone();
                 bad[i + 4..i + 8].copy_from_slice(&len.to_le_bytes());
+                if unknown {
+                    bad[i..i + 2].copy_from_slice(b"ZQ");
+                }
                 let t = Instant::now();
                 let r = read_volume("seg.dcm", &bad, &l);
                 assert!(t.elapsed() < Duration::from_secs(2), "{vr:?} at {i}");

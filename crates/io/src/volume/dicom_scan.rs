@@ -62,21 +62,31 @@ impl Walk<'_> {
         }
         if explicit {
             let vr = self.b.get(at + 4..at + 6).ok_or_else(short)?;
-            let long = matches!(
+            // The VRs with a 2-byte length; any other, unknown ones included, has the 4-byte
+            // form (dicom-parser reads an unknown VR as UN).
+            let long = !matches!(
                 vr,
-                b"OB"
-                    | b"OD"
-                    | b"OF"
-                    | b"OL"
-                    | b"OV"
-                    | b"OW"
-                    | b"SQ"
-                    | b"UC"
-                    | b"UR"
-                    | b"UT"
-                    | b"UN"
-                    | b"SV"
-                    | b"UV"
+                b"AE"
+                    | b"AS"
+                    | b"AT"
+                    | b"CS"
+                    | b"DA"
+                    | b"DS"
+                    | b"DT"
+                    | b"FL"
+                    | b"FD"
+                    | b"IS"
+                    | b"LO"
+                    | b"LT"
+                    | b"PN"
+                    | b"SH"
+                    | b"SL"
+                    | b"SS"
+                    | b"ST"
+                    | b"TM"
+                    | b"UI"
+                    | b"UL"
+                    | b"US"
             );
             if long {
                 let len = u32_at(self.b, at + 8).ok_or_else(short)?;
