@@ -366,8 +366,9 @@ async fn from_archive(
     )
     .await
     .map_err(|e| archive_problem(&e, study, series))?;
-    let (segs, others): (Vec<Vec<u8>>, Vec<Vec<u8>>) =
-        instances.into_iter().partition(|b| is_segmentation(b));
+    let (segs, others): (Vec<Vec<u8>>, Vec<Vec<u8>>) = instances
+        .into_iter()
+        .partition(|b| boneset_io::is_segmentation(b));
     tracing::info!(
         instances = segs.len() + others.len(),
         segmentations = segs.len(),
@@ -402,25 +403,6 @@ async fn from_archive(
         files: BTreeMap::from([(RETRIEVED_SEG.to_string(), seg)]),
     };
     Ok((bytes, labels))
-}
-
-/// Whether a PS3.10 file is a Segmentation (its file meta's Media Storage SOP Class).
-fn is_segmentation(bytes: &[u8]) -> bool {
-    let body = if bytes.get(128..132) == Some(b"DICM") {
-        &bytes[128..]
-    } else {
-        bytes
-    };
-    dicom_object::OpenFileOptions::new()
-        .read_preamble(dicom_object::file::ReadPreamble::Never)
-        .read_until(dicom_dictionary_std::tags::PATIENT_NAME)
-        .from_reader(body)
-        .is_ok_and(|o| {
-            o.meta()
-                .media_storage_sop_class_uid()
-                .trim_end_matches('\0')
-                == boneset_io::SEGMENTATION_STORAGE
-        })
 }
 
 fn archive_problem(e: &crate::jobs::wado::RetrieveError, study: &str, series: &str) -> Problem {

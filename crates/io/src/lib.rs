@@ -53,9 +53,9 @@ pub use mesh::{
 pub use result::{read_result, write_result, ResultError};
 pub use study::{check_uid, StudyContext, STUDY_KEYS};
 pub use volume::{
-    detect_volume_format, is_volume_name, label_mesh, label_meshes, read_volume, LabelFault,
-    LabelStats, LabelVolume, Segment, VolumeError, VolumeErrorKind, VolumeFormat, WorldFrame,
-    MAX_EDGE_SHARE, MAX_LABEL_VALUE, MIN_LABEL_MM3, MIN_LABEL_VOXELS, SEGMENTATION_STORAGE,
-    VOLUME_EXTENSIONS,
+    detect_volume_format, is_segmentation, is_volume_name, label_mesh, label_meshes, read_volume,
+    LabelFault, LabelStats, LabelVolume, Segment, VolumeError, VolumeErrorKind, VolumeFormat,
+    WorldFrame, MAX_EDGE_SHARE, MAX_LABEL_VALUE, MIN_LABEL_MM3, MIN_LABEL_VOXELS,
+    SEGMENTATION_STORAGE, VOLUME_EXTENSIONS,
 };
 pub use write::{encode_mesh, write_mesh};

@@ -28,7 +28,7 @@ pub use mesher::{
     label_mesh, LabelFault, LabelStats, MAX_EDGE_SHARE, MIN_LABEL_MM3, MIN_LABEL_VOXELS,
 };
 
-pub use seg::SEGMENTATION_STORAGE;
+pub use seg::{is_segmentation, SEGMENTATION_STORAGE};
 
 /// Volume file name endings accepted (compared case-insensitively; `.seg.nrrd` is an `.nrrd`;
 /// `.dcm` a DICOM SEG).

@@ -46,6 +46,32 @@ pub(crate) fn looks_like_dicom(bytes: &[u8]) -> bool {
     bytes.get(128..132) == Some(b"DICM") || bytes.starts_with(b"DICM")
 }
 
+/// Whether bytes are a DICOM Segmentation (by the file meta's Media Storage SOP Class UID),
+/// after the same header walk as [`read`]: for picking the SEG out of a retrieved series.
+pub fn is_segmentation(bytes: &[u8]) -> bool {
+    let body = if bytes.get(128..132) == Some(b"DICM") {
+        &bytes[128..]
+    } else {
+        bytes
+    };
+    if super::dicom_scan::check(body).is_err() {
+        return false;
+    }
+    std::panic::catch_unwind(|| {
+        OpenFileOptions::new()
+            .read_preamble(ReadPreamble::Never)
+            .read_until(tags::PATIENT_NAME)
+            .from_reader(body)
+            .is_ok_and(|o| {
+                o.meta()
+                    .media_storage_sop_class_uid()
+                    .trim_end_matches('\0')
+                    == SEGMENTATION_STORAGE
+            })
+    })
+    .unwrap_or(false)
+}
+
 type Obj = InMemDicomObject;
 
 struct Ctx<'a> {
