@@ -246,7 +246,7 @@ pub(crate) fn check(body: &[u8]) -> Result<String, String> {
     }
     let w = Walk { b: body };
     let mut at = 4;
-    let mut ts = None;
+    let mut ts: Option<String> = None;
     // The file meta group: explicit VR little endian, group 0002.
     while u16_at(body, at) == Some(0x0002) {
         let h = w.header(at, true)?;
@@ -257,7 +257,8 @@ pub(crate) fn check(body: &[u8]) -> Result<String, String> {
         let end = w.value_end(h.tag, start, h.len, body.len())?;
         if h.tag == Tag(0x0002, 0x0010) {
             let uid = String::from_utf8_lossy(&body[start..end]);
-            ts = Some(uid.trim_end_matches(['\0', ' ']).to_string());
+            // Bounded: it is repeated in messages.
+            ts = Some(uid.trim_end_matches(['\0', ' ']).chars().take(64).collect());
         }
         at = end;
     }
