@@ -379,6 +379,19 @@ mod tests {
             "{err}"
         );
         assert!(load_endpoints(&f, true).is_ok());
+        // Retrieval: from the STOW-RS studies resource unless wado_url says otherwise, which
+        // follows the same rules.
+        let e = load_endpoints(&f, true).unwrap();
+        assert_eq!(
+            e["r"].retrieve_url,
+            "http://127.0.0.1:8042/dicom-web/studies"
+        );
+        std::fs::write(&f, r#"{"endpoints": [{"tenant": "r", "stow_url": "https://pacs.example.org/stow/studies", "wado_url": "https://pacs.example.org/wado/studies"}]}"#).unwrap();
+        let e = load_endpoints(&f, false).unwrap();
+        assert_eq!(e["r"].retrieve_url, "https://pacs.example.org/wado/studies");
+        std::fs::write(&f, r#"{"endpoints": [{"tenant": "r", "stow_url": "https://pacs.example.org/stow/studies", "wado_url": "http://10.0.0.5/wado/studies"}]}"#).unwrap();
+        let err = load_endpoints(&f, false).unwrap_err();
+        assert!(err.contains("wado_url"), "{err}");
     }
 
     #[test]
