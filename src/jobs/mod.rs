@@ -19,6 +19,7 @@ pub mod doc;
 #[cfg(any(test, feature = "test-support"))]
 pub mod failpoint;
 pub mod hub;
+pub mod wado;
 pub mod webhook;
 
 use crate::metrics::Metrics;
@@ -518,8 +519,11 @@ fn engine_run(
     limits: &boneset_io::Limits,
     sink: &Sink,
 ) -> RunEnd {
-    let mut case = match crate::cases::build(bytes, limits) {
-        Ok(c) => c.case,
+    let (mut case, frame) = match crate::cases::build(bytes, limits) {
+        Ok(c) => {
+            let frame = c.frame();
+            (c.case, frame)
+        }
         Err(p) => return RunEnd::Failed(p),
     };
     case.id = case_id.to_string();
@@ -531,7 +535,11 @@ fn engine_run(
         Err(e) => return RunEnd::Failed(Problem::invalid("parameters", e)),
     };
     match boneset_engine::reconstruct(&case, &params, sink, &sink.channel.cancel) {
-        Ok(r) => RunEnd::Done(serde_json::to_string(&r).expect("the result serialises")),
+        Ok(mut r) => {
+            // The engine knows meshes only; which frame they are in is the case's to say.
+            r.frame = Some(frame);
+            RunEnd::Done(serde_json::to_string(&r).expect("the result serialises"))
+        }
         Err(EngineError::Cancelled) => RunEnd::Cancelled,
         Err(e) => RunEnd::Failed(engine_problem(&e)),
     }

@@ -384,6 +384,7 @@ fn run_once(
                 .collect(),
             bone_loss: loss.reported,
             found_lines: Vec::new(),
+            frame: None,
         },
         best_score,
     ))
