@@ -263,3 +263,131 @@ async fn a_retrieval_cut_off_by_kill_9_leaves_nothing_and_is_repeated() {
     assert_eq!(status, 201, "{doc}");
     assert_eq!(doc["fragments"].as_array().unwrap().len(), 2);
 }
+
+/// The other end of the loop without a job (the engine on this branch still needs fracture
+/// lines, which a SEG does not carry): a solution of the SEG's case, its fragments left where
+/// they were segmented, exported as DICOM goes into the SEG's study, in its Frame of
+/// Reference, with its patient and accession, `dciodvfy`-clean; stored by STOW-RS it is the
+/// third series of that study in the archive, beside the CT and the SEG.
+#[tokio::test]
+async fn the_export_of_a_seg_case_lands_in_the_ct_study_and_frame() {
+    use boneset::export::dicom::{multipart_related, solution_series, DicomFragment, SeriesInfo};
+    use dicom_dictionary_std::tags;
+    let Some(pacs) = Orthanc::start() else {
+        return;
+    };
+    let c = client();
+    let Some((dir, e)) = archive_with_seg(&c, &pacs).await else {
+        return;
+    };
+    let files = std::collections::BTreeMap::from([(
+        "segmentation.dcm".to_string(),
+        std::fs::read(dir.join("binary.dcm")).unwrap(),
+    )]);
+    let loaded = boneset_io::build_case(
+        &boneset_io::volume_manifest("segmentation.dcm"),
+        &files,
+        &boneset_io::Limits::default(),
+    )
+    .unwrap();
+    let identity = [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
+    let transforms: std::collections::BTreeMap<String, [[f64; 4]; 4]> = loaded
+        .case
+        .fragments
+        .iter()
+        .map(|f| (f.id.clone(), identity))
+        .collect();
+    let solution: boneset_engine::Solution = serde_json::from_value(json!({
+        "rank": 1, "frem": 0.5, "transforms": transforms, "merge_tree": "",
+        "warnings": [], "confidence": 1.0, "unmatched_line_mm": {},
+    }))
+    .unwrap();
+    let frags: Vec<DicomFragment> = loaded
+        .case
+        .fragments
+        .iter()
+        .map(|f| DicomFragment {
+            id: &f.id,
+            mesh: &f.mesh,
+            transform: identity,
+        })
+        .collect();
+    let info = SeriesInfo {
+        job_id: "job_seg_export",
+        solution: &solution,
+        result_warnings: &[],
+        study: loaded.manifest.study.as_ref(),
+        finished_at_ms: 1_790_000_000_000,
+    };
+    let series = solution_series(&info, &frags).unwrap();
+    let study_uid = e["study"]["study_instance_uid"].as_str().unwrap();
+    let frame_uid = e["study"]["frame_of_reference_uid"].as_str().unwrap();
+    assert_eq!(series.study_instance_uid, study_uid);
+    assert_eq!(series.instances.len(), 2);
+    let value = |bytes: &[u8], tag| {
+        let obj = dicom_object::from_reader(std::io::Cursor::new(&bytes[128..])).unwrap();
+        obj.element(tag)
+            .unwrap()
+            .to_str()
+            .unwrap()
+            .trim_end_matches('\0')
+            .trim()
+            .to_string()
+    };
+    for inst in &series.instances {
+        assert_eq!(value(&inst.bytes, tags::FRAME_OF_REFERENCE_UID), frame_uid);
+        assert_eq!(
+            value(&inst.bytes, tags::PATIENT_ID),
+            e["study"]["patient_id"].as_str().unwrap()
+        );
+        assert_eq!(
+            value(&inst.bytes, tags::ACCESSION_NUMBER),
+            e["study"]["accession_number"].as_str().unwrap()
+        );
+        let path = pacs.dir().join(format!("{}.dcm", inst.fragment));
+        std::fs::write(&path, &inst.bytes).unwrap();
+        if let Some((errors, _)) = orthanc::dciodvfy(&path) {
+            assert!(errors.is_empty(), "{}: {errors:?}", inst.fragment);
+        }
+    }
+
+    // STOW-RS into the archive: the study now has the CT, the SEG and the model.
+    let (ct, body) = multipart_related(&series);
+    let r = c
+        .post(pacs.stow_url())
+        .basic_auth(USER, Some(PASSWORD))
+        .header("Content-Type", ct)
+        .header("Accept", "application/dicom+json")
+        .body(body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
+    let found = pacs.lookup(&c, study_uid).await;
+    assert_eq!(found.len(), 1, "{found:?}");
+    let study = pacs
+        .json(
+            &c,
+            &format!("/studies/{}", found[0]["ID"].as_str().unwrap()),
+        )
+        .await;
+    let mut modalities = Vec::new();
+    for s in study["Series"].as_array().unwrap() {
+        let se = pacs
+            .json(&c, &format!("/series/{}", s.as_str().unwrap()))
+            .await;
+        modalities.push(
+            se["MainDicomTags"]["Modality"]
+                .as_str()
+                .unwrap()
+                .to_string(),
+        );
+    }
+    modalities.sort();
+    assert_eq!(modalities, ["CT", "M3D", "SEG"]);
+}
