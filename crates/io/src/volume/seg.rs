@@ -47,7 +47,7 @@ pub(crate) fn looks_like_dicom(bytes: &[u8]) -> bool {
 }
 
 /// Whether bytes are a DICOM Segmentation (by the file meta's Media Storage SOP Class UID),
-/// after the same header walk as [`read`]: for picking the SEG out of a retrieved series.
+/// after the same header walk as the reader: for picking the SEG out of a retrieved series.
 pub fn is_segmentation(bytes: &[u8]) -> bool {
     let body = if bytes.get(128..132) == Some(b"DICM") {
         &bytes[128..]
