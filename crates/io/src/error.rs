@@ -4,6 +4,9 @@
 //! layer can build RFC 9457 problem documents without parsing messages; the `Display` text is
 //! the `detail` a person reads and says what to do.
 
+// limit_detail lives with the limits (which depend on nothing), so that the readers can use
+// it without depending on this module; the other modules keep importing it from here.
+pub(crate) use crate::limits::limit_detail;
 use crate::limits::{BadLimits, LimitName};
 use crate::volume::{LabelFault, VolumeError, VolumeErrorKind};
 use std::fmt;
@@ -498,13 +501,28 @@ fn where_limit(fragment: &Option<String>, part: &Option<String>, place: &str) ->
 }
 
 /// The sentence of a limit violation: what was found, the limit, what to do.
-pub(crate) fn limit_detail(
-    found: impl fmt::Display,
-    limit: LimitName,
-    max: u64,
-    advice: &str,
-) -> String {
-    format!("{found} exceed the limit {limit} = {max}; {advice}")
+impl From<crate::study::StudyFault> for CaseError {
+    fn from(f: crate::study::StudyFault) -> Self {
+        use crate::study::StudyFault;
+        match f {
+            StudyFault::UnknownKey { key } => CaseError::UnknownKey {
+                path: "study".into(),
+                fragment: None,
+                key,
+                expected: crate::study::STUDY_KEYS,
+            },
+            StudyFault::BadValue {
+                path,
+                expected,
+                found,
+            } => CaseError::BadValue {
+                path,
+                fragment: None,
+                expected,
+                found,
+            },
+        }
+    }
 }
 
 impl CaseError {

@@ -182,6 +182,16 @@ impl Limits {
     }
 }
 
+/// The detail of a limit error: what was found, the limit and its value, and what to do.
+pub(crate) fn limit_detail(
+    found: impl std::fmt::Display,
+    limit: LimitName,
+    max: u64,
+    advice: &str,
+) -> String {
+    format!("{found} exceed the limit {limit} = {max}; {advice}")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

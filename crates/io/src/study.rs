@@ -6,7 +6,6 @@
 //! These values identify a patient: they are never written to logs, metrics or error
 //! messages (a rejected value is described by its length and fault, not repeated).
 
-use crate::error::CaseError;
 use serde::Serialize;
 use serde_json::Value;
 
@@ -136,11 +135,60 @@ fn check_date(s: &str) -> Result<(), String> {
     Ok(())
 }
 
-/// Validate the `study` value of a manifest.
-pub(crate) fn parse_study(v: Value) -> Result<StudyContext, CaseError> {
-    let bad = |path: String, expected: String, found: String| CaseError::BadValue {
+/// What is wrong with a `study` value: turned into a [`crate::CaseError`] for a manifest
+/// (`unknown_key`, `bad_value`), into a volume error for a DICOM SEG's attributes. Its own
+/// type so that this module depends on nothing else of the crate.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) enum StudyFault {
+    /// A key that is not one of [`STUDY_KEYS`].
+    UnknownKey {
+        /// The key.
+        key: String,
+    },
+    /// A value that is not acceptable (never repeated: it may identify the patient).
+    BadValue {
+        /// JSON path of the value (`study.patient_id`).
+        path: String,
+        /// What is allowed.
+        expected: String,
+        /// What was there, described.
+        found: String,
+    },
+}
+
+impl StudyFault {
+    /// The stable code of the manifest error it becomes.
+    #[cfg(test)]
+    fn kind(&self) -> &'static str {
+        match self {
+            StudyFault::UnknownKey { .. } => "unknown_key",
+            StudyFault::BadValue { .. } => "bad_value",
+        }
+    }
+}
+
+impl std::fmt::Display for StudyFault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            StudyFault::UnknownKey { key } => write!(
+                f,
+                "`study` has the unknown key {key:?}; expected one of {}",
+                STUDY_KEYS.join(", ")
+            ),
+            StudyFault::BadValue {
+                path,
+                expected,
+                found,
+            } => write!(f, "`{path}`: expected {expected}, found {found}"),
+        }
+    }
+}
+
+/// Validate the `study` value of a manifest (or the study attributes of a DICOM SEG, put in
+/// the same shape).
+pub(crate) fn parse_study(v: Value) -> Result<StudyContext, StudyFault> {
+    let bad = |path: String, expected: String, found: String| StudyFault::BadValue {
         path,
-        fragment: None,
         expected,
         found,
     };
@@ -152,12 +200,7 @@ pub(crate) fn parse_study(v: Value) -> Result<StudyContext, CaseError> {
         ));
     };
     if let Some(key) = map.keys().find(|k| !STUDY_KEYS.contains(&k.as_str())) {
-        return Err(CaseError::UnknownKey {
-            path: "study".into(),
-            fragment: None,
-            key: key.clone(),
-            expected: STUDY_KEYS,
-        });
+        return Err(StudyFault::UnknownKey { key: key.clone() });
     }
     let mut out = StudyContext::default();
     for (key, value) in map {

@@ -17,8 +17,7 @@ mod nifti1;
 mod nrrd;
 mod seg;
 
-use crate::error::limit_detail;
-use crate::limits::{LimitName, Limits};
+use crate::limits::{limit_detail, LimitName, Limits};
 use crate::study::StudyContext;
 use boneset_engine::Mesh;
 use nalgebra::{Matrix4, Point3, Vector3};
