@@ -8,7 +8,8 @@ use crate::jobs::hub::StopReason;
 use crate::jobs::webhook::check_url;
 use crate::problem::Problem;
 use crate::store::{
-    CancelOutcome, CreateJob, Deleted, DicomDelivery, JobRecord, NewJob, QueueLimits, WebhookSpec,
+    CancelOutcome, CreateJob, Deleted, DicomDelivery, JobRecord, Labels, NewJob, QueueLimits,
+    WebhookSpec,
 };
 use crate::util::{new_id, sha256_hex};
 use axum::extract::State;
@@ -97,20 +98,18 @@ fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, Problem> {
     Ok(Some(k.to_string()))
 }
 
-/// `POST /v1/jobs`: `202` with `Location`; the same `Idempotency-Key` and body replays it.
-pub async fn create(
-    State(st): State<AppState>,
-    caller: Caller,
-    headers: HeaderMap,
-    ApiJson(body): ApiJson<Value>,
-) -> Result<Response, Problem> {
-    let key = idempotency_key(&headers)?;
-    // Hash of the parsed body: the same JSON with other whitespace or key order is the same
-    // request (serde_json's map is ordered).
-    let request_hash = sha256_hex(body.to_string().as_bytes());
-    let req: CreateJobBody =
-        serde_json::from_value(body).map_err(|e| Problem::invalid("body", e.to_string()))?;
-    let parameters = req.parameters.unwrap_or_else(|| serde_json::json!({}));
+/// The checks of a job request that need no store: the parameters an object, the webhook's
+/// URL and secret, the labels, and whether the result is pushed to the tenant's archive
+/// (`dicom_push` true only where one is configured). Its parameters, labels and that.
+fn checked_body(
+    st: &AppState,
+    caller: &Caller,
+    req: &CreateJobBody,
+) -> Result<(Value, Labels, bool), Problem> {
+    let parameters = req
+        .parameters
+        .clone()
+        .unwrap_or_else(|| serde_json::json!({}));
     if !parameters.is_object() {
         return Err(Problem::invalid(
             "parameters",
@@ -138,6 +137,59 @@ pub async fn create(
             "`dicom_push` is true but no DICOMweb archive is configured for your tenant; ask the operator to add one (BONESET_DICOMWEB_FILE) or leave `dicom_push` out",
         ));
     }
+    Ok((parameters, labels, push))
+}
+
+/// The problem of a job the store did not queue (`create` answers the queued ones itself).
+fn refusal(outcome: CreateJob, st: &AppState, case_id: &str) -> Problem {
+    match outcome {
+        CreateJob::Created(_) | CreateJob::Replayed(_) => {
+            unreachable!("a queued job is answered by `create`, not refused")
+        }
+        CreateJob::KeyReused => Problem::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "idempotency-key-reused",
+            "Idempotency key reused",
+            "this Idempotency-Key was used with a different request body; use a new key for a new request",
+        ),
+        CreateJob::CaseNotFound => {
+            Problem::invalid("case_id", format!("no case with id `{case_id}`"))
+        }
+        CreateJob::QueueFull => Problem::unavailable(
+            "queue-full",
+            format!(
+                "the job queue is full ({} queued jobs); retry later",
+                st.cfg.args.max_queued
+            ),
+            10,
+        ),
+        CreateJob::TenantQueueFull => Problem::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "tenant-queue-full",
+            "Too many queued jobs",
+            format!(
+                "you have {} queued jobs, the most allowed; wait for some to finish",
+                st.cfg.args.max_queued_per_tenant
+            ),
+        )
+        .retry_after(10),
+    }
+}
+
+/// `POST /v1/jobs`: `202` with `Location`; the same `Idempotency-Key` and body replays it.
+pub async fn create(
+    State(st): State<AppState>,
+    caller: Caller,
+    headers: HeaderMap,
+    ApiJson(body): ApiJson<Value>,
+) -> Result<Response, Problem> {
+    let key = idempotency_key(&headers)?;
+    // Hash of the parsed body: the same JSON with other whitespace or key order is the same
+    // request (serde_json's map is ordered).
+    let request_hash = sha256_hex(body.to_string().as_bytes());
+    let req: CreateJobBody =
+        serde_json::from_value(body).map_err(|e| Problem::invalid("body", e.to_string()))?;
+    let (parameters, labels, push) = checked_body(&st, &caller, &req)?;
     let case = st
         .rt
         .store
@@ -193,28 +245,11 @@ pub async fn create(
         CreateJob::Replayed(j) => {
             let (j, d) = dicom(j).await?;
             let mut res = job_response(StatusCode::ACCEPTED, &j, d.as_ref(), true);
-            res.headers_mut().insert("idempotent-replayed", HeaderValue::from_static("true"));
+            res.headers_mut()
+                .insert("idempotent-replayed", HeaderValue::from_static("true"));
             Ok(res)
         }
-        CreateJob::KeyReused => Err(Problem::new(
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "idempotency-key-reused",
-            "Idempotency key reused",
-            "this Idempotency-Key was used with a different request body; use a new key for a new request",
-        )),
-        CreateJob::CaseNotFound => Err(Problem::invalid("case_id", format!("no case with id `{}`", req.case_id))),
-        CreateJob::QueueFull => Err(Problem::unavailable(
-            "queue-full",
-            format!("the job queue is full ({} queued jobs); retry later", st.cfg.args.max_queued),
-            10,
-        )),
-        CreateJob::TenantQueueFull => Err(Problem::new(
-            StatusCode::TOO_MANY_REQUESTS,
-            "tenant-queue-full",
-            "Too many queued jobs",
-            format!("you have {} queued jobs, the most allowed; wait for some to finish", st.cfg.args.max_queued_per_tenant),
-        )
-        .retry_after(10)),
+        refused => Err(refusal(refused, &st, &req.case_id)),
     }
 }
 
