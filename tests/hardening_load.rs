@@ -3,8 +3,8 @@
 //! enough polls answered; the latency of `GET /v1/jobs/{id}` (p50, p99, max) is printed, not
 //! asserted (`-- --nocapture`), as a duration bound fails on a busy machine (the engine runs
 //! on its own lower-priority pool, never on the async runtime). `BONESET_LOAD_SECS` sets the
-//! duration (default 20 s; the figure is 120 s); every loop is bounded by it and the
-//! test stops by itself.
+//! duration (default 20 s; 120 s for latency figures worth printing); every loop is bounded
+//! by it and the test stops by itself.
 
 mod common;
 mod hardening;

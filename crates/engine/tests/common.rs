@@ -22,7 +22,7 @@ pub fn example(name: &str) -> Option<(Case, std::collections::BTreeMap<String, R
 }
 
 /// Per fragment (mean displacement of its mesh vertices in mm, rotation in degrees) of the
-/// best solution relative to the truth, following examples/README.md:
+/// best solution relative to the truth, as the shared example cases define it:
 /// inv(T_s D_s) (T_f D_f) should be the identity.
 pub fn errors(
     case: &Case,

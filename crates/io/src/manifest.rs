@@ -1,4 +1,5 @@
-//! The case manifest `case.json` (`boneset-case/1`, see `shared/design/case-format.md`).
+//! The case manifest `case.json` (`boneset-case/1`; for clients: docs/integrating.md, "The
+//! case format").
 //!
 //! Parsing is a hand-written serde visitor rather than `#[derive(Deserialize)]` with
 //! `deny_unknown_fields`: the same strictness, but every error carries its JSON path
