@@ -128,7 +128,7 @@ fn arc_lengths(points: &[Point3<f64>], closed: bool) -> (Vec<f64>, f64) {
 
 /// Gaussian smoothing along the line's length (sigma in mm), weighted by the length each
 /// point stands for so irregular hand-annotation spacing does not bias it. Beyond the paper:
-/// an interpolating spline through noisy points zigzags (method-notes.md).
+/// an interpolating spline through noisy points zigzags (docs/method.md).
 pub fn smooth(points: &[Point3<f64>], closed: bool, sigma: f64) -> Vec<Point3<f64>> {
     let n = points.len();
     if sigma <= 0.0 || n < 3 {

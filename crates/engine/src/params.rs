@@ -17,7 +17,7 @@ pub enum SearchMode {
     Exhaustive,
 }
 
-/// How fracture line directions are paired (section 2.3 and method-notes step 3).
+/// How fracture line directions are paired (section 2.3; the departure is in docs/method.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Orientation {

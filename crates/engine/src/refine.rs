@@ -1,17 +1,37 @@
 //! Refinement over all contacts (beyond the paper): every fragment's fracture line points
 //! against its neighbours' nearest line points, all poses solved together (linearised
 //! Gauss-Newton, Huber-weighted, trimmed), one fragment held fixed. The matched intervals alone
-//! leave errors several times what the data allow (method-notes.md).
+//! leave errors several times what the data allow (docs/method.md).
 
 use crate::assembly::{members_of, nearest_line_point_index, normals_agree, Members};
 use crate::fragments::PreparedFragment;
 use crate::geometry::Rigid;
 use nalgebra::{DMatrix, DVector, Matrix3, Translation3, UnitQuaternion, Vector3};
 
+/// The trim distance's factor per iteration.
+const TRIM_SHRINK: f64 = 0.8;
+/// The tightest trim distance, mm: about the line points' spacing and the annotation's noise,
+/// below which true contact would be dropped.
+const MIN_TRIM_MM: f64 = 1.5;
+/// Where the Huber weight turns from quadratic to linear, mm: a correspondence closer than
+/// the annotation's noise counts fully, a farther one less and less.
+const HUBER_MM: f64 = 0.5;
+/// Fewer correspondences than this leave the six degrees of freedom of a pose unconstrained:
+/// the refinement stops.
+const MIN_CORRESPONDENCES: usize = 6;
+/// Damping of the normal equations, added to each diagonal entry (and this fraction of it):
+/// directions the contacts do not constrain stay where they are.
+const DAMPING: f64 = 1e-3;
+/// Lever arm that turns a rotation step (radians) into a displacement, mm: about a
+/// fragment's radius, so that rotation and translation steps are compared alike.
+const ROTATION_LEVER_MM: f64 = 50.0;
+/// A step smaller than this (mm, rotations by the lever arm) for every fragment: converged.
+const CONVERGED_MM: f64 = 1e-4;
+
 /// Correspondences farther apart than this (mm) are ignored, by iteration: wide at first to
 /// pull in the whole contact, tight at the end to drop the neighbours that do not touch.
 fn trim_distance(iteration: usize, start: f64) -> f64 {
-    (start * 0.8f64.powi(iteration as i32)).max(1.5)
+    (start * TRIM_SHRINK.powi(iteration as i32)).max(MIN_TRIM_MM)
 }
 
 /// Huber weight: quadratic below `delta` mm, linear above.
@@ -139,7 +159,7 @@ fn normal_equations(
             if d > trim || !normals_agree(frags, poses, f, i, o, k) {
                 continue;
             }
-            let w = huber(d, 0.5);
+            let w = huber(d, HUBER_MM);
             sq += d * d;
             used += 1;
             let r = x - y;
@@ -266,12 +286,11 @@ pub fn refine_locked(
         let Normal { mut h, g, sq, used } =
             normal_equations(frags, poses, members, &slot, dim, &c, trim);
         last = ((sq / used.max(1) as f64).sqrt(), used);
-        if used < 6 {
+        if used < MIN_CORRESPONDENCES {
             break;
         }
-        // Light damping keeps directions the contacts do not constrain where they are.
         for k in 0..dim {
-            h[(k, k)] += 1e-3 * (1.0 + h[(k, k)] * 1e-3);
+            h[(k, k)] += DAMPING * (1.0 + h[(k, k)] * DAMPING);
         }
         let Some(chol) = h.cholesky() else {
             break;
@@ -281,13 +300,13 @@ pub fn refine_locked(
         for (k, &f) in free.iter().enumerate() {
             let w = Vector3::new(delta[6 * k], delta[6 * k + 1], delta[6 * k + 2]);
             let t = Vector3::new(delta[6 * k + 3], delta[6 * k + 4], delta[6 * k + 5]);
-            biggest = biggest.max(w.norm() * 50.0).max(t.norm());
+            biggest = biggest.max(w.norm() * ROTATION_LEVER_MM).max(t.norm());
             let rot = UnitQuaternion::from_scaled_axis(w);
             // x' = c + R (x - c) + t
             let step = Rigid::from_parts(Translation3::from(c + t - rot * c), rot);
             poses[f] = step * poses[f];
         }
-        if biggest < 1e-4 {
+        if biggest < CONVERGED_MM {
             break;
         }
     }

@@ -67,7 +67,7 @@ pub fn curvature_vector(d1: Vector3<f64>, d2: Vector3<f64>) -> Vector3<f64> {
 }
 
 /// Signed curvature from the curvature vector and the sign vector (Eq. 2, or its conormal
-/// projection k·v, which method-notes.md found better).
+/// projection k·v, found better; see docs/method.md).
 #[inline]
 fn signed(k: Vector3<f64>, v: Vector3<f64>, mode: SignVector) -> f64 {
     match mode {

@@ -1,7 +1,7 @@
 //! The reconstruction search (section 2.7): every merge order, pairwise reductions of merged
 //! fragments, and the ranking of complete assemblies.
 //!
-//! Two modes (method-notes.md, "Search"):
+//! Two modes (docs/method.md):
 //! - `subsets` (default): dynamic programming over fragment subsets. A partial assembly depends
 //!   only on which fragments it holds and their poses, so each subset keeps its best
 //!   `subset_beam` assemblies, built from every split into two smaller subsets; every merge

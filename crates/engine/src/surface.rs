@@ -4,7 +4,7 @@
 //!
 //! Works for both mesh kinds of the case format: closed cortical shells (outer and inner cortex
 //! joined by the narrow fracture surface) and open outer-surface patches whose boundary is the
-//! fracture. Following method-notes.md, the outer surface of a shell is the largest piece left
+//! fracture. As docs/method.md explains, the outer surface of a shell is the largest piece left
 //! after dropping faces near the fracture line and cutting at sharp (> 60°) edges.
 
 use crate::geometry::{fit_sphere, triangle_normal, PointIndex};
