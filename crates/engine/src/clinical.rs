@@ -376,5 +376,5 @@ fn retroversion(shaft: &[(Point3<f64>, f64)], a: &Vector3<f64>, h: &Vector3<f64>
     let Some(hp) = hp.try_normalize(1e-6) else {
         return Measure::undefined("the head axis is parallel to the shaft");
     };
-    Measure::of(hp.dot(&e).abs().min(1.0).acos().to_degrees())
+    Measure::of(libm::acos(hp.dot(&e).abs().min(1.0)).to_degrees())
 }

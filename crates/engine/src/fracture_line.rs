@@ -164,7 +164,7 @@ pub fn smooth(points: &[Point3<f64>], closed: bool, sigma: f64) -> Vec<Point3<f6
         let mut acc = Vector3::zeros();
         let mut wsum = 0.0;
         let mut add = |j: usize, ds: f64| {
-            let w = (-(ds * ds) / (2.0 * sigma * sigma)).exp() * dens[j];
+            let w = libm::exp(-(ds * ds) / (2.0 * sigma * sigma)) * dens[j];
             acc += points[j].coords * w;
             wsum += w;
         };

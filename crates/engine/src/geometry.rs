@@ -409,7 +409,7 @@ impl Grid {
         // Start from the cell of a uniformly filled box, grow until the budget holds (flat or
         // thin sets fill far less than their box).
         let vol = ext.iter().map(|e| e.max(1e-3)).product::<f64>();
-        let mut cell = (vol / budget as f64).cbrt().max(1e-6);
+        let mut cell = libm::cbrt(vol / budget as f64).max(1e-6);
         let mut dims = count(cell);
         while dims.iter().product::<usize>() > budget {
             cell *= 1.25;

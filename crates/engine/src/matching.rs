@@ -177,6 +177,7 @@ pub fn pairwise_reduction(
         for (ib, (lb, sb)) in lines_b.iter().enumerate() {
             for (s, bucket) in per_scale.iter_mut().enumerate() {
                 let (ka, kb) = (&sa.k[s], &sb.k[s]);
+                // Membership only, never iterated: its per-process seed cannot reach a result.
                 let mut seen: HashSet<(usize, usize, usize, bool)> = HashSet::new();
                 for &dir in dirs {
                     // Traversing b in the same direction as a flips the conormal sign vector.

@@ -246,6 +246,20 @@ fn run_once(
         found.partial = again.partial;
         next = 0;
     }
+    // Stage 3b' (beyond the paper, issue 28): the other fragments turned together about the
+    // reference's fracture line. A shaft's line is nearly round, and where the lines match on
+    // short stretches only (2-3 open lines per fragment) every solution the search returned
+    // had the proximal group turned 113-173 degrees about it, the right pose not among them,
+    // so no warning could compare the two. The turned poses are refined and ranked with the
+    // others: a better one wins, one within the noise of the best is the ambiguity the
+    // warnings report.
+    if params.refine && !ranked.is_empty() {
+        let turned = turned_about_reference(&frags, &ranked[0], reference);
+        ranked.extend(rank_poses(
+            &frags, turned, full, reference, params, &quiet, cancel,
+        )?);
+        ranked.sort_by(by_rank);
+    }
     // Stage 3c (beyond the paper): the bone lost along the lines, stated or estimated on the
     // best solution; when some is, every solution is refined again with it.
     let loss = match params.bone_loss_mm {
@@ -436,12 +450,62 @@ fn rank_poses(
         return Err(EngineError::Cancelled);
     }
     ranked.retain(|r| r.score.is_finite() && r.frem_all.is_finite());
-    ranked.sort_by(|x, y| {
-        y.score
-            .total_cmp(&x.score)
-            .then_with(|| x.tree.cmp(&y.tree))
-    });
+    ranked.sort_by(by_rank);
     Ok(ranked)
+}
+
+/// Best first: the higher score, then the merge tree (a total order, whatever the input order).
+fn by_rank(x: &Ranked, y: &Ranked) -> std::cmp::Ordering {
+    y.score
+        .total_cmp(&x.score)
+        .then_with(|| x.tree.cmp(&y.tree))
+}
+
+/// Steps of the turns of [`turned_about_reference`], degrees: a refinement from a start
+/// within half a step (10 degrees, about 3 mm at a shaft's radius) settles on the contact.
+const TURN_STEP_DEG: f64 = 20.0;
+
+/// Start poses for stage 3b': every fragment but the reference, as one rigid group, turned about
+/// the axis of the reference's fracture line (the normal of the plane its line points fit
+/// best, through their centroid) by every multiple of [`TURN_STEP_DEG`].
+fn turned_about_reference(
+    frags: &[PreparedFragment],
+    best: &Ranked,
+    reference: usize,
+) -> Vec<(Vec<Rigid>, String)> {
+    let at = best.poses[reference];
+    let points: Vec<_> = frags[reference]
+        .line_points
+        .iter()
+        .map(|p| at * p)
+        .collect();
+    if frags.len() < 2 || points.len() < 3 {
+        return Vec::new();
+    }
+    let (centre, axes) = crate::geometry::principal_axes(&points);
+    let axis = nalgebra::Unit::new_normalize(axes[2]);
+    let steps = (360.0 / TURN_STEP_DEG).round() as usize;
+    (1..steps)
+        .map(|k| {
+            let deg = k as f64 * TURN_STEP_DEG;
+            let rot = nalgebra::UnitQuaternion::from_axis_angle(&axis, deg.to_radians());
+            let turn = Rigid::from_parts(
+                nalgebra::Translation3::from(centre.coords - rot * centre.coords),
+                rot,
+            );
+            let poses = best
+                .poses
+                .iter()
+                .enumerate()
+                .map(|(f, p)| if f == reference { *p } else { turn * p })
+                .collect();
+            let tree = format!(
+                "{} turned {deg:.0} degrees about `{}`",
+                best.tree, frags[reference].id
+            );
+            (poses, tree)
+        })
+        .collect()
 }
 
 /// Ranked solutions with the near-duplicates (every fragment within DISTINCT_MM and
@@ -537,7 +601,7 @@ fn uncertainty(
         // A contact residual above the annotation noise widens the bound like a gap does.
         let slack = gap + (rms - UNCERTAINTY_RMS_NOISE).max(0.0);
         let mut mm = UNCERTAINTY_FLOOR_MM + slack + 3.0 * s_mm;
-        let mut deg = ((UNCERTAINTY_FLOOR_MM + slack) / lever).atan().to_degrees() + 3.0 * s_deg;
+        let mut deg = libm::atan((UNCERTAINTY_FLOOR_MM + slack) / lever).to_degrees() + 3.0 * s_deg;
         let others = distinct
             .iter()
             .filter(|d| within_noise(d, me))

@@ -117,7 +117,8 @@ pub struct SearchOutput {
     /// Merged lines computed.
     pub merges: u64,
     /// The subset search's best partial assemblies by subset (empty for `exhaustive`), for
-    /// [`complete_with`].
+    /// [`complete_with`]. Looked up by subset, never iterated (a hash map's order differs per
+    /// process).
     pub partial: HashMap<Members, Vec<Assembly>>,
 }
 

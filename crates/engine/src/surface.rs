@@ -304,7 +304,7 @@ struct SampleGrid {
     dims: [i64; 3],
     /// First sample of each cell (dense), `u32::MAX` for none.
     heads: Vec<u32>,
-    /// First sample of each cell (sparse fallback).
+    /// First sample of each cell (sparse fallback; looked up only, never iterated).
     sparse: HashMap<(i64, i64, i64), u32>,
     /// The next sample of the same cell, `u32::MAX` at the end.
     next: Vec<u32>,
@@ -414,7 +414,7 @@ fn outer_cortex(
     closed: bool,
 ) -> (Vec<usize>, Option<Vec<usize>>) {
     let nt = centroids.len();
-    let cos_sharp = SHARP_EDGE_DEG.to_radians().cos();
+    let cos_sharp = libm::cos(SHARP_EDGE_DEG.to_radians());
     let radii: &[f64] = if closed {
         &[RIM_RADIUS, SEPARATION_RADIUS]
     } else {

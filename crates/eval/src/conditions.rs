@@ -262,6 +262,11 @@ const CONDITIONS: &[Condition] = &[
     },
 ];
 
+/// Every condition's key, in table order.
+pub fn keys() -> impl Iterator<Item = &'static str> {
+    CONDITIONS.iter().map(|c| c.key)
+}
+
 /// The conditions' keys, names and what each does, for `--list-conditions`.
 pub fn describe() -> String {
     let mut o = String::from("key | condition | what it does\n---|---|---\n");

@@ -12,6 +12,8 @@
 //! The same suite for the same seed, so a run can be repeated and compared.
 
 pub mod conditions;
+pub mod floors;
+pub mod inputs;
 pub mod memory;
 mod report;
 pub mod synth_cmd;
@@ -80,6 +82,11 @@ pub struct EvalArgs {
     /// Break only the given --source meshes, not the phantom too.
     #[arg(long)]
     pub no_phantom: bool,
+    /// With --conditions: compare every row with the floors in this file (e.g.
+    /// crates/eval/floors.json: successes and warning misses, never time) and fail when one
+    /// is below, or when the run's inputs are not the ones the floors were measured on.
+    #[arg(long)]
+    pub floors: Option<PathBuf>,
 }
 
 /// One case to generate and run.
@@ -460,6 +467,12 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         println!("{}", conditions::describe());
         return Ok(());
     }
+    let floors = match &args.floors {
+        Some(_) if !args.conditions => return Err("--floors needs --conditions".into()),
+        Some(p) => Some(floors::Floors::read(p)?),
+        None => None,
+    };
+    let inputs = inputs::Inputs::of(&args.sources, !args.no_phantom || !args.conditions)?;
     let specs = if args.conditions {
         conditions::plan(&args, &names, &base)?
     } else {
@@ -487,12 +500,16 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
     }
     bar.finish_and_clear();
     let total = started.elapsed().as_secs_f64();
+    let mut floor_check = None;
     let (md, summary) = if args.conditions {
         let s = conditions::summarise(&results, total, &machine());
-        (
-            conditions::markdown(&s, &args_line(&args)),
-            serde_json::to_value(&s).map_err(|e| e.to_string())?,
-        )
+        let mut md = conditions::markdown(&s, &args_line(&args));
+        if let Some(f) = &floors {
+            let c = floors::check(f, &args, &inputs, &s);
+            md.push_str(&c.markdown());
+            floor_check = Some(c);
+        }
+        (md, serde_json::to_value(&s).map_err(|e| e.to_string())?)
     } else {
         let s = report::summarise(&results, total, &machine());
         (
@@ -500,19 +517,48 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
             serde_json::to_value(&s).map_err(|e| e.to_string())?,
         )
     };
+    let md = with_inputs(&md, &inputs);
     println!("{md}");
     if let Some(p) = &args.markdown {
         std::fs::write(p, &md).map_err(|e| format!("{}: {e}", p.display()))?;
     }
     if let Some(p) = &args.json {
-        let doc = serde_json::json!({ "summary": summary, "cases": results });
+        let doc = serde_json::json!({
+            "inputs": inputs,
+            "summary": summary,
+            "floors": floor_check,
+            "cases": results,
+        });
         std::fs::write(
             p,
             serde_json::to_vec_pretty(&doc).map_err(|e| e.to_string())?,
         )
         .map_err(|e| format!("{}: {e}", p.display()))?;
     }
-    Ok(())
+    match floor_check {
+        Some(c) if !c.passed() => Err(format!(
+            "the conditions table fails its floors ({}): {}",
+            args.floors
+                .as_ref()
+                .map_or(String::new(), |p| p.display().to_string()),
+            c.refused
+                .iter()
+                .map(|r| format!("not comparable: {r}"))
+                .chain(c.violations.iter().cloned())
+                .collect::<Vec<_>>()
+                .join("; ")
+        )),
+        _ => Ok(()),
+    }
+}
+
+/// The report with the run's inputs (commit, meshes and their checksums) under its first
+/// line, the command.
+fn with_inputs(md: &str, inputs: &inputs::Inputs) -> String {
+    match md.split_once('\n') {
+        Some((first, rest)) => format!("{first}\n{}  \n{rest}", inputs.markdown_line()),
+        None => format!("{md}\n{}\n", inputs.markdown_line()),
+    }
 }
 
 fn args_line(a: &EvalArgs) -> String {
@@ -540,6 +586,9 @@ fn args_line(a: &EvalArgs) -> String {
     }
     if a.ablation {
         s.push_str(" --ablation");
+    }
+    if let Some(p) = &a.floors {
+        s.push_str(&format!(" --floors {}", p.display()));
     }
     if let Some(p) = &a.params {
         s.push_str(&format!(" --params '{p}'"));

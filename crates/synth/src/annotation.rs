@@ -171,7 +171,7 @@ pub(crate) fn annotate_closed<R: Rng>(
     let mut out = Vec::new();
     while s < s0 + total - 0.6 {
         out.push(jitter(lp.at(s), &normal, noise, rng));
-        s += (rng.random_range(0.6f64.ln()..3.0f64.ln())).exp();
+        s += libm::exp(rng.random_range(libm::log(0.6)..libm::log(3.0)));
     }
     out
 }
@@ -190,7 +190,7 @@ fn click_interval<R: Rng>(
     let [lo, hi] = spec.click_spacing_mm;
     let step = |rng: &mut R| {
         if hi > lo {
-            rng.random_range(lo.ln()..hi.ln()).exp()
+            libm::exp(rng.random_range(libm::log(lo)..libm::log(hi)))
         } else {
             lo
         }
@@ -240,7 +240,7 @@ pub(crate) fn annotate<R: Rng>(
         while s < start + total - 0.5 * lo {
             pts.push(jitter(lp.at(s), &normal, noise, rng));
             s += if hi > lo {
-                rng.random_range(lo.ln()..hi.ln()).exp()
+                libm::exp(rng.random_range(libm::log(lo)..libm::log(hi)))
             } else {
                 lo
             };

@@ -254,7 +254,7 @@ fn remove_bone(g: &mut Grid, r: f64) {
 fn blur(field: &mut [f64], n: [usize; 3], sigma: f64) {
     let r = (3.0 * sigma).ceil() as isize;
     let kernel: Vec<f64> = (-r..=r)
-        .map(|x| (-0.5 * (x as f64 / sigma).powi(2)).exp())
+        .map(|x| libm::exp(-0.5 * (x as f64 / sigma).powi(2)))
         .collect();
     let sum: f64 = kernel.iter().sum();
     let kernel: Vec<f64> = kernel.iter().map(|k| k / sum).collect();

@@ -86,7 +86,7 @@ impl CutSurface {
         b + self
             .waves
             .iter()
-            .map(|w| w.amp * (w.k.dot(&x.coords) + w.phase).sin())
+            .map(|w| w.amp * libm::sin(w.k.dot(&x.coords) + w.phase))
             .sum::<f64>()
     }
 }
@@ -161,9 +161,9 @@ fn wedge(from: f64, to: f64, waves: Vec<Wave>) -> CutSurface {
     let half = (0.5 * (to - from)).abs();
     CutSurface {
         base: Base::Wedge {
-            u: Vector3::new(c.cos(), c.sin(), 0.0),
-            cos_a: half.cos(),
-            sin_a: half.sin().max(0.2),
+            u: Vector3::new(libm::cos(c), libm::sin(c), 0.0),
+            cos_a: libm::cos(half),
+            sin_a: libm::sin(half).max(0.2),
         },
         waves,
     }

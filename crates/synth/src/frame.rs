@@ -576,7 +576,7 @@ pub(crate) fn find_groove(mesh: &Mesh, a: &Anatomy) -> Option<f64> {
         if ((p - a.head_centre).norm() - a.head_radius).abs() < 2.0 {
             continue;
         }
-        let th = p.y.atan2(p.x);
+        let th = libm::atan2(p.y, p.x);
         let b = (((th + std::f64::consts::PI) / (2.0 * std::f64::consts::PI) * BINS as f64)
             as usize)
             .min(BINS - 1);

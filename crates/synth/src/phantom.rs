@@ -158,7 +158,8 @@ impl Sdf {
         let beta = (180.0 - p.neck_shaft_angle_deg).to_radians();
         let ret = p.retroversion_deg.to_radians();
         // Medial is -x, posterior is -y for a right humerus in this frame.
-        let head_axis = Vector3::new(-beta.sin() * ret.cos(), -beta.sin() * ret.sin(), beta.cos());
+        let (sb, cb) = (libm::sin(beta), libm::cos(beta));
+        let head_axis = Vector3::new(-sb * libm::cos(ret), -sb * libm::sin(ret), cb);
         let head_c = Point3::new(-p.head_offset, -0.3 * p.head_offset, 0.0);
         let r = p.head_radius;
         let rim = 0.2 * r;
@@ -181,8 +182,8 @@ impl Sdf {
             gt_r: Vector3::new(8.0, 12.0, 15.0) * s,
             lt_c: Point3::new(2.0 * s, 14.0 * s, -9.0 * s),
             lt_r: Vector3::new(6.0, 6.0, 10.0) * s,
-            groove_a: Point3::new(rho * g.cos(), rho * g.sin(), -45.0 * s),
-            groove_b: Point3::new(rho * g.cos(), rho * g.sin(), 30.0 * s),
+            groove_a: Point3::new(rho * libm::cos(g), rho * libm::sin(g), -45.0 * s),
+            groove_b: Point3::new(rho * libm::cos(g), rho * libm::sin(g), 30.0 * s),
             groove_r: 3.0 * s,
             s,
         }

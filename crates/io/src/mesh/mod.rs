@@ -307,7 +307,8 @@ pub fn weld_exact(mesh: &Mesh) -> Mesh {
     }
 }
 
-/// Merges vertices of a triangle soup by exact position (+0 and -0 are one position).
+/// Merges vertices of a triangle soup by exact position (+0 and -0 are one position). The map
+/// is only looked up: vertices are numbered in input order, whatever its per-process seed.
 struct Welder {
     map: HashMap<[u64; 3], u32>,
     vertices: Vec<Point3<f64>>,
