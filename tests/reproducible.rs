@@ -78,13 +78,19 @@ fn tunable_masks_fma() -> Option<bool> {
     Some(fma(None)? && !fma(Some(NO_FMA))?)
 }
 
+/// `v` without the fields `drop`: what measures the run (time, memory) rather than the result.
+fn without(v: &Value, drop: &[&str]) -> Value {
+    let mut c = v.clone();
+    let o = c.as_object_mut().unwrap();
+    for k in drop {
+        assert!(o.remove(*k).is_some(), "no field `{k}` to leave out");
+    }
+    c
+}
+
 /// A case's JSON without what measures the run rather than the result.
 fn result_part(case: &Value) -> Value {
-    let mut c = case.clone();
-    let o = c.as_object_mut().unwrap();
-    o.remove("elapsed_ms");
-    o.remove("peak_rss_mib");
-    c
+    without(case, &["elapsed_ms", "peak_rss_mib"])
 }
 
 #[test]
@@ -121,7 +127,15 @@ fn eval_gives_the_same_cases_in_another_process_and_without_fma_and_names_its_in
             x["spec"]["source"]
         );
     }
-    assert_eq!(a["summary"]["imperfections"], b["summary"]["imperfections"]);
+    let rows = |v: &Value| -> Vec<Value> {
+        v["summary"]["imperfections"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| without(r, &["time_median_s"]))
+            .collect()
+    };
+    assert_eq!(rows(&a), rows(&b));
 
     // What the table was made of: the meshes by their checksums, the phantom, the commit.
     let inputs = &a["inputs"];

@@ -467,7 +467,7 @@ const TURN_STEP_DEG: f64 = 20.0;
 
 /// Start poses for stage 3b': every fragment but the reference, as one rigid group, turned about
 /// the axis of the reference's fracture line (the normal of the plane its line points fit
-/// best, through their centroid) by every multiple of [`TURN_STEP_DEG`].
+/// best, through the centre of [`turn_centre`]) by every multiple of [`TURN_STEP_DEG`].
 fn turned_about_reference(
     frags: &[PreparedFragment],
     best: &Ranked,
@@ -482,7 +482,8 @@ fn turned_about_reference(
     if frags.len() < 2 || points.len() < 3 {
         return Vec::new();
     }
-    let (centre, axes) = crate::geometry::principal_axes(&points);
+    let (centroid, axes) = crate::geometry::principal_axes(&points);
+    let centre = turn_centre(&points, centroid, &axes);
     let axis = nalgebra::Unit::new_normalize(axes[2]);
     let steps = (360.0 / TURN_STEP_DEG).round() as usize;
     (1..steps)
@@ -506,6 +507,64 @@ fn turned_about_reference(
             (poses, tree)
         })
         .collect()
+}
+
+/// The point the turns of [`turned_about_reference`] go about: the centre of the circle that
+/// fits the line points best in their plane (an algebraic least-squares fit), not their
+/// centroid. A shaft's line is nearly round and the group turns about its middle; where a
+/// stretch of the line is not clicked (a quarter of the loop, or an open line), the centroid
+/// of the clicked part lies off that middle by up to a third of the radius, and a half turn
+/// about it would start the group twice that far from its contact. The centroid is kept when
+/// the points fit no circle (a straight or degenerate line, points a quarter of the radius
+/// off it) or fit one much larger than they are: arcs shorter than about 70 degrees, where a
+/// circle says little.
+fn turn_centre(
+    points: &[nalgebra::Point3<f64>],
+    centroid: nalgebra::Point3<f64>,
+    axes: &[nalgebra::Vector3<f64>; 3],
+) -> nalgebra::Point3<f64> {
+    // In-plane coordinates about the centroid: x^2 + y^2 + d x + e y + f = 0, least squares.
+    let uv: Vec<(f64, f64)> = points
+        .iter()
+        .map(|p| {
+            let d = p - centroid;
+            (d.dot(&axes[0]), d.dot(&axes[1]))
+        })
+        .collect();
+    let mut m = nalgebra::Matrix3::<f64>::zeros();
+    let mut b = nalgebra::Vector3::<f64>::zeros();
+    for &(x, y) in &uv {
+        let row = nalgebra::Vector3::new(x, y, 1.0);
+        m += row * row.transpose();
+        b -= row * (x * x + y * y);
+    }
+    let Some(sol) = m.lu().solve(&b) else {
+        return centroid;
+    };
+    let (cx, cy) = (-0.5 * sol[0], -0.5 * sol[1]);
+    let r2 = cx * cx + cy * cy - sol[2];
+    let spread = (uv.iter().map(|(x, y)| x * x + y * y).sum::<f64>() / uv.len() as f64).sqrt();
+    // The points of an arc of the circle, and so their centroid, lie within its radius of the
+    // centre; an arc of 70 degrees spreads a third of the radius about its centroid (a quarter
+    // turn 0.44, a whole loop all of it).
+    let offset = (cx * cx + cy * cy).sqrt();
+    if !(r2.is_finite() && r2 > 0.0) || offset > r2.sqrt() || r2.sqrt() > 3.0 * spread {
+        return centroid;
+    }
+    // And they must lie near the circle: the algebraic fit also puts a "circle" about the
+    // centroid of a straight line (radius its spread). An elliptic shaft section of axes 4:5
+    // stays within a tenth of the radius of its circle.
+    let r = r2.sqrt();
+    let misfit = (uv
+        .iter()
+        .map(|(x, y)| ((x - cx).hypot(y - cy) - r).powi(2))
+        .sum::<f64>()
+        / uv.len() as f64)
+        .sqrt();
+    if misfit > 0.25 * r {
+        return centroid;
+    }
+    centroid + axes[0] * cx + axes[1] * cy
 }
 
 /// Ranked solutions with the near-duplicates (every fragment within DISTINCT_MM and
@@ -860,4 +919,73 @@ fn sphere_warning(frags: &[PreparedFragment]) -> Option<Warning> {
             ),
         )
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Point3, UnitQuaternion, Vector3};
+
+    /// Points every `step_deg` on an arc of `arc_deg` of a circle of radius `r` about `c`, in
+    /// the plane `tilt` turns the xy plane to.
+    fn arc(c: Point3<f64>, r: f64, arc_deg: f64, tilt: &UnitQuaternion<f64>) -> Vec<Point3<f64>> {
+        let n = (arc_deg / 2.0).round() as usize;
+        (0..=n)
+            .map(|k| {
+                let t = (k as f64 * 2.0).to_radians();
+                c + tilt * Vector3::new(r * t.cos(), r * t.sin(), 0.0)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_turns_go_about_the_middle_of_an_arc_not_about_its_centroid() {
+        let tilt = UnitQuaternion::from_euler_angles(0.4, -0.3, 1.1);
+        let c = Point3::new(3.0, -7.0, 40.0);
+        // Three quarters of a shaft's loop, 12 mm radius: the centroid is 3.6 mm off.
+        let pts = arc(c, 12.0, 270.0, &tilt);
+        let (centroid, axes) = crate::geometry::principal_axes(&pts);
+        assert!((centroid - c).norm() > 3.0, "{}", (centroid - c).norm());
+        let got = turn_centre(&pts, centroid, &axes);
+        assert!((got - c).norm() < 1e-6, "{}", (got - c).norm());
+        // Three quarters of an elliptic section (axes 10 and 12.5 mm): near the middle, far
+        // nearer than the centroid.
+        let pts: Vec<Point3<f64>> = (0..=135)
+            .map(|k| {
+                let t = (k as f64 * 2.0).to_radians();
+                c + tilt * Vector3::new(12.5 * t.cos(), 10.0 * t.sin(), 0.0)
+            })
+            .collect();
+        let (centroid, axes) = crate::geometry::principal_axes(&pts);
+        let got = turn_centre(&pts, centroid, &axes);
+        assert!(
+            (got - c).norm() < 0.5 * (centroid - c).norm(),
+            "{} against {}",
+            (got - c).norm(),
+            (centroid - c).norm()
+        );
+        // A whole loop: the centre, where the centroid also is.
+        let pts = arc(c, 12.0, 358.0, &tilt);
+        let (centroid, axes) = crate::geometry::principal_axes(&pts);
+        assert!((turn_centre(&pts, centroid, &axes) - c).norm() < 1e-6);
+    }
+
+    #[test]
+    fn a_short_arc_or_a_straight_line_keeps_the_centroid() {
+        let tilt = UnitQuaternion::from_euler_angles(0.2, 0.5, -0.7);
+        let c = Point3::new(-4.0, 2.0, 10.0);
+        for pts in [
+            arc(c, 12.0, 40.0, &tilt),
+            (0..30)
+                .map(|k| c + tilt * Vector3::new(k as f64, 0.01 * (k % 2) as f64, 0.0))
+                .collect(),
+        ] {
+            let (centroid, axes) = crate::geometry::principal_axes(&pts);
+            assert_eq!(turn_centre(&pts, centroid, &axes), centroid);
+        }
+        // An arc of 120 degrees is long enough to say where its middle is.
+        let pts = arc(c, 12.0, 120.0, &tilt);
+        let (centroid, axes) = crate::geometry::principal_axes(&pts);
+        assert!((turn_centre(&pts, centroid, &axes) - c).norm() < 1e-6);
+    }
 }

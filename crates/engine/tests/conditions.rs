@@ -430,3 +430,37 @@ fn a_match_missed_on_lines_with_gaps_is_found_by_the_second_search() {
     );
     assert_eq!(res.bone_loss.mm_per_side, 0.0);
 }
+
+/// The three silent wrong results of issue 28 (`eval --conditions` row "2-3 open lines per
+/// fragment", the phantom, seeds 2, 5 and 9): the proximal group turned 153, 113 and 173
+/// degrees on the shaft with no warning, because no solution the search returned had it the
+/// right way round. The turns about the shaft's line (stage 3b') find it.
+#[test]
+fn open_lines_on_the_phantom_are_not_turned_on_the_shaft() {
+    for (seed, fragments) in [(2, 4), (5, 4), (9, 5)] {
+        let spec = SynthSpec {
+            source: Source::Phantom,
+            fragments,
+            line_noise: 0.3,
+            mesh_noise: 0.1,
+            annotation: boneset_synth::AnnotationSpec {
+                max_lines_per_fragment: 3,
+                ..Default::default()
+            },
+            seed,
+            ..Default::default()
+        };
+        let c = generate(&spec).expect("generates");
+        let label = format!("multi phantom seed {seed}");
+        let (_, score, codes) = common::reconstruct_scored(&c, &label);
+        let worst = score
+            .fragments
+            .iter()
+            .map(|f| f.rotation_deg)
+            .fold(0.0, f64::max);
+        assert!(
+            score.clinically_acceptable,
+            "{label}: worst rotation {worst:.1} degrees, warnings {codes:?}"
+        );
+    }
+}
