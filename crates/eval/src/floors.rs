@@ -205,8 +205,12 @@ mod tests {
         eval: EvalArgs,
     }
 
+    /// The run of the floors (10 per condition) with `extra`, which may set another count.
     fn args(extra: &[&str]) -> EvalArgs {
-        let mut v = vec!["x", "--conditions", "--per-condition", "10"];
+        let mut v = vec!["x", "--conditions"];
+        if !extra.contains(&"--per-condition") {
+            v.extend_from_slice(&["--per-condition", "10"]);
+        }
         v.extend_from_slice(extra);
         Cli::parse_from(v).eval
     }
