@@ -557,7 +557,8 @@ fn turn_centre(
     let r = r2.sqrt();
     let misfit = (uv
         .iter()
-        .map(|(x, y)| ((x - cx).hypot(y - cy) - r).powi(2))
+        // sqrt, not hypot: IEEE rounds it the same everywhere, the system's hypot need not.
+        .map(|(x, y)| (((x - cx).powi(2) + (y - cy).powi(2)).sqrt() - r).powi(2))
         .sum::<f64>()
         / uv.len() as f64)
         .sqrt();
