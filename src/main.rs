@@ -128,7 +128,9 @@ fn lines(a: LinesArgs) -> Result<(), String> {
 fn write_out(out: Option<&std::path::Path>, bytes: &[u8]) -> Result<(), String> {
     match out {
         Some(path) => std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display())),
-        None => std::io::stdout().write_all(bytes).map_err(|e| e.to_string()),
+        None => std::io::stdout()
+            .write_all(bytes)
+            .map_err(|e| e.to_string()),
     }
 }
 

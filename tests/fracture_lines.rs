@@ -61,7 +61,11 @@ fn cli_lines_then_reconstruct_without_lines() {
         .arg(&dir)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let doc: Value = serde_json::from_slice(&out.stdout).unwrap();
     check_found(&doc, 3);
 
@@ -70,10 +74,16 @@ fn cli_lines_then_reconstruct_without_lines() {
         .arg(&dir)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let r: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(r["format"], "boneset-result/1");
-    let found = r["found_lines"].as_array().expect("the result lists the found lines");
+    let found = r["found_lines"]
+        .as_array()
+        .expect("the result lists the found lines");
     assert_eq!(found.len(), 3, "{r}");
     // The result's lines are the ones `boneset lines` printed.
     assert_eq!(found[0]["lines"], doc["fragments"][0]["lines"]);
@@ -111,7 +121,10 @@ async fn api_proposes_lines_and_runs_a_case_without_them() {
     for f in frags {
         if f["id"] == given[0]["id"] {
             assert_eq!(f["source"], "given", "{f}");
-            assert_eq!(f["lines"][0]["points"], given[0]["fracture_lines"][0]["points"]);
+            assert_eq!(
+                f["lines"][0]["points"],
+                given[0]["fracture_lines"][0]["points"]
+            );
             assert!(f["lines"][0].get("confidence").is_none(), "{f}");
         } else {
             assert_eq!(f["source"], "extracted", "{f}");
@@ -148,7 +161,8 @@ async fn api_proposes_lines_and_runs_a_case_without_them() {
 fn sphere(r: f64, centre: [f64; 3]) -> boneset_engine::Mesh {
     let mut mesh = boneset_engine::Mesh::default();
     let (nu, nv) = (48u32, 24u32);
-    mesh.vertices.push(nalgebra::Point3::new(centre[0], centre[1], centre[2] + r));
+    mesh.vertices
+        .push(nalgebra::Point3::new(centre[0], centre[1], centre[2] + r));
     for j in 1..nv {
         let theta = std::f64::consts::PI * j as f64 / nv as f64;
         for i in 0..nu {
@@ -160,16 +174,23 @@ fn sphere(r: f64, centre: [f64; 3]) -> boneset_engine::Mesh {
             ));
         }
     }
-    mesh.vertices.push(nalgebra::Point3::new(centre[0], centre[1], centre[2] - r));
+    mesh.vertices
+        .push(nalgebra::Point3::new(centre[0], centre[1], centre[2] - r));
     let ring = |j: u32, i: u32| 1 + (j - 1) * nu + i % nu;
     let south = 1 + (nv - 1) * nu;
     for i in 0..nu {
         mesh.triangles.push([0, ring(1, i), ring(1, i + 1)]);
-        mesh.triangles.push([south, ring(nv - 1, i + 1), ring(nv - 1, i)]);
+        mesh.triangles
+            .push([south, ring(nv - 1, i + 1), ring(nv - 1, i)]);
     }
     for j in 1..nv - 1 {
         for i in 0..nu {
-            let (a, b, c, d) = (ring(j, i), ring(j, i + 1), ring(j + 1, i), ring(j + 1, i + 1));
+            let (a, b, c, d) = (
+                ring(j, i),
+                ring(j, i + 1),
+                ring(j + 1, i),
+                ring(j + 1, i + 1),
+            );
             mesh.triangles.push([a, c, b]);
             mesh.triangles.push([b, c, d]);
         }
@@ -182,8 +203,8 @@ async fn a_fragment_without_a_fracture_surface_is_named() {
     let s = Server::start(&[], &[]);
     let c = client();
     let a = boneset_io::encode_mesh(&box_mesh([0.0; 3], 20.0), MeshFormat::StlBinary).unwrap();
-    let ball = boneset_io::encode_mesh(&sphere(20.0, [60.0, 0.0, 0.0]), MeshFormat::StlBinary)
-        .unwrap();
+    let ball =
+        boneset_io::encode_mesh(&sphere(20.0, [60.0, 0.0, 0.0]), MeshFormat::StlBinary).unwrap();
     let m = manifest(vec![
         fragment("a", "a.stl", [0.0; 3]),
         json!({"id": "ball", "mesh": "ball.stl"}),
@@ -200,7 +221,10 @@ async fn a_fragment_without_a_fracture_surface_is_named() {
     assert_eq!(ball["id"], "ball");
     assert!(ball["lines"].as_array().unwrap().is_empty(), "{ball}");
     assert!(
-        ball["error"].as_str().unwrap().contains("no fracture surface"),
+        ball["error"]
+            .as_str()
+            .unwrap()
+            .contains("no fracture surface"),
         "{ball}"
     );
     let job = job_ok(&c, &s, None, &id).await;
@@ -208,5 +232,8 @@ async fn a_fragment_without_a_fracture_surface_is_named() {
     let j = wait_job(&c, &s, None, jid, Duration::from_secs(60), terminal).await;
     assert_eq!(j["status"], "failed", "{j}");
     let detail = j["error"]["detail"].as_str().unwrap();
-    assert!(detail.contains("ball") && detail.contains("no fracture surface"), "{j}");
+    assert!(
+        detail.contains("ball") && detail.contains("no fracture surface"),
+        "{j}"
+    );
 }

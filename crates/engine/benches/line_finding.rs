@@ -19,7 +19,10 @@ fn source() -> (String, Source) {
     match boneset_io::read_mesh_file(&path, &Default::default()) {
         Ok(m) => ("U35_F".into(), Source::Mesh(m)),
         Err(e) => {
-            eprintln!("SKIPPED: the real humerus ({}: {e}); the phantom instead", path.display());
+            eprintln!(
+                "SKIPPED: the real humerus ({}: {e}); the phantom instead",
+                path.display()
+            );
             ("phantom".into(), Source::Phantom)
         }
     }

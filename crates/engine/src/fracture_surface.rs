@@ -13,19 +13,19 @@
 //! shaft, not a break: it never becomes a line.
 
 use crate::case::Mesh;
-use crate::fragments::select;
-use crate::result::{FragmentLines, LineDoc, LineSource, LinesDocument};
-use crate::{Case, EngineError, FractureLineInput, Params};
-use std::borrow::Cow;
-use std::collections::BTreeMap;
 use crate::fracture_line::{dedup, smooth};
+use crate::fragments::select;
 use crate::geometry::{fit_sphere, principal_axes, Obb, PointIndex};
+use crate::result::{FragmentLines, LineDoc, LineSource, LinesDocument};
 use crate::surface::{
     bulge, components, face_geometry, has_wall_behind, paired_fraction, FaceGeometry, MeshKind,
     SHELL_PAIRED_FRACTION,
 };
+use crate::{Case, EngineError, FractureLineInput, Params};
 use nalgebra::{Point3, Vector3};
 use rayon::prelude::*;
+use std::borrow::Cow;
+use std::collections::BTreeMap;
 
 /// Lines shorter than this are rim noise (a hole in the mesh, a speck of band), mm.
 const MIN_LINE_MM: f64 = 15.0;
@@ -368,10 +368,7 @@ fn join_open_chains(chains: Vec<(Vec<RimEdge>, bool)>) -> Vec<(Vec<RimEdge>, boo
 }
 
 fn chain_points(mesh: &Mesh, chain: &[RimEdge], closed: bool) -> Vec<Point3<f64>> {
-    let mut pts: Vec<Point3<f64>> = chain
-        .iter()
-        .map(|e| mesh.vertices[e.a as usize])
-        .collect();
+    let mut pts: Vec<Point3<f64>> = chain.iter().map(|e| mesh.vertices[e.a as usize]).collect();
     if !closed {
         if let Some(e) = chain.last() {
             pts.push(mesh.vertices[e.b as usize]);
@@ -430,7 +427,10 @@ fn open_patch(
 }
 
 /// Of the candidate point sets that are crop ends, the flattest (its index).
-fn flattest_crop<'a>(candidates: impl Iterator<Item = &'a [Point3<f64>]>, obb: &Obb) -> Option<usize> {
+fn flattest_crop<'a>(
+    candidates: impl Iterator<Item = &'a [Point3<f64>]>,
+    obb: &Obb,
+) -> Option<usize> {
     candidates
         .enumerate()
         .filter(|(_, pts)| is_crop_end(pts, obb))
@@ -533,7 +533,11 @@ fn shell(
             midline_runs(&guide, closed, &opposite, MAX_BAND_WIDTH_MM, &on_band)
         {
             lines.push(FoundLine {
-                points: smooth(&dedup(&points, run_closed), run_closed, CLOSED_LINE_SMOOTHING_MM),
+                points: smooth(
+                    &dedup(&points, run_closed),
+                    run_closed,
+                    CLOSED_LINE_SMOOTHING_MM,
+                ),
                 closed: run_closed,
                 confidence: 1.0,
             });
@@ -701,10 +705,17 @@ fn solid(
         .collect();
     let crop = flattest_crop(pieces.iter().map(|p| p.as_slice()), obb).map(|k| others[k]);
     let mut inside: Vec<bool> = (0..nt).map(|t| is_smooth[t] && comp[t] == outer).collect();
-    let piece_bulge: BTreeMap<usize, f64> = ids.iter().copied().zip(bulges.iter().copied()).collect();
+    let piece_bulge: BTreeMap<usize, f64> =
+        ids.iter().copied().zip(bulges.iter().copied()).collect();
     // Grow across the gaps between pieces of the cortex: a piece the growth reaches is cortex
     // too, unless it is the crop end.
-    let mut sharp = grow_cortex(faces, edges, &smoothed, &mut inside, GROW_REACH * (window + radius));
+    let mut sharp = grow_cortex(
+        faces,
+        edges,
+        &smoothed,
+        &mut inside,
+        GROW_REACH * (window + radius),
+    );
     for _ in 0..MAX_CORTEX_PIECES {
         let reached: std::collections::BTreeSet<usize> = (0..nt)
             .filter(|&t| inside[t])
@@ -723,7 +734,13 @@ fn solid(
                 inside[t] = true;
             }
         }
-        sharp = grow_cortex(faces, edges, &smoothed, &mut inside, GROW_REACH * (window + radius));
+        sharp = grow_cortex(
+            faces,
+            edges,
+            &smoothed,
+            &mut inside,
+            GROW_REACH * (window + radius),
+        );
     }
     let crop_faces: Vec<Point3<f64>> = crop
         .map(|c| members(c).map(|t| faces.centroids[t]).collect())
@@ -744,7 +761,11 @@ fn solid(
                 .count();
             let points: Vec<Point3<f64>> = run.iter().map(|&i| pts[i]).collect();
             lines.push(FoundLine {
-                points: smooth(&dedup(&points, run_closed), run_closed, CLOSED_LINE_SMOOTHING_MM),
+                points: smooth(
+                    &dedup(&points, run_closed),
+                    run_closed,
+                    CLOSED_LINE_SMOOTHING_MM,
+                ),
                 closed: run_closed,
                 confidence: edge as f64 / run.len().max(1) as f64,
             });

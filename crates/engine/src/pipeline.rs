@@ -93,7 +93,11 @@ pub(crate) fn run(
     best.found_lines = case
         .fragments
         .iter()
-        .filter_map(|f| findings.get(&f.id).map(|x| crate::result::FragmentLines::found(&f.id, x)))
+        .filter_map(|f| {
+            findings
+                .get(&f.id)
+                .map(|x| crate::result::FragmentLines::found(&f.id, x))
+        })
         .collect();
     let unsure: Vec<&str> = best
         .found_lines

@@ -47,7 +47,6 @@ pub struct Reconstruction {
     pub frame: Option<CoordinateFrame>,
 }
 
-
 /// What the fragments' input coordinates are: the frame the transforms map from.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct CoordinateFrame {
@@ -78,7 +77,6 @@ pub enum FrameSource {
     /// Surfaces extracted from a labelled volume.
     Volume,
 }
-
 
 /// Where a fragment's fracture lines come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

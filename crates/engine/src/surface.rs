@@ -772,7 +772,11 @@ fn consistent_orientation(adj: &[Neighbours]) -> Vec<bool> {
 }
 
 /// Connected components of triangles over adjacency edges accepted by `joins`.
-pub(crate) fn components(n: usize, adj: &[Neighbours], joins: impl Fn(usize, usize) -> bool) -> Vec<usize> {
+pub(crate) fn components(
+    n: usize,
+    adj: &[Neighbours],
+    joins: impl Fn(usize, usize) -> bool,
+) -> Vec<usize> {
     let mut comp = vec![usize::MAX; n];
     let mut stack = Vec::new();
     for s in 0..n {

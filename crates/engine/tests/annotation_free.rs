@@ -177,7 +177,10 @@ fn mixed_cases_keep_the_given_lines() {
     let (res, score, codes) = common::reconstruct_scored(&c, "mixed");
     let found: Vec<&str> = res.found_lines.iter().map(|f| f.id.as_str()).collect();
     assert_eq!(found.len(), 2, "{found:?}");
-    assert!(given.iter().all(|g| !found.contains(&g.as_str())), "{found:?}");
+    assert!(
+        given.iter().all(|g| !found.contains(&g.as_str())),
+        "{found:?}"
+    );
     assert!(
         score.clinically_acceptable || codes.iter().any(|&w| w != WarningCode::RoleInferred),
         "mixed: {score:?}"

@@ -236,7 +236,8 @@ fn an_intact_surface_has_no_line() {
             }
         }
     }
-    mesh.triangles.retain(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2]);
+    mesh.triangles
+        .retain(|t| t[0] != t[1] && t[1] != t[2] && t[0] != t[2]);
     let e = find_lines(&mesh).expect_err("a sphere has no fracture line");
     assert!(e.contains("no fracture surface"), "{e}");
 }

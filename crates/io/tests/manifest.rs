@@ -642,7 +642,11 @@ fn fracture_lines_are_optional() {
     obj(&mut v, "/fragments/1").remove("fracture_lines");
     let m = parse(&v).expect("a fragment without lines is valid");
     assert!(m.fragments[1].fracture_lines.is_empty());
-    assert_eq!(m.fragments[0].fracture_lines.len(), 1, "given lines are kept");
+    assert_eq!(
+        m.fragments[0].fracture_lines.len(),
+        1,
+        "given lines are kept"
+    );
     let written: Value = serde_json::from_slice(&write_manifest(&m).unwrap()).unwrap();
     assert!(written["fragments"][1].get("fracture_lines").is_none());
     assert_eq!(parse(&written).unwrap(), m);
