@@ -391,7 +391,7 @@ fn is_crop_end(points: &[Point3<f64>], obb: &Obb) -> bool {
         .sum::<f64>()
         / points.len() as f64)
         .sqrt();
-    let across = normal.dot(&obb.axes[0]).abs() >= CROP_MAX_TILT_DEG.to_radians().cos();
+    let across = normal.dot(&obb.axes[0]).abs() >= libm::cos(CROP_MAX_TILT_DEG.to_radians());
     let at_end = ((c - obb.center).dot(&obb.axes[0]) / (obb.sides[0] / 2.0).max(1e-9)).abs()
         >= CROP_MIN_END_FRACTION;
     rms <= CROP_MAX_RMS_MM && across && at_end
@@ -484,7 +484,7 @@ fn shell(
     let outward: Vec<bool> = (0..nt)
         .map(|t| normals[t].dot(&(faces.centroids[t] - centre)) >= 0.0)
         .collect();
-    let cos_sharp = WALL_JOIN_DEG.to_radians().cos();
+    let cos_sharp = libm::cos(WALL_JOIN_DEG.to_radians());
     let comp = components(nt, &faces.adjacency, |a, b| {
         paired[a]
             && paired[b]
@@ -657,7 +657,7 @@ fn solid(
     let radius = (SMOOTHING_EDGES * median_edge).max(MIN_SMOOTHING_MM);
     let smoothed = smoothed_normals(faces, radius);
     let window = SMOOTH_WINDOW_MM;
-    let cos_smooth = SMOOTH_DEG.to_radians().cos();
+    let cos_smooth = libm::cos(SMOOTH_DEG.to_radians());
     // Smooth: the normals within the window all lie within SMOOTH_DEG of this one.
     let is_smooth: Vec<bool> = (0..nt)
         .into_par_iter()
@@ -790,7 +790,7 @@ fn grow_cortex(
     let seed: Vec<usize> = (0..inside.len()).filter(|&t| inside[t]).collect();
     let seed_points: Vec<Point3<f64>> = seed.iter().map(|&t| faces.centroids[t]).collect();
     let seed_index = PointIndex::new(&seed_points);
-    let cos_grow = GROW_DEG.to_radians().cos();
+    let cos_grow = libm::cos(GROW_DEG.to_radians());
     let mut frontier: Vec<usize> = seed.clone();
     let mut stopped = Vec::new();
     while let Some(t) = frontier.pop() {
