@@ -48,8 +48,21 @@ impl Server {
 
     /// Start (again) on the same data directory, on a new port.
     pub fn spawn(&mut self, args: &[&str], env: &[(&str, &str)]) {
+        // A free port can be taken by another process before the server binds it (tests and
+        // other builds run side by side): then start again on another.
+        for _ in 0..4 {
+            if self.try_spawn(args, env) {
+                return;
+            }
+        }
+        panic!("the server found no free port:\n{}", self.log_text());
+    }
+
+    /// Start once; false when the port was taken before the server could bind it.
+    fn try_spawn(&mut self, args: &[&str], env: &[(&str, &str)]) -> bool {
         assert!(self.child.is_none(), "stop the server first");
         let port = free_port();
+        let log_start = std::fs::metadata(&self.log).map_or(0, |m| m.len() as usize);
         self.runs += 1;
         let log = std::fs::OpenOptions::new()
             .create(true)
@@ -77,13 +90,27 @@ impl Server {
         self.child = Some(cmd.spawn().expect("spawn boneset serve"));
         self.base = format!("http://127.0.0.1:{port}");
         let deadline = Instant::now() + Duration::from_secs(30);
+        let addr = format!("127.0.0.1:{port}");
         loop {
+            let since = self
+                .log_text()
+                .get(log_start..)
+                .unwrap_or_default()
+                .to_string();
             if let Some(st) = self.child.as_mut().unwrap().try_wait().unwrap() {
                 self.child = None;
+                if since.contains("Address already in use") {
+                    return false;
+                }
                 panic!("server exited at start ({st}):\n{}", self.log_text());
             }
-            if std::net::TcpStream::connect(("127.0.0.1", port)).is_ok() {
-                return;
+            // Its own "listening" line, not just any listener on the port.
+            if since
+                .lines()
+                .any(|l| l.contains("listening") && l.contains(&addr))
+                && std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
+            {
+                return true;
             }
             assert!(
                 Instant::now() < deadline,
