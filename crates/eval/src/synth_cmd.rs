@@ -29,6 +29,17 @@ impl From<Kind> for boneset_synth::MeshKind {
     }
 }
 
+/// What a case is written as.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Format {
+    /// One mesh per fragment (displaced anywhere), with annotated fracture lines.
+    Mesh,
+    /// A NIfTI-1 label map (labels.nii.gz, case.json naming `volume` and each fragment's
+    /// `label`, no lines) of the CT-like kinds, fragments moderately displaced
+    /// (--volume-shift, --volume-rotation).
+    Volume,
+}
+
 /// The `synth` subcommand's arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct SynthArgs {
@@ -45,6 +56,15 @@ pub struct SynthArgs {
     /// Mesh kind.
     #[arg(long, value_enum, default_value = "shell")]
     pub kind: Kind,
+    /// Output format; `volume` needs a CT-like kind (solid, ct-shell).
+    #[arg(long, value_enum, default_value = "mesh")]
+    pub format: Format,
+    /// Largest shift of a fragment of a volume case, mm (each gets 30-100 % of it).
+    #[arg(long, default_value_t = 4.0)]
+    pub volume_shift: f64,
+    /// Largest rotation of a fragment of a volume case, degrees (each gets 30-100 % of it).
+    #[arg(long, default_value_t = 8.0)]
+    pub volume_rotation: f64,
     /// Voxel edge of the CT-like kinds (solid, ct-shell), mm.
     #[arg(long, default_value_t = 0.6)]
     pub voxel_size: f64,
@@ -113,6 +133,9 @@ impl SynthArgs {
 /// Generates and writes the cases.
 pub fn run(a: SynthArgs) -> Result<(), String> {
     let annotation = a.annotation()?;
+    if a.format == Format::Volume && !matches!(a.kind, Kind::Solid | Kind::CtShell) {
+        return Err("--format volume needs --kind solid or ct-shell".into());
+    }
     let mut sources = Vec::new();
     for p in &a.sources {
         let mesh = boneset_io::read_mesh_file(p, &boneset_io::Limits::default())
@@ -143,8 +166,30 @@ pub fn run(a: SynthArgs) -> Result<(), String> {
         };
         let case = boneset_synth::generate(&spec).map_err(|e| e.to_string())?;
         let dir = a.out.join(format!("case-{:04}", n + 1));
-        case.write(&dir).map_err(|e| e.to_string())?;
-        eprintln!("wrote {}", dir.display());
+        match a.format {
+            Format::Mesh => {
+                case.write(&dir).map_err(|e| e.to_string())?;
+                eprintln!("wrote {}", dir.display());
+            }
+            Format::Volume => {
+                let v = case
+                    .volume_case(&boneset_synth::VolumeDisplacement {
+                        max_shift_mm: a.volume_shift,
+                        max_rotation_deg: a.volume_rotation,
+                        seed: a.seed + n as u64,
+                    })
+                    .map_err(|e| e.to_string())?;
+                v.write(&dir).map_err(|e| e.to_string())?;
+                eprintln!(
+                    "wrote {} ({} x {} x {} voxels, {} voxels overlapping)",
+                    dir.display(),
+                    v.dims[0],
+                    v.dims[1],
+                    v.dims[2],
+                    v.overlap_voxels
+                );
+            }
+        }
     }
     Ok(())
 }

@@ -18,7 +18,7 @@ use nalgebra::{Point3, Vector3};
 use std::collections::VecDeque;
 
 /// No fragment (outside the bone, or removed).
-const EMPTY: u8 = u8::MAX;
+pub(crate) const EMPTY: u8 = u8::MAX;
 
 /// How to make CT-like fragments.
 #[derive(Debug, Clone, Copy)]
@@ -36,19 +36,21 @@ pub(crate) struct CtOptions {
     pub bone_loss: f64,
 }
 
-/// A labelled voxel grid over the bone: voxel centres at `lo + h·(i, j, k)`.
-struct Grid {
-    lo: Point3<f64>,
-    h: f64,
-    n: [usize; 3],
-    label: Vec<u8>,
+/// A labelled voxel grid over the bone: voxel centres at `lo + h·(i, j, k)`, each voxel the
+/// index of its piece or [`EMPTY`].
+#[derive(Debug, Clone)]
+pub(crate) struct Grid {
+    pub lo: Point3<f64>,
+    pub h: f64,
+    pub n: [usize; 3],
+    pub label: Vec<u8>,
 }
 
 impl Grid {
-    fn idx(&self, i: usize, j: usize, k: usize) -> usize {
+    pub(crate) fn idx(&self, i: usize, j: usize, k: usize) -> usize {
         i + self.n[0] * (j + self.n[1] * k)
     }
-    fn pos(&self, i: usize, j: usize, k: usize) -> Point3<f64> {
+    pub(crate) fn pos(&self, i: usize, j: usize, k: usize) -> Point3<f64> {
         self.lo + Vector3::new(i as f64, j as f64, k as f64) * self.h
     }
     fn ijk(&self, v: usize) -> [usize; 3] {
@@ -293,8 +295,19 @@ pub(crate) struct CtFragment {
 }
 
 /// The CT-like meshes of the pieces of `fr` (one per piece, in piece order), made from the
-/// bone surface `fr.original`.
-pub(crate) fn ct_fragments(fr: &Fractured, o: &CtOptions) -> Result<Vec<CtFragment>, String> {
+/// bone surface `fr.original`, and the labelled grid they were meshed from (before the blur).
+pub(crate) fn ct_fragments(
+    fr: &Fractured,
+    o: &CtOptions,
+) -> Result<(Vec<CtFragment>, Grid), String> {
+    let g = label_grid(fr, o)?;
+    let out = mesh_grid(fr, o, &g)?;
+    Ok((out, g))
+}
+
+/// The bone voxelised and every voxel labelled by the fracture plan (islands absorbed, bone
+/// loss removed).
+fn label_grid(fr: &Fractured, o: &CtOptions) -> Result<Grid, String> {
     let surface = &fr.original;
     let h = o.voxel;
     let (mut lo, mut hi) = (
@@ -349,6 +362,13 @@ pub(crate) fn ct_fragments(fr: &Fractured, o: &CtOptions) -> Result<Vec<CtFragme
         remove_bone(&mut g, o.bone_loss);
         absorb_islands(&mut g, labels);
     }
+    Ok(g)
+}
+
+/// Each piece's voxels of `g` meshed by surface nets (after the point spread's blur).
+fn mesh_grid(fr: &Fractured, o: &CtOptions, g: &Grid) -> Result<Vec<CtFragment>, String> {
+    let (h, n) = (g.h, g.n);
+    let labels = fr.pieces.len();
     let mut out = Vec::with_capacity(labels);
     for (li, piece) in fr.pieces.iter().enumerate() {
         let l = li as u8;

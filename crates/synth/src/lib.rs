@@ -33,6 +33,8 @@ pub mod phantom;
 pub mod score;
 
 mod ct;
+mod volume;
+pub use volume::{VolumeCase, VolumeDisplacement};
 mod cut;
 mod fracture;
 
@@ -465,6 +467,9 @@ pub struct SynthCase {
     pub original: Mesh,
     /// Per fragment (the dropped one included), in case order.
     pub fragments: Vec<SynthFragment>,
+    /// The CT-like kinds' labelled voxels of the unbroken bone (piece index per voxel), from
+    /// which [`SynthCase::volume_case`] makes a label map.
+    grid: Option<ct::Grid>,
 }
 
 fn random_rotation<R: Rng>(rng: &mut R) -> UnitQuaternion<f64> {
@@ -585,7 +590,7 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
             gapped[i] = true;
         }
     }
-    let ct = if spec.kind.is_ct() {
+    let (ct, grid) = if spec.kind.is_ct() {
         let o = ct::CtOptions {
             voxel: spec.voxel_size_mm,
             point_spread: spec.point_spread_mm,
@@ -593,9 +598,10 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
             thickness,
             bone_loss: spec.bone_loss,
         };
-        ct::ct_fragments(&fr, &o).map_err(SynthError::BadMesh)?
+        let (ct, grid) = ct::ct_fragments(&fr, &o).map_err(SynthError::BadMesh)?;
+        (ct, Some(grid))
     } else {
-        Vec::new()
+        (Vec::new(), None)
     };
     let exts = ["stl", "ply", "obj"];
     let ext_offset = (spec.seed % 3) as usize;
@@ -760,6 +766,7 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
         truth,
         original: fr.original,
         fragments,
+        grid,
     })
 }
 

@@ -1321,3 +1321,67 @@ fn issue_9_conditions_on_the_real_humeri() {
     let c = generate(&comminuted).unwrap_or_else(|e| panic!("7 fragments: {e}"));
     check_case(&c, &comminuted);
 }
+
+#[test]
+fn volume_case_is_a_label_map_of_the_displaced_fragments() {
+    let c = generate(&spec(21, 4, MeshKind::Solid)).unwrap();
+    let disp = VolumeDisplacement {
+        max_shift_mm: 4.0,
+        max_rotation_deg: 8.0,
+        seed: 21,
+    };
+    let v = c.volume_case(&disp).unwrap();
+    assert_eq!(v.manifest.volume.as_deref(), Some(volume::VOLUME_FILE));
+    let vol = boneset_io::read_volume(volume::VOLUME_FILE, &v.nifti_gz, &Default::default())
+        .expect("the reader takes the writer's file");
+    assert_eq!(vol.frame, boneset_io::WorldFrame::Ras);
+    assert_eq!(vol.dims, v.dims);
+    let g = c.grid.as_ref().unwrap();
+    for (l, f) in c.fragments.iter().enumerate() {
+        let spec = &v.manifest.fragments[l];
+        assert_eq!(
+            (spec.id.as_str(), spec.label),
+            (f.id.as_str(), Some(l as u16 + 1))
+        );
+        // Every voxel of the label is, moved back by the truth, a voxel of the piece in the
+        // unbroken bone; and at most a few percent of the piece's voxels went to overlaps.
+        let d = v.truth.fragments[&f.id].d;
+        let inv = inverse(&d);
+        let (mut s0, mut n0) = (Vector3::zeros(), 0usize);
+        for (i, &x) in g.label.iter().enumerate() {
+            if x as usize == l {
+                let ijk = [i % g.n[0], (i / g.n[0]) % g.n[1], i / (g.n[0] * g.n[1])];
+                s0 += g.pos(ijk[0], ijk[1], ijk[2]).coords;
+                n0 += 1;
+            }
+        }
+        let mut n1 = 0usize;
+        for (i, &x) in vol.labels.iter().enumerate() {
+            if usize::from(x) == l + 1 {
+                let n = vol.dims;
+                let ijk = [i % n[0], (i / n[0]) % n[1], i / (n[0] * n[1])].map(|a| a as f64);
+                let q = (apply(&inv, &vol.voxel_to_world(ijk)) - g.lo) / g.h;
+                let s = [q.x, q.y, q.z].map(|c| c.round() as usize);
+                assert_eq!(g.label[g.idx(s[0], s[1], s[2])] as usize, l, "{}", f.id);
+                n1 += 1;
+            }
+        }
+        assert_eq!(v.voxels[&f.id], n1);
+        assert!(
+            n1 as f64 > 0.95 * n0 as f64,
+            "{}: {n1} of {n0} voxels",
+            f.id
+        );
+        let centre = Point3::from(s0 / n0 as f64);
+        let moved = apply(&d, &centre);
+        let trace = d[(0, 0)] + d[(1, 1)] + d[(2, 2)];
+        let angle = ((trace - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+        let shift = (moved - centre).norm();
+        if f.id == v.truth.reference {
+            assert!(angle < 1e-9 && shift < 1e-9);
+        } else {
+            assert!((2.3..=8.01).contains(&angle), "{}: {angle} degrees", f.id);
+            assert!((1.1..=4.01).contains(&shift), "{}: {shift} mm", f.id);
+        }
+    }
+}
