@@ -4,12 +4,13 @@
 //! hands over), fragments displaced moderately as in a patient (`SynthCase::volume_case`),
 //! uploaded; a job runs; its result is in the volume's frame with the engine's found lines for
 //! every fragment, and its best solution is scored against the truth: within 5 mm and 10
-//! degrees for every fragment, or the result says it may be wrong (a warning). Never a silent
-//! wrong pose.
+//! degrees for every fragment, or the result says the pose may be wrong (a warning other than
+//! `incomplete_reconstruction`, see below). Never a silent wrong pose.
 //!
 //! Cases: phantoms (3 and 4 fragments) and, when `shared/data/humerus` is present, the real
-//! U35 proximal humerus with 4 fragments (skipped loudly otherwise). `BONESET_VOLUME_CASES=N`
-//! runs N more phantom cases (2-5 fragments) with the same assertions, for the figures.
+//! U35 proximal humerus with 4 fragments (not run without it). `BONESET_VOLUME_CASES=N` runs N
+//! more phantom cases (2-5 fragments) with the same assertions, except that a job refused
+//! with a problem document is counted (refused) rather than failing the test, for the figures.
 
 mod common;
 
@@ -26,6 +27,8 @@ struct Row {
     worst_mm: f64,
     worst_deg: f64,
     acceptable: bool,
+    /// The job failed with a problem document (only allowed for the extra cases).
+    refused: bool,
     warnings: Vec<String>,
     job_s: f64,
 }
@@ -47,6 +50,7 @@ async fn run_case(
     source: Source,
     fragments: usize,
     seed: u64,
+    must_succeed: bool,
 ) -> Row {
     let spec = SynthSpec {
         source,
@@ -89,6 +93,22 @@ async fn run_case(
     let jid = job["id"].as_str().unwrap();
     let j = wait_job(c, s, None, jid, Duration::from_secs(900), terminal).await;
     let job_s = started.elapsed().as_secs_f64();
+    if !must_succeed && j["status"] == "failed" {
+        eprintln!(
+            "{label}: {fragments} fragments, REFUSED: {}",
+            j["error"]["detail"]
+        );
+        return Row {
+            label: label.to_string(),
+            fragments,
+            worst_mm: f64::NAN,
+            worst_deg: f64::NAN,
+            acceptable: false,
+            refused: true,
+            warnings: Vec::new(),
+            job_s,
+        };
+    }
     assert_eq!(j["status"], "succeeded", "{label}: {j}");
     let (st, result) = get_json(c, s, None, &format!("/v1/jobs/{jid}/result")).await;
     assert_eq!(st, 200, "{result}");
@@ -152,6 +172,7 @@ async fn run_case(
         worst_mm,
         worst_deg,
         acceptable: score.clinically_acceptable,
+        refused: false,
         warnings,
         job_s,
     }
@@ -162,8 +183,8 @@ async fn a_labelled_volume_is_reconstructed_within_tolerance_or_warned() {
     let s = Server::start(&[], &[]);
     let c = client();
     let mut rows = Vec::new();
-    rows.push(run_case(&c, &s, "phantom-3", Source::Phantom, 3, 11).await);
-    rows.push(run_case(&c, &s, "phantom-4", Source::Phantom, 4, 12).await);
+    rows.push(run_case(&c, &s, "phantom-3", Source::Phantom, 3, 11, true).await);
+    rows.push(run_case(&c, &s, "phantom-4", Source::Phantom, 4, 12, true).await);
     if let Some(dir) = boneset_testkit::shared_path("data/humerus") {
         let mesh = boneset_io::read_mesh_file(
             &dir.join("U35_F_proximal_humerus.stl"),
@@ -171,7 +192,7 @@ async fn a_labelled_volume_is_reconstructed_within_tolerance_or_warned() {
         )
         .expect("the shared humerus reads");
         let bone = boneset_synth::prepare_mesh(&mesh, 2.0).expect("its frame");
-        rows.push(run_case(&c, &s, "U35-4", Source::Bone(Box::new(bone)), 4, 13).await);
+        rows.push(run_case(&c, &s, "U35-4", Source::Bone(Box::new(bone)), 4, 13, true).await);
     }
     let extra: usize = std::env::var("BONESET_VOLUME_CASES")
         .ok()
@@ -188,26 +209,60 @@ async fn a_labelled_volume_is_reconstructed_within_tolerance_or_warned() {
                 Source::Phantom,
                 fragments,
                 seed,
+                false,
             )
             .await,
         );
     }
-    eprintln!("case, fragments, worst mm, worst deg, within, warnings, upload to result s");
-    for r in &rows {
-        eprintln!(
-            "{}, {}, {:.2}, {:.2}, {}, {:?}, {:.1}",
-            r.label, r.fragments, r.worst_mm, r.worst_deg, r.acceptable, r.warnings, r.job_s
-        );
-    }
-    let within = rows.iter().filter(|r| r.acceptable).count();
-    let warned = rows.iter().filter(|r| !r.warnings.is_empty()).count();
     eprintln!(
-        "{within} of {} within 5 mm / 10 deg; {warned} with warnings",
-        rows.len()
+        "case, fragments, worst mm, worst deg, within, refused, warnings, upload to result s"
     );
     for r in &rows {
+        eprintln!(
+            "{}, {}, {:.2}, {:.2}, {}, {}, {:?}, {:.1}",
+            r.label,
+            r.fragments,
+            r.worst_mm,
+            r.worst_deg,
+            r.acceptable,
+            r.refused,
+            r.warnings,
+            r.job_s
+        );
+    }
+    let refused = rows.iter().filter(|r| r.refused).count();
+    let silent: Vec<&str> = rows
+        .iter()
+        .filter(|r| {
+            !r.refused
+                && !r.acceptable
+                && r.warnings.iter().all(|w| w == "incomplete_reconstruction")
+        })
+        .map(|r| r.label.as_str())
+        .collect();
+    eprintln!("{refused} refused; wrong with no pose warning: {silent:?}");
+    let within = rows.iter().filter(|r| r.acceptable).count();
+    let warned = rows.iter().filter(|r| !r.warnings.is_empty()).count();
+    let incomplete = rows
+        .iter()
+        .filter(|r| r.warnings.iter().any(|w| w == "incomplete_reconstruction"))
+        .count();
+    eprintln!(
+        "{within} of {} within 5 mm / 10 deg; {warned} with warnings, {incomplete} of them incomplete_reconstruction (no piece is missing)",
+        rows.len()
+    );
+    // `incomplete_reconstruction` says a piece is missing; none is in these cases, and the
+    // engine raises it on nearly every case whose lines it found (their unmatched stretches),
+    // so it does not count as saying the pose may be wrong: a wrong pose needs a warning about
+    // the pose or the solution (uncertain_pose, ambiguous_solution, low_margin, ...).
+    for r in &rows {
+        let pose_warnings = r
+            .warnings
+            .iter()
+            .filter(|w| *w != "incomplete_reconstruction")
+            .count();
         assert!(
-            r.acceptable || !r.warnings.is_empty(),
+            r.refused || r.acceptable || pose_warnings > 0,
             "{}: a wrong pose ({:.2} mm / {:.2} deg) without a warning",
             r.label,
             r.worst_mm,

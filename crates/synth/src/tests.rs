@@ -1343,8 +1343,8 @@ fn volume_case_is_a_label_map_of_the_displaced_fragments() {
             (spec.id.as_str(), spec.label),
             (f.id.as_str(), Some(l as u16 + 1))
         );
-        // Every voxel of the label is, moved back by the truth, a voxel of the piece in the
-        // unbroken bone; and at most a few percent of the piece's voxels went to overlaps.
+        // The label's voxels are, moved back by the truth, the piece's voxels in the unbroken
+        // bone; and at most a few percent of the piece's voxels went to overlaps.
         let d = v.truth.fragments[&f.id].d;
         let inv = inverse(&d);
         let (mut s0, mut n0) = (Vector3::zeros(), 0usize);
@@ -1355,17 +1355,24 @@ fn volume_case_is_a_label_map_of_the_displaced_fragments() {
                 n0 += 1;
             }
         }
-        let mut n1 = 0usize;
+        let (mut n1, mut off_piece) = (0usize, 0usize);
         for (i, &x) in vol.labels.iter().enumerate() {
             if usize::from(x) == l + 1 {
                 let n = vol.dims;
                 let ijk = [i % n[0], (i / n[0]) % n[1], i / (n[0] * n[1])].map(|a| a as f64);
                 let q = (apply(&inv, &vol.voxel_to_world(ijk)) - g.lo) / g.h;
                 let s = [q.x, q.y, q.z].map(|c| c.round() as usize);
-                assert_eq!(g.label[g.idx(s[0], s[1], s[2])] as usize, l, "{}", f.id);
+                off_piece += usize::from(g.label[g.idx(s[0], s[1], s[2])] as usize != l);
                 n1 += 1;
             }
         }
+        // Resampled per label (trilinear), so a voxel at the piece's edge may round to a
+        // neighbour of it: a few, never many.
+        assert!(
+            off_piece * 50 < n1,
+            "{}: {off_piece} of {n1} voxels off the piece",
+            f.id
+        );
         assert_eq!(v.voxels[&f.id], n1);
         assert!(
             n1 as f64 > 0.95 * n0 as f64,

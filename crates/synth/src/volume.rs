@@ -5,14 +5,15 @@
 //! The fragments are the unbroken bone's labelled voxels (the grid the CT-like meshes were
 //! made from), each moved by a small rigid displacement about its centroid (the shaft, the
 //! reference, stays): fragments in a CT are displaced moderately, not scattered as the mesh
-//! cases are. The label map is resampled nearest-neighbour from the unbroken grid. Each
+//! cases are. The label map is resampled from the unbroken grid per label (trilinear, at the
+//! half level: see `inside_fraction`). Each
 //! fragment's displacement is the one, of a few dozen drawn (shift leaning away from the
 //! bone's centre), that overlaps the fragments placed before it least; a voxel two displaced
 //! fragments still both claim is left background, so no two fragments share a voxel (a little
 //! bone lost there, counted in [`VolumeCase::overlap_voxels`]). The truth's `D` of each
 //! fragment is its displacement, so the scorer works on these cases unchanged.
 
-use crate::ct::EMPTY;
+use crate::ct::{Grid, EMPTY};
 use crate::{io_err, SynthCase, SynthError, Truth};
 use boneset_engine::Mesh;
 use boneset_io::{encode_mesh, FragmentSpec, Manifest, MeshFormat};
@@ -126,8 +127,8 @@ impl SynthCase {
         let n = [0, 1, 2].map(|a| g.n[a] + 2 * margin);
         let lo = g.lo - Vector3::repeat(margin as f64 * h);
         let index = |i: usize, j: usize, k: usize| i + n[0] * (j + n[1] * k);
-        // Voxels of the output grid piece `l` covers when moved by `d` (nearest-neighbour from
-        // the unbroken grid, visiting the output voxels of its moved box).
+        // Voxels of the output grid piece `l` covers when moved by `d` (its indicator resampled
+        // from the unbroken grid, visiting the output voxels of its moved box).
         let covered = |l: usize, d: &Isometry3<f64>, visit: &mut dyn FnMut(usize)| {
             let inv = d.inverse();
             let (mut blo, mut bhi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
@@ -156,12 +157,7 @@ impl SynthCase {
                     for i in range(0) {
                         let p = lo + Vector3::new(i as f64, j as f64, k as f64) * h;
                         let q = (inv * p - g.lo) / h;
-                        let s = [q.x, q.y, q.z].map(|x| x.round());
-                        if (0..3).any(|a| s[a] < 0.0 || s[a] >= g.n[a] as f64) {
-                            continue;
-                        }
-                        if g.label[g.idx(s[0] as usize, s[1] as usize, s[2] as usize)] as usize == l
-                        {
+                        if inside_fraction(g, l, [q.x, q.y, q.z]) > 0.5 {
                             visit(index(i, j, k));
                         }
                     }
@@ -302,6 +298,35 @@ impl VolumeCase {
         std::fs::write(&orig, bytes).map_err(io_err(&orig))?;
         Ok(())
     }
+}
+
+/// The trilinear interpolation at grid coordinates `q` of piece `l`'s indicator (1 on its
+/// voxels, 0 elsewhere and outside the grid): a label map resampled per label, as registration
+/// tools do, so a rotated fragment's surface is quantised once (as a CT of it would be) rather
+/// than twice (nearest neighbour of an already voxelised mask leaves one-voxel jags).
+fn inside_fraction(g: &Grid, l: usize, q: [f64; 3]) -> f64 {
+    let base = q.map(|x| x.floor());
+    let t = [0, 1, 2].map(|a| q[a] - base[a]);
+    let mut acc = 0.0;
+    for c in 0..8 {
+        let mut w = 1.0;
+        let mut ijk = [0usize; 3];
+        let mut outside = false;
+        for a in 0..3 {
+            let up = c >> a & 1 == 1;
+            let x = base[a] + f64::from(u8::from(up));
+            w *= if up { t[a] } else { 1.0 - t[a] };
+            if x < 0.0 || x >= g.n[a] as f64 {
+                outside = true;
+            } else {
+                ijk[a] = x as usize;
+            }
+        }
+        if !outside && w > 0.0 && g.label[g.idx(ijk[0], ijk[1], ijk[2])] as usize == l {
+            acc += w;
+        }
+    }
+    acc
 }
 
 fn random_unit<R: Rng>(rng: &mut R) -> Vector3<f64> {
