@@ -180,10 +180,6 @@ pub fn measure(
     params: &Params,
     transforms: &BTreeMap<String, Matrix4Rows>,
 ) -> Result<ClinicalMeasures, EngineError> {
-    // Fragments uploaded without lines get the ones the reconstruction found; the measures do
-    // without where none can be found (a head given as a bare sphere).
-    let case = crate::fracture_surface::with_lines_where_found(case, params);
-    let case: &Case = &case;
     let selection = select(case, params)?;
     let parts: Vec<(usize, Rigid)> = case
         .fragments

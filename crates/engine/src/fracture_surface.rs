@@ -862,22 +862,12 @@ pub fn with_found_lines<'a>(
     case: &'a Case,
     params: &Params,
 ) -> Result<(Cow<'a, Case>, BTreeMap<String, LineFinding>), EngineError> {
-    fill_lines(case, params, false)
-}
-
-/// [`with_found_lines`] that leaves a fragment without lines where none can be found, for
-/// what can do without them (the clinical measures).
-pub(crate) fn with_lines_where_found<'a>(case: &'a Case, params: &Params) -> Cow<'a, Case> {
-    match fill_lines(case, params, true) {
-        Ok((c, _)) => c,
-        Err(_) => Cow::Borrowed(case),
-    }
+    fill_lines(case, params)
 }
 
 fn fill_lines<'a>(
     case: &'a Case,
     params: &Params,
-    lenient: bool,
 ) -> Result<(Cow<'a, Case>, BTreeMap<String, LineFinding>), EngineError> {
     let missing: Vec<usize> = (0..case.fragments.len())
         .filter(|&i| case.fragments[i].fracture_lines.is_empty())
@@ -903,8 +893,6 @@ fn fill_lines<'a>(
         let fragment = &mut filled.fragments[i];
         let finding = match finding {
             Ok(f) => f,
-            // The measures of a solution need no line: they do without where none is found.
-            Err(_) if lenient => continue,
             Err(message) => {
                 return Err(EngineError::BadFragment {
                     fragment: fragment.id.clone(),
