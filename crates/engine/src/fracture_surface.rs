@@ -5,9 +5,10 @@
 //! - an open outer-surface patch: its boundary is the fracture;
 //! - a closed cortical shell: the fracture band is where a face has no opposite cortex behind
 //!   it; the line runs along the band's middle, between its outer and inner rim;
-//! - a solid (marrow-filled) fragment: the outer cortex is the smooth piece that bulges most
-//!   (the same test that finds it given a line, see [`crate::surface`]); the line runs along
-//!   the crease where it meets the broad fracture faces.
+//! - a solid (marrow-filled) fragment: the fracture faces are rough, the outer cortex smooth;
+//!   the cortex is seeded by the large smooth piece that bulges most (the test that finds it
+//!   given a line, in `surface.rs`), grown up to the rounded edge where it turns into a
+//!   fracture face, and that edge is the line.
 //!
 //! A flat end across an elongated fragment's long axis is where the CT's field of view cut the
 //! shaft, not a break: it never becomes a line.
