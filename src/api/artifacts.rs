@@ -17,7 +17,7 @@ use axum::extract::State;
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use boneset_engine::clinical::{measure, ClinicalMeasures};
-use boneset_engine::{Case, Params, Reconstruction, Solution};
+use boneset_engine::{Case, Mesh, Params, Reconstruction, Solution};
 use serde::Serialize;
 
 fn etag_matches(headers: &HeaderMap, etag: &str) -> bool {
@@ -362,12 +362,7 @@ async fn download(
             })))
         })
         .await?;
-        let length = format.content_length(&mesh);
-        let mut res = Response::new(Body::from_stream(stream(mesh, format)));
-        if let Some(n) = length {
-            res.headers_mut()
-                .insert(header::CONTENT_LENGTH, HeaderValue::from(n));
-        }
+        let res = streamed(mesh, format);
         tracing::info!(target: "audit", action = "model.read", job_id = %id, tenant = %caller.tenant, rank = l.solution.rank, format = format.extension(), "model read");
         res
     };
@@ -439,13 +434,7 @@ pub async fn case_fragment_stl(
                 .ok_or_else(Problem::internal)
         })
         .await?;
-        let format = ModelFormat::Stl;
-        let length = format.content_length(&mesh);
-        let mut res = Response::new(Body::from_stream(stream(mesh, format)));
-        if let Some(n) = length {
-            res.headers_mut()
-                .insert(header::CONTENT_LENGTH, HeaderValue::from(n));
-        }
+        let res = streamed(mesh, ModelFormat::Stl);
         tracing::info!(target: "audit", action = "case_mesh.read", case_id = %id, tenant = %caller.tenant, "case fragment mesh read");
         res
     };
@@ -591,6 +580,17 @@ pub async fn dicom_series(
             Err(Problem::internal())
         }
     }
+}
+
+/// A mesh as a streamed body in `format`, with its exact `Content-Length`.
+fn streamed(mesh: Mesh, format: ModelFormat) -> Response {
+    let length = format.content_length(&mesh);
+    let mut res = Response::new(Body::from_stream(stream(mesh, format)));
+    if let Some(n) = length {
+        res.headers_mut()
+            .insert(header::CONTENT_LENGTH, HeaderValue::from(n));
+    }
+    res
 }
 
 /// `GET /v1/cases/{id}/fracture-lines`: every fragment's lines, given or found on its mesh

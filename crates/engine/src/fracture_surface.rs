@@ -863,13 +863,6 @@ pub fn with_found_lines<'a>(
     case: &'a Case,
     params: &Params,
 ) -> Result<(Cow<'a, Case>, BTreeMap<String, LineFinding>), EngineError> {
-    fill_lines(case, params)
-}
-
-fn fill_lines<'a>(
-    case: &'a Case,
-    params: &Params,
-) -> Result<(Cow<'a, Case>, BTreeMap<String, LineFinding>), EngineError> {
     let missing: Vec<usize> = (0..case.fragments.len())
         .filter(|&i| case.fragments[i].fracture_lines.is_empty())
         .collect();
@@ -892,15 +885,10 @@ fn fill_lines<'a>(
     let mut findings = BTreeMap::new();
     for (i, finding) in found {
         let fragment = &mut filled.fragments[i];
-        let finding = match finding {
-            Ok(f) => f,
-            Err(message) => {
-                return Err(EngineError::BadFragment {
-                    fragment: fragment.id.clone(),
-                    message: format!("it was uploaded without fracture lines, and {message}"),
-                })
-            }
-        };
+        let finding = finding.map_err(|message| EngineError::BadFragment {
+            fragment: fragment.id.clone(),
+            message: format!("it was uploaded without fracture lines, and {message}"),
+        })?;
         fragment.fracture_lines = finding
             .lines
             .iter()
