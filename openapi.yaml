@@ -42,7 +42,7 @@ paths:
         parameters are refused (`422`), so a misspelt filter never lists everything.
       parameters:
         - $ref: '#/components/parameters/PageSize'
-        - $ref: '#/components/parameters/PageToken'
+        - $ref: '#/components/parameters/CasePageToken'
         - $ref: '#/components/parameters/LabelFilter'
         - $ref: '#/components/parameters/CreatedAfter'
         - $ref: '#/components/parameters/CreatedBefore'
@@ -141,6 +141,8 @@ paths:
                 format: binary
                 description: A mesh or the labelled volume, the part named by its file name.
             encoding:
+              manifest:
+                contentType: application/json
               labels:
                 contentType: application/json
           application/json:
@@ -176,7 +178,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/cases/{id}:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/CaseId'
     get:
       tags: [cases]
       operationId: getCase
@@ -202,7 +204,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/cases/{id}/fracture-lines:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/CaseId'
     get:
       tags: [cases]
       operationId: getCaseFractureLines
@@ -232,7 +234,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/cases/{id}/fragments/{fragment}/mesh.stl:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/CaseId'
       - $ref: '#/components/parameters/CaseFragment'
     get:
       tags: [cases]
@@ -275,7 +277,7 @@ paths:
         refused (`422`).
       parameters:
         - $ref: '#/components/parameters/PageSize'
-        - $ref: '#/components/parameters/PageToken'
+        - $ref: '#/components/parameters/JobPageToken'
         - $ref: '#/components/parameters/LabelFilter'
         - $ref: '#/components/parameters/CreatedAfter'
         - $ref: '#/components/parameters/CreatedBefore'
@@ -292,8 +294,8 @@ paths:
         - name: case_id
           in: query
           required: false
-          description: Only the jobs of this case.
-          schema: { type: string, minLength: 1 }
+          description: Only the jobs of this case (a case id; any other string is `422`).
+          schema: { type: string, pattern: '^case_[0-9a-f]{32}$' }
       responses:
         '200':
           description: A page of jobs.
@@ -355,7 +357,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs/{id}:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/JobId'
     get:
       tags: [jobs]
       operationId: getJob
@@ -384,7 +386,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs/{id}/cancel:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/JobId'
     post:
       tags: [jobs]
       operationId: cancelJob
@@ -402,7 +404,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs/{id}/events:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/JobId'
     get:
       tags: [jobs]
       operationId: jobEvents
@@ -434,7 +436,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs/{id}/result:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/JobId'
     get:
       tags: [artefacts]
       operationId: getResult
@@ -457,7 +459,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs/{id}/solutions/{rank}/scene.glb:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/JobId'
       - name: rank
         in: path
         required: true
@@ -489,7 +491,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs/{id}/solutions/{rank}/model.stl:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/JobId'
       - $ref: '#/components/parameters/Rank'
     get:
       tags: [artefacts]
@@ -519,7 +521,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs/{id}/solutions/{rank}/model.ply:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/JobId'
       - $ref: '#/components/parameters/Rank'
     get:
       tags: [artefacts]
@@ -546,7 +548,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs/{id}/solutions/{rank}/fragments/{fragment}/mesh.stl:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/JobId'
       - $ref: '#/components/parameters/Rank'
       - $ref: '#/components/parameters/Fragment'
     get:
@@ -574,7 +576,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs/{id}/solutions/{rank}/fragments/{fragment}/mesh.ply:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/JobId'
       - $ref: '#/components/parameters/Rank'
       - $ref: '#/components/parameters/Fragment'
     get:
@@ -601,7 +603,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs/{id}/solutions/{rank}/measures:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/JobId'
       - $ref: '#/components/parameters/Rank'
     get:
       tags: [artefacts]
@@ -631,7 +633,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs/{id}/solutions/{rank}/adjust:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/JobId'
       - $ref: '#/components/parameters/Rank'
     post:
       tags: [artefacts]
@@ -667,7 +669,7 @@ paths:
         default: { $ref: '#/components/responses/Problem' }
   /v1/jobs/{id}/solutions/{rank}/dicom:
     parameters:
-      - $ref: '#/components/parameters/Id'
+      - $ref: '#/components/parameters/JobId'
       - name: rank
         in: path
         required: true
@@ -763,11 +765,18 @@ components:
       scheme: bearer
       description: An API key bound to a tenant (production mode).
   parameters:
-    Id:
+    CaseId:
       name: id
       in: path
       required: true
-      schema: { type: string }
+      description: A case id, as `POST /v1/cases` returned it.
+      schema: { type: string, pattern: '^case_[0-9a-f]{32}$' }
+    JobId:
+      name: id
+      in: path
+      required: true
+      description: A job id, as `POST /v1/jobs` returned it.
+      schema: { type: string, pattern: '^job_[0-9a-f]{32}$' }
     Rank:
       name: rank
       in: path
@@ -792,15 +801,26 @@ components:
       required: false
       description: Items per page.
       schema: { type: integer, minimum: 1, maximum: 100, default: 20 }
-    PageToken:
+    CasePageToken:
       name: page_token
       in: query
       required: false
       description: |
-        The `next_page_token` of the previous page, as it came (opaque). A token that was
-        altered, or is sent with other filters than the page it came from, is `422` (field
+        The `next_page_token` of the previous page: the position of its last case (its
+        creation time in ms and its id). The next page is the cases strictly after it under
+        this request's filters (any token of this form is a position; another tenant's token
+        is only a position in your own listing). Any other string is `422` (field
         `page_token`).
-      schema: { type: string }
+      schema: { type: string, pattern: '^(0|[1-9][0-9]{0,15})-case_[0-9a-f]{32}$' }
+    JobPageToken:
+      name: page_token
+      in: query
+      required: false
+      description: |
+        The `next_page_token` of the previous page: the position of its last job (its
+        creation time in ms and its id). The next page is the jobs strictly after it under
+        this request's filters. Any other string is `422` (field `page_token`).
+      schema: { type: string, pattern: '^(0|[1-9][0-9]{0,15})-job_[0-9a-f]{32}$' }
     LabelFilter:
       name: label
       in: query
@@ -984,7 +1004,7 @@ components:
       required: [case_id]
       additionalProperties: false
       properties:
-        case_id: { type: string }
+        case_id: { type: string, pattern: '^case_[0-9a-f]{32}$' }
         parameters:
           type: object
           description: >-

@@ -35,6 +35,10 @@ pub struct ServeArgs {
     /// Connections in this process's PostgreSQL pool (ignored with SQLite).
     #[arg(long, env = "BONESET_DATABASE_MAX_CONNECTIONS", default_value_t = 10)]
     pub database_max_connections: u32,
+    /// Milliseconds a request waits for a PostgreSQL connection before it is answered 503
+    /// with `Retry-After` (the database down or unreachable, or every connection busy).
+    #[arg(long, env = "BONESET_DATABASE_TIMEOUT_MS", default_value_t = 2000)]
+    pub database_timeout_ms: u64,
     /// JSON file of API keys: `{"keys": [{"tenant": "...", "sha256": "<hex of the key>"}]}`.
     #[arg(long, env = "BONESET_API_KEYS_FILE")]
     pub api_keys_file: Option<PathBuf>,
@@ -231,6 +235,9 @@ impl Config {
                 ))
             }
             _ => {}
+        }
+        if args.database_timeout_ms < 100 || args.database_timeout_ms > 60_000 {
+            return Err("--database-timeout-ms must be between 100 and 60000".into());
         }
         if args.lease_seconds == 0 {
             return Err("--lease-seconds must be at least 1".into());

@@ -54,6 +54,7 @@ pub async fn serve(args: ServeArgs) -> Result<(), String> {
         cfg.args.database.as_deref(),
         &cfg.args.data_dir,
         cfg.args.database_max_connections,
+        std::time::Duration::from_millis(cfg.args.database_timeout_ms),
     )
     .await
     .map_err(|e| format!("store ({backend}): {e}"))?;

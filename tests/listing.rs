@@ -1,7 +1,8 @@
 //! The listings (`GET /v1/cases`, `GET /v1/jobs`) and client labels against the real server
 //! (production mode, two tenants, SQLite): pages that stay whole while cases and jobs are
 //! created between them, every filter, label validation with problems that say what to fix,
-//! tokens that cannot be altered or reused with other filters, and tenants kept apart.
+//! tokens that are positions (the next page under the request's filters, never another
+//! tenant's items), and tenants kept apart.
 
 mod common;
 
@@ -182,7 +183,8 @@ async fn case_listings_page_filter_and_keep_tenants_apart() {
     .await;
     assert_eq!(st, 200);
 
-    // Tokens: bound to the tenant and the filters, refused when altered.
+    // Tokens are positions: the next page under the request's own filters, never another
+    // tenant's items, and only tokens of this listing's form.
     let first = list(&c, &s, A, "/v1/cases?page_size=2&label=site:north").await;
     let token = first["next_page_token"].as_str().unwrap().to_string();
     let next = list(
@@ -197,32 +199,43 @@ async fn case_listings_page_filter_and_keep_tenants_apart() {
         want[2..].to_vec(),
         "page size may change between pages"
     );
-    let p = problem(&c, &s, A, &format!("/v1/cases?page_token={token}")).await;
-    assert_eq!(p["field"], "page_token");
-    assert!(
-        p["detail"].as_str().unwrap().contains("other filters"),
-        "{p}"
-    );
-    let p = problem(
-        &c,
-        &s,
-        B,
-        &format!("/v1/cases?label=site:north&page_token={token}"),
-    )
-    .await;
-    assert_eq!(p["field"], "page_token", "another tenant cannot use it");
-    let mut altered = token.clone().into_bytes();
-    let last = altered.len() - 20;
-    altered[last] = if altered[last] == b'0' { b'1' } else { b'0' };
-    let altered = String::from_utf8(altered).unwrap();
-    let p = problem(
+    // Without the label filter: every case of the tenant older than the position.
+    let pos = listed.iter().position(|i| *i == want[1]).unwrap();
+    let unfiltered = ids(&list(
         &c,
         &s,
         A,
-        &format!("/v1/cases?label=site:north&page_token={altered}"),
+        &format!("/v1/cases?page_size=100&page_token={token}"),
     )
-    .await;
-    assert!(p["detail"].as_str().unwrap().contains("altered"), "{p}");
+    .await);
+    assert_eq!(unfiltered, listed[pos + 1..].to_vec());
+    // Another tenant's token is a position in its own listing: none of A's cases.
+    let theirs_after = ids(&list(
+        &c,
+        &s,
+        B,
+        &format!("/v1/cases?page_size=100&page_token={token}"),
+    )
+    .await);
+    assert!(
+        theirs_after.iter().all(|i| !listed.contains(i)),
+        "another tenant's cases leaked: {theirs_after:?}"
+    );
+    assert!(
+        theirs_after.iter().all(|i| *i == theirs),
+        "{theirs_after:?}"
+    );
+    let (at, id) = token.split_once('-').unwrap();
+    for bad in [
+        format!("{at}-job_{}", &id[5..]),
+        format!("{at}x-{id}"),
+        format!("0{at}-{id}"),
+        format!("{at}-{}", &id[..id.len() - 1]),
+        id.to_string(),
+    ] {
+        let p = problem(&c, &s, A, &format!("/v1/cases?page_token={bad}")).await;
+        assert_eq!(p["field"], "page_token", "{bad}: {p}");
+    }
     for (q, field) in [
         ("page_size=0", "page_size"),
         ("page_size=101", "page_size"),

@@ -4,16 +4,16 @@
 //!
 //! A page token is a keyset cursor: the `(created_at, id)` of the last item served, so the
 //! next page starts strictly after it and rows inserted meanwhile (newer than every listed
-//! one) neither repeat nor push out an item. It also carries a hash of the tenant and the
-//! filters it was issued for, and a checksum: a token that was altered, or is sent with other
-//! filters, is refused with a problem rather than silently serving another listing.
+//! one) neither repeat nor push out an item. It is a plain position, `<ms>-<id>`: every
+//! token of that form is accepted (the exact pattern in openapi.yaml), and the page after it
+//! is taken under the request's own filters.
 
 use super::auth::Caller;
 use super::labels;
 use super::AppState;
 use crate::problem::Problem;
 use crate::store::{JobListQuery, JobStatus, JobSummary, ListQuery, PageAfter};
-use crate::util::{rfc3339, sha256_hex};
+use crate::util::rfc3339;
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Query, State};
 use axum::Json;
@@ -27,8 +27,6 @@ pub const MAX_PAGE_SIZE: u32 = 100;
 const MAX_LABEL_FILTERS: usize = labels::MAX_LABELS;
 /// `status` filters per request, at most: one per job status (openapi.yaml's `maxItems`).
 const MAX_STATUS_FILTERS: usize = 5;
-/// Bytes of checksum at the end of a page token.
-const CHECK_BYTES: usize = 8;
 
 /// Which listing a request is for (a token of one is refused by the other).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -38,6 +36,14 @@ enum Kind {
 }
 
 impl Kind {
+    /// The prefix of the ids it lists (`case_...`, `job_...`).
+    fn id_prefix(self) -> &'static str {
+        match self {
+            Kind::Cases => "case",
+            Kind::Jobs => "job",
+        }
+    }
+
     fn name(self) -> &'static str {
         match self {
             Kind::Cases => "cases",
@@ -172,8 +178,11 @@ fn parse_request(pairs: Vec<(String, String)>, kind: Kind) -> Result<Request, Pr
                 }
             }
             "case_id" => {
-                if v.is_empty() {
-                    return Err(Problem::invalid("case_id", "`case_id` is empty"));
+                if !is_id(&v, "case") {
+                    return Err(Problem::invalid(
+                        "case_id",
+                        "`case_id` must be a case id as POST /v1/cases returned it (case_ and 32 lowercase hex digits)",
+                    ));
                 }
                 r.case_id = Some(v)
             }
@@ -183,91 +192,62 @@ fn parse_request(pairs: Vec<(String, String)>, kind: Kind) -> Result<Request, Pr
     Ok(r)
 }
 
-/// What a token is bound to: the listing, the tenant and every filter (not the page size,
-/// which may change between pages without harm).
-fn query_hash(kind: Kind, tenant: &str, r: &Request) -> String {
-    let mut labels = r.labels.clone();
-    labels.sort();
-    labels.dedup();
-    let mut statuses: Vec<&str> = r.statuses.iter().map(|s| s.as_str()).collect();
-    statuses.sort();
-    let canonical = json!([
-        kind.name(),
-        tenant,
-        labels,
-        r.created_after,
-        r.created_before,
-        statuses,
-        r.case_id,
-    ]);
-    sha256_hex(canonical.to_string().as_bytes())[..16].to_string()
+/// A page token: `<created_at ms>-<id>` of the last item served. Any token of this form is
+/// a position, and the next page is the items strictly after it under the request's own
+/// filters; so openapi.yaml can give the exact pattern the service accepts (a checksum or a
+/// hash of the filters would make schema-valid tokens fail). Tokens carry nothing a caller
+/// did not see on the page; another tenant's token is only a position in one's own listing.
+/// Whether `id` is of the form the service gives its ids: `<prefix>_` and 32 lowercase hex
+/// digits (`util::new_id`).
+fn is_id(id: &str, prefix: &str) -> bool {
+    id.strip_prefix(prefix)
+        .and_then(|rest| rest.strip_prefix('_'))
+        .is_some_and(|hex| {
+            hex.len() == 32 && hex.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'))
+        })
 }
 
-fn encode_token(after: &PageAfter, hash: &str) -> String {
-    let payload = format!("1|{}|{}|{hash}", after.created_at, after.id);
-    let check = &sha256_hex(payload.as_bytes())[..CHECK_BYTES * 2];
-    format!("{}{check}", hex::encode(payload))
+fn encode_token(after: &PageAfter) -> String {
+    format!("{}-{}", after.created_at, after.id)
 }
 
-fn decode_token(token: &str, hash: &str) -> Result<PageAfter, Problem> {
+fn decode_token(token: &str, kind: Kind) -> Result<PageAfter, Problem> {
     let refused = || {
         Problem::invalid(
             "page_token",
-            "`page_token` is not one this service issued, or it was altered; send the `next_page_token` of the previous page as it came, or leave it out to start from the newest",
+            format!(
+                "`page_token` is not a page token of GET /v1/{}; send the `next_page_token` of the previous page as it came, or leave it out to start from the newest",
+                kind.name()
+            ),
         )
     };
-    let bytes = hex::decode(token).map_err(|_| refused())?;
-    if bytes.len() <= CHECK_BYTES {
+    let (at, id) = token.split_once('-').ok_or_else(refused)?;
+    let digits = !at.is_empty() && at.len() <= 16 && at.bytes().all(|b| b.is_ascii_digit());
+    if !digits || !is_id(id, kind.id_prefix()) || (at.len() > 1 && at.starts_with('0')) {
         return Err(refused());
-    }
-    let (payload, check) = bytes.split_at(bytes.len() - CHECK_BYTES);
-    let payload = std::str::from_utf8(payload).map_err(|_| refused())?;
-    if sha256_hex(payload.as_bytes())[..CHECK_BYTES * 2] != hex::encode(check) {
-        return Err(refused());
-    }
-    let mut parts = payload.split('|');
-    let (Some("1"), Some(at), Some(id), Some(h), None) = (
-        parts.next(),
-        parts.next(),
-        parts.next(),
-        parts.next(),
-        parts.next(),
-    ) else {
-        return Err(refused());
-    };
-    let created_at = at.parse::<i64>().map_err(|_| refused())?;
-    if h != hash {
-        return Err(Problem::invalid(
-            "page_token",
-            "`page_token` belongs to a listing with other filters (or of another tenant); repeat the filters of the first page with it, or leave it out to start over",
-        ));
     }
     Ok(PageAfter {
-        created_at,
+        created_at: at.parse::<i64>().map_err(|_| refused())?,
         id: id.to_string(),
     })
 }
 
-/// The common part of a store query, and the hash tokens are bound to.
-fn list_query(kind: Kind, caller: &Caller, r: &Request) -> Result<(ListQuery, String), Problem> {
-    let hash = query_hash(kind, &caller.tenant, r);
+/// The common part of a store query.
+fn list_query(kind: Kind, caller: &Caller, r: &Request) -> Result<ListQuery, Problem> {
     let after = r
         .token
         .as_deref()
-        .map(|t| decode_token(t, &hash))
+        .map(|t| decode_token(t, kind))
         .transpose()?;
-    Ok((
-        ListQuery {
-            tenant: caller.tenant.clone(),
-            labels: r.labels.clone(),
-            created_after: r.created_after,
-            created_before: r.created_before,
-            after,
-            // One more than asked: whether there is a next page, without an empty last page.
-            limit: r.page_size + 1,
-        },
-        hash,
-    ))
+    Ok(ListQuery {
+        tenant: caller.tenant.clone(),
+        labels: r.labels.clone(),
+        created_after: r.created_after,
+        created_before: r.created_before,
+        after,
+        // One more than asked: whether there is a next page, without an empty last page.
+        limit: r.page_size + 1,
+    })
 }
 
 fn pairs(
@@ -293,18 +273,15 @@ pub async fn cases(
     q: Result<Query<Vec<(String, String)>>, QueryRejection>,
 ) -> Result<Json<Value>, Problem> {
     let r = parse_request(pairs(q)?, Kind::Cases)?;
-    let (query, hash) = list_query(Kind::Cases, &caller, &r)?;
+    let query = list_query(Kind::Cases, &caller, &r)?;
     let mut rows = st.rt.store.list_cases(&query).await?;
     let next = (rows.len() > r.page_size as usize).then(|| {
         rows.truncate(r.page_size as usize);
         let last = rows.last().expect("a full page");
-        encode_token(
-            &PageAfter {
-                created_at: last.created_at,
-                id: last.id.clone(),
-            },
-            &hash,
-        )
+        encode_token(&PageAfter {
+            created_at: last.created_at,
+            id: last.id.clone(),
+        })
     });
     let items = rows
         .iter()
@@ -368,7 +345,7 @@ pub async fn jobs(
     q: Result<Query<Vec<(String, String)>>, QueryRejection>,
 ) -> Result<Json<Value>, Problem> {
     let r = parse_request(pairs(q)?, Kind::Jobs)?;
-    let (list, hash) = list_query(Kind::Jobs, &caller, &r)?;
+    let list = list_query(Kind::Jobs, &caller, &r)?;
     let query = JobListQuery {
         list,
         statuses: r.statuses.clone(),
@@ -378,13 +355,10 @@ pub async fn jobs(
     let next = (rows.len() > r.page_size as usize).then(|| {
         rows.truncate(r.page_size as usize);
         let last = &rows.last().expect("a full page").job;
-        encode_token(
-            &PageAfter {
-                created_at: last.created_at,
-                id: last.id.clone(),
-            },
-            &hash,
-        )
+        encode_token(&PageAfter {
+            created_at: last.created_at,
+            id: last.id.clone(),
+        })
     });
     let items = rows.iter().map(|s| job_item(&st, s)).collect();
     Ok(page(items, next))
@@ -404,43 +378,35 @@ mod tests {
     }
 
     #[test]
-    fn tokens_round_trip_and_refuse_tampering_and_other_filters() {
-        let r = req(&[("label", "a:b"), ("status", "queued")], Kind::Jobs).unwrap();
-        let h = query_hash(Kind::Jobs, "t1", &r);
+    fn tokens_are_positions_of_the_listing_they_came_from() {
         let after = PageAfter {
             created_at: 1_765_870_000_123,
-            id: "job_0123".into(),
+            id: "job_0123456789abcdef0123456789abcdef".into(),
         };
-        let t = encode_token(&after, &h);
-        assert_eq!(decode_token(&t, &h).unwrap(), after);
-        // Any changed character is refused.
-        for i in 0..t.len() {
-            let mut b = t.clone().into_bytes();
-            b[i] = if b[i] == b'0' { b'1' } else { b'0' };
-            let p = decode_token(std::str::from_utf8(&b).unwrap(), &h).unwrap_err();
+        let t = encode_token(&after);
+        assert_eq!(t, "1765870000123-job_0123456789abcdef0123456789abcdef");
+        assert_eq!(decode_token(&t, Kind::Jobs).unwrap(), after);
+        // Another listing's ids, and anything not of the form, are refused.
+        let case_token = "1765870000123-case_0123456789abcdef0123456789abcdef";
+        assert!(decode_token(case_token, Kind::Cases).is_ok());
+        for bad in [
+            case_token,
+            "",
+            "-job_0123456789abcdef0123456789abcdef",
+            "01765870000123-job_0123456789abcdef0123456789abcdef",
+            "12345678901234567-job_0123456789abcdef0123456789abcdef",
+            "1765870000123-job_0123456789ABCDEF0123456789abcdef",
+            "1765870000123-job_0123456789abcdef0123456789abcde",
+            "1765870000123-job_0123",
+            "x-job_0123456789abcdef0123456789abcdef",
+        ] {
+            let p = decode_token(bad, Kind::Jobs).unwrap_err();
             assert_eq!(
                 (p.status, p.extensions["field"].as_str()),
-                (422, Some("page_token"))
+                (422, Some("page_token")),
+                "{bad}"
             );
         }
-        for bad in ["", "zz", "00", &t[..t.len() - 2]] {
-            assert!(decode_token(bad, &h).is_err(), "{bad}");
-        }
-        // Bound to the filters, the tenant and the listing.
-        let other = req(&[("label", "a:c"), ("status", "queued")], Kind::Jobs).unwrap();
-        for h2 in [
-            query_hash(Kind::Jobs, "t1", &other),
-            query_hash(Kind::Jobs, "t2", &r),
-            query_hash(Kind::Cases, "t1", &r),
-        ] {
-            assert!(decode_token(&t, &h2)
-                .unwrap_err()
-                .detail
-                .contains("other filters"));
-        }
-        // Filter order does not matter.
-        let swapped = req(&[("status", "queued"), ("label", "a:b")], Kind::Jobs).unwrap();
-        assert_eq!(query_hash(Kind::Jobs, "t1", &swapped), h);
     }
 
     #[test]

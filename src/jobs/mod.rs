@@ -24,7 +24,7 @@ pub mod webhook;
 
 use crate::metrics::Metrics;
 use crate::problem::Problem;
-use crate::store::{CaseBytes, Claim, Heartbeat, JobRecord, JobStore, Outcome};
+use crate::store::{CaseBytes, Claim, Heartbeat, JobRecord, JobStore, Outcome, StoreError};
 use boneset_engine::{EngineError, Params};
 #[cfg(any(test, feature = "test-support"))]
 use failpoint::Failpoint;
@@ -37,6 +37,24 @@ use std::time::{Duration, Instant};
 use tokio::sync::{watch, Notify, Semaphore};
 use tokio::task::JoinSet;
 use tracing::{error, info, warn, Instrument};
+
+/// How long a worker keeps trying to write an outcome while the store fails (a database
+/// outage); past it the lease expires and the job runs again elsewhere.
+pub const FINISH_PATIENCE: Duration = Duration::from_secs(600);
+
+/// How long a worker retries reading a claimed job's case while the store is busy before it
+/// hands the job back (at most a third of the lease, which nothing renews before the run).
+pub const LOAD_PATIENCE: Duration = Duration::from_secs(5);
+
+/// A claimed job's case, or why there is none.
+enum Loaded {
+    /// The case's files and its parameters.
+    Ready(CaseBytes, serde_json::Value),
+    /// The job cannot run (its case was deleted, or the stored case is unreadable).
+    Failed(Problem),
+    /// The store did not answer: hand the job back.
+    StoreAway,
+}
 
 /// Settings of the workers.
 #[derive(Debug, Clone)]
@@ -279,11 +297,20 @@ impl Runtime {
             self.cfg.failpoint.abort_if(Failpoint::AbortAfterClaim);
             let ch = self.hub.open(&job.id);
             let started = Instant::now();
-            let end = match self.load(&job).await {
-                Ok((bytes, case_params)) => {
+            let end = match self.load(&job, attempt).await {
+                Loaded::Ready(bytes, case_params) => {
                     self.execute(&job, attempt, bytes, case_params, &ch).await
                 }
-                Err(p) => Some(RunEnd::Failed(p)),
+                Loaded::Failed(p) => Some(RunEnd::Failed(p)),
+                Loaded::StoreAway => {
+                    // The database went away between the claim and the read: not the job's
+                    // fault. Handed back, it runs again once the store answers.
+                    match self.store.release(&job.id, attempt).await {
+                        Ok(_) => info!("store unavailable while loading the case; job handed back"),
+                        Err(e) => warn!(error = %e, "store unavailable while loading the case; the lease will expire"),
+                    }
+                    None
+                }
             };
             let outcome = match end {
                 None => None,
@@ -340,10 +367,20 @@ impl Runtime {
         .await
     }
 
-    /// Write the outcome (retrying store errors); true when it was written.
+    /// Write the outcome, retrying store errors while the database is away (up to
+    /// [`FINISH_PATIENCE`], or a few tries once shutting down): a result computed during an
+    /// outage is written when the database returns, if the lease is still this attempt's (the
+    /// write is fenced by the attempt). True when it was written.
     async fn finish(&self, job_id: &str, attempt: i64, outcome: Outcome, label: &str) -> bool {
-        for delay_ms in [0u64, 200, 1000, 3000] {
-            tokio::time::sleep(Duration::from_millis(delay_ms)).await;
+        let since = Instant::now();
+        for try_no in 0u32.. {
+            if try_no > 0 {
+                let delay_ms = [200u64, 1000, 2000].get(try_no as usize - 1).copied();
+                tokio::time::sleep(Duration::from_millis(delay_ms.unwrap_or(5000))).await;
+                if since.elapsed() > FINISH_PATIENCE || (try_no >= 4 && self.is_draining()) {
+                    break;
+                }
+            }
             match self.store.finish(job_id, attempt, outcome.clone()).await {
                 Ok(true) => {
                     // The process's peak so far: with concurrent jobs it bounds this job's
@@ -369,21 +406,45 @@ impl Runtime {
         false
     }
 
-    async fn load(&self, job: &JobRecord) -> Result<(CaseBytes, serde_json::Value), Problem> {
-        let case = self
-            .store
-            .get_case(&job.tenant, &job.case_id)
-            .await?
-            .ok_or_else(|| {
-                Problem::new(
-                    StatusCode::CONFLICT,
-                    "case-gone",
-                    "The case is gone",
-                    format!("case `{}` was deleted before the job ran", job.case_id),
-                )
-            })?;
+    /// Read the job's case, riding out a short store outage (a few tries over about
+    /// [`LOAD_PATIENCE`], well inside the lease, which is not yet heartbeated here).
+    async fn load(&self, job: &JobRecord, attempt: i64) -> Loaded {
+        let since = Instant::now();
+        let mut delay = Duration::from_millis(200);
+        loop {
+            match self.try_load(job).await {
+                Ok(Some((bytes, params))) => return Loaded::Ready(bytes, params),
+                Ok(None) => {
+                    return Loaded::Failed(Problem::new(
+                        StatusCode::CONFLICT,
+                        "case-gone",
+                        "The case is gone",
+                        format!("case `{}` was deleted before the job ran", job.case_id),
+                    ));
+                }
+                Err(StoreError::Busy) => {
+                    let patience = LOAD_PATIENCE.min(self.cfg.lease / 3);
+                    if since.elapsed() + delay > patience || self.is_draining() {
+                        return Loaded::StoreAway;
+                    }
+                    warn!(attempt, "store busy while loading the case; retrying");
+                    tokio::time::sleep(delay).await;
+                    delay = (delay * 2).min(Duration::from_secs(2));
+                }
+                Err(e) => return Loaded::Failed(e.into()),
+            }
+        }
+    }
+
+    async fn try_load(
+        &self,
+        job: &JobRecord,
+    ) -> Result<Option<(CaseBytes, serde_json::Value)>, StoreError> {
+        let Some(case) = self.store.get_case(&job.tenant, &job.case_id).await? else {
+            return Ok(None);
+        };
         let bytes = self.store.read_case(&case).await?;
-        Ok((bytes, case.parameters))
+        Ok(Some((bytes, case.parameters)))
     }
 
     /// Run request-side engine work (an interactive adjustment) on the engine pool from a

@@ -28,15 +28,17 @@ pub mod sqlite;
 
 /// Open the store that `--database` names: PostgreSQL for a `postgres://` or `postgresql://`
 /// URL (several replicas, nothing on local disk), else the embedded SQLite store in
-/// `data_dir`. The error never repeats the URL (it may carry a password).
+/// `data_dir`. The error never repeats the URL (it may carry a password). `acquire_timeout`
+/// bounds a PostgreSQL request's wait for a connection (then [`StoreError::Busy`]).
 pub async fn open(
     database: Option<&str>,
     data_dir: &std::path::Path,
     max_connections: u32,
+    acquire_timeout: std::time::Duration,
 ) -> StoreResult<std::sync::Arc<dyn JobStore>> {
     match database.map(str::trim).filter(|u| !u.is_empty()) {
         Some(url) if postgres::is_postgres_url(url) => Ok(std::sync::Arc::new(
-            postgres::PgStore::connect(url, max_connections).await?,
+            postgres::PgStore::connect(url, max_connections, acquire_timeout).await?,
         )),
         Some(url) => Err(StoreError::Db(format!(
             "unsupported database URL scheme `{}`: use postgres://... or leave it unset for SQLite in the data directory",

@@ -77,14 +77,19 @@ impl Drop for PgStore {
 
 /// Whether retrying shortly is expected to work: pool exhausted, database restarting or
 /// unreachable; serialization_failure, deadlock_detected, lock_not_available,
-/// too_many_connections, cannot_connect_now.
+/// too_many_connections, the connection exceptions (class 08), and the server ending the
+/// session: admin_shutdown (a stop or `pg_terminate_backend`), crash_shutdown,
+/// cannot_connect_now (starting up).
 fn is_transient(e: &sqlx::Error) -> bool {
     match e {
         sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Io(_) => true,
-        sqlx::Error::Database(d) => matches!(
-            d.code().as_deref(),
-            Some("40001" | "40P01" | "55P03" | "53300" | "57P03")
-        ),
+        sqlx::Error::Database(d) => d.code().is_some_and(|c| {
+            c.starts_with("08")
+                || matches!(
+                    c.as_ref(),
+                    "40001" | "40P01" | "55P03" | "53300" | "57P01" | "57P02" | "57P03"
+                )
+        }),
         _ => false,
     }
 }
@@ -112,13 +117,19 @@ impl PgStore {
     /// Connect to `url` (`postgres://user:password@host:port/database?...`, any option sqlx
     /// understands), bring the schema up to date and start listening for wake-ups. A database
     /// that is not up yet (containers starting together) is retried for about 30 seconds.
-    pub async fn connect(url: &str, max_connections: u32) -> StoreResult<PgStore> {
+    /// Later, a request that gets no connection within `acquire_timeout` (the database down,
+    /// or every connection busy) fails `Busy` at once: a dead pool is never waited on.
+    pub async fn connect(
+        url: &str,
+        max_connections: u32,
+        acquire_timeout: std::time::Duration,
+    ) -> StoreResult<PgStore> {
         let opts = PgConnectOptions::from_str(url)
             .map_err(|e| StoreError::Db(format!("database URL: {e}")))?
             .application_name("boneset");
         let pool = PgPoolOptions::new()
             .max_connections(max_connections.max(2))
-            .acquire_timeout(std::time::Duration::from_secs(10))
+            .acquire_timeout(acquire_timeout)
             .connect_lazy_with(opts.clone());
         // Wait for the server first (sqlx retries a refused connection within each acquire),
         // keeping sqlx's own message, never the URL, for the operator.

@@ -14,7 +14,9 @@ const LIMITS: QueueLimits = QueueLimits {
 };
 
 async fn store(db: &ScratchDatabase) -> PgStore {
-    PgStore::connect(db.url(), 4).await.expect("connect")
+    PgStore::connect(db.url(), 4, std::time::Duration::from_secs(2))
+        .await
+        .expect("connect")
 }
 
 fn case_with_mesh(tenant: &str, mesh: &[u8]) -> (CaseRecord, CaseBytes) {
@@ -246,7 +248,14 @@ async fn replicas_starting_together_migrate_once() {
 #[tokio::test]
 async fn unsupported_database_urls_are_refused_without_echoing_them() {
     let dir = tempfile::tempdir().unwrap();
-    let err = match crate::store::open(Some("mysql://u:secret@h/db"), dir.path(), 2).await {
+    let err = match crate::store::open(
+        Some("mysql://u:secret@h/db"),
+        dir.path(),
+        2,
+        std::time::Duration::from_secs(2),
+    )
+    .await
+    {
         Err(e) => e.to_string(),
         Ok(_) => panic!("mysql is not a backend"),
     };
