@@ -121,8 +121,14 @@ paths:
               type: object
               properties:
                 manifest:
-                  type: string
-                  format: binary
+                  # A JSON document (encoding below), not any bytes: the full rules are the
+                  # README's case format; this says what a schema can.
+                  type: object
+                  required: [format, fragments]
+                  properties:
+                    format: { type: string, enum: [boneset-case/1] }
+                    units: { type: string, enum: [mm] }
+                    fragments: { type: array, minItems: 1, items: { type: object } }
                   description: |
                     case.json (`boneset-case/1`); required unless the upload is one labelled
                     volume alone. It may carry an optional `study` object, the
@@ -349,6 +355,11 @@ paths:
         '400': { $ref: '#/components/responses/Problem' }
         '401': { $ref: '#/components/responses/Unauthorized' }
         '413': { $ref: '#/components/responses/Problem' }
+        '404':
+          description: No case of the caller's with this `case_id` (problem `not-found`, `field` `case_id`).
+          content:
+            application/problem+json:
+              schema: { $ref: '#/components/schemas/Problem' }
         '415': { $ref: '#/components/responses/Problem' }
         '422': { $ref: '#/components/responses/Problem' }
         '429': { $ref: '#/components/responses/Busy' }
@@ -999,19 +1010,48 @@ components:
       properties:
         items: { type: array, items: { $ref: '#/components/schemas/JobSummary' } }
         next_page_token: { type: [string, 'null'], description: The next page's `page_token`; `null` on the last page. }
+    EngineParameters:
+      type: object
+      additionalProperties: false
+      description: >-
+        Overrides of the method's parameters, on top of the manifest's (docs/method.md says
+        what each does; the defaults are `Params::default` of crates/engine/src/params.rs, and
+        a unit test keeps this list equal to it). Unknown keys and values out of range are
+        `422` naming the key. Among them `bone_loss_mm`: the bone crushed along every fracture
+        line, mm per side (0-3), e.g. read off the CT; `null` (the default) estimates it, 0
+        assumes none (the result's `bone_loss` says which was used).
+      properties:
+        scales: { type: array, minItems: 1, items: { type: integer, minimum: 2, maximum: 100 } }
+        b_max: { type: integer, minimum: 1, maximum: 200 }
+        r_fl: { type: number, minimum: 0.1, maximum: 10 }
+        min_fragment_area: { type: number, minimum: 0 }
+        search: { type: string, enum: [subsets, exhaustive] }
+        orientation: { type: string, enum: [consistent, both_directions] }
+        sign_vector: { type: string, enum: [conormal, surface_normal] }
+        line_smoothing: { type: number, minimum: 0, maximum: 20 }
+        bone_loss_mm: { type: [number, 'null'], minimum: 0, maximum: 3 }
+        min_interval: { type: integer, minimum: 3, maximum: 1000 }
+        peak_fraction: { type: number, minimum: 0, exclusiveMaximum: 1 }
+        peak_reference_percentile: { type: number, exclusiveMinimum: 0, maximum: 1 }
+        subset_beam: { type: integer, minimum: 1, maximum: 200 }
+        subsets_per_size: { type: integer, minimum: 0, maximum: 10000 }
+        refine: { type: boolean }
+        interpenetration_pruning: { type: boolean }
+        interpenetration_tolerance: { type: number, minimum: 0, maximum: 1 }
+        max_solutions: { type: integer, minimum: 1, maximum: 1000 }
+        same_pose_mm: { type: number, exclusiveMinimum: 0 }
+        same_pose_deg: { type: number, exclusiveMinimum: 0 }
+        unmatched_distance: { type: number, exclusiveMinimum: 0 }
+        incomplete_warning_mm: { type: number, minimum: 0 }
+        ranking: { type: string, enum: [contact, frem] }
+        sphere_warning: { type: boolean }
     CreateJob:
       type: object
       required: [case_id]
       additionalProperties: false
       properties:
         case_id: { type: string, pattern: '^case_[0-9a-f]{32}$' }
-        parameters:
-          type: object
-          description: >-
-            Overrides of the method's parameters, on top of the manifest's; unknown keys are an
-            error. Among them `bone_loss_mm`: the bone crushed along every fracture line, mm
-            per side (0-3), e.g. read off the CT; `null` (the default) estimates it, 0 assumes
-            none (the result's `bone_loss` says which was used).
+        parameters: { $ref: '#/components/schemas/EngineParameters' }
         webhook:
           type: object
           required: [url, secret]

@@ -145,7 +145,7 @@ async fn tenants_never_see_each_other() {
     .await;
     let p = problem(
         create_job(&c, &s, Some(B), &json!({"case_id": case}), None).await,
-        422,
+        404,
     )
     .await;
     assert_eq!(p["field"], "case_id");

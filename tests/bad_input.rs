@@ -456,6 +456,11 @@ async fn bad_job_requests_are_problems() {
     )
     .await;
     assert_eq!(p["field"], "case_id");
+    // Well-formed, but no such case: 404, as GET /v1/cases/{id} would say.
+    let unknown = json!({"case_id": "case_0123456789abcdef0123456789abcdef"});
+    let p = problem(create_job(&c, &s, None, &unknown, None).await, 404).await;
+    assert_eq!(p["field"], "case_id");
+    assert_eq!(p["type"], "urn:boneset:problem:not-found");
     let hook = json!({"case_id": case, "webhook": {"url": "http://127.0.0.1:9/x", "secret": "0123456789abcdef"}});
     let p = problem(create_job(&c, &s, None, &hook, None).await, 422).await;
     assert_eq!(p["field"], "webhook.url");

@@ -189,20 +189,33 @@ pub async fn create(
     let request_hash = sha256_hex(body.to_string().as_bytes());
     let req: CreateJobBody =
         serde_json::from_value(body).map_err(|e| Problem::invalid("body", e.to_string()))?;
+    if !super::listing::is_id(&req.case_id, "case") {
+        return Err(Problem::invalid(
+            "case_id",
+            format!(
+                "`{}` is not a case id (`case_` and 32 hex digits, as POST /v1/cases answers)",
+                req.case_id
+            ),
+        ));
+    }
     let (parameters, labels, push) = checked_body(&st, &caller, &req)?;
+    // A well-formed id of no case (or of another tenant's) is 404, as GET /v1/cases/{id}.
     let case = st
         .rt
         .store
         .get_case(&caller.tenant, &req.case_id)
         .await?
         .ok_or_else(|| {
-            Problem::invalid(
-                "case_id",
+            Problem::new(
+                StatusCode::NOT_FOUND,
+                "not-found",
+                "Not found",
                 format!(
                     "no case with id `{}`; upload it first with POST /v1/cases",
                     req.case_id
                 ),
             )
+            .with("field", "case_id")
         })?;
     Params::default()
         .with_overrides(&case.parameters)

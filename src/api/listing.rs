@@ -199,7 +199,7 @@ fn parse_request(pairs: Vec<(String, String)>, kind: Kind) -> Result<Request, Pr
 /// did not see on the page; another tenant's token is only a position in one's own listing.
 /// Whether `id` is of the form the service gives its ids: `<prefix>_` and 32 lowercase hex
 /// digits (`util::new_id`).
-fn is_id(id: &str, prefix: &str) -> bool {
+pub(crate) fn is_id(id: &str, prefix: &str) -> bool {
     id.strip_prefix(prefix)
         .and_then(|rest| rest.strip_prefix('_'))
         .is_some_and(|hex| {

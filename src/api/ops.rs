@@ -69,3 +69,40 @@ pub async fn method_not_allowed() -> Problem {
         "this resource does not support that method; see /openapi.yaml",
     )
 }
+
+#[cfg(test)]
+mod tests {
+    use super::OPENAPI_YAML;
+
+    /// The keys of a component schema's `properties`, one per line at eight spaces.
+    fn schema_properties(schema: &str) -> Vec<String> {
+        let start = OPENAPI_YAML
+            .find(&format!("\n    {schema}:\n"))
+            .unwrap_or_else(|| panic!("openapi.yaml has no schema {schema}"));
+        let block = &OPENAPI_YAML[start + 1..];
+        let props = block
+            .find("      properties:\n")
+            .expect("a properties block")
+            + 1;
+        block[props..]
+            .lines()
+            .skip(1)
+            .take_while(|l| l.starts_with("        "))
+            .filter(|l| !l.starts_with("         "))
+            .filter_map(|l| l.trim().split_once(':').map(|(k, _)| k.to_string()))
+            .collect()
+    }
+
+    #[test]
+    fn the_parameters_schema_names_every_engine_parameter_and_no_other() {
+        let engine = serde_json::to_value(boneset_engine::Params::default()).unwrap();
+        let mut want: Vec<String> = engine.as_object().unwrap().keys().cloned().collect();
+        let mut have = schema_properties("EngineParameters");
+        want.sort();
+        have.sort();
+        assert_eq!(
+            have, want,
+            "openapi.yaml EngineParameters vs Params::default()"
+        );
+    }
+}

@@ -179,7 +179,7 @@ impl Params {
                     obj.keys().cloned().collect::<Vec<_>>().join(", ")
                 ));
             }
-            obj.insert(k.clone(), v.clone());
+            obj.insert(k.clone(), integral_as_integer(v));
         }
         let p: Params = serde_json::from_value(base).map_err(|e| format!("parameters: {e}"))?;
         p.validate()?;
@@ -252,6 +252,20 @@ impl Params {
     }
 }
 
+/// `144.0` as `144`: JSON (and JSON Schema's `integer`) does not tell the two apart, serde's
+/// integer fields do. Floats with a fraction, and integers, are left as they are.
+fn integral_as_integer(v: &serde_json::Value) -> serde_json::Value {
+    use serde_json::Value;
+    match v {
+        Value::Number(n) if n.is_f64() => match n.as_f64() {
+            Some(f) if f.fract() == 0.0 && f.abs() < 9.0e15 => Value::from(f as i64),
+            _ => v.clone(),
+        },
+        Value::Array(items) => Value::Array(items.iter().map(integral_as_integer).collect()),
+        _ => v.clone(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -267,6 +281,14 @@ mod tests {
             .with_overrides(&serde_json::json!({"bmax": 7}))
             .unwrap_err();
         assert!(e.contains("unknown parameter `bmax`"), "{e}");
+        let p = Params::default()
+            .with_overrides(&serde_json::json!({"b_max": 7.0, "scales": [5.0, 10], "r_fl": 2}))
+            .unwrap();
+        assert_eq!((p.b_max, p.scales, p.r_fl), (7, vec![5, 10], 2.0));
+        let e = Params::default()
+            .with_overrides(&serde_json::json!({"b_max": 7.5}))
+            .unwrap_err();
+        assert!(e.contains("b_max") || e.contains("usize"), "{e}");
         let e = Params::default()
             .with_overrides(&serde_json::json!({"b_max": 0}))
             .unwrap_err();

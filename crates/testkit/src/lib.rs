@@ -34,7 +34,8 @@ pub enum Input {
     Postgres,
     /// Orthanc with its DICOMweb plugin, and dicom3tools' `dciodvfy`.
     Orthanc,
-    /// External tools the tests run: node with the glTF validator of `tests/support`.
+    /// External tools the tests run: node with the glTF validator of `tests/support`, the
+    /// Python fixture writers (nibabel, pynrrd, highdicom), Debian's `promtool`.
     Tools,
     /// Mounting a small tmpfs (the full-disk tests; needs root).
     Tmpfs,
@@ -69,7 +70,9 @@ impl Input {
                 "start PostgreSQL on 127.0.0.1:5432 or set BONESET_TEST_POSTGRES_URL"
             }
             Input::Orthanc => "install Debian's orthanc, orthanc-dicomweb and dicom3tools",
-            Input::Tools => "run `npm ci --prefix tests/support` (needs node)",
+            Input::Tools => {
+                "install what `.ci/run` installs in its tools phase (npm ci --prefix tests/support; pip nibabel, pynrrd, highdicom; apt prometheus for promtool)"
+            }
             Input::Tmpfs => "run the tests as root",
         }
     }
