@@ -6,16 +6,22 @@
 //! every acknowledged case and job is there, every job succeeds and its result is readable,
 //! no outcome is written twice, and each job has exactly one webhook delivery (a delivery
 //! that was sent when its sender was killed is sent again with the same `delivery_id`, which
-//! is how a receiver tells a repeat; the repeats are counted and printed).
+//! is how a receiver tells a repeat; the repeats are counted and printed). With Orthanc
+//! installed every job also pushes its DICOM export to it by STOW-RS: every push ends
+//! `delivered`, and the archive holds each export's instances once (a push repeated after a
+//! kill sends the same SOP Instance UIDs, which the archive stores once).
 //!
 //! `BONESET_KILL_TRIALS` kills per backend (default 20, the CI run);
 //! `scripts/kill-trials.sh` runs 1000 of each. Without PostgreSQL the replica test says
 //! SKIPPED (fails with BONESET_REQUIRE_POSTGRES=1).
 
 mod common;
+#[path = "common/orthanc.rs"]
+mod orthanc;
 
 use boneset::store::postgres::scratch::ScratchDatabase;
 use common::*;
+use orthanc::Orthanc;
 use rand::{Rng, SeedableRng};
 use serde_json::{json, Value};
 use std::collections::{BTreeMap, BTreeSet};
@@ -88,10 +94,11 @@ struct Promised {
 fn clients(
     bases: Arc<RwLock<Vec<String>>>,
     hook_url: String,
+    dicom_push: bool,
     promised: Arc<Mutex<Promised>>,
     stop: Arc<AtomicBool>,
 ) -> Vec<tokio::task::JoinHandle<()>> {
-    let parts: Vec<Parts> = (0..3).map(|k| phantom_case(60 + k)).collect();
+    let parts: Vec<Parts> = (0..3).map(|k| case_with_study(60 + k)).collect();
     let c = reqwest::Client::builder()
         .timeout(Duration::from_secs(20))
         .build()
@@ -142,7 +149,7 @@ fn clients(
                     // the case is not counted as acknowledged (the client never learnt it).
                     if let Some(case) = case {
                         promised.lock().unwrap().cases.insert(case.clone());
-                        let job = json!({"case_id": case, "webhook": {"url": hook_url, "secret": "whsec-0123456789abcdef"}});
+                        let job = json!({"case_id": case, "dicom_push": dicom_push, "webhook": {"url": hook_url, "secret": "whsec-0123456789abcdef"}});
                         let key = format!("kill-{u}-{i}");
                         // Until acknowledged: the same key on whichever process answers.
                         for attempt in 0usize.. {
@@ -177,6 +184,44 @@ fn clients(
         .collect()
 }
 
+/// A phantom case with the source CT's identifiers, so its DICOM export has a study to go to.
+fn case_with_study(seed: u64) -> Parts {
+    let mut parts = phantom_case(seed);
+    let mut m: Value = serde_json::from_slice(&parts[0].1).unwrap();
+    m["study"] = json!({
+        "study_instance_uid": "1.2.826.0.1.3680043.10.1066.4242.7",
+        "frame_of_reference_uid": "1.2.826.0.1.3680043.10.1066.4242.8",
+        "patient_id": "BONESET-KILL-1",
+    });
+    parts[0].1 = serde_json::to_vec(&m).unwrap();
+    parts
+}
+
+/// The server's settings for pushing to `pacs` (quick retries: a kill leaves a push to
+/// be retried by the next process).
+fn dicom_env(pacs: &Orthanc) -> Vec<(String, String)> {
+    let file = pacs.dir().join("dicomweb.json");
+    std::fs::write(
+        &file,
+        serde_json::to_vec(&json!({"endpoints": [{
+            "tenant": "dev", "stow_url": pacs.stow_url(),
+            "basic": {"username": orthanc::USER, "password": orthanc::PASSWORD}
+        }]}))
+        .unwrap(),
+    )
+    .unwrap();
+    [
+        ("BONESET_DICOMWEB_FILE", file.display().to_string()),
+        ("BONESET_DICOMWEB_ALLOW_PRIVATE", "true".into()),
+        ("BONESET_DICOMWEB_BACKOFF_MS", "200".into()),
+        ("BONESET_DICOMWEB_MAX_ATTEMPTS", "1000".into()),
+        ("BONESET_DICOMWEB_TIMEOUT_SECONDS", "10".into()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect()
+}
+
 fn note_status(promised: &Mutex<Promised>, what: &str, status: u16) {
     if status >= 500 && status != 503 {
         promised
@@ -194,6 +239,8 @@ struct Figures {
     jobs: usize,
     unanswered: usize,
     resent: usize,
+    /// DICOM pushes delivered, instances in the archive, pushes that took more than one try.
+    pushes: Option<(usize, usize, usize)>,
     worst_recovery: Duration,
     took: Duration,
 }
@@ -204,9 +251,16 @@ async fn run_trials(
     label: &str,
     processes: &mut [Server],
     args: &[&str],
+    pacs: Option<&Orthanc>,
     hook_url: String,
     hooks: Hooks,
 ) -> Figures {
+    let env = pacs.map(dicom_env).unwrap_or_default();
+    let env: Vec<(&str, &str)> = env.iter().map(|(a, b)| (a.as_str(), b.as_str())).collect();
+    for p in processes.iter_mut() {
+        p.kill9();
+        p.spawn(args, &env);
+    }
     let started = Instant::now();
     let n = trials();
     let bases = Arc::new(RwLock::new(
@@ -214,7 +268,13 @@ async fn run_trials(
     ));
     let promised: Arc<Mutex<Promised>> = Arc::default();
     let stop = Arc::new(AtomicBool::new(false));
-    let tasks = clients(bases.clone(), hook_url, promised.clone(), stop.clone());
+    let tasks = clients(
+        bases.clone(),
+        hook_url,
+        pacs.is_some(),
+        promised.clone(),
+        stop.clone(),
+    );
     let mut rng = rand::rngs::StdRng::seed_from_u64(0x6b11);
     let c = client();
     let mut worst_recovery = Duration::ZERO;
@@ -224,7 +284,7 @@ async fn run_trials(
         let k = rng.random_range(0..processes.len());
         processes[k].kill9();
         let back = Instant::now();
-        processes[k].spawn(args, &[]);
+        processes[k].spawn(args, &env);
         bases.write().unwrap()[k] = processes[k].base.clone();
         // Ready again (for PostgreSQL: its pool and listener connected).
         loop {
@@ -313,7 +373,32 @@ async fn run_trials(
         );
         resent += d.len() - 1;
     }
+    drop(h);
+    // DICOM pushes: each delivered, and the archive holds each export's instances once.
+    let pushes = match pacs {
+        None => None,
+        Some(pacs) => {
+            let (mut instances, mut retried) = (0, 0);
+            for job in &p.jobs {
+                let j = wait_job(&c, s, None, job, Duration::from_secs(300), |j| {
+                    j["dicom_delivery"]["state"] != "pending"
+                })
+                .await;
+                let d = &j["dicom_delivery"];
+                assert_eq!(d["state"], "delivered", "{label}: job {job}: {d}");
+                instances += d["sop_instance_uids"].as_array().unwrap().len();
+                retried += usize::from(d["attempts"].as_i64() > Some(1));
+            }
+            assert_eq!(
+                pacs.instance_count(&c).await,
+                instances,
+                "{label}: the archive holds each export's instances once"
+            );
+            Some((p.jobs.len(), instances, retried))
+        }
+    };
     Figures {
+        pushes,
         trials: n,
         cases: p.cases.len(),
         jobs: p.jobs.len(),
@@ -325,8 +410,14 @@ async fn run_trials(
 }
 
 fn report(label: &str, f: &Figures) {
+    let pushes = match f.pushes {
+        Some((n, instances, retried)) => format!(
+            "; {n} DICOM pushes delivered, {instances} instances in the archive, each once ({retried} pushes took more than one try)"
+        ),
+        None => "; DICOM pushes not tried (no Orthanc)".into(),
+    };
     say(&format!(
-        "{label}: {} kills in {:.0} s: {} cases and {} jobs acknowledged, 0 lost; every job succeeded with its result, none written twice; {} requests unanswered (killed under them, retried); one webhook delivery per job, {} of them sent again after a kill (same delivery_id); worst restart-to-ready {:.2} s",
+        "{label}: {} kills in {:.0} s: {} cases and {} jobs acknowledged, 0 lost; every job succeeded with its result, none written twice; {} requests unanswered (killed under them, retried); one webhook delivery per job, {} of them sent again after a kill (same delivery_id); worst restart-to-ready {:.2} s{pushes}",
         f.trials,
         f.took.as_secs_f64(),
         f.cases,
@@ -340,8 +431,17 @@ fn report(label: &str, f: &Figures) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn kill_9_of_the_sqlite_server_at_random_moments_loses_nothing() {
     let (hook_url, hooks) = hook_receiver().await;
+    let pacs = Orthanc::start();
     let mut procs = vec![Server::start(&COMMON_ARGS, &[])];
-    let f = run_trials("SQLite", &mut procs, &COMMON_ARGS, hook_url, hooks).await;
+    let f = run_trials(
+        "SQLite",
+        &mut procs,
+        &COMMON_ARGS,
+        pacs.as_ref(),
+        hook_url,
+        hooks,
+    )
+    .await;
     report("SQLite, one server", &f);
 }
 
@@ -351,9 +451,18 @@ async fn kill_9_of_random_postgres_replicas_at_random_moments_loses_nothing() {
         return;
     };
     let (hook_url, hooks) = hook_receiver().await;
+    let pacs = Orthanc::start();
     let mut args = vec!["--database", db.url(), "--database-max-connections", "4"];
     args.extend_from_slice(&COMMON_ARGS);
     let mut procs: Vec<Server> = (0..3).map(|_| Server::start(&args, &[])).collect();
-    let f = run_trials("PostgreSQL", &mut procs, &args, hook_url, hooks).await;
+    let f = run_trials(
+        "PostgreSQL",
+        &mut procs,
+        &args,
+        pacs.as_ref(),
+        hook_url,
+        hooks,
+    )
+    .await;
     report("PostgreSQL, three replicas", &f);
 }
