@@ -360,7 +360,7 @@ async fn run_trials(
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
     tokio::time::sleep(Duration::from_secs(1)).await;
-    let h = hooks.lock().unwrap();
+    let h = hooks.lock().unwrap().clone();
     let mut resent = 0;
     for job in &p.jobs {
         let d = h.get(job).cloned().unwrap_or_default();
@@ -373,7 +373,6 @@ async fn run_trials(
         );
         resent += d.len() - 1;
     }
-    drop(h);
     // DICOM pushes: each delivered, and the archive holds each export's instances once.
     let pushes = match pacs {
         None => None,
