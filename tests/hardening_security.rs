@@ -176,7 +176,7 @@ async fn hostile_requests_are_4xx_problems_and_store_nothing() {
     }
     add(
         "other tenant's case in a job",
-        422,
+        404,
         c.post(url("/v1/jobs"))
             .bearer_auth(B)
             .json(&json!({"case_id": case})),
