@@ -402,6 +402,51 @@ paths:
         '404': { $ref: '#/components/responses/Problem' }
         '409': { $ref: '#/components/responses/Problem' }
         default: { $ref: '#/components/responses/Problem' }
+  /v1/jobs/{id}/dicom-push:
+    parameters:
+      - $ref: '#/components/parameters/JobId'
+    post:
+      tags: [jobs]
+      operationId: requeueDicomPush
+      summary: Push a succeeded job's best solution to the tenant's DICOMweb archive (again)
+      description: |
+        Idempotent; no request body. A push that `failed` (the archive refused it, or every
+        attempt failed) is queued again: `pending`, `attempts` back to 0, the first attempt at
+        once, then the usual retries (the archive's last `answer` and `last_attempt_at` stay
+        until the next attempt replaces them). Concurrent calls, on any replica, reset it
+        once. A push still `pending` is left as it is; a `delivered` one is never sent again
+        (`200`). A job without a push (created with `"dicom_push": false`, or before the
+        tenant had an archive) gets one. The body is the push's state, the job's
+        `dicom_delivery`; follow it at `GET /v1/jobs/{id}`.
+      responses:
+        '200':
+          description: Already delivered; nothing is sent again.
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/DicomDelivery' }
+        '202':
+          description: Queued (again, or still); `Location` is the job, whose `dicom_delivery` shows the outcome.
+          headers:
+            Location:
+              schema: { type: string }
+            Retry-After:
+              schema: { type: integer }
+          content:
+            application/json:
+              schema: { $ref: '#/components/schemas/DicomDelivery' }
+        '401': { $ref: '#/components/responses/Unauthorized' }
+        '404': { $ref: '#/components/responses/Problem' }
+        '409':
+          description: The job has not succeeded, so there is no solution to push (`urn:boneset:problem:job-not-finished` with `Retry-After` while queued or running, `urn:boneset:problem:job-has-no-result` when it failed or was canceled).
+          content:
+            application/problem+json:
+              schema: { $ref: '#/components/schemas/Problem' }
+        '422':
+          description: A push would be queued but the tenant has no DICOMweb archive configured (`urn:boneset:problem:dicomweb-not-configured`); the operator adds one in `BONESET_DICOMWEB_FILE`.
+          content:
+            application/problem+json:
+              schema: { $ref: '#/components/schemas/Problem' }
+        default: { $ref: '#/components/responses/Problem' }
   /v1/jobs/{id}/events:
     parameters:
       - $ref: '#/components/parameters/JobId'
@@ -1060,8 +1105,8 @@ components:
         The push of the best solution into the tenant's DICOMweb archive (present when the
         tenant has one and the job did not opt out). `pending` until stored (retried with
         backoff; `answer` is the archive's last answer), `delivered` with the stored UIDs,
-        `failed` with the archive's answer when it refused or every attempt failed,
-        `skipped` when the job did not succeed.
+        `failed` with the archive's answer when it refused or every attempt failed (send it
+        again with `POST /v1/jobs/{id}/dicom-push`), `skipped` when the job did not succeed.
       required: [state, attempts]
       properties:
         state: { type: string, enum: [pending, delivered, failed, skipped] }

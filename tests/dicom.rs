@@ -75,14 +75,25 @@ fn as_env(v: &[(String, String)]) -> Vec<(&str, &str)> {
 }
 
 async fn run_job(c: &reqwest::Client, s: &Server, parts: &Parts, body: Value) -> (String, Value) {
-    let case = upload_ok(c, s, None, parts).await;
+    run_job_as(c, s, None, parts, body).await
+}
+
+/// Upload the case and run a job of it with `key` (`None`: no authentication) to success.
+async fn run_job_as(
+    c: &reqwest::Client,
+    s: &Server,
+    key: Option<&str>,
+    parts: &Parts,
+    body: Value,
+) -> (String, Value) {
+    let case = upload_ok(c, s, key, parts).await;
     let mut body = body;
     body["case_id"] = json!(case);
-    let r = create_job(c, s, None, &body, None).await;
+    let r = create_job(c, s, key, &body, None).await;
     assert_eq!(r.status(), 202);
     let j: Value = r.json().await.unwrap();
     let id = j["id"].as_str().unwrap().to_string();
-    let done = wait_job(c, s, None, &id, Duration::from_secs(600), terminal).await;
+    let done = wait_job(c, s, key, &id, Duration::from_secs(600), terminal).await;
     assert_eq!(done["status"], "succeeded", "{done}");
     (id, j)
 }
@@ -93,7 +104,18 @@ async fn wait_delivery(
     id: &str,
     pred: impl Fn(&Value) -> bool,
 ) -> Value {
-    let j = wait_job(c, s, None, id, Duration::from_secs(300), |j| {
+    wait_delivery_as(c, s, None, id, pred).await
+}
+
+/// Poll the job (with `key`) until its `dicom_delivery` satisfies `pred`; returns it.
+async fn wait_delivery_as(
+    c: &reqwest::Client,
+    s: &Server,
+    key: Option<&str>,
+    id: &str,
+    pred: impl Fn(&Value) -> bool,
+) -> Value {
+    let j = wait_job(c, s, key, id, Duration::from_secs(300), |j| {
         pred(&j["dicom_delivery"])
     })
     .await;
@@ -573,4 +595,220 @@ async fn archive_that_keeps_failing_is_given_up_and_nothing_is_lost() {
     );
     assert!(d["answer"].as_str().unwrap().contains("401"), "{d}");
     assert_eq!(pacs.instance_count(&c).await, 0);
+}
+
+/// `POST /v1/jobs/{id}/dicom-push` with `key`.
+async fn push_again(
+    c: &reqwest::Client,
+    s: &Server,
+    key: Option<&str>,
+    id: &str,
+) -> reqwest::Response {
+    let mut req = c.post(s.url(&format!("/v1/jobs/{id}/dicom-push")));
+    if let Some(k) = key {
+        req = req.bearer_auth(k);
+    }
+    req.send().await.unwrap()
+}
+
+/// The audit lines of the server's log for `POST .../dicom-push` of job `id` whose outcome
+/// is `outcome`.
+fn push_audits(s: &Server, id: &str, outcome: &str) -> usize {
+    s.log_text()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|v| {
+            v["target"] == "audit"
+                && v["fields"]["action"] == "dicom.push"
+                && v["fields"]["job_id"] == id
+                && v["fields"]["outcome"] == outcome
+        })
+        .count()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_failed_push_is_sent_again_on_request_once() {
+    let Some(pacs) = Orthanc::start() else { return };
+    let c = client();
+    const DEV: &str = "key-of-the-dev-tenant-0123456789";
+    const OTHER: &str = "key-of-another-tenant-0123456789";
+    let keys = format!("dev:{},other:{}", key_hash(DEV), key_hash(OTHER));
+    // Every STOW-RS request goes through the counting proxy: the first (wrong password) is
+    // forwarded and refused, the second (the push sent again) is held for 3 s, so that a
+    // request arriving meanwhile finds the push under way.
+    let (proxy, seen) = start_proxy(
+        &pacs.base,
+        vec![
+            Step::Forward,
+            Step::Slow(Duration::from_secs(3)),
+            Step::Forward,
+        ],
+    )
+    .await;
+    let stow = format!("{proxy}/dicom-web/studies");
+    let file = endpoints_file(pacs.dir(), &stow, "wrong-password");
+    let mut env = server_env(&file, "100", "3", "10");
+    env.push(("BONESET_API_KEYS".into(), keys));
+    let mut s = Server::start(&[], &as_env(&env));
+
+    // Wrong credentials: the archive says 401 and the push fails for good, at once.
+    let (id, _) = run_job_as(&c, &s, Some(DEV), &case_with_study(10), json!({})).await;
+    let failed = wait_delivery_as(&c, &s, Some(DEV), &id, |d| d["state"] != "pending").await;
+    assert_eq!(
+        (failed["state"].as_str(), failed["attempts"].as_i64()),
+        (Some("failed"), Some(1)),
+        "{failed}"
+    );
+    assert!(
+        failed["answer"].as_str().unwrap().contains("401"),
+        "{failed}"
+    );
+    assert_eq!(seen.load(Ordering::SeqCst), 1);
+    // A job that opted out, and another tenant's job (a tenant without an archive).
+    let (bare, _) = run_job_as(
+        &c,
+        &s,
+        Some(DEV),
+        &case_with_study(11),
+        json!({"dicom_push": false}),
+    )
+    .await;
+    let (theirs, _) = run_job_as(&c, &s, Some(OTHER), &phantom_case(12), json!({})).await;
+
+    // The operator fixes the secret; the endpoints file is read at start. No worker runs
+    // jobs in the new process, so a job queued there stays queued.
+    std::fs::write(
+        &file,
+        std::fs::read_to_string(&file)
+            .unwrap()
+            .replace("wrong-password", PASSWORD),
+    )
+    .unwrap();
+    assert!(s.terminate(Duration::from_secs(30)), "clean shutdown");
+    s.spawn(&["--concurrent-jobs", "0"], &as_env(&env));
+    assert_eq!(
+        wait_delivery_as(&c, &s, Some(DEV), &id, |_| true).await,
+        failed,
+        "a failed push stays failed across a restart"
+    );
+
+    // Refusals first: no key, another tenant's job, an unknown job, a tenant without archive.
+    problem(push_again(&c, &s, None, &id).await, 401).await;
+    let p = problem(push_again(&c, &s, Some(OTHER), &id).await, 404).await;
+    assert_eq!(p["type"], "urn:boneset:problem:not-found", "{p}");
+    problem(
+        push_again(&c, &s, Some(DEV), "job_0123456789abcdef0123456789abcdef").await,
+        404,
+    )
+    .await;
+    let p = problem(push_again(&c, &s, Some(OTHER), &theirs).await, 422).await;
+    assert_eq!(
+        p["type"], "urn:boneset:problem:dicomweb-not-configured",
+        "{p}"
+    );
+    assert!(
+        p["detail"]
+            .as_str()
+            .unwrap()
+            .contains("BONESET_DICOMWEB_FILE"),
+        "{p}"
+    );
+    let (_, j) = get_json(&c, &s, Some(OTHER), &format!("/v1/jobs/{theirs}")).await;
+    assert!(j.get("dicom_delivery").is_none(), "nothing made: {j}");
+    assert_eq!(
+        wait_delivery_as(&c, &s, Some(DEV), &id, |_| true).await,
+        failed,
+        "the refusals changed nothing"
+    );
+    assert_eq!(seen.load(Ordering::SeqCst), 1);
+
+    // Sent again: pending with no attempts, the old answer kept until the next attempt.
+    let r = push_again(&c, &s, Some(DEV), &id).await;
+    assert_eq!(r.status(), 202);
+    assert_eq!(r.headers()["location"], format!("/v1/jobs/{id}"));
+    assert!(r.headers().contains_key("retry-after"));
+    let queued: Value = r.json().await.unwrap();
+    assert_eq!(
+        (queued["state"].as_str(), queued["attempts"].as_i64()),
+        (Some("pending"), Some(0)),
+        "{queued}"
+    );
+    assert_eq!(queued["answer"], failed["answer"], "{queued}");
+    assert_eq!(queued["last_attempt_at"], failed["last_attempt_at"]);
+    // While it is under way (held by the proxy): 202, unchanged, nothing reset again.
+    let r = push_again(&c, &s, Some(DEV), &id).await;
+    assert_eq!(r.status(), 202);
+    assert_eq!(r.json::<Value>().await.unwrap(), queued, "unchanged");
+    let delivered = wait_delivery_as(&c, &s, Some(DEV), &id, |d| d["state"] != "pending").await;
+    assert_eq!(
+        (delivered["state"].as_str(), delivered["attempts"].as_i64()),
+        (Some("delivered"), Some(1)),
+        "{delivered}"
+    );
+    assert_eq!(delivered["study_instance_uid"], STUDY_UID);
+    let n = delivered["sop_instance_uids"].as_array().unwrap().len();
+    assert!(n > 0, "{delivered}");
+    assert_eq!(seen.load(Ordering::SeqCst), 2, "sent again once");
+    assert_eq!(pacs.instance_count(&c).await, n, "every instance, once");
+    let se = pacs
+        .lookup(&c, delivered["series_instance_uid"].as_str().unwrap())
+        .await;
+    assert_eq!(se.len(), 1, "{se:?}");
+    assert_eq!(se[0]["Type"], "Series");
+
+    // Delivered: 200 with the same state, nothing sent.
+    let r = push_again(&c, &s, Some(DEV), &id).await;
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.json::<Value>().await.unwrap(), delivered);
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    assert_eq!(seen.load(Ordering::SeqCst), 2, "nothing sent twice");
+    assert_eq!(
+        wait_delivery_as(&c, &s, Some(DEV), &id, |_| true).await,
+        delivered
+    );
+    assert_eq!(push_audits(&s, &id, "requeued"), 1);
+    assert_eq!(push_audits(&s, &id, "already_pending"), 1);
+    assert_eq!(push_audits(&s, &id, "already_delivered"), 1);
+
+    // After the fact: the opted-out job gets its push.
+    let (_, j) = get_json(&c, &s, Some(DEV), &format!("/v1/jobs/{bare}")).await;
+    assert!(j.get("dicom_delivery").is_none(), "opted out: {j}");
+    let r = push_again(&c, &s, Some(DEV), &bare).await;
+    assert_eq!(r.status(), 202);
+    let made: Value = r.json().await.unwrap();
+    assert_eq!(made, json!({"state": "pending", "attempts": 0}));
+    let d = wait_delivery_as(&c, &s, Some(DEV), &bare, |d| d["state"] != "pending").await;
+    assert_eq!(
+        (d["state"].as_str(), d["attempts"].as_i64()),
+        (Some("delivered"), Some(1)),
+        "{d}"
+    );
+    let m = d["sop_instance_uids"].as_array().unwrap().len();
+    assert_eq!(seen.load(Ordering::SeqCst), 3);
+    assert_eq!(pacs.instance_count(&c).await, n + m);
+    assert_eq!(push_audits(&s, &bare, "created"), 1);
+
+    // Only a succeeded job has a solution to push: 409 while queued, and once canceled.
+    let case = upload_ok(&c, &s, Some(DEV), &phantom_case(13)).await;
+    let r = create_job(&c, &s, Some(DEV), &json!({"case_id": case}), None).await;
+    assert_eq!(r.status(), 202);
+    let q: Value = r.json().await.unwrap();
+    let q = q["id"].as_str().unwrap().to_string();
+    let r = push_again(&c, &s, Some(DEV), &q).await;
+    assert!(r.headers().contains_key("retry-after"));
+    let p = problem(r, 409).await;
+    assert_eq!(p["type"], "urn:boneset:problem:job-not-finished", "{p}");
+    let r = c
+        .post(s.url(&format!("/v1/jobs/{q}/cancel")))
+        .bearer_auth(DEV)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let p = problem(push_again(&c, &s, Some(DEV), &q).await, 409).await;
+    assert_eq!(p["type"], "urn:boneset:problem:job-has-no-result", "{p}");
+    let (_, j) = get_json(&c, &s, Some(DEV), &format!("/v1/jobs/{q}")).await;
+    assert_eq!(j["dicom_delivery"]["state"], "skipped", "{j}");
+    assert_eq!(seen.load(Ordering::SeqCst), 3);
+    assert!(!s.log_text().contains(PASSWORD), "credentials never logged");
 }

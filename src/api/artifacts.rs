@@ -68,8 +68,12 @@ fn cached(
     res
 }
 
-/// The job must exist for the tenant and have succeeded.
-async fn finished_job(st: &AppState, tenant: &str, id: &str) -> Result<JobRecord, Problem> {
+/// The job must exist for the tenant (`404`) and have succeeded (`409`).
+pub(super) async fn finished_job(
+    st: &AppState,
+    tenant: &str,
+    id: &str,
+) -> Result<JobRecord, Problem> {
     let job = st
         .rt
         .store

@@ -1,15 +1,16 @@
-//! `POST /v1/jobs`, `GET`/`DELETE /v1/jobs/{id}`, `POST /v1/jobs/{id}/cancel`.
+//! `POST /v1/jobs`, `GET`/`DELETE /v1/jobs/{id}`, `POST /v1/jobs/{id}/cancel`,
+//! `POST /v1/jobs/{id}/dicom-push`.
 
 use super::auth::Caller;
 use super::extract::{ApiJson, ApiPath};
 use super::AppState;
-use crate::jobs::doc::{add_dicom_delivery, job_document};
+use crate::jobs::doc::{add_dicom_delivery, dicom_delivery_document, job_document};
 use crate::jobs::hub::StopReason;
 use crate::jobs::webhook::check_url;
 use crate::problem::Problem;
 use crate::store::{
-    CancelOutcome, CreateJob, Deleted, DicomDelivery, JobRecord, Labels, NewJob, QueueLimits,
-    WebhookSpec,
+    CancelOutcome, CreateJob, Deleted, DicomDelivery, DicomDeliveryState, JobRecord, Labels,
+    NewJob, QueueLimits, WebhookSpec,
 };
 use crate::util::{new_id, sha256_hex};
 use axum::extract::State;
@@ -337,4 +338,76 @@ pub async fn delete(
             format!("job `{id}` is still queued or running; cancel it first"),
         )),
     }
+}
+
+/// `POST /v1/jobs/{id}/dicom-push`: send a succeeded job's best solution to the tenant's
+/// archive again. A `failed` push is reset (no attempts, due now) and the sender woken, `202`;
+/// a push still `pending` is left as it is, `202`; a `delivered` one is not sent again, `200`;
+/// a job without a push gets one when the tenant has an archive, `202`. The body is the push's
+/// state as the job document shows it. `409` unless the job succeeded, `422` when a push
+/// would be queued but the tenant has no archive configured.
+pub async fn dicom_push(
+    State(st): State<AppState>,
+    caller: Caller,
+    ApiPath(id): ApiPath<String>,
+) -> Result<Response, Problem> {
+    let job = super::artifacts::finished_job(&st, &caller.tenant, &id).await?;
+    let store = &st.rt.store;
+    // Checked only where something would be queued: a delivered push needs no archive to be
+    // reported, and a pending one is already queued.
+    let archive = || {
+        if st.cfg.dicomweb.contains_key(&caller.tenant) {
+            Ok(())
+        } else {
+            Err(Problem::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "dicomweb-not-configured",
+                "No DICOMweb archive is configured",
+                "your tenant has no DICOMweb archive to push to; ask the operator to add its STOW-RS endpoint to the endpoints file (BONESET_DICOMWEB_FILE, read at start)",
+            ))
+        }
+    };
+    // The job may be deleted between the steps below: then it is not found.
+    let reread = || async {
+        store
+            .get_dicom_delivery(&caller.tenant, &id)
+            .await?
+            .ok_or_else(|| Problem::not_found("job", &id))
+    };
+    let (d, outcome) = match store.get_dicom_delivery(&caller.tenant, &id).await? {
+        Some(d) if d.state == DicomDeliveryState::Failed => {
+            archive()?;
+            match store.requeue_dicom_delivery(&caller.tenant, &id).await? {
+                Some(d) => (d, "requeued"),
+                // A concurrent call (here or on another replica) reset it first: the push is
+                // on its way once, and this answer says where it stands.
+                None => (reread().await?, "requeued_by_another_call"),
+            }
+        }
+        Some(d) if d.state == DicomDeliveryState::Delivered => (d, "already_delivered"),
+        Some(d) => (d, "already_pending"),
+        None => {
+            archive()?;
+            // Idempotent insert: concurrent calls make one push.
+            store.add_dicom_delivery(&id).await?;
+            (reread().await?, "created")
+        }
+    };
+    if matches!(outcome, "requeued" | "created") {
+        st.rt.wake_dicom_sender();
+    }
+    tracing::info!(target: "audit", action = "dicom.push", job_id = %id, tenant = %caller.tenant, outcome, "DICOM push asked for");
+    let body = Json(dicom_delivery_document(&job, &d));
+    if d.state == DicomDeliveryState::Delivered {
+        return Ok((StatusCode::OK, body).into_response());
+    }
+    let mut res = (StatusCode::ACCEPTED, body).into_response();
+    let h = res.headers_mut();
+    // Where the push's progress shows: the job's `dicom_delivery`.
+    h.insert(
+        header::LOCATION,
+        HeaderValue::from_str(&format!("/v1/jobs/{}", job.id)).expect("ids are ASCII"),
+    );
+    h.insert(header::RETRY_AFTER, HeaderValue::from(POLL_AFTER_S));
+    Ok(res)
 }

@@ -93,6 +93,7 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/jobs", post(jobs::create).get(listing::jobs))
         .route("/v1/jobs/{id}", get(jobs::get).delete(jobs::delete))
         .route("/v1/jobs/{id}/cancel", post(jobs::cancel))
+        .route("/v1/jobs/{id}/dicom-push", post(jobs::dicom_push))
         .route("/v1/jobs/{id}/events", get(events::stream))
         .route("/v1/jobs/{id}/result", get(artifacts::result))
         .route("/v1/jobs/{id}/solutions/{rank}/scene.glb", get(artifacts::scene))

@@ -40,14 +40,20 @@ pub fn job_document(j: &JobRecord) -> Value {
 
 /// Add the job's DICOMweb push (`dicom_delivery`) to its document, when it has one.
 pub fn add_dicom_delivery(doc: &mut Value, j: &JobRecord, d: Option<&DicomDelivery>) {
-    let Some(d) = d else { return };
+    if let Some(d) = d {
+        doc["dicom_delivery"] = dicom_delivery_document(j, d);
+    }
+}
+
+/// The public JSON of a job's DICOMweb push: the job document's `dicom_delivery`, and the
+/// body of `POST /v1/jobs/{id}/dicom-push`.
+pub fn dicom_delivery_document(j: &JobRecord, d: &DicomDelivery) -> Value {
     if j.status.is_terminal() && j.status != JobStatus::Succeeded {
-        doc["dicom_delivery"] = json!({
+        return json!({
             "state": "skipped",
             "attempts": d.attempts,
             "answer": format!("the job {}: there is no solution to store", j.status.as_str()),
         });
-        return;
     }
     let mut out = json!({ "state": d.state, "attempts": d.attempts });
     if let Some(s) = &d.stored {
@@ -64,5 +70,5 @@ pub fn add_dicom_delivery(doc: &mut Value, j: &JobRecord, d: Option<&DicomDelive
     if let (DicomDeliveryState::Pending, Some(t), true) = (d.state, d.next_at, d.attempts > 0) {
         out["next_attempt_at"] = json!(rfc3339(t));
     }
-    doc["dicom_delivery"] = out;
+    out
 }

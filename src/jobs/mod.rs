@@ -149,6 +149,12 @@ impl Runtime {
         self.wake.notify_one();
     }
 
+    /// A DICOMweb push was queued (again, by a client): let the sender try it now rather
+    /// than at its next poll.
+    pub fn wake_dicom_sender(&self) {
+        self.dicom_wake.notify_one();
+    }
+
     /// Whether shutdown has begun (readiness turns false).
     pub fn is_draining(&self) -> bool {
         self.draining.load(Ordering::SeqCst)

@@ -139,6 +139,14 @@ macro_rules! impl_job_store {
                 dicom::attempted(self, job_id, attempt).await
             }
 
+            async fn requeue_dicom_delivery(
+                &self,
+                tenant: &str,
+                job_id: &str,
+            ) -> StoreResult<Option<DicomDelivery>> {
+                dicom::requeue(self, tenant, job_id).await
+            }
+
             async fn list_cases(&self, q: &ListQuery) -> StoreResult<Vec<CaseSummary>> {
                 listing::list_cases(self, q).await
             }

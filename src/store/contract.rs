@@ -83,7 +83,7 @@ macro_rules! contract_tests {
         )*
     };
     ($make:path) => {
-        $crate::store::contract::contract_tests!(@each $make; cases_are_per_tenant, idempotency_replays_and_refuses_other_bodies, queue_bounds, claims_are_fifo_and_fenced, result_only_with_success, results_are_replaced_only_if_unchanged, cancel_queued_and_running, expired_leases_requeue_then_fail, release_hands_back, deletes_and_purge, dicom_deliveries, webhook_deliveries, labels_are_stored_and_go_with_their_row, case_listings_page_and_filter, job_listings_page_and_filter);
+        $crate::store::contract::contract_tests!(@each $make; cases_are_per_tenant, idempotency_replays_and_refuses_other_bodies, queue_bounds, claims_are_fifo_and_fenced, result_only_with_success, results_are_replaced_only_if_unchanged, cancel_queued_and_running, expired_leases_requeue_then_fail, release_hands_back, deletes_and_purge, dicom_deliveries, failed_dicom_pushes_are_requeued_once, webhook_deliveries, labels_are_stored_and_go_with_their_row, case_listings_page_and_filter, job_listings_page_and_filter);
     };
 }
 pub(crate) use contract_tests;
@@ -532,6 +532,159 @@ pub(crate) async fn dicom_deliveries<S: JobStore>(s: &S) {
         s.get_dicom_delivery("t1", &j.id).await.unwrap().is_none(),
         "deleted with the job"
     );
+}
+
+pub(crate) async fn failed_dicom_pushes_are_requeued_once<S: JobStore>(s: &S) {
+    let c = stored_case(s, "t1").await;
+    let j = created(s, new_job("t1", &c.id)).await;
+    let queued = created(s, new_job("t1", &c.id)).await;
+    let bare = created(s, new_job("t1", &c.id)).await;
+    s.add_dicom_delivery(&j.id).await.unwrap();
+    s.add_dicom_delivery(&queued.id).await.unwrap();
+    let claim = s.claim("w", LEASE).await.unwrap().unwrap();
+    assert_eq!(claim.job.id, j.id);
+    s.finish(&j.id, claim.attempt, Outcome::Succeeded("{}".into()))
+        .await
+        .unwrap();
+    assert!(
+        s.requeue_dicom_delivery("t1", &j.id)
+            .await
+            .unwrap()
+            .is_none(),
+        "a pending push is left alone"
+    );
+    let due = s.due_dicom_deliveries(10, LEASE).await.unwrap();
+    assert_eq!(due.len(), 1);
+    s.dicom_delivery_attempted(
+        &j.id,
+        DicomAttempt::Failed {
+            answer: "HTTP 401 Unauthorized".into(),
+        },
+    )
+    .await
+    .unwrap();
+    let failed = s.get_dicom_delivery("t1", &j.id).await.unwrap().unwrap();
+    assert_eq!(
+        (failed.state, failed.attempts),
+        (DicomDeliveryState::Failed, 1)
+    );
+    assert!(s.due_dicom_deliveries(10, LEASE).await.unwrap().is_empty());
+
+    assert!(
+        s.requeue_dicom_delivery("t2", &j.id)
+            .await
+            .unwrap()
+            .is_none(),
+        "another tenant cannot requeue it"
+    );
+    assert_eq!(
+        s.get_dicom_delivery("t1", &j.id).await.unwrap().unwrap(),
+        failed,
+        "unchanged by the other tenant"
+    );
+    // Two callers at once: exactly one resets it.
+    let before = now_ms();
+    let (a, b) = tokio::join!(
+        s.requeue_dicom_delivery("t1", &j.id),
+        s.requeue_dicom_delivery("t1", &j.id)
+    );
+    let reset: Vec<DicomDelivery> = [a.unwrap(), b.unwrap()].into_iter().flatten().collect();
+    assert_eq!(reset.len(), 1, "reset once: {reset:?}");
+    let d = &reset[0];
+    assert_eq!((d.state, d.attempts), (DicomDeliveryState::Pending, 0));
+    assert_eq!(
+        (d.answer.as_deref(), d.attempted_at),
+        (Some("HTTP 401 Unauthorized"), failed.attempted_at),
+        "the last attempt is still shown until the next one"
+    );
+    // Due at the reset (SQLite's clock is this process's, PostgreSQL's the database's, on
+    // this host in the tests: a second of slack).
+    let next = d.next_at.unwrap();
+    assert!(
+        next >= before - 1000 && next <= now_ms() + 1000,
+        "{next} vs {before}"
+    );
+    assert_eq!(
+        &s.get_dicom_delivery("t1", &j.id).await.unwrap().unwrap(),
+        d
+    );
+    let due = s.due_dicom_deliveries(10, LEASE).await.unwrap();
+    assert_eq!(
+        due.iter()
+            .map(|d| (d.job.id.as_str(), d.attempts))
+            .collect::<Vec<_>>(),
+        [(j.id.as_str(), 0)],
+        "due at once, attempts from 0"
+    );
+    assert!(
+        s.requeue_dicom_delivery("t1", &j.id)
+            .await
+            .unwrap()
+            .is_none(),
+        "pending again: nothing to reset"
+    );
+    s.dicom_delivery_attempted(
+        &j.id,
+        DicomAttempt::Delivered {
+            stored: StoredSeries {
+                study_instance_uid: "1.2.3".into(),
+                series_instance_uid: "1.2.3.4".into(),
+                sop_instance_uids: vec!["1.2.3.4.5".into()],
+            },
+            answer: "HTTP 200 OK".into(),
+        },
+    )
+    .await
+    .unwrap();
+    assert!(
+        s.requeue_dicom_delivery("t1", &j.id)
+            .await
+            .unwrap()
+            .is_none(),
+        "a delivered push is never sent again"
+    );
+    let d = s.get_dicom_delivery("t1", &j.id).await.unwrap().unwrap();
+    assert_eq!((d.state, d.attempts), (DicomDeliveryState::Delivered, 1));
+
+    // Only a succeeded job's push: a failed push row of a queued job (which no sender
+    // makes, but the guard must not rely on that) stays as it is.
+    s.dicom_delivery_attempted(
+        &queued.id,
+        DicomAttempt::Failed {
+            answer: "HTTP 401".into(),
+        },
+    )
+    .await
+    .unwrap();
+    assert!(s
+        .requeue_dicom_delivery("t1", &queued.id)
+        .await
+        .unwrap()
+        .is_none());
+    assert_eq!(
+        s.get_dicom_delivery("t1", &queued.id)
+            .await
+            .unwrap()
+            .unwrap()
+            .state,
+        DicomDeliveryState::Failed
+    );
+    // A job without a push, and no job at all: nothing to reset, nothing made.
+    assert!(s
+        .requeue_dicom_delivery("t1", &bare.id)
+        .await
+        .unwrap()
+        .is_none());
+    assert!(s
+        .get_dicom_delivery("t1", &bare.id)
+        .await
+        .unwrap()
+        .is_none());
+    assert!(s
+        .requeue_dicom_delivery("t1", "job_missing")
+        .await
+        .unwrap()
+        .is_none());
 }
 
 fn labels(pairs: &[(&str, &str)]) -> Labels {

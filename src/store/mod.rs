@@ -592,6 +592,17 @@ pub trait JobStore: Send + Sync + 'static {
         job_id: &str,
         attempt: DicomAttempt,
     ) -> StoreResult<()>;
+    /// Send a given-up push again: the `failed` push of a tenant's succeeded job goes back to
+    /// `pending` with no attempts, due now (the archive's last answer and the time of the last
+    /// attempt are kept until the next attempt replaces them). One guarded `UPDATE ... WHERE
+    /// state = 'failed'`, so of concurrent calls (on any replica) exactly one resets it and
+    /// the others find it pending. The push as reset, or `None` when there was no failed push
+    /// of a succeeded job of this tenant to reset (nothing changed).
+    async fn requeue_dicom_delivery(
+        &self,
+        tenant: &str,
+        job_id: &str,
+    ) -> StoreResult<Option<DicomDelivery>>;
 
     /// A tenant's cases, newest first (by `(created_at, id)`), filtered as `q` says.
     async fn list_cases(&self, q: &ListQuery) -> StoreResult<Vec<CaseSummary>>;

@@ -244,6 +244,12 @@ pub(super) const DICOM_COLS: &str =
     "d.state AS d_state, d.attempts AS d_attempts, d.stored AS d_stored, \
      d.answer AS d_answer, d.next_at AS d_next_at, d.attempted_at AS d_attempted_at";
 
+/// The columns of [`DicomDeliveryRow`] in the `RETURNING` clause of an `UPDATE` of
+/// `dicom_deliveries`: unqualified, since SQLite refuses a table name or alias there.
+pub(super) const DICOM_RETURNING: &str =
+    "state AS d_state, attempts AS d_attempts, stored AS d_stored, \
+     answer AS d_answer, next_at AS d_next_at, attempted_at AS d_attempted_at";
+
 /// A row of `dicom_deliveries` ([`DICOM_COLS`]).
 #[derive(sqlx::FromRow)]
 pub(super) struct DicomDeliveryRow {

@@ -84,3 +84,25 @@ pub(super) async fn attempted(s: &PgStore, job_id: &str, attempt: DicomAttempt) 
     .map_err(db_err)?;
     Ok(())
 }
+
+pub(super) async fn requeue(
+    s: &PgStore,
+    tenant: &str,
+    job_id: &str,
+) -> StoreResult<Option<DicomDelivery>> {
+    // One statement: under READ COMMITTED a second replica's UPDATE waits for the first's
+    // row lock, then re-checks `state = 'failed'` on the new row and matches nothing, so the
+    // push is reset (and sent) once.
+    let row = sqlx::query_as::<_, DicomDeliveryRow>(&format!(
+        "UPDATE dicom_deliveries AS d SET state = 'pending', attempts = 0, next_at = boneset_now_ms() \
+         WHERE d.job_id = $1 AND d.state = 'failed' \
+         AND EXISTS (SELECT 1 FROM jobs j WHERE j.id = d.job_id AND j.tenant = $2 AND j.status = 'succeeded') \
+         RETURNING {DICOM_RETURNING}"
+    ))
+    .bind(job_id)
+    .bind(tenant)
+    .fetch_optional(&s.pool)
+    .await
+    .map_err(db_err)?;
+    row.map(DicomDelivery::try_from).transpose()
+}

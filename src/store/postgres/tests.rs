@@ -133,6 +133,64 @@ async fn concurrent_claimers_in_several_stores_take_each_job_once() {
 }
 
 #[tokio::test]
+async fn concurrent_requeues_in_several_stores_reset_a_failed_push_once() {
+    let Some(db) = ScratchDatabase::create("concurrent_requeues").await else {
+        return;
+    };
+    // Four stores stand for four replicas, each asked twice at once, round after round.
+    let mut stores = Vec::new();
+    for _ in 0..4 {
+        stores.push(Arc::new(store(&db).await));
+    }
+    let (rec, bytes) = case_with_mesh("t1", b"mesh");
+    stores[0].put_case(rec.clone(), bytes).await.unwrap();
+    let CreateJob::Created(job) = stores[0]
+        .create_job(new_job(&rec.id), LIMITS)
+        .await
+        .unwrap()
+    else {
+        panic!("created")
+    };
+    stores[0].add_dicom_delivery(&job.id).await.unwrap();
+    let c = stores[1].claim("w", LEASE).await.unwrap().unwrap();
+    assert!(stores[1]
+        .finish(&job.id, c.attempt, Outcome::Succeeded("{}".into()))
+        .await
+        .unwrap());
+    for round in 0..10 {
+        stores[round % 4]
+            .dicom_delivery_attempted(
+                &job.id,
+                DicomAttempt::Failed {
+                    answer: format!("HTTP 503 (round {round})"),
+                },
+            )
+            .await
+            .unwrap();
+        let mut callers = tokio::task::JoinSet::new();
+        for i in 0..8 {
+            let s = stores[i % 4].clone();
+            let id = job.id.clone();
+            callers.spawn(async move { s.requeue_dicom_delivery("t1", &id).await.unwrap() });
+        }
+        let mut reset = 0;
+        while let Some(r) = callers.join_next().await {
+            if let Some(d) = r.unwrap() {
+                assert_eq!((d.state, d.attempts), (DicomDeliveryState::Pending, 0));
+                reset += 1;
+            }
+        }
+        assert_eq!(reset, 1, "round {round}: one of eight callers resets it");
+        let due = stores[(round + 1) % 4]
+            .due_dicom_deliveries(10, LEASE)
+            .await
+            .unwrap();
+        assert_eq!(due.len(), 1, "round {round}: due once");
+    }
+    drop(stores);
+}
+
+#[tokio::test]
 async fn notify_wakes_the_other_stores() {
     let Some(db) = ScratchDatabase::create("notify_wakes").await else {
         return;

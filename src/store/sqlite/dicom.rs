@@ -98,3 +98,26 @@ pub(super) async fn attempted(
     .map_err(db_err)?;
     Ok(())
 }
+
+pub(super) async fn requeue(
+    s: &SqliteStore,
+    tenant: &str,
+    job_id: &str,
+) -> StoreResult<Option<DicomDelivery>> {
+    // The state guard makes the reset happen once, however many callers race for it; the
+    // job guard keeps it to the tenant's own succeeded jobs (the API checked both already,
+    // but the job may have been deleted since).
+    let row = sqlx::query_as::<_, DicomDeliveryRow>(&format!(
+        "UPDATE dicom_deliveries AS d SET state = 'pending', attempts = 0, next_at = ? \
+         WHERE d.job_id = ? AND d.state = 'failed' \
+         AND EXISTS (SELECT 1 FROM jobs j WHERE j.id = d.job_id AND j.tenant = ? AND j.status = 'succeeded') \
+         RETURNING {DICOM_RETURNING}"
+    ))
+    .bind(now_ms())
+    .bind(job_id)
+    .bind(tenant)
+    .fetch_optional(&s.writer)
+    .await
+    .map_err(db_err)?;
+    row.map(DicomDelivery::try_from).transpose()
+}
