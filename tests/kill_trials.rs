@@ -85,6 +85,8 @@ struct Promised {
     jobs: BTreeSet<String>,
     /// Requests that got no answer (the process died under them).
     unanswered: usize,
+    /// Job requests told to wait (429/503 with Retry-After: the queue was full).
+    backpressure: usize,
     /// Answers of 500 or above other than 503 (none expected).
     server_errors: Vec<String>,
 }
@@ -151,7 +153,10 @@ fn clients(
                         promised.lock().unwrap().cases.insert(case.clone());
                         let job = json!({"case_id": case, "dicom_push": dicom_push, "webhook": {"url": hook_url, "secret": "whsec-0123456789abcdef"}});
                         let key = format!("kill-{u}-{i}");
-                        // Until acknowledged: the same key on whichever process answers.
+                        // Until acknowledged: the same key on whichever process answers,
+                        // waiting as told when the queue is full (429/503 with Retry-After).
+                        let since = Instant::now();
+                        let mut last = String::new();
                         for attempt in 0usize.. {
                             let r = c
                                 .post(format!("{}/v1/jobs", base(i + 1 + attempt)))
@@ -159,6 +164,7 @@ fn clients(
                                 .json(&job)
                                 .send()
                                 .await;
+                            let mut wait = Duration::from_millis(100);
                             match r {
                                 Ok(r) if r.status() == 202 || r.status() == 200 => {
                                     let v: Value = r.json().await.unwrap_or_default();
@@ -167,13 +173,29 @@ fn clients(
                                         break;
                                     }
                                 }
-                                Ok(r) => note_status(&promised, "create job", r.status().as_u16()),
-                                Err(_) => promised.lock().unwrap().unanswered += 1,
+                                Ok(r) => {
+                                    let status = r.status().as_u16();
+                                    note_status(&promised, "create job", status);
+                                    if let Some(secs) = r
+                                        .headers()
+                                        .get("retry-after")
+                                        .and_then(|v| v.to_str().ok()?.parse::<u64>().ok())
+                                    {
+                                        promised.lock().unwrap().backpressure += 1;
+                                        wait = Duration::from_secs(secs.min(10));
+                                    }
+                                    last = format!("{status} {}", r.text().await.unwrap_or_default());
+                                }
+                                Err(e) => {
+                                    promised.lock().unwrap().unanswered += 1;
+                                    last = e.to_string();
+                                }
                             }
-                            if attempt > 200 {
-                                panic!("job for {case} never acknowledged");
-                            }
-                            tokio::time::sleep(Duration::from_millis(100)).await;
+                            assert!(
+                                since.elapsed() < Duration::from_secs(600),
+                                "job for {case} not acknowledged in 10 minutes; last answer: {last}"
+                            );
+                            tokio::time::sleep(wait).await;
                         }
                     }
                     i += 2;
@@ -238,6 +260,7 @@ struct Figures {
     cases: usize,
     jobs: usize,
     unanswered: usize,
+    backpressure: usize,
     resent: usize,
     /// DICOM pushes delivered, instances in the archive, pushes that took more than one try.
     pushes: Option<(usize, usize, usize)>,
@@ -402,6 +425,7 @@ async fn run_trials(
         cases: p.cases.len(),
         jobs: p.jobs.len(),
         unanswered: p.unanswered,
+        backpressure: p.backpressure,
         resent,
         worst_recovery,
         took: started.elapsed(),
@@ -416,12 +440,13 @@ fn report(label: &str, f: &Figures) {
         None => "; DICOM pushes not tried (no Orthanc)".into(),
     };
     say(&format!(
-        "{label}: {} kills in {:.0} s: {} cases and {} jobs acknowledged, 0 lost; every job succeeded with its result, none written twice; {} requests unanswered (killed under them, retried); one webhook delivery per job, {} of them sent again after a kill (same delivery_id); worst restart-to-ready {:.2} s{pushes}",
+        "{label}: {} kills in {:.0} s: {} cases and {} jobs acknowledged, 0 lost; every job succeeded with its result, none written twice; {} requests unanswered (killed under them, retried), {} job requests told to wait (queue full); one webhook delivery per job, {} of them sent again after a kill (same delivery_id); worst restart-to-ready {:.2} s{pushes}",
         f.trials,
         f.took.as_secs_f64(),
         f.cases,
         f.jobs,
         f.unanswered,
+        f.backpressure,
         f.resent,
         f.worst_recovery.as_secs_f64()
     ));

@@ -153,9 +153,14 @@ fn refusal(outcome: CreateJob, st: &AppState, case_id: &str) -> Problem {
             "Idempotency key reused",
             "this Idempotency-Key was used with a different request body; use a new key for a new request",
         ),
-        CreateJob::CaseNotFound => {
-            Problem::invalid("case_id", format!("no case with id `{case_id}`"))
-        }
+        // Deleted since it was read: as if it had never been there (404, as above).
+        CreateJob::CaseNotFound => Problem::new(
+            StatusCode::NOT_FOUND,
+            "not-found",
+            "Not found",
+            format!("no case with id `{case_id}`; upload it first with POST /v1/cases"),
+        )
+        .with("field", "case_id"),
         CreateJob::QueueFull => Problem::unavailable(
             "queue-full",
             format!(
