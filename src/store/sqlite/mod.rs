@@ -218,6 +218,15 @@ async fn stats(s: &SqliteStore) -> StoreResult<StoreStats> {
 impl_job_store!(
     SqliteStore,
     async fn close(&self) {
+        // Everything into the database file itself before the pools go: a stopped service's
+        // data directory is then one file to back up, whether or not closing the last
+        // connection would have checkpointed (it did not always under load).
+        if let Err(e) = sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)")
+            .execute(&self.writer)
+            .await
+        {
+            tracing::warn!(error = %e, "checkpoint at shutdown failed; the WAL file stays beside the database");
+        }
         self.reader.close().await;
         self.writer.close().await;
     }
