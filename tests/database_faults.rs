@@ -4,15 +4,19 @@
 //! every request is answered with a problem document, 503 with `Retry-After`, within a few
 //! seconds (never a 500, never a wait on a dead pool); `/healthz` stays 200 and `/readyz` says
 //! 503. After it is back: every acknowledged case and job is there, every job succeeds, its
-//! outcome is written once, and its webhook is delivered once; no replica is restarted.
+//! outcome is written once, and its webhook is delivered once; with Orthanc installed every
+//! job also pushes its DICOM export, each delivered and stored once; no replica is restarted.
 //! Without the PostgreSQL server binaries the tests say SKIPPED (fail with
 //! BONESET_REQUIRE_POSTGRES=1).
 
 mod common;
+#[path = "common/orthanc.rs"]
+mod orthanc;
 #[path = "common/pg_cluster.rs"]
 mod pg_cluster;
 
 use common::*;
+use orthanc::Orthanc;
 use pg_cluster::PgCluster;
 use serde_json::{json, Value};
 use std::collections::{BTreeMap, BTreeSet};
@@ -153,7 +157,7 @@ async fn send(
 }
 
 impl Load {
-    fn start(bases: Vec<String>, parts: Vec<Parts>, hook_url: String) -> Load {
+    fn start(bases: Vec<String>, parts: Vec<Parts>, hook_url: String, dicom_push: bool) -> Load {
         let log: Arc<Mutex<Log>> = Arc::default();
         let stop = Arc::new(AtomicBool::new(false));
         let t0 = Instant::now();
@@ -192,7 +196,7 @@ impl Load {
                         let case = body.unwrap()["id"].as_str().unwrap().to_string();
                         log.lock().unwrap().cases.insert(case.clone());
                         let b2 = &bases[(i + 1) % bases.len()];
-                        let job = json!({"case_id": case, "webhook": {"url": hook_url, "secret": "whsec-0123456789abcdef"}});
+                        let job = json!({"case_id": case, "dicom_push": dicom_push, "webhook": {"url": hook_url, "secret": "whsec-0123456789abcdef"}});
                         // One idempotency key per job: a retried POST never makes a second.
                         let key = format!("faults-{u}-{i}");
                         loop {
@@ -358,7 +362,13 @@ fn check_window(log: &Log, from: f64, to: f64, within: Duration) -> (usize, usiz
 /// After the load: every acknowledged case and job is there, every job succeeds, its
 /// outcome is written once (one "job finished" across the replicas' logs) and its webhook
 /// delivered once. Returns the seconds the last job took to finish after `since`.
-async fn check_after(replicas: &[Server], log: &Log, hooks: &Hooks, since: Instant) -> f64 {
+async fn check_after(
+    replicas: &[Server],
+    log: &Log,
+    hooks: &Hooks,
+    pacs: Option<&Orthanc>,
+    since: Instant,
+) -> (f64, String) {
     let c = client();
     let s = &replicas[0];
     for case in &log.cases {
@@ -408,11 +418,39 @@ async fn check_after(replicas: &[Server], log: &Log, hooks: &Hooks, since: Insta
             d.len()
         );
     }
-    last
+    drop(h);
+    // DICOM pushes: each delivered, and the archive holds each export's instances once.
+    let pushes = match pacs {
+        None => "DICOM pushes not tried (no Orthanc)".to_string(),
+        Some(pacs) => {
+            let mut instances = 0;
+            for job in &log.jobs {
+                let j = wait_job(&c, s, None, job, Duration::from_secs(300), |j| {
+                    j["dicom_delivery"]["state"] != "pending"
+                })
+                .await;
+                let d = &j["dicom_delivery"];
+                assert_eq!(d["state"], "delivered", "job {job}: {d}");
+                instances += d["sop_instance_uids"].as_array().unwrap().len();
+            }
+            assert_eq!(
+                pacs.instance_count(&c).await,
+                instances,
+                "the archive holds each export's instances once"
+            );
+            format!(
+                "{} DICOM pushes delivered, {instances} instances stored once",
+                log.jobs.len()
+            )
+        }
+    };
+    (last, pushes)
 }
 
 fn phantom_parts() -> Vec<Parts> {
-    (0..3).map(|k| phantom_case(40 + k)).collect()
+    (0..3)
+        .map(|k| orthanc::with_study(phantom_case(40 + k), "BONESET-FAULTS-1"))
+        .collect()
 }
 
 #[tokio::test]
@@ -423,12 +461,16 @@ async fn postgres_stopped_for_30_s_under_load_then_everything_completes_once() {
     let url = pg.url();
     let args = replica_args(&url);
     let args: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
-    let replicas: Vec<Server> = (0..3).map(|_| Server::start(&args, &[])).collect();
+    let pacs = Orthanc::start();
+    let env = pacs.as_ref().map(Orthanc::push_env).unwrap_or_default();
+    let env: Vec<(&str, &str)> = env.iter().map(|(a, b)| (a.as_str(), b.as_str())).collect();
+    let replicas: Vec<Server> = (0..3).map(|_| Server::start(&args, &env)).collect();
     let (hook_url, hooks) = hook_receiver().await;
     let load = Load::start(
         replicas.iter().map(|r| r.base.clone()).collect(),
         phantom_parts(),
         hook_url,
+        pacs.is_some(),
     );
     // Work before the outage: some jobs done, some running, some queued.
     tokio::time::sleep(Duration::from_secs(8)).await;
@@ -475,7 +517,7 @@ async fn postgres_stopped_for_30_s_under_load_then_everything_completes_once() {
         unavailable * 10 >= n * 6,
         "only {unavailable} of {n} requests during the outage were 503s"
     );
-    let finished_after = check_after(&replicas, &log, &hooks, back).await;
+    let (finished_after, pushes) = check_after(&replicas, &log, &hooks, pacs.as_ref(), back).await;
     let any_500 = log
         .answers
         .iter()
@@ -490,7 +532,7 @@ async fn postgres_stopped_for_30_s_under_load_then_everything_completes_once() {
         "SSE: {streams} streams read to their end, {streams_ok} ended with the job succeeded"
     ));
     say(&format!(
-        "database stopped at {down_at:.1} s for 30 s: {n} requests answered while away ({unavailable} 503 with Retry-After, slowest {:.2} s); replicas ready and taking uploads {recovered:.1} s after it returned, last job finished {finished_after:.1} s after; {} cases and {} jobs acknowledged, 0 lost, each job's outcome and webhook once",
+        "database stopped at {down_at:.1} s for 30 s: {n} requests answered while away ({unavailable} 503 with Retry-After, slowest {:.2} s); replicas ready and taking uploads {recovered:.1} s after it returned, last job finished {finished_after:.1} s after; {} cases and {} jobs acknowledged, 0 lost, each job's outcome and webhook once; {pushes}",
         slowest.as_secs_f64(),
         log.cases.len(),
         log.jobs.len()
@@ -505,12 +547,16 @@ async fn postgres_restarts_and_terminated_sessions_lose_nothing() {
     let url = pg.url();
     let args = replica_args(&url);
     let args: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
-    let replicas: Vec<Server> = (0..3).map(|_| Server::start(&args, &[])).collect();
+    let pacs = Orthanc::start();
+    let env = pacs.as_ref().map(Orthanc::push_env).unwrap_or_default();
+    let env: Vec<(&str, &str)> = env.iter().map(|(a, b)| (a.as_str(), b.as_str())).collect();
+    let replicas: Vec<Server> = (0..3).map(|_| Server::start(&args, &env)).collect();
     let (hook_url, hooks) = hook_receiver().await;
     let load = Load::start(
         replicas.iter().map(|r| r.base.clone()).collect(),
         phantom_parts(),
         hook_url,
+        pacs.is_some(),
     );
     tokio::time::sleep(Duration::from_secs(6)).await;
     // Every session of the service ended by the server, mid-transaction, twenty times.
@@ -554,7 +600,7 @@ async fn postgres_restarts_and_terminated_sessions_lose_nothing() {
     {
         assert!(a.retry_after, "{a:?}: a 503 without Retry-After");
     }
-    let finished_after = check_after(&replicas, &log, &hooks, back).await;
+    let (finished_after, pushes) = check_after(&replicas, &log, &hooks, pacs.as_ref(), back).await;
     let (streams, streams_ok) = {
         let l = live.lock().unwrap();
         (l.streams, l.streams_ended_terminal)
@@ -563,7 +609,7 @@ async fn postgres_restarts_and_terminated_sessions_lose_nothing() {
         "SSE: {streams} streams read to their end, {streams_ok} ended with the job succeeded"
     ));
     say(&format!(
-        "{terminated} sessions terminated and 2 restarts: {} requests, {unavailable} 503 with Retry-After, no other 5xx; last job finished {finished_after:.1} s after the last restart; {} cases and {} jobs acknowledged, 0 lost, each job's outcome and webhook once",
+        "{terminated} sessions terminated and 2 restarts: {} requests, {unavailable} 503 with Retry-After, no other 5xx; last job finished {finished_after:.1} s after the last restart; {} cases and {} jobs acknowledged, 0 lost, each job's outcome and webhook once; {pushes}",
         log.answers.len(),
         log.cases.len(),
         log.jobs.len()

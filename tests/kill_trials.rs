@@ -100,7 +100,9 @@ fn clients(
     promised: Arc<Mutex<Promised>>,
     stop: Arc<AtomicBool>,
 ) -> Vec<tokio::task::JoinHandle<()>> {
-    let parts: Vec<Parts> = (0..3).map(|k| case_with_study(60 + k)).collect();
+    let parts: Vec<Parts> = (0..3)
+        .map(|k| orthanc::with_study(phantom_case(60 + k), "BONESET-KILL-1"))
+        .collect();
     let c = reqwest::Client::builder()
         .timeout(Duration::from_secs(20))
         .build()
@@ -206,44 +208,6 @@ fn clients(
         .collect()
 }
 
-/// A phantom case with the source CT's identifiers, so its DICOM export has a study to go to.
-fn case_with_study(seed: u64) -> Parts {
-    let mut parts = phantom_case(seed);
-    let mut m: Value = serde_json::from_slice(&parts[0].1).unwrap();
-    m["study"] = json!({
-        "study_instance_uid": "1.2.826.0.1.3680043.10.1066.4242.7",
-        "frame_of_reference_uid": "1.2.826.0.1.3680043.10.1066.4242.8",
-        "patient_id": "BONESET-KILL-1",
-    });
-    parts[0].1 = serde_json::to_vec(&m).unwrap();
-    parts
-}
-
-/// The server's settings for pushing to `pacs` (quick retries: a kill leaves a push to
-/// be retried by the next process).
-fn dicom_env(pacs: &Orthanc) -> Vec<(String, String)> {
-    let file = pacs.dir().join("dicomweb.json");
-    std::fs::write(
-        &file,
-        serde_json::to_vec(&json!({"endpoints": [{
-            "tenant": "dev", "stow_url": pacs.stow_url(),
-            "basic": {"username": orthanc::USER, "password": orthanc::PASSWORD}
-        }]}))
-        .unwrap(),
-    )
-    .unwrap();
-    [
-        ("BONESET_DICOMWEB_FILE", file.display().to_string()),
-        ("BONESET_DICOMWEB_ALLOW_PRIVATE", "true".into()),
-        ("BONESET_DICOMWEB_BACKOFF_MS", "200".into()),
-        ("BONESET_DICOMWEB_MAX_ATTEMPTS", "1000".into()),
-        ("BONESET_DICOMWEB_TIMEOUT_SECONDS", "10".into()),
-    ]
-    .into_iter()
-    .map(|(k, v)| (k.to_string(), v))
-    .collect()
-}
-
 fn note_status(promised: &Mutex<Promised>, what: &str, status: u16) {
     if status >= 500 && status != 503 {
         promised
@@ -278,7 +242,7 @@ async fn run_trials(
     hook_url: String,
     hooks: Hooks,
 ) -> Figures {
-    let env = pacs.map(dicom_env).unwrap_or_default();
+    let env = pacs.map(Orthanc::push_env).unwrap_or_default();
     let env: Vec<(&str, &str)> = env.iter().map(|(a, b)| (a.as_str(), b.as_str())).collect();
     for p in processes.iter_mut() {
         p.kill9();

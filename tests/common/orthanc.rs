@@ -219,6 +219,46 @@ impl Orthanc {
     }
 }
 
+impl Orthanc {
+    /// A server's environment for pushing to this archive as tenant `dev`, with quick retries
+    /// and no give-up (the fault tests want every push through, however long it takes).
+    pub fn push_env(&self) -> Vec<(String, String)> {
+        let file = self.dir().join("dicomweb.json");
+        std::fs::write(
+            &file,
+            serde_json::to_vec(&json!({"endpoints": [{
+                "tenant": "dev", "stow_url": self.stow_url(),
+                "basic": {"username": USER, "password": PASSWORD}
+            }]}))
+            .unwrap(),
+        )
+        .unwrap();
+        [
+            ("BONESET_DICOMWEB_FILE", file.display().to_string()),
+            ("BONESET_DICOMWEB_ALLOW_PRIVATE", "true".into()),
+            ("BONESET_DICOMWEB_BACKOFF_MS", "200".into()),
+            ("BONESET_DICOMWEB_MAX_ATTEMPTS", "1000".into()),
+            ("BONESET_DICOMWEB_TIMEOUT_SECONDS", "10".into()),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect()
+    }
+}
+
+/// `parts` with the source CT's identifiers in the manifest, so the DICOM export has a study
+/// to go to.
+pub fn with_study(mut parts: Vec<(String, Vec<u8>)>, patient: &str) -> Vec<(String, Vec<u8>)> {
+    let mut m: Value = serde_json::from_slice(&parts[0].1).unwrap();
+    m["study"] = json!({
+        "study_instance_uid": "1.2.826.0.1.3680043.10.1066.4242.7",
+        "frame_of_reference_uid": "1.2.826.0.1.3680043.10.1066.4242.8",
+        "patient_id": patient,
+    });
+    parts[0].1 = serde_json::to_vec(&m).unwrap();
+    parts
+}
+
 impl Drop for Orthanc {
     fn drop(&mut self) {
         if std::thread::panicking() {
