@@ -408,7 +408,7 @@ async fn check_after(
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
     tokio::time::sleep(Duration::from_secs(2)).await;
-    let h = hooks.lock().unwrap();
+    let h = hooks.lock().unwrap().clone();
     for job in &log.jobs {
         let d = h.get(job).cloned().unwrap_or_default();
         assert_eq!(
@@ -418,7 +418,6 @@ async fn check_after(
             d.len()
         );
     }
-    drop(h);
     // DICOM pushes: each delivered, and the archive holds each export's instances once.
     let pushes = match pacs {
         None => "DICOM pushes not tried (no Orthanc)".to_string(),
