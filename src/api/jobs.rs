@@ -12,7 +12,7 @@ use crate::store::{
     CancelOutcome, CreateJob, Deleted, DicomDelivery, DicomDeliveryState, JobRecord, Labels,
     NewJob, QueueLimits, WebhookSpec,
 };
-use crate::util::{new_id, sha256_hex};
+use crate::util::{is_id, new_id, sha256_hex};
 use axum::extract::State;
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -142,6 +142,18 @@ fn checked_body(
 }
 
 /// The problem of a job the store did not queue (`create` answers the queued ones itself).
+/// A well-formed `case_id` of no case of the caller's (or of another tenant's): `404`, as
+/// `GET /v1/cases/{id}` of it.
+fn unknown_case(case_id: &str) -> Problem {
+    Problem::new(
+        StatusCode::NOT_FOUND,
+        "not-found",
+        "Not found",
+        format!("no case with id `{case_id}`; upload it first with POST /v1/cases"),
+    )
+    .with("field", "case_id")
+}
+
 fn refusal(outcome: CreateJob, st: &AppState, case_id: &str) -> Problem {
     match outcome {
         CreateJob::Created(_) | CreateJob::Replayed(_) => {
@@ -153,14 +165,8 @@ fn refusal(outcome: CreateJob, st: &AppState, case_id: &str) -> Problem {
             "Idempotency key reused",
             "this Idempotency-Key was used with a different request body; use a new key for a new request",
         ),
-        // Deleted since it was read: as if it had never been there (404, as above).
-        CreateJob::CaseNotFound => Problem::new(
-            StatusCode::NOT_FOUND,
-            "not-found",
-            "Not found",
-            format!("no case with id `{case_id}`; upload it first with POST /v1/cases"),
-        )
-        .with("field", "case_id"),
+        // Deleted since it was read: as if it had never been there.
+        CreateJob::CaseNotFound => unknown_case(case_id),
         CreateJob::QueueFull => Problem::unavailable(
             "queue-full",
             format!(
@@ -195,7 +201,7 @@ pub async fn create(
     let request_hash = sha256_hex(body.to_string().as_bytes());
     let req: CreateJobBody =
         serde_json::from_value(body).map_err(|e| Problem::invalid("body", e.to_string()))?;
-    if !super::listing::is_id(&req.case_id, "case") {
+    if !is_id(&req.case_id, "case") {
         return Err(Problem::invalid(
             "case_id",
             format!(
@@ -205,24 +211,12 @@ pub async fn create(
         ));
     }
     let (parameters, labels, push) = checked_body(&st, &caller, &req)?;
-    // A well-formed id of no case (or of another tenant's) is 404, as GET /v1/cases/{id}.
     let case = st
         .rt
         .store
         .get_case(&caller.tenant, &req.case_id)
         .await?
-        .ok_or_else(|| {
-            Problem::new(
-                StatusCode::NOT_FOUND,
-                "not-found",
-                "Not found",
-                format!(
-                    "no case with id `{}`; upload it first with POST /v1/cases",
-                    req.case_id
-                ),
-            )
-            .with("field", "case_id")
-        })?;
+        .ok_or_else(|| unknown_case(&req.case_id))?;
     Params::default()
         .with_overrides(&case.parameters)
         .and_then(|p| p.with_overrides(&parameters))

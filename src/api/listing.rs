@@ -13,7 +13,7 @@ use super::labels;
 use super::AppState;
 use crate::problem::Problem;
 use crate::store::{JobListQuery, JobStatus, JobSummary, ListQuery, PageAfter};
-use crate::util::rfc3339;
+use crate::util::{is_id, rfc3339};
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Query, State};
 use axum::Json;
@@ -197,16 +197,6 @@ fn parse_request(pairs: Vec<(String, String)>, kind: Kind) -> Result<Request, Pr
 /// filters; so openapi.yaml can give the exact pattern the service accepts (a checksum or a
 /// hash of the filters would make schema-valid tokens fail). Tokens carry nothing a caller
 /// did not see on the page; another tenant's token is only a position in one's own listing.
-/// Whether `id` is of the form the service gives its ids: `<prefix>_` and 32 lowercase hex
-/// digits (`util::new_id`).
-pub(crate) fn is_id(id: &str, prefix: &str) -> bool {
-    id.strip_prefix(prefix)
-        .and_then(|rest| rest.strip_prefix('_'))
-        .is_some_and(|hex| {
-            hex.len() == 32 && hex.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'))
-        })
-}
-
 fn encode_token(after: &PageAfter) -> String {
     format!("{}-{}", after.created_at, after.id)
 }

@@ -416,6 +416,7 @@ impl Runtime {
     /// [`LOAD_PATIENCE`], well inside the lease, which is not yet heartbeated here).
     async fn load(&self, job: &JobRecord, attempt: i64) -> Loaded {
         let since = Instant::now();
+        let patience = LOAD_PATIENCE.min(self.cfg.lease / 3);
         let mut delay = Duration::from_millis(200);
         loop {
             match self.try_load(job).await {
@@ -429,7 +430,6 @@ impl Runtime {
                     ));
                 }
                 Err(StoreError::Busy) => {
-                    let patience = LOAD_PATIENCE.min(self.cfg.lease / 3);
                     if since.elapsed() + delay > patience || self.is_draining() {
                         return Loaded::StoreAway;
                     }
