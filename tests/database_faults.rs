@@ -12,15 +12,17 @@
 mod common;
 #[path = "common/orthanc.rs"]
 mod orthanc;
+#[path = "common/outcomes.rs"]
+mod outcomes;
 #[path = "common/pg_cluster.rs"]
 mod pg_cluster;
 
 use common::*;
 use orthanc::Orthanc;
+use outcomes::{deliveries, hook_receiver, outcomes_logged, pushes_stored_once, Hooks};
 use pg_cluster::PgCluster;
 use serde_json::{json, Value};
-use std::collections::{BTreeMap, BTreeSet};
-use std::io::Write;
+use std::collections::BTreeSet;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -30,10 +32,6 @@ const DB_TIMEOUT_MS: u64 = 1000;
 /// The longest a request may take while the database is away: the connection timeout plus
 /// two seconds of slack for a loaded machine (the bound is 3 s).
 const OUTAGE_ANSWER_WITHIN: Duration = Duration::from_millis(DB_TIMEOUT_MS + 2000);
-
-fn say(msg: &str) {
-    let _ = writeln!(std::io::stderr(), "{msg}");
-}
 
 fn replica_args(url: &str) -> Vec<String> {
     [
@@ -78,28 +76,6 @@ struct Log {
     /// SSE streams read to their end, and those whose last events say `succeeded`.
     streams: usize,
     streams_ended_terminal: usize,
-}
-
-/// A webhook receiver: per job id, the deliveries answered 2xx.
-type Hooks = Arc<Mutex<BTreeMap<String, Vec<String>>>>;
-
-async fn hook_receiver() -> (String, Hooks) {
-    use axum::{extract::State, routing::post, Router};
-    let hooks: Hooks = Arc::default();
-    async fn hook(State(h): State<Hooks>, body: axum::body::Bytes) -> axum::http::StatusCode {
-        let v: Value = serde_json::from_slice(&body).unwrap_or_default();
-        let job = v["job"]["id"].as_str().unwrap_or_default().to_string();
-        let delivery = v["delivery_id"].as_str().unwrap_or_default().to_string();
-        h.lock().unwrap().entry(job).or_default().push(delivery);
-        axum::http::StatusCode::NO_CONTENT
-    }
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let url = format!("http://{}/hook", listener.local_addr().unwrap());
-    let app = Router::new()
-        .route("/hook", post(hook))
-        .with_state(hooks.clone());
-    tokio::spawn(async move { axum::serve(listener, app).await.unwrap() });
-    (url, hooks)
 }
 
 /// Clients at work on all replicas until `stop`: uploads followed by jobs (with a webhook),
@@ -382,33 +358,14 @@ async fn check_after(
     let last = since.elapsed().as_secs_f64();
     let logs: Vec<String> = replicas.iter().map(|r| r.log_text()).collect();
     for job in &log.jobs {
-        let finished: usize = logs
-            .iter()
-            .map(|l| {
-                l.lines()
-                    .filter(|x| x.contains("\"job finished\"") && x.contains(job.as_str()))
-                    .count()
-            })
-            .sum();
+        let finished = outcomes_logged(&logs, job);
         assert_eq!(
             finished, 1,
             "job {job}: its outcome was written {finished} times"
         );
     }
-    // Deliveries: wait for the last webhooks, then exactly one per job.
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        let delivered = {
-            let h = hooks.lock().unwrap();
-            log.jobs.iter().filter(|j| h.contains_key(*j)).count()
-        };
-        if delivered == log.jobs.len() || Instant::now() > deadline {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
-    tokio::time::sleep(Duration::from_secs(2)).await;
-    let h = hooks.lock().unwrap().clone();
+    // Deliveries: exactly one per job.
+    let h = deliveries(hooks, &log.jobs, Duration::from_secs(60)).await;
     for job in &log.jobs {
         let d = h.get(job).cloned().unwrap_or_default();
         assert_eq!(
@@ -418,25 +375,10 @@ async fn check_after(
             d.len()
         );
     }
-    // DICOM pushes: each delivered, and the archive holds each export's instances once.
     let pushes = match pacs {
         None => "DICOM pushes not tried (no Orthanc)".to_string(),
         Some(pacs) => {
-            let mut instances = 0;
-            for job in &log.jobs {
-                let j = wait_job(&c, s, None, job, Duration::from_secs(300), |j| {
-                    j["dicom_delivery"]["state"] != "pending"
-                })
-                .await;
-                let d = &j["dicom_delivery"];
-                assert_eq!(d["state"], "delivered", "job {job}: {d}");
-                instances += d["sop_instance_uids"].as_array().unwrap().len();
-            }
-            assert_eq!(
-                pacs.instance_count(&c).await,
-                instances,
-                "the archive holds each export's instances once"
-            );
+            let (instances, _) = pushes_stored_once("database faults", s, pacs, &log.jobs).await;
             format!(
                 "{} DICOM pushes delivered, {instances} instances stored once",
                 log.jobs.len()
@@ -444,6 +386,25 @@ async fn check_after(
         }
     };
     (last, pushes)
+}
+
+/// Three replicas on `pg` (pushing to an Orthanc where there is one) with the clients at work
+/// on them: the replicas, the archive, the webhooks received, the load.
+async fn replicas_at_work(pg: &PgCluster) -> (Vec<Server>, Option<Orthanc>, Hooks, Load) {
+    let args = replica_args(&pg.url());
+    let args: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
+    let pacs = Orthanc::start();
+    let env = pacs.as_ref().map(Orthanc::push_env).unwrap_or_default();
+    let env: Vec<(&str, &str)> = env.iter().map(|(a, b)| (a.as_str(), b.as_str())).collect();
+    let replicas: Vec<Server> = (0..3).map(|_| Server::start(&args, &env)).collect();
+    let (hook_url, hooks) = hook_receiver().await;
+    let load = Load::start(
+        replicas.iter().map(|r| r.base.clone()).collect(),
+        phantom_parts(),
+        hook_url,
+        pacs.is_some(),
+    );
+    (replicas, pacs, hooks, load)
 }
 
 fn phantom_parts() -> Vec<Parts> {
@@ -457,20 +418,7 @@ async fn postgres_stopped_for_30_s_under_load_then_everything_completes_once() {
     let Some(pg) = PgCluster::start() else {
         return;
     };
-    let url = pg.url();
-    let args = replica_args(&url);
-    let args: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
-    let pacs = Orthanc::start();
-    let env = pacs.as_ref().map(Orthanc::push_env).unwrap_or_default();
-    let env: Vec<(&str, &str)> = env.iter().map(|(a, b)| (a.as_str(), b.as_str())).collect();
-    let replicas: Vec<Server> = (0..3).map(|_| Server::start(&args, &env)).collect();
-    let (hook_url, hooks) = hook_receiver().await;
-    let load = Load::start(
-        replicas.iter().map(|r| r.base.clone()).collect(),
-        phantom_parts(),
-        hook_url,
-        pacs.is_some(),
-    );
+    let (replicas, pacs, hooks, load) = replicas_at_work(&pg).await;
     // Work before the outage: some jobs done, some running, some queued.
     tokio::time::sleep(Duration::from_secs(8)).await;
     let down_at = load.now();
@@ -543,23 +491,10 @@ async fn postgres_restarts_and_terminated_sessions_lose_nothing() {
     let Some(pg) = PgCluster::start() else {
         return;
     };
-    let url = pg.url();
-    let args = replica_args(&url);
-    let args: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
-    let pacs = Orthanc::start();
-    let env = pacs.as_ref().map(Orthanc::push_env).unwrap_or_default();
-    let env: Vec<(&str, &str)> = env.iter().map(|(a, b)| (a.as_str(), b.as_str())).collect();
-    let replicas: Vec<Server> = (0..3).map(|_| Server::start(&args, &env)).collect();
-    let (hook_url, hooks) = hook_receiver().await;
-    let load = Load::start(
-        replicas.iter().map(|r| r.base.clone()).collect(),
-        phantom_parts(),
-        hook_url,
-        pacs.is_some(),
-    );
+    let (replicas, pacs, hooks, load) = replicas_at_work(&pg).await;
     tokio::time::sleep(Duration::from_secs(6)).await;
     // Every session of the service ended by the server, mid-transaction, twenty times.
-    let admin = sqlx::PgPool::connect(&url).await.unwrap();
+    let admin = sqlx::PgPool::connect(&pg.url()).await.unwrap();
     let mut terminated = 0i64;
     for _ in 0..20 {
         let n: i64 = sqlx::query_scalar(

@@ -18,21 +18,19 @@
 mod common;
 #[path = "common/orthanc.rs"]
 mod orthanc;
+#[path = "common/outcomes.rs"]
+mod outcomes;
 
 use boneset::store::postgres::scratch::ScratchDatabase;
 use common::*;
 use orthanc::Orthanc;
+use outcomes::{deliveries, hook_receiver, outcomes_logged, pushes_stored_once, Hooks};
 use rand::{Rng, SeedableRng};
 use serde_json::{json, Value};
-use std::collections::{BTreeMap, BTreeSet};
-use std::io::Write;
+use std::collections::BTreeSet;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
-
-fn say(msg: &str) {
-    let _ = writeln!(std::io::stderr(), "{msg}");
-}
 
 fn trials() -> usize {
     std::env::var("BONESET_KILL_TRIALS")
@@ -55,28 +53,6 @@ const COMMON_ARGS: [&str; 9] = [
     "--webhook-backoff-ms",
     "200",
 ];
-
-/// Per job id, the delivery ids the receiver was sent.
-type Hooks = Arc<Mutex<BTreeMap<String, Vec<String>>>>;
-
-async fn hook_receiver() -> (String, Hooks) {
-    use axum::{extract::State, routing::post, Router};
-    let hooks: Hooks = Arc::default();
-    async fn hook(State(h): State<Hooks>, body: axum::body::Bytes) -> axum::http::StatusCode {
-        let v: Value = serde_json::from_slice(&body).unwrap_or_default();
-        let job = v["job"]["id"].as_str().unwrap_or_default().to_string();
-        let delivery = v["delivery_id"].as_str().unwrap_or_default().to_string();
-        h.lock().unwrap().entry(job).or_default().push(delivery);
-        axum::http::StatusCode::NO_CONTENT
-    }
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let url = format!("http://{}/hook", listener.local_addr().unwrap());
-    let app = Router::new()
-        .route("/hook", post(hook))
-        .with_state(hooks.clone());
-    tokio::spawn(async move { axum::serve(listener, app).await.unwrap() });
-    (url, hooks)
-}
 
 /// What the clients were promised: acknowledged cases and jobs.
 #[derive(Default)]
@@ -321,33 +297,14 @@ async fn run_trials(
     // every process (none when the process died between the commit and the log line).
     let logs: Vec<String> = processes.iter().map(|r| r.log_text()).collect();
     for job in &p.jobs {
-        let finished: usize = logs
-            .iter()
-            .map(|l| {
-                l.lines()
-                    .filter(|x| x.contains("\"job finished\"") && x.contains(job.as_str()))
-                    .count()
-            })
-            .sum();
+        let finished = outcomes_logged(&logs, job);
         assert!(
             finished <= 1,
             "{label}: job {job}: its outcome was written {finished} times"
         );
     }
     // Webhooks: one delivery per job, delivered (repeats of it counted).
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while Instant::now() < deadline {
-        let all = {
-            let h = hooks.lock().unwrap();
-            p.jobs.iter().all(|j| h.contains_key(j))
-        };
-        if all {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
-    tokio::time::sleep(Duration::from_secs(1)).await;
-    let h = hooks.lock().unwrap().clone();
+    let h = deliveries(&hooks, &p.jobs, Duration::from_secs(120)).await;
     let mut resent = 0;
     for job in &p.jobs {
         let d = h.get(job).cloned().unwrap_or_default();
@@ -360,26 +317,10 @@ async fn run_trials(
         );
         resent += d.len() - 1;
     }
-    // DICOM pushes: each delivered, and the archive holds each export's instances once.
     let pushes = match pacs {
         None => None,
         Some(pacs) => {
-            let (mut instances, mut retried) = (0, 0);
-            for job in &p.jobs {
-                let j = wait_job(&c, s, None, job, Duration::from_secs(300), |j| {
-                    j["dicom_delivery"]["state"] != "pending"
-                })
-                .await;
-                let d = &j["dicom_delivery"];
-                assert_eq!(d["state"], "delivered", "{label}: job {job}: {d}");
-                instances += d["sop_instance_uids"].as_array().unwrap().len();
-                retried += usize::from(d["attempts"].as_i64() > Some(1));
-            }
-            assert_eq!(
-                pacs.instance_count(&c).await,
-                instances,
-                "{label}: the archive holds each export's instances once"
-            );
+            let (instances, retried) = pushes_stored_once(label, s, pacs, &p.jobs).await;
             Some((p.jobs.len(), instances, retried))
         }
     };

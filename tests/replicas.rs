@@ -9,7 +9,6 @@ mod common;
 use boneset::store::postgres::scratch::ScratchDatabase;
 use common::*;
 use serde_json::Value;
-use std::io::Write;
 use std::time::{Duration, Instant};
 
 /// `boneset serve` flags for a replica on `db`, plus `extra`.
@@ -25,11 +24,6 @@ fn pg_args<'a>(db: &'a ScratchDatabase, extra: &[&'a str]) -> Vec<&'a str> {
     ];
     a.extend_from_slice(extra);
     a
-}
-
-/// Straight to the terminal (past the harness's capture): the numbers the report quotes.
-fn say(msg: &str) {
-    let _ = writeln!(std::io::stderr(), "{msg}");
 }
 
 /// How many times each replica's log says it started `job_id`.

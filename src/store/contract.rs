@@ -534,6 +534,11 @@ pub(crate) async fn dicom_deliveries<S: JobStore>(s: &S) {
     );
 }
 
+/// The push reset by one [`JobStore::requeue_dicom_delivery`] call, if any.
+async fn requeued<S: JobStore>(s: &S, tenant: &str, job_id: &str) -> Option<DicomDelivery> {
+    s.requeue_dicom_delivery(tenant, job_id).await.unwrap()
+}
+
 pub(crate) async fn failed_dicom_pushes_are_requeued_once<S: JobStore>(s: &S) {
     let c = stored_case(s, "t1").await;
     let j = created(s, new_job("t1", &c.id)).await;
@@ -547,10 +552,7 @@ pub(crate) async fn failed_dicom_pushes_are_requeued_once<S: JobStore>(s: &S) {
         .await
         .unwrap();
     assert!(
-        s.requeue_dicom_delivery("t1", &j.id)
-            .await
-            .unwrap()
-            .is_none(),
+        requeued(s, "t1", &j.id).await.is_none(),
         "a pending push is left alone"
     );
     let due = s.due_dicom_deliveries(10, LEASE).await.unwrap();
@@ -571,10 +573,7 @@ pub(crate) async fn failed_dicom_pushes_are_requeued_once<S: JobStore>(s: &S) {
     assert!(s.due_dicom_deliveries(10, LEASE).await.unwrap().is_empty());
 
     assert!(
-        s.requeue_dicom_delivery("t2", &j.id)
-            .await
-            .unwrap()
-            .is_none(),
+        requeued(s, "t2", &j.id).await.is_none(),
         "another tenant cannot requeue it"
     );
     assert_eq!(
@@ -584,11 +583,8 @@ pub(crate) async fn failed_dicom_pushes_are_requeued_once<S: JobStore>(s: &S) {
     );
     // Two callers at once: exactly one resets it.
     let before = now_ms();
-    let (a, b) = tokio::join!(
-        s.requeue_dicom_delivery("t1", &j.id),
-        s.requeue_dicom_delivery("t1", &j.id)
-    );
-    let reset: Vec<DicomDelivery> = [a.unwrap(), b.unwrap()].into_iter().flatten().collect();
+    let (a, b) = tokio::join!(requeued(s, "t1", &j.id), requeued(s, "t1", &j.id));
+    let reset: Vec<DicomDelivery> = [a, b].into_iter().flatten().collect();
     assert_eq!(reset.len(), 1, "reset once: {reset:?}");
     let d = &reset[0];
     assert_eq!((d.state, d.attempts), (DicomDeliveryState::Pending, 0));
@@ -617,10 +613,7 @@ pub(crate) async fn failed_dicom_pushes_are_requeued_once<S: JobStore>(s: &S) {
         "due at once, attempts from 0"
     );
     assert!(
-        s.requeue_dicom_delivery("t1", &j.id)
-            .await
-            .unwrap()
-            .is_none(),
+        requeued(s, "t1", &j.id).await.is_none(),
         "pending again: nothing to reset"
     );
     s.dicom_delivery_attempted(
@@ -637,10 +630,7 @@ pub(crate) async fn failed_dicom_pushes_are_requeued_once<S: JobStore>(s: &S) {
     .await
     .unwrap();
     assert!(
-        s.requeue_dicom_delivery("t1", &j.id)
-            .await
-            .unwrap()
-            .is_none(),
+        requeued(s, "t1", &j.id).await.is_none(),
         "a delivered push is never sent again"
     );
     let d = s.get_dicom_delivery("t1", &j.id).await.unwrap().unwrap();
@@ -656,11 +646,7 @@ pub(crate) async fn failed_dicom_pushes_are_requeued_once<S: JobStore>(s: &S) {
     )
     .await
     .unwrap();
-    assert!(s
-        .requeue_dicom_delivery("t1", &queued.id)
-        .await
-        .unwrap()
-        .is_none());
+    assert!(requeued(s, "t1", &queued.id).await.is_none());
     assert_eq!(
         s.get_dicom_delivery("t1", &queued.id)
             .await
@@ -670,21 +656,13 @@ pub(crate) async fn failed_dicom_pushes_are_requeued_once<S: JobStore>(s: &S) {
         DicomDeliveryState::Failed
     );
     // A job without a push, and no job at all: nothing to reset, nothing made.
-    assert!(s
-        .requeue_dicom_delivery("t1", &bare.id)
-        .await
-        .unwrap()
-        .is_none());
+    assert!(requeued(s, "t1", &bare.id).await.is_none());
     assert!(s
         .get_dicom_delivery("t1", &bare.id)
         .await
         .unwrap()
         .is_none());
-    assert!(s
-        .requeue_dicom_delivery("t1", "job_missing")
-        .await
-        .unwrap()
-        .is_none());
+    assert!(requeued(s, "t1", "job_missing").await.is_none());
 }
 
 fn labels(pairs: &[(&str, &str)]) -> Labels {

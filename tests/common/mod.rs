@@ -22,12 +22,20 @@ pub struct Server {
     runs: usize,
 }
 
-fn free_port() -> u16 {
+/// A port on 127.0.0.1 that was free a moment ago (a process started on it may still find
+/// it taken: `Server::spawn` retries).
+pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
         .unwrap()
         .port()
+}
+
+/// Straight to the terminal, past the harness's capture: the figures a test reports.
+pub fn say(msg: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "{msg}");
 }
 
 impl Server {

@@ -26,14 +26,6 @@ pub struct Orthanc {
     child: Option<Child>,
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 fn find_bin() -> Option<PathBuf> {
     if let Ok(p) = std::env::var("BONESET_ORTHANC_BIN") {
         return Some(PathBuf::from(p));
@@ -72,7 +64,7 @@ impl Orthanc {
             return skip("the Orthanc DICOMweb plugin was not found");
         };
         let dir = tempfile::tempdir().unwrap();
-        let port = free_port();
+        let port = crate::common::free_port();
         let storage = dir.path().join("storage");
         std::fs::create_dir_all(&storage).unwrap();
         let cfg = json!({

@@ -18,14 +18,6 @@ pub struct PgCluster {
     as_postgres: bool,
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 /// The newest installed server's binaries, or `BONESET_PG_BIN`.
 fn find_bin() -> Option<PathBuf> {
     if let Ok(p) = std::env::var("BONESET_PG_BIN") {
@@ -79,7 +71,7 @@ impl PgCluster {
             assert!(ok, "chown of the cluster directory to postgres failed");
         }
         let c = PgCluster {
-            port: free_port(),
+            port: crate::common::free_port(),
             bin,
             dir,
             as_postgres,
@@ -111,19 +103,25 @@ impl PgCluster {
         self.dir.path().join("server.log")
     }
 
-    /// Run one of the server's tools (as `postgres` when root), asserting success.
-    fn run(&self, tool: &str, args: &[&str]) {
+    /// One of the server's tools, as `postgres` when root.
+    fn command(&self, tool: &str) -> Command {
         let exe = self.bin.join(tool);
-        let out = if self.as_postgres {
-            Command::new("runuser")
-                .args(["-u", "postgres", "--"])
-                .arg(&exe)
-                .args(args)
-                .output()
+        if self.as_postgres {
+            let mut c = Command::new("runuser");
+            c.args(["-u", "postgres", "--"]).arg(exe);
+            c
         } else {
-            Command::new(&exe).args(args).output()
+            Command::new(exe)
         }
-        .unwrap_or_else(|e| panic!("{} could not run: {e}", exe.display()));
+    }
+
+    /// Run one of the server's tools, asserting success.
+    fn run(&self, tool: &str, args: &[&str]) {
+        let out = self
+            .command(tool)
+            .args(args)
+            .output()
+            .unwrap_or_else(|e| panic!("{tool} could not run: {e}"));
         assert!(
             out.status.success(),
             "{tool} {args:?} failed: {}{}\nserver log:\n{}",
@@ -207,16 +205,9 @@ impl PgCluster {
 impl Drop for PgCluster {
     fn drop(&mut self) {
         let data = self.data_dir();
-        let exe = self.bin.join("pg_ctl");
-        let args = ["-D", data.to_str().unwrap(), "-m", "immediate", "stop"];
-        let _ = if self.as_postgres {
-            Command::new("runuser")
-                .args(["-u", "postgres", "--"])
-                .arg(&exe)
-                .args(args)
-                .output()
-        } else {
-            Command::new(&exe).args(args).output()
-        };
+        let _ = self
+            .command("pg_ctl")
+            .args(["-D", data.to_str().unwrap(), "-m", "immediate", "stop"])
+            .output();
     }
 }

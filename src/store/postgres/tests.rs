@@ -75,18 +75,24 @@ mod meets_the_contract {
     contract::contract_tests!(fresh);
 }
 
+/// Four stores standing for four replicas (separate pools, one database), and a case of
+/// tenant `t1` stored through the first.
+async fn replica_stores(db: &ScratchDatabase) -> (Vec<Arc<PgStore>>, CaseRecord) {
+    let mut stores = Vec::new();
+    for _ in 0..4 {
+        stores.push(Arc::new(store(db).await));
+    }
+    let (rec, bytes) = case_with_mesh("t1", b"mesh");
+    stores[0].put_case(rec.clone(), bytes).await.unwrap();
+    (stores, rec)
+}
+
 #[tokio::test]
 async fn concurrent_claimers_in_several_stores_take_each_job_once() {
     let Some(db) = ScratchDatabase::create("concurrent_claimers").await else {
         return;
     };
-    // Four stores stand for four replicas: separate pools, one database.
-    let mut stores = Vec::new();
-    for _ in 0..4 {
-        stores.push(Arc::new(store(&db).await));
-    }
-    let (rec, bytes) = case_with_mesh("t1", b"mesh");
-    stores[0].put_case(rec.clone(), bytes).await.unwrap();
+    let (stores, rec) = replica_stores(&db).await;
     let mut ids = Vec::new();
     for i in 0..60 {
         match stores[i % 4]
@@ -137,13 +143,8 @@ async fn concurrent_requeues_in_several_stores_reset_a_failed_push_once() {
     let Some(db) = ScratchDatabase::create("concurrent_requeues").await else {
         return;
     };
-    // Four stores stand for four replicas, each asked twice at once, round after round.
-    let mut stores = Vec::new();
-    for _ in 0..4 {
-        stores.push(Arc::new(store(&db).await));
-    }
-    let (rec, bytes) = case_with_mesh("t1", b"mesh");
-    stores[0].put_case(rec.clone(), bytes).await.unwrap();
+    // Each store asked twice at once, round after round.
+    let (stores, rec) = replica_stores(&db).await;
     let CreateJob::Created(job) = stores[0]
         .create_job(new_job(&rec.id), LIMITS)
         .await
