@@ -388,6 +388,15 @@ async fn check_after(
     (last, pushes)
 }
 
+/// How the SSE readers (some still reading when the load stopped) ended.
+fn report_streams(live: &Mutex<Log>) {
+    let l = live.lock().unwrap();
+    say(&format!(
+        "SSE: {} streams read to their end, {} ended with the job succeeded",
+        l.streams, l.streams_ended_terminal
+    ));
+}
+
 /// Three replicas on `pg` (pushing to an Orthanc where there is one) with the clients at work
 /// on them: the replicas, the archive, the webhooks received, the load.
 async fn replicas_at_work(pg: &PgCluster) -> (Vec<Server>, Option<Orthanc>, Hooks, Load) {
@@ -471,13 +480,7 @@ async fn postgres_stopped_for_30_s_under_load_then_everything_completes_once() {
         .filter(|a| a.status >= 500 && a.status != 503)
         .count();
     assert_eq!(any_500, 0, "5xx other than 503 during the run");
-    let (streams, streams_ok) = {
-        let l = live.lock().unwrap();
-        (l.streams, l.streams_ended_terminal)
-    };
-    say(&format!(
-        "SSE: {streams} streams read to their end, {streams_ok} ended with the job succeeded"
-    ));
+    report_streams(&live);
     say(&format!(
         "database stopped at {down_at:.1} s for 30 s: {n} requests answered while away ({unavailable} 503 with Retry-After, slowest {:.2} s); replicas ready and taking uploads {recovered:.1} s after it returned, last job finished {finished_after:.1} s after; {} cases and {} jobs acknowledged, 0 lost, each job's outcome and webhook once; {pushes}",
         slowest.as_secs_f64(),
@@ -535,13 +538,7 @@ async fn postgres_restarts_and_terminated_sessions_lose_nothing() {
         assert!(a.retry_after, "{a:?}: a 503 without Retry-After");
     }
     let (finished_after, pushes) = check_after(&replicas, &log, &hooks, pacs.as_ref(), back).await;
-    let (streams, streams_ok) = {
-        let l = live.lock().unwrap();
-        (l.streams, l.streams_ended_terminal)
-    };
-    say(&format!(
-        "SSE: {streams} streams read to their end, {streams_ok} ended with the job succeeded"
-    ));
+    report_streams(&live);
     say(&format!(
         "{terminated} sessions terminated and 2 restarts: {} requests, {unavailable} 503 with Retry-After, no other 5xx; last job finished {finished_after:.1} s after the last restart; {} cases and {} jobs acknowledged, 0 lost, each job's outcome and webhook once; {pushes}",
         log.answers.len(),
