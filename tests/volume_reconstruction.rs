@@ -33,6 +33,17 @@ struct Row {
     job_s: f64,
 }
 
+/// The fraction of the cases that must come back within 5 mm and 10 degrees.
+const MIN_WITHIN: f64 = 0.9;
+
+/// A number from the environment, or `default`.
+fn env_f64(name: &str, default: f64) -> f64 {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
 fn warning_codes(v: &Value) -> Vec<String> {
     v.as_array()
         .map(|a| {
@@ -62,8 +73,8 @@ async fn run_case(
     let case = boneset_synth::generate(&spec).expect("a CT-like case");
     let v = case
         .volume_case(&VolumeDisplacement {
-            max_shift_mm: 4.0,
-            max_rotation_deg: 8.0,
+            max_shift_mm: env_f64("BONESET_VOLUME_SHIFT_MM", 4.0),
+            max_rotation_deg: env_f64("BONESET_VOLUME_ROTATION_DEG", 8.0),
             seed,
         })
         .expect("its label map");
@@ -178,11 +189,11 @@ async fn run_case(
     }
 }
 
-/// Not yet met (issue 23's solids): with BONESET_VOLUME_CASES=16, 6 of 17 completed jobs within
-/// 5 mm / 10 degrees, 3 wrong with no pose warning (only `incomplete_reconstruction`, which
-/// every case with found lines carries), 2 refused. Run with `--ignored` to measure.
+/// At least 90 % of the cases within 5 mm / 10 degrees (the three above and
+/// `BONESET_VOLUME_CASES` phantoms, 12 by default), and never a wrong pose without a pose
+/// warning. Measured: 19 of 19 with 16 extra cases at the default displacement (4 mm, 8
+/// degrees), 17 of 19 at 20 degrees (`BONESET_VOLUME_ROTATION_DEG=20`, both wrong ones warned).
 #[tokio::test(flavor = "multi_thread")]
-#[ignore = "issue 23/24: volume cases 6 of 17 within the cut-off, 3 wrong without a pose warning: the lines found on solids"]
 async fn a_labelled_volume_is_reconstructed_within_tolerance_or_warned() {
     let s = Server::start(&[], &[]);
     let c = client();
@@ -201,7 +212,7 @@ async fn a_labelled_volume_is_reconstructed_within_tolerance_or_warned() {
     let extra: usize = std::env::var("BONESET_VOLUME_CASES")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(0);
+        .unwrap_or(12);
     for k in 0..extra {
         let fragments = 2 + k % 4;
         let seed = 100 + k as u64;
@@ -259,6 +270,12 @@ async fn a_labelled_volume_is_reconstructed_within_tolerance_or_warned() {
     // engine raises it on nearly every case whose lines it found (their unmatched stretches),
     // so it does not count as saying the pose may be wrong: a wrong pose needs a warning about
     // the pose or the solution (uncertain_pose, ambiguous_solution, low_margin, ...).
+    assert!(
+        within as f64 >= MIN_WITHIN * rows.len() as f64,
+        "{within} of {} within 5 mm / 10 deg, fewer than {:.0} %",
+        rows.len(),
+        100.0 * MIN_WITHIN
+    );
     for r in &rows {
         let pose_warnings = r
             .warnings

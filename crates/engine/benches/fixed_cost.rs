@@ -81,6 +81,7 @@ fn prepare_all(case: &Case, params: &Params) -> usize {
                 sel.areas[i],
                 params,
                 min_other,
+                None,
             )
             .unwrap();
             likely.line_points.len() + other.map_or(0, |o| o.line_points.len())

@@ -9,7 +9,7 @@ use crate::assembly::{
     frem, members_of, nearest_line_point_index, normals_agree, pose_difference, unmatched_length,
     Members,
 };
-use crate::fragments::{prepare, select, PreparedFragment};
+use crate::fragments::{prepare_sides, select, PreparedFragment};
 use crate::geometry::{from_rows, to_rows, Rigid};
 use crate::refine::refine_locked;
 use crate::result::{Matrix4Rows, Origin, Reconstruction, Solution, Warning};
@@ -154,19 +154,24 @@ fn prepare_members(
     members: &[usize],
 ) -> Result<Vec<PreparedFragment>, EngineError> {
     // Fragments uploaded without lines get the ones the reconstruction found.
-    let (case, _) = crate::fracture_surface::with_found_lines(case, params)?;
+    let (case, findings) = crate::fracture_surface::with_found_lines(case, params)?;
     let case: &Case = &case;
     let selection = select(case, params)?;
     members
         .par_iter()
         .map(|&ci| {
-            prepare(
+            let f = &case.fragments[ci];
+            // As the reconstruction prepared it: a found solid's cortex is its lines' side.
+            prepare_sides(
                 ci,
-                &case.fragments[ci],
+                f,
                 selection.roles[ci],
                 selection.areas[ci],
                 params,
+                f64::INFINITY,
+                findings.get(&f.id).and_then(|l| l.cortex.as_deref()),
             )
+            .map(|(p, _)| p)
         })
         .collect()
 }

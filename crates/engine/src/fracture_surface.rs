@@ -81,6 +81,15 @@ const MIN_PIECE_MM2: f64 = 20.0;
 /// fracture face's piece is flat or hollow: about -0.8 to 0.3; the cortex's 0.4 on the shaft,
 /// 0.8-0.9 elsewhere).
 const ABSORB_MIN_BULGE: f64 = 0.35;
+/// Where the neighbours are near, a piece that does not face them is cortex when it bulges
+/// at least this much (a hollow piece is a fracture face a wave bent).
+const FACED_MIN_BULGE: f64 = 0.0;
+/// ... and the largest such piece, weighted by how much it bulges (at least this), seeds it.
+const FACED_MIN_SCORE_BULGE: f64 = 0.1;
+/// Where the neighbours are near, the cortex grows again from where it stopped this many
+/// times at most, never onto a face that faces a neighbour (a tuberosity's cortex is bumpy:
+/// one growth from a small smooth seed covers half of it).
+const FACED_GROWTH_ROUNDS: usize = 4;
 /// Pieces of cortex joined across gaps, at most (rounds of growth).
 const MAX_CORTEX_PIECES: usize = 16;
 /// A crop end is flat to within this RMS, mm (a cut by the field of view is a plane; a break
@@ -101,6 +110,108 @@ const CLOSED_LINE_SMOOTHING_MM: f64 = 1.0;
 pub const UNSURE_CONFIDENCE: f64 = 0.6;
 /// A line this long or longer is not doubted for its length, mm.
 const CONFIDENT_LENGTH_MM: f64 = 40.0;
+
+/// A face of a solid faces a neighbour's face when one lies within this in front of it, mm:
+/// in a CT the fragments of a fracture lie where the break left them, a few mm apart.
+const FACING_MM: f64 = 12.0;
+/// ... with its outward normal turned at least this far from the face's, degrees (the two
+/// sides of a break face each other; cortex beside cortex across a line runs parallel).
+const FACING_MIN_DEG: f64 = 140.0;
+/// The other face may lie this far behind the face (voxels two fragments both claimed are
+/// left out, but a moved fragment may dip into its neighbour), mm.
+const FACING_BEHIND_MM: f64 = 1.0;
+/// The neighbours tell a solid's faces apart only when at least this fraction of its area
+/// faces one: otherwise the fragments were moved apart (or the case has one), and the
+/// mesh's shape alone decides.
+const MIN_FACING_FRACTION: f64 = 0.05;
+/// A smooth piece that faces a neighbour over more than this fraction of its area is a
+/// fracture face, not the outer cortex.
+const MAX_CORTEX_FACING: f64 = 0.5;
+/// The fragments lie in place (as a CT shows them) when at least this fraction of them face
+/// another over [`MIN_FACING_FRACTION`] of their surface; only then do the neighbours count.
+const IN_PLACE_FRAGMENTS: f64 = 2.0 / 3.0;
+/// The neighbours' faces are thinned to about one per this area, mm².
+const NEIGHBOUR_FACE_MM2: f64 = 0.5;
+
+/// The other fragments of a case where they lie: their faces' centroids and outward
+/// normals, thinned. A solid's fracture faces face a neighbour's; its outer cortex does not.
+pub struct Neighbours {
+    index: PointIndex,
+    points: Vec<Point3<f64>>,
+    normals: Vec<Vector3<f64>>,
+    fragment: Vec<usize>,
+    in_place: bool,
+}
+
+impl Neighbours {
+    /// The faces of every mesh, tagged with its position in `meshes`.
+    pub fn of(meshes: &[&Mesh]) -> Neighbours {
+        let mut points = Vec::new();
+        let mut normals = Vec::new();
+        let mut fragment = Vec::new();
+        for (i, mesh) in meshes.iter().enumerate() {
+            // Normals as the line finding orients them (outwards).
+            let faces = face_geometry(mesh);
+            let mut area = 0.0;
+            for t in 0..faces.centroids.len() {
+                area += faces.areas[t];
+                if area >= NEIGHBOUR_FACE_MM2 {
+                    area = 0.0;
+                    points.push(faces.centroids[t]);
+                    normals.push(faces.normals[t]);
+                    fragment.push(i);
+                }
+            }
+        }
+        let mut n = Neighbours {
+            index: PointIndex::new(&points),
+            points,
+            normals,
+            fragment,
+            in_place: false,
+        };
+        // In place: most fragments face another over part of their surface (fragments moved
+        // apart at random touch one now and then; a CT's touch all round).
+        let facing_ones = (0..meshes.len())
+            .filter(|&i| {
+                let own: Vec<usize> = (0..n.points.len())
+                    .filter(|&u| n.fragment[u] == i)
+                    .collect();
+                let faced = own
+                    .iter()
+                    .filter(|&&u| n.faces_another(&n.points[u], &n.normals[u], i))
+                    .count();
+                !own.is_empty() && faced as f64 >= MIN_FACING_FRACTION * own.len() as f64
+            })
+            .count();
+        n.in_place =
+            meshes.len() >= 2 && facing_ones as f64 >= IN_PLACE_FRAGMENTS * meshes.len() as f64;
+        n
+    }
+
+    /// Whether the fragments lie as a CT shows a fracture (see [`IN_PLACE_FRAGMENTS`]).
+    pub fn in_place(&self) -> bool {
+        self.in_place
+    }
+
+    /// Whether a face at `c` with outward normal `n` of the fragment `own` faces another's.
+    fn faces_another(&self, c: &Point3<f64>, n: &Vector3<f64>, own: usize) -> bool {
+        let cos = libm::cos(FACING_MIN_DEG.to_radians());
+        self.index.any_within(c, FACING_MM, |u| {
+            self.fragment[u] != own
+                && self.normals[u].dot(n) <= cos
+                && (self.points[u] - c).dot(n) >= -FACING_BEHIND_MM
+        })
+    }
+
+    /// Per face of `faces` (of the fragment at `own`), whether it faces another fragment's.
+    fn facing(&self, faces: &FaceGeometry, own: usize) -> Vec<bool> {
+        (0..faces.centroids.len())
+            .into_par_iter()
+            .map(|t| self.faces_another(&faces.centroids[t], &faces.normals[t], own))
+            .collect()
+    }
+}
 
 /// A fracture line found on a mesh, in the mesh's coordinates.
 #[derive(Debug, Clone, PartialEq)]
@@ -124,11 +235,24 @@ pub struct LineFinding {
     pub lines: Vec<FoundLine>,
     /// Flat crop ends (the CT's field of view) that were left out.
     pub crop_ends: usize,
+    /// A solid's outer cortex as found, per face of the mesh: the side of its lines the
+    /// engine takes for the outside (the lines are its rim).
+    pub cortex: Option<Vec<bool>>,
 }
 
 /// Find the fracture lines of a fragment on its mesh. Fails with a message saying what to do
 /// when the mesh shows no fracture surface (an intact bone, a sphere) or is too coarse.
 pub fn find_lines(mesh: &Mesh) -> Result<LineFinding, String> {
+    find_lines_among(mesh, None)
+}
+
+/// [`find_lines`] for the fragment at `own` of the meshes `neighbours` was made of: where
+/// the fragments lie as the CT left them, a solid's faces that face a neighbour's are taken
+/// for fracture faces.
+pub fn find_lines_among(
+    mesh: &Mesh,
+    neighbours: Option<(&Neighbours, usize)>,
+) -> Result<LineFinding, String> {
     if mesh.triangles.len() < 4 {
         return Err("the mesh has too few triangles to show a fracture surface".into());
     }
@@ -152,10 +276,21 @@ pub fn find_lines(mesh: &Mesh) -> Result<LineFinding, String> {
     } else {
         MeshKind::Solid
     };
-    let (mut lines, crop_ends) = match kind {
-        MeshKind::Open => open_patch(mesh, &faces, &edges, &obb),
-        MeshKind::Shell => shell(mesh, &faces, &edges, &obb, h),
-        MeshKind::Solid => solid(mesh, &faces, &edges, &obb, h),
+    let (mut lines, crop_ends, cortex) = match kind {
+        MeshKind::Open => {
+            let (lines, crops) = open_patch(mesh, &faces, &edges, &obb);
+            (lines, crops, None)
+        }
+        MeshKind::Shell => {
+            let (lines, crops) = shell(mesh, &faces, &edges, &obb, h);
+            (lines, crops, None)
+        }
+        MeshKind::Solid => {
+            let facing = neighbours
+                .filter(|(n, _)| n.in_place)
+                .map(|(n, own)| n.facing(&faces, own));
+            solid(mesh, &faces, &edges, &obb, h, facing.as_deref())
+        }
     };
     lines.retain(|l| line_length(&l.points, l.closed) >= MIN_LINE_MM);
     if lines.is_empty() {
@@ -181,6 +316,7 @@ pub fn find_lines(mesh: &Mesh) -> Result<LineFinding, String> {
         kind,
         lines,
         crop_ends,
+        cortex,
     })
 }
 
@@ -642,114 +778,304 @@ fn midline_runs(
         .collect()
 }
 
+/// The outer cortex of a solid fragment as found on its faces.
+struct SolidCortex {
+    /// The faces of the outer cortex.
+    inside: Vec<bool>,
+    /// Where the cortex's growth stopped at a turn (the edge seen).
+    sharp: PointIndex,
+    /// The centroids of the crop end's faces (empty: none).
+    crop_faces: Vec<Point3<f64>>,
+    /// The smoothing radius of the normals, mm.
+    radius: f64,
+}
+
+/// A solid's smooth pieces: faces whose smoothed normals within [`SMOOTH_WINDOW_MM`] all
+/// lie within [`SMOOTH_DEG`] of their own, joined where they touch.
+struct SmoothPieces {
+    is_smooth: Vec<bool>,
+    /// Per face, the piece it belongs to (named by its lowest face).
+    comp: Vec<usize>,
+    /// Per piece name, its area, mm².
+    area: Vec<f64>,
+    /// The largest piece's area, mm².
+    largest: f64,
+    /// The pieces that are not specks, by name.
+    ids: Vec<usize>,
+    /// Per piece of `ids`, how it bulges ([`bulge`]).
+    bulges: Vec<f64>,
+}
+
+impl SmoothPieces {
+    fn new(faces: &FaceGeometry, smoothed: &[Vector3<f64>]) -> SmoothPieces {
+        let nt = faces.centroids.len();
+        let cos_smooth = libm::cos(SMOOTH_DEG.to_radians());
+        let is_smooth: Vec<bool> = (0..nt)
+            .into_par_iter()
+            .map(|t| {
+                !faces
+                    .index
+                    .any_within(&faces.centroids[t], SMOOTH_WINDOW_MM, |u| {
+                        smoothed[u].dot(&smoothed[t]) < cos_smooth
+                    })
+            })
+            .collect();
+        let comp = components(nt, &faces.adjacency, |a, b| is_smooth[a] && is_smooth[b]);
+        let area = component_areas(&comp, &faces.areas);
+        let largest = (0..nt)
+            .filter(|&t| is_smooth[t])
+            .map(|t| area[comp[t]])
+            .fold(0.0, f64::max);
+        // Candidates for the outer cortex are large pieces; for a crop end any that is not a
+        // speck.
+        let mut ids: Vec<usize> = (0..nt)
+            .filter(|&t| is_smooth[t] && comp[t] == t && area[t] >= MIN_PIECE_MM2)
+            .collect();
+        ids.sort_unstable();
+        let mut pieces = SmoothPieces {
+            is_smooth,
+            comp,
+            area,
+            largest,
+            ids,
+            bulges: Vec::new(),
+        };
+        pieces.bulges = pieces
+            .ids
+            .iter()
+            .map(|&c| {
+                bulge(
+                    pieces.members(c),
+                    &faces.centroids,
+                    &faces.normals,
+                    &faces.areas,
+                )
+            })
+            .collect();
+        pieces
+    }
+
+    /// The faces of piece `c`.
+    fn members(&self, c: usize) -> impl Iterator<Item = usize> + '_ {
+        (0..self.comp.len()).filter(move |&t| self.is_smooth[t] && self.comp[t] == c)
+    }
+
+    /// Per piece of `ids`, the fraction of its area that faces a neighbour (0 without).
+    fn faced(&self, faces: &FaceGeometry, facing: Option<&[bool]>) -> Vec<f64> {
+        self.ids
+            .iter()
+            .map(|&c| match facing {
+                None => 0.0,
+                Some(f) => {
+                    let (mut a, mut all) = (0.0, 0.0);
+                    for t in self.members(c) {
+                        all += faces.areas[t];
+                        if f[t] {
+                            a += faces.areas[t];
+                        }
+                    }
+                    a / all.max(1e-12)
+                }
+            })
+            .collect()
+    }
+}
+
+/// `facing` when it tells the solid's faces apart: when at least [`MIN_FACING_FRACTION`] of
+/// its area faces a neighbour.
+fn informative<'a>(faces: &FaceGeometry, facing: Option<&'a [bool]>) -> Option<&'a [bool]> {
+    let total: f64 = faces.areas.iter().sum();
+    facing.filter(|f| {
+        (0..f.len())
+            .filter(|&t| f[t])
+            .map(|t| faces.areas[t])
+            .sum::<f64>()
+            >= MIN_FACING_FRACTION * total
+    })
+}
+
+/// The outer cortex of a solid, on each face: the smooth pieces are found first, the one
+/// that bulges most seeds the cortex, which is grown face by face while the surface goes on as
+/// the cortex does. `None` when no piece bulges like cortex.
+///
+/// Where the neighbours are near (`facing`, see [`Neighbours`]), a piece that faces them is a
+/// fracture face however it bulges, every other piece that is not hollow seeds the cortex,
+/// and the growth goes on, never onto a face that faces a neighbour.
+fn solid_cortex(
+    mesh: &Mesh,
+    faces: &FaceGeometry,
+    edges: &EdgeFaces,
+    obb: &Obb,
+    median_edge: f64,
+    facing: Option<&[bool]>,
+) -> Option<SolidCortex> {
+    let nt = mesh.triangles.len();
+    let radius = (SMOOTHING_EDGES * median_edge).max(MIN_SMOOTHING_MM);
+    let smoothed = smoothed_normals(faces, radius);
+    let pieces = SmoothPieces::new(faces, &smoothed);
+    let (ids, bulges, area) = (&pieces.ids, &pieces.bulges, &pieces.area);
+    let facing = informative(faces, facing);
+    let faced = pieces.faced(faces, facing);
+    let min_bulge = if facing.is_some() {
+        FACED_MIN_BULGE
+    } else {
+        ABSORB_MIN_BULGE
+    };
+    let cortex_like = |k: usize| bulges[k] >= min_bulge && faced[k] <= MAX_CORTEX_FACING;
+    // The seed of the outer cortex: of the large pieces that bulge like cortex, the one with
+    // the most area times bulge (an anatomical groove splits the cortex into pieces, each a
+    // candidate; a wave crest of a fracture face can look like a small dome).
+    let score = |k: usize| area[ids[k]] * bulges[k].max(FACED_MIN_SCORE_BULGE);
+    let best = (0..ids.len())
+        .filter(|&k| area[ids[k]] >= OUTER_MIN_FRACTION * pieces.largest && cortex_like(k))
+        .fold(None::<usize>, |b, k| match b {
+            Some(b) if score(b) >= score(k) => Some(b),
+            _ => Some(k),
+        })?;
+    let outer = ids[best];
+    // The crop end: the flattest other smooth piece that is one.
+    let others: Vec<usize> = ids.iter().copied().filter(|&c| c != outer).collect();
+    let outlines: Vec<Vec<Point3<f64>>> = others
+        .iter()
+        .map(|&c| face_vertices(mesh, pieces.members(c)))
+        .collect();
+    let crop = flattest_crop(outlines.iter().map(|p| p.as_slice()), obb).map(|k| others[k]);
+    let mut inside: Vec<bool> = (0..nt)
+        .map(|t| pieces.comp[t] == outer && pieces.is_smooth[t])
+        .collect();
+    if facing.is_some() {
+        for k in (0..ids.len()).filter(|&k| cortex_like(k) && Some(ids[k]) != crop) {
+            for t in pieces.members(ids[k]) {
+                inside[t] = true;
+            }
+        }
+    }
+    let absorbable: std::collections::BTreeSet<usize> = (0..ids.len())
+        .filter(|&k| bulges[k] >= ABSORB_MIN_BULGE && faced[k] <= MAX_CORTEX_FACING)
+        .map(|k| ids[k])
+        .collect();
+    let grow = Growth {
+        faces,
+        edges,
+        smoothed: &smoothed,
+        reach: GROW_REACH * (SMOOTH_WINDOW_MM + radius),
+    };
+    let mut sharp = grow.absorbing(&pieces, &absorbable, crop, &mut inside);
+    if let Some(f) = facing {
+        if let Some(s) = grow.faced(f, &mut inside) {
+            sharp = s;
+        }
+    }
+    let crop_faces = crop
+        .map(|c| pieces.members(c).map(|t| faces.centroids[t]).collect())
+        .unwrap_or_default();
+    Some(SolidCortex {
+        inside,
+        sharp,
+        crop_faces,
+        radius,
+    })
+}
+
+/// How a solid's outer cortex grows (see [`grow_cortex`]).
+struct Growth<'a> {
+    faces: &'a FaceGeometry,
+    edges: &'a EdgeFaces,
+    smoothed: &'a [Vector3<f64>],
+    reach: f64,
+}
+
+impl Growth<'_> {
+    /// Grow, and across the gaps between pieces of the cortex: a piece the growth reaches is
+    /// cortex too when it is `absorbable`, unless it is the crop end. Where growth stopped.
+    fn absorbing(
+        &self,
+        pieces: &SmoothPieces,
+        absorbable: &std::collections::BTreeSet<usize>,
+        crop: Option<usize>,
+        inside: &mut [bool],
+    ) -> PointIndex {
+        let nt = inside.len();
+        let (is_smooth, comp) = (&pieces.is_smooth, &pieces.comp);
+        let mut sharp = grow_cortex(
+            self.faces,
+            self.edges,
+            self.smoothed,
+            inside,
+            self.reach,
+            None,
+        );
+        for _ in 0..MAX_CORTEX_PIECES {
+            let reached: std::collections::BTreeSet<usize> = (0..nt)
+                .filter(|&t| inside[t])
+                .flat_map(|t| self.edges.across[t])
+                .filter(|&u| u != NONE)
+                .map(|u| u as usize)
+                .filter(|&u| is_smooth[u] && !inside[u] && Some(comp[u]) != crop)
+                .map(|u| comp[u])
+                .filter(|c| absorbable.contains(c))
+                .collect();
+            if reached.is_empty() {
+                break;
+            }
+            for t in 0..nt {
+                if is_smooth[t] && reached.contains(&comp[t]) {
+                    inside[t] = true;
+                }
+            }
+            sharp = grow_cortex(
+                self.faces,
+                self.edges,
+                self.smoothed,
+                inside,
+                self.reach,
+                None,
+            );
+        }
+        sharp
+    }
+
+    /// Grow again from where the cortex stopped, up to [`FACED_GROWTH_ROUNDS`] times, never
+    /// onto a face in `facing`. Where the last growth that added faces stopped, if any did.
+    fn faced(&self, facing: &[bool], inside: &mut [bool]) -> Option<PointIndex> {
+        let mut sharp = None;
+        for _ in 0..FACED_GROWTH_ROUNDS {
+            let before = inside.iter().filter(|&&b| b).count();
+            let grown = grow_cortex(
+                self.faces,
+                self.edges,
+                self.smoothed,
+                inside,
+                self.reach,
+                Some(facing),
+            );
+            if inside.iter().filter(|&&b| b).count() == before {
+                break;
+            }
+            sharp = Some(grown);
+        }
+        sharp
+    }
+}
+
 /// A solid fragment. Its fracture faces are broad and rough (a break through the marrow is wavy
-/// by millimetres), its outer cortex is smooth: the smooth pieces are found first, the outer
-/// cortex is the one that bulges most, and it is grown face by face while the surface goes on
-/// as the cortex does, up to the edge where it turns into a fracture face. That edge, less a
-/// crop end, is the line.
+/// by millimetres), its outer cortex is smooth ([`solid_cortex`]), up to the edge where it
+/// turns into a fracture face. That edge, less a crop end, is the line.
 fn solid(
     mesh: &Mesh,
     faces: &FaceGeometry,
     edges: &EdgeFaces,
     obb: &Obb,
     median_edge: f64,
-) -> (Vec<FoundLine>, usize) {
-    let nt = mesh.triangles.len();
-    let radius = (SMOOTHING_EDGES * median_edge).max(MIN_SMOOTHING_MM);
-    let smoothed = smoothed_normals(faces, radius);
-    let window = SMOOTH_WINDOW_MM;
-    let cos_smooth = libm::cos(SMOOTH_DEG.to_radians());
-    // Smooth: the normals within the window all lie within SMOOTH_DEG of this one.
-    let is_smooth: Vec<bool> = (0..nt)
-        .into_par_iter()
-        .map(|t| {
-            !faces.index.any_within(&faces.centroids[t], window, |u| {
-                smoothed[u].dot(&smoothed[t]) < cos_smooth
-            })
-        })
-        .collect();
-    let comp = components(nt, &faces.adjacency, |a, b| is_smooth[a] && is_smooth[b]);
-    let area = component_areas(&comp, &faces.areas);
-    let largest = (0..nt)
-        .filter(|&t| is_smooth[t])
-        .map(|t| area[comp[t]])
-        .fold(0.0, f64::max);
-    // Candidates for the outer cortex are large pieces; for a crop end any that is not a speck.
-    let mut ids: Vec<usize> = (0..nt)
-        .filter(|&t| is_smooth[t] && comp[t] == t && area[t] >= MIN_PIECE_MM2)
-        .collect();
-    ids.sort_unstable();
-    let (smooth_r, comp_r) = (&is_smooth, &comp);
-    let members = move |c: usize| (0..nt).filter(move |&t| smooth_r[t] && comp_r[t] == c);
-    let bulges: Vec<f64> = ids
-        .iter()
-        .map(|&c| bulge(members(c), &faces.centroids, &faces.normals, &faces.areas))
-        .collect();
-    // The seed of the outer cortex: of the large pieces that bulge like cortex, the one with
-    // the most area times bulge (an anatomical groove splits the cortex into pieces, each a
-    // candidate; a wave crest of a fracture face can look like a small dome).
-    let Some(best) = (0..ids.len())
-        .filter(|&k| area[ids[k]] >= OUTER_MIN_FRACTION * largest && bulges[k] >= ABSORB_MIN_BULGE)
-        .fold(None::<usize>, |b, k| match b {
-            Some(b) if area[ids[b]] * bulges[b] >= area[ids[k]] * bulges[k] => Some(b),
-            _ => Some(k),
-        })
-    else {
-        return (Vec::new(), 0);
+    facing: Option<&[bool]>,
+) -> (Vec<FoundLine>, usize, Option<Vec<bool>>) {
+    let Some(cortex) = solid_cortex(mesh, faces, edges, obb, median_edge, facing) else {
+        return (Vec::new(), 0, None);
     };
-    let outer = ids[best];
-    // The crop end: the flattest other smooth piece that is one.
-    let others: Vec<usize> = ids.iter().copied().filter(|&c| c != outer).collect();
-    let pieces: Vec<Vec<Point3<f64>>> = others
-        .iter()
-        .map(|&c| face_vertices(mesh, members(c)))
-        .collect();
-    let crop = flattest_crop(pieces.iter().map(|p| p.as_slice()), obb).map(|k| others[k]);
-    let mut inside: Vec<bool> = (0..nt).map(|t| is_smooth[t] && comp[t] == outer).collect();
-    let piece_bulge: BTreeMap<usize, f64> =
-        ids.iter().copied().zip(bulges.iter().copied()).collect();
-    // Grow across the gaps between pieces of the cortex: a piece the growth reaches is cortex
-    // too, unless it is the crop end.
-    let mut sharp = grow_cortex(
-        faces,
-        edges,
-        &smoothed,
-        &mut inside,
-        GROW_REACH * (window + radius),
-    );
-    for _ in 0..MAX_CORTEX_PIECES {
-        let reached: std::collections::BTreeSet<usize> = (0..nt)
-            .filter(|&t| inside[t])
-            .flat_map(|t| edges.across[t])
-            .filter(|&u| u != NONE)
-            .map(|u| u as usize)
-            .filter(|&u| is_smooth[u] && !inside[u] && Some(comp[u]) != crop)
-            .map(|u| comp[u])
-            .filter(|c| piece_bulge.get(c).is_some_and(|&b| b >= ABSORB_MIN_BULGE))
-            .collect();
-        if reached.is_empty() {
-            break;
-        }
-        for t in 0..nt {
-            if is_smooth[t] && reached.contains(&comp[t]) {
-                inside[t] = true;
-            }
-        }
-        sharp = grow_cortex(
-            faces,
-            edges,
-            &smoothed,
-            &mut inside,
-            GROW_REACH * (window + radius),
-        );
-    }
-    let crop_faces: Vec<Point3<f64>> = crop
-        .map(|c| members(c).map(|t| faces.centroids[t]).collect())
-        .unwrap_or_default();
-    let crop_index = PointIndex::new(&crop_faces);
-    let reach = window + 2.0 * radius;
+    let crop_index = PointIndex::new(&cortex.crop_faces);
+    let reach = SMOOTH_WINDOW_MM + 2.0 * cortex.radius;
     let mut lines = Vec::new();
-    for (chain, closed) in rims(mesh, faces, edges, &inside) {
+    for (chain, closed) in rims(mesh, faces, edges, &cortex.inside) {
         let pts = chain_points(mesh, &chain, closed);
         if line_length(&pts, closed) < min_guide(closed) {
             continue;
@@ -758,7 +1084,12 @@ fn solid(
         for (run, run_closed) in runs(&pts, closed, |i| !on_crop(i)) {
             let edge = run
                 .iter()
-                .filter(|&&i| sharp.nearest_within(&pts[i], 2.0 * median_edge).is_some())
+                .filter(|&&i| {
+                    cortex
+                        .sharp
+                        .nearest_within(&pts[i], 2.0 * median_edge)
+                        .is_some()
+                })
                 .count();
             let points: Vec<Point3<f64>> = run.iter().map(|&i| pts[i]).collect();
             lines.push(FoundLine {
@@ -772,8 +1103,8 @@ fn solid(
             });
         }
     }
-    let crops = usize::from(crop.is_some());
-    (lines, crops)
+    let crops = usize::from(!cortex.crop_faces.is_empty());
+    (lines, crops, Some(cortex.inside))
 }
 
 /// Grow the outer cortex `inside` across its rim while each new face goes on as the cortex
@@ -787,6 +1118,7 @@ fn grow_cortex(
     smoothed: &[Vector3<f64>],
     inside: &mut [bool],
     reach: f64,
+    blocked: Option<&[bool]>,
 ) -> PointIndex {
     let seed: Vec<usize> = (0..inside.len()).filter(|&t| inside[t]).collect();
     let seed_points: Vec<Point3<f64>> = seed.iter().map(|&t| faces.centroids[t]).collect();
@@ -801,6 +1133,11 @@ fn grow_cortex(
             }
             let u = u as usize;
             if inside[u] {
+                continue;
+            }
+            // A face that faces a neighbour is a fracture face: the edge is seen there too.
+            if blocked.is_some_and(|b| b[u]) {
+                stopped.push(faces.centroids[u]);
                 continue;
             }
             let Some((k, _)) = seed_index.nearest_within(&faces.centroids[u], reach) else {
@@ -876,10 +1213,14 @@ pub fn with_found_lines<'a>(
         // The search says why it cannot run; every fragment is looked at meanwhile.
         Err(_) => vec![true; case.fragments.len()],
     };
+    let neighbours = case_neighbours(case);
     let found: Vec<(usize, Result<LineFinding, String>)> = missing
         .par_iter()
         .filter(|&&i| included[i])
-        .map(|&i| (i, find_lines(&case.fragments[i].mesh)))
+        .map(|&i| {
+            let mesh = &case.fragments[i].mesh;
+            (i, find_lines_among(mesh, Some((&neighbours, i))))
+        })
         .collect();
     let mut filled = case.clone();
     let mut findings = BTreeMap::new();
@@ -902,6 +1243,12 @@ pub fn with_found_lines<'a>(
     Ok((Cow::Owned(filled), findings))
 }
 
+/// Every fragment of the case as a neighbour of the others (in case order).
+fn case_neighbours(case: &Case) -> Neighbours {
+    let meshes: Vec<&Mesh> = case.fragments.iter().map(|f| &f.mesh).collect();
+    Neighbours::of(&meshes)
+}
+
 /// [`case_lines`] with the case id: the document of `boneset lines`.
 pub fn lines_document(case: &Case) -> LinesDocument {
     LinesDocument {
@@ -913,10 +1260,16 @@ pub fn lines_document(case: &Case) -> LinesDocument {
 /// The fracture lines of every fragment of a case as a front end draws them: given lines as
 /// uploaded, the others found on the mesh (with their confidence), or why none was found.
 pub fn case_lines(case: &Case) -> Vec<FragmentLines> {
+    let neighbours = case_neighbours(case);
     let found: Vec<Option<Result<LineFinding, String>>> = case
         .fragments
         .par_iter()
-        .map(|f| f.fracture_lines.is_empty().then(|| find_lines(&f.mesh)))
+        .enumerate()
+        .map(|(i, f)| {
+            f.fracture_lines
+                .is_empty()
+                .then(|| find_lines_among(&f.mesh, Some((&neighbours, i))))
+        })
         .collect();
     case.fragments
         .iter()

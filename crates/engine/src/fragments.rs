@@ -191,12 +191,22 @@ pub fn prepare(
     obb_area: f64,
     params: &Params,
 ) -> Result<PreparedFragment, EngineError> {
-    prepare_sides(case_index, fragment, role, obb_area, params, f64::INFINITY).map(|(p, _)| p)
+    prepare_sides(
+        case_index,
+        fragment,
+        role,
+        obb_area,
+        params,
+        f64::INFINITY,
+        None,
+    )
+    .map(|(p, _)| p)
 }
 
 /// As [`prepare`], and also the fragment prepared with its outer cortex on the other wall of
 /// a closed mesh when that wall has at least `min_other_mm2` of area; both from one analysis
-/// of the mesh (`Surface::both_sides`).
+/// of the mesh (`Surface::both_sides`). `cortex`: a solid's outer cortex as its lines were
+/// found on it, per face (see `fracture_surface::LineFinding::cortex`).
 pub fn prepare_sides(
     case_index: usize,
     fragment: &Fragment,
@@ -204,6 +214,7 @@ pub fn prepare_sides(
     obb_area: f64,
     params: &Params,
     min_other_mm2: f64,
+    cortex: Option<&[bool]>,
 ) -> Result<(PreparedFragment, Option<PreparedFragment>), EngineError> {
     // Lines too short to hold a matching interval (several short lines per fragment, open
     // pieces of an annotation with gaps) still count for contacts and refinement below; only
@@ -247,7 +258,8 @@ pub fn prepare_sides(
             ),
         });
     }
-    let (likely, other) = Surface::both_sides(&fragment.mesh, &barrier, min_other_mm2);
+    let (likely, other) =
+        Surface::both_sides_given(&fragment.mesh, &barrier, min_other_mm2, cortex);
     let build = |surface| {
         with_surface(
             case_index, fragment, role, obb_area, params, &resampled, surface,

@@ -4,6 +4,7 @@
 use crate::assembly::{frem, members_of, oriented_contact, pose_difference, Assembly, Members};
 use crate::bone_loss::{self, Estimate};
 use crate::contacts::{contacts_out, stretches_out, summarise, ContactSummary};
+use crate::fracture_surface::LineFinding;
 use crate::fragments::{prepare_sides, select, PreparedFragment, MIN_OTHER_SIDE_MM2};
 use crate::geometry::{fit_sphere, to_rows, Rigid};
 use crate::params::Ranking;
@@ -63,7 +64,7 @@ pub(crate) fn run(
     params.validate().map_err(EngineError::BadParameters)?;
     let (filled, findings) = crate::fracture_surface::with_found_lines(case, params)?;
     let case: &Case = &filled;
-    let (mut best, score) = run_once(case, params, progress, cancel)?;
+    let (mut best, score) = run_once(case, &findings, params, progress, cancel)?;
     // A best solution that leaves fracture line unexplained may come from a search that
     // missed a match on short annotated stretches (a line with a gap holds fewer long
     // intervals): the case runs again with shorter matching intervals, and the run whose best
@@ -78,7 +79,7 @@ pub(crate) fn run(
             ..params.clone()
         };
         let quiet = crate::progress::NoProgress;
-        let (again, again_score) = run_once(case, &shorter, &quiet, cancel)?;
+        let (again, again_score) = run_once(case, &findings, &shorter, &quiet, cancel)?;
         let (reductions, merges) = (
             best.stats.pairwise_reductions + again.stats.pairwise_reductions,
             best.stats.merges + again.stats.merges,
@@ -131,6 +132,7 @@ const MAX_FRAGMENTS: usize = 12;
 /// One reconstruction with `params`, and the ranking score of its best solution.
 fn run_once(
     case: &Case,
+    findings: &BTreeMap<String, LineFinding>,
     params: &Params,
     progress: &dyn ProgressSink,
     cancel: &CancelToken,
@@ -174,6 +176,7 @@ fn run_once(
                 selection.areas[ci],
                 params,
                 min_other,
+                findings.get(&f.id).and_then(|l| l.cortex.as_deref()),
             );
             tracker.step(Stage::ScaleSpace);
             p

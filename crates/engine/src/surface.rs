@@ -106,6 +106,18 @@ impl Surface {
         line_points: &[Point3<f64>],
         min_other_mm2: f64,
     ) -> (Surface, Option<Surface>) {
+        Self::both_sides_given(mesh, line_points, min_other_mm2, None)
+    }
+
+    /// [`Surface::both_sides`], with the outer cortex of a solid given per face where the
+    /// engine found its lines as that cortex's rim: the side the lines were found on is the
+    /// outside, and no other side is tried.
+    pub fn both_sides_given(
+        mesh: &Mesh,
+        line_points: &[Point3<f64>],
+        min_other_mm2: f64,
+        cortex: Option<&[bool]>,
+    ) -> (Surface, Option<Surface>) {
         let FaceGeometry {
             centroids,
             normals,
@@ -134,19 +146,27 @@ impl Surface {
             MeshKind::Solid
         };
 
-        let (likely, other) = outer_cortex(
-            &adjacency,
-            &line_distance,
-            &centroids,
-            &normals,
-            &areas,
-            closed,
-        );
+        let given = cortex
+            .filter(|c| kind == MeshKind::Solid && c.len() == centroids.len())
+            .map(|c| (0..c.len()).filter(|&t| c[t]).collect::<Vec<usize>>())
+            .filter(|faces| !faces.is_empty());
+        let given_side = given.is_some();
+        let (likely, other) = match given {
+            Some(faces) => (faces, None),
+            None => outer_cortex(
+                &adjacency,
+                &line_distance,
+                &centroids,
+                &normals,
+                &areas,
+                closed,
+            ),
+        };
         let other_side_mm2 = other
             .as_ref()
             .map_or(0.0, |faces| faces.iter().map(|&t| areas[t]).sum());
         // The other wall faces its sphere's centre by choice: nothing of it is dropped.
-        let likely = if closed {
+        let likely = if closed && !given_side {
             without_inward_faces(likely, &centroids, &normals, &areas)
         } else {
             likely
