@@ -191,8 +191,9 @@ async fn run_case(
 
 /// At least 90 % of the cases within 5 mm / 10 degrees (the three above and
 /// `BONESET_VOLUME_CASES` phantoms, 12 by default), and never a wrong pose without a pose
-/// warning. Measured: 19 of 19 with 16 extra cases at the default displacement (4 mm, 8
-/// degrees), 17 of 19 at 20 degrees (`BONESET_VOLUME_ROTATION_DEG=20`, both wrong ones warned).
+/// warning. Measured with 40 extra cases: 42 of 43 at the default displacement (4 mm, 8
+/// degrees); at 20 degrees (`BONESET_VOLUME_ROTATION_DEG=20`) 37 of 43 with 2 wrong poses
+/// without a pose warning, which this test then reports as a failure.
 #[tokio::test(flavor = "multi_thread")]
 async fn a_labelled_volume_is_reconstructed_within_tolerance_or_warned() {
     let s = Server::start(&[], &[]);
