@@ -1,4 +1,4 @@
-//! Figures that reproduce (issue 28): `boneset eval` gives the same cases, bit for bit, in
+//! Figures that reproduce: `boneset eval` gives the same cases, bit for bit, in
 //! another process and with other CPU features, and its output says what it was made of
 //! (the commit and every source mesh by its SHA-256).
 //!

@@ -283,7 +283,7 @@ fn run_once(
         found.partial = again.partial;
         next = 0;
     }
-    // Stage 3b' (beyond the paper, issue 28): the other fragments turned together about the
+    // Stage 3b' (beyond the paper): the other fragments turned together about the
     // reference's fracture line. A shaft's line is nearly round, and where the lines match on
     // short stretches only (2-3 open lines per fragment) every solution the search returned
     // had the proximal group turned 113-173 degrees about it, the right pose not among them,

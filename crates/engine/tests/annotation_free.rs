@@ -139,9 +139,9 @@ fn check(kind: MeshKind, cases: usize, min_fraction: f64) {
 }
 
 /// Not yet met: 8 of 10 in the last run (both wrong ones warned), 7 of 10 with one silent
-/// 173-degree flip before the turned-pose stage of issue 28.
+/// 173-degree flip before the turned-pose stage.
 #[test]
-#[ignore = "issue 23: shells without lines 8 of 10 within the cut-off (both wrong ones warned), not yet 90 %"]
+#[ignore = "shells without lines 8 of 10 within the cut-off (both wrong ones warned), not yet 90 %"]
 fn shells_without_lines() {
     check(MeshKind::Shell, 10, 0.9);
 }
@@ -153,15 +153,16 @@ fn open_patches_without_lines() {
 
 /// Not yet met: 7 of 10 (the 3 wrong ones warned) in the last run, 8 of 10 in the one before.
 #[test]
-#[ignore = "issue 23: CT shells without lines 7-8 of 10 within the cut-off (all wrong ones warned), not yet 90 %"]
+#[ignore = "CT shells without lines 7-8 of 10 within the cut-off (all wrong ones warned), not yet 90 %"]
 fn ct_shells_without_lines() {
     check(MeshKind::CtShell, 10, 0.9);
 }
 
-/// Not yet met: 2 of 10 (7 wrong, all warned; 1 refused): the solids' lines are the weak part
-/// (see line_finding.rs).
+/// Not yet met: 2 of 10 (6 wrong, 2 of them with only `incomplete_reconstruction`, no pose
+/// warning; 2 refused): moved apart, the solids' lines are the weak part (see line_finding.rs;
+/// in place, as a CT leaves them, see line_finding_in_place.rs and the volume cases).
 #[test]
-#[ignore = "issue 23: CT solids without lines 2 of 10 within the cut-off (all wrong ones warned or refused), not yet 85 %"]
+#[ignore = "CT solids without lines 2 of 10 within the cut-off (all wrong ones warned or refused), not yet 85 %"]
 fn ct_solids_without_lines() {
     check(MeshKind::Solid, 10, 0.85);
 }

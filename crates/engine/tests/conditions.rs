@@ -430,7 +430,7 @@ fn a_match_missed_on_lines_with_gaps_is_found_by_the_second_search() {
     assert_eq!(res.bone_loss.mm_per_side, 0.0);
 }
 
-/// The three silent wrong results of issue 28 (`eval --conditions` row "2-3 open lines per
+/// The three silent wrong results once measured on the phantom alone (`eval --conditions` row "2-3 open lines per
 /// fragment", the phantom, seeds 2, 5 and 9): the proximal group turned 153, 113 and 173
 /// degrees on the shaft with no warning, because no solution the search returned had it the
 /// right way round. The turns about the shaft's line (stage 3b') find it.

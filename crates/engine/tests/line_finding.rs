@@ -179,7 +179,7 @@ fn lines_found_on_open_patches() {
 /// of their length but cover 80 % of the true lines (the band of a voxel-made shell is ragged,
 /// and where a wall lies behind it the guide is split). Run with `--ignored` to measure.
 #[test]
-#[ignore = "issue 23: CT shells' lines reach 90 % precision but 80 % coverage, not yet 90 %"]
+#[ignore = "CT shells' lines reach 90 % precision but 80 % coverage, not yet 90 %"]
 fn lines_found_on_ct_shells() {
     check(MeshKind::CtShell);
 }
@@ -189,7 +189,7 @@ fn lines_found_on_ct_shells() {
 /// smooth-cortex growth finds the edge on heads and shafts; on thin tuberosity slivers the
 /// seed is often a crest of a wavy fracture face. Run with `--ignored` to measure.
 #[test]
-#[ignore = "issue 23: CT solids' lines reach 63 % precision / 60 % coverage, not yet 90 %"]
+#[ignore = "CT solids' lines reach 63 % precision / 60 % coverage, not yet 90 %"]
 fn lines_found_on_ct_solids() {
     check(MeshKind::Solid);
 }

@@ -1,5 +1,5 @@
 //! `boneset eval --conditions --floors FILE`: the conditions table against floors written in
-//! the repository (`crates/eval/floors.json`), for CI (issue 28).
+//! the repository (`crates/eval/floors.json`), for CI.
 //!
 //! Per row: at least `min_successes` cases within 5 mm and 10 degrees, and at most
 //! `max_misses` wrong results without any warning (a silent wrong pose is the worst output
@@ -353,7 +353,7 @@ mod tests {
         let c = check(&f, &args(&[]), &inputs("bb"), &rows());
         assert!(!c.passed() && c.violations.is_empty(), "{c:?}");
         assert!(c.refused[0].contains("source meshes"));
-        // The phantom alone: the run of issue 28.
+        // The phantom alone: the run that once seemed to differ by machine.
         let mut none = inputs("aa");
         none.sources.clear();
         let c = check(&f, &args(&[]), &none, &rows());

@@ -1,7 +1,7 @@
 //! What an evaluation run was made from: the commit the binary was built from and every source
 //! mesh by its SHA-256, so that a table says which inputs it belongs to.
 //!
-//! The conditions table of issue 28 "differed on another machine": the run there broke only
+//! A conditions table once "differed on another machine": the run there broke only
 //! the procedural phantom (the command it quoted had no `--source`), the published one the
 //! phantom and both humerus meshes in turn. Its 154 of 160 came out bit for bit here with the
 //! same command. Nothing in either table said which meshes it was made of; now the markdown
