@@ -189,7 +189,8 @@ impl Neighbours {
         n
     }
 
-    /// Whether the fragments lie as a CT shows a fracture (see [`IN_PLACE_FRAGMENTS`]).
+    /// Whether the fragments lie as a CT shows a fracture: most of them face another over part
+    /// of their surface.
     pub fn in_place(&self) -> bool {
         self.in_place
     }
