@@ -186,3 +186,31 @@ fn lines_found_on_ct_solids_in_place() {
     );
     assert!(on >= 0.9 * found_len && cov >= 0.9 * truth_len && none == 0);
 }
+
+/// The neighbours count only where the fragments lie in place: a CT-made case's fragments as
+/// generated (each beside its neighbours) are, the same fragments moved apart are not.
+#[test]
+fn fragments_in_place_are_told_from_fragments_moved_apart() {
+    for (fragments, seed) in [(3, 23_101), (5, 23_102)] {
+        let spec = SynthSpec {
+            source: Source::Phantom,
+            fragments,
+            kind: MeshKind::Solid,
+            voxel_size_mm: 0.8,
+            seed,
+            ..SynthSpec::default()
+        };
+        let c = generate(&spec).expect("a solid case");
+        let present: Vec<_> = c.fragments.iter().filter(|f| !f.missing).collect();
+        let imaged: Vec<&Mesh> = present.iter().map(|f| &f.mesh_original).collect();
+        assert!(
+            Neighbours::of(&imaged).in_place(),
+            "{fragments} fragments as imaged"
+        );
+        let moved: Vec<&Mesh> = c.case.fragments.iter().map(|f| &f.mesh).collect();
+        assert!(
+            !Neighbours::of(&moved).in_place(),
+            "{fragments} fragments moved apart"
+        );
+    }
+}
