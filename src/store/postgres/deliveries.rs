@@ -5,10 +5,12 @@
 use super::*;
 
 /// How long a delivery read by [`JobStore::due_deliveries`] is hidden from other replicas: a
-/// batch of 16 deliveries with a 10 s timeout each must be done (and recorded) before another
-/// replica may send the same one again. A replica that dies mid-batch delays those
-/// deliveries by this much, nothing more.
-const DELIVERY_CLAIM_MS: i64 = 5 * 60 * 1000;
+/// batch of 16 deliveries, 8 in flight with a 10 s timeout each, is done (and recorded) in
+/// about 20 s, so another replica does not send the same one again meanwhile. A replica that
+/// dies mid-batch delays those deliveries by this much, nothing more (it was 5 minutes, and
+/// the kill trials saw a completion notice wait that long); a batch slower than this may
+/// be sent twice, with the same delivery id.
+const DELIVERY_CLAIM_MS: i64 = 60 * 1000;
 
 pub(super) async fn insert_delivery_if_webhook(
     conn: &mut PgConnection,
