@@ -987,6 +987,18 @@ struct Growth<'a> {
 }
 
 impl Growth<'_> {
+    /// One growth of `inside` ([`grow_cortex`]), never onto a `blocked` face.
+    fn grow(&self, inside: &mut [bool], blocked: Option<&[bool]>) -> PointIndex {
+        grow_cortex(
+            self.faces,
+            self.edges,
+            self.smoothed,
+            inside,
+            self.reach,
+            blocked,
+        )
+    }
+
     /// Grow, and across the gaps between pieces of the cortex: a piece the growth reaches is
     /// cortex too when it is `absorbable`, unless it is the crop end. Where growth stopped.
     fn absorbing(
@@ -998,14 +1010,7 @@ impl Growth<'_> {
     ) -> PointIndex {
         let nt = inside.len();
         let (is_smooth, comp) = (&pieces.is_smooth, &pieces.comp);
-        let mut sharp = grow_cortex(
-            self.faces,
-            self.edges,
-            self.smoothed,
-            inside,
-            self.reach,
-            None,
-        );
+        let mut sharp = self.grow(inside, None);
         for _ in 0..MAX_CORTEX_PIECES {
             let reached: std::collections::BTreeSet<usize> = (0..nt)
                 .filter(|&t| inside[t])
@@ -1024,14 +1029,7 @@ impl Growth<'_> {
                     inside[t] = true;
                 }
             }
-            sharp = grow_cortex(
-                self.faces,
-                self.edges,
-                self.smoothed,
-                inside,
-                self.reach,
-                None,
-            );
+            sharp = self.grow(inside, None);
         }
         sharp
     }
@@ -1042,14 +1040,7 @@ impl Growth<'_> {
         let mut sharp = None;
         for _ in 0..FACED_GROWTH_ROUNDS {
             let before = inside.iter().filter(|&&b| b).count();
-            let grown = grow_cortex(
-                self.faces,
-                self.edges,
-                self.smoothed,
-                inside,
-                self.reach,
-                Some(facing),
-            );
+            let grown = self.grow(inside, Some(facing));
             if inside.iter().filter(|&&b| b).count() == before {
                 break;
             }

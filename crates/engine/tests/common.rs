@@ -115,3 +115,37 @@ pub fn reconstruct_scored(
         .collect();
     (res, score, codes)
 }
+
+/// Distance from `p` to a polyline (a loop when `closed`), mm.
+pub fn dist_to_polyline(
+    p: &nalgebra::Point3<f64>,
+    line: &[nalgebra::Point3<f64>],
+    closed: bool,
+) -> f64 {
+    let n = line.len();
+    let segs = if closed { n } else { n.saturating_sub(1) };
+    (0..segs)
+        .map(|i| {
+            let (a, b) = (line[i], line[(i + 1) % n]);
+            let ab = b - a;
+            let t = ((p - a).dot(&ab) / ab.norm_squared().max(1e-18)).clamp(0.0, 1.0);
+            (p - (a + ab * t)).norm()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// Points at most 0.5 mm apart along a polyline, each with the length it stands for.
+pub fn dense(line: &[nalgebra::Point3<f64>], closed: bool) -> Vec<(nalgebra::Point3<f64>, f64)> {
+    let n = line.len();
+    let segs = if closed { n } else { n.saturating_sub(1) };
+    let mut out = Vec::new();
+    for i in 0..segs {
+        let (a, b) = (line[i], line[(i + 1) % n]);
+        let len = (b - a).norm();
+        let k = (len / 0.5).ceil().max(1.0) as usize;
+        for j in 0..k {
+            out.push((a + (b - a) * ((j as f64 + 0.5) / k as f64), len / k as f64));
+        }
+    }
+    out
+}

@@ -6,6 +6,8 @@
 
 mod common;
 
+use common::{dense, dist_to_polyline};
+
 use boneset_engine::fracture_surface::find_lines;
 use boneset_engine::Mesh;
 use boneset_synth::{generate, MeshKind, Source, SynthCase, SynthSpec};
@@ -13,35 +15,6 @@ use nalgebra::{Matrix4, Point3};
 
 /// Within this of the true line counts as on it, mm.
 const ON_LINE_MM: f64 = 1.0;
-
-fn dist_to_polyline(p: &Point3<f64>, line: &[Point3<f64>], closed: bool) -> f64 {
-    let n = line.len();
-    let segs = if closed { n } else { n.saturating_sub(1) };
-    (0..segs)
-        .map(|i| {
-            let (a, b) = (line[i], line[(i + 1) % n]);
-            let ab = b - a;
-            let t = ((p - a).dot(&ab) / ab.norm_squared().max(1e-18)).clamp(0.0, 1.0);
-            (p - (a + ab * t)).norm()
-        })
-        .fold(f64::INFINITY, f64::min)
-}
-
-/// Points at most 0.5 mm apart along a polyline, each with the length it stands for.
-fn dense(line: &[Point3<f64>], closed: bool) -> Vec<(Point3<f64>, f64)> {
-    let n = line.len();
-    let segs = if closed { n } else { n.saturating_sub(1) };
-    let mut out = Vec::new();
-    for i in 0..segs {
-        let (a, b) = (line[i], line[(i + 1) % n]);
-        let len = (b - a).norm();
-        let k = (len / 0.5).ceil().max(1.0) as usize;
-        for j in 0..k {
-            out.push((a + (b - a) * ((j as f64 + 0.5) / k as f64), len / k as f64));
-        }
-    }
-    out
-}
 
 #[derive(Default, Debug)]
 struct Tally {

@@ -4,37 +4,12 @@
 //! one) from the outer cortex. The same cases as `line_finding.rs`.
 
 mod common;
+
 use boneset_engine::fracture_surface::{find_lines_among, Neighbours};
 use boneset_engine::Mesh;
 use boneset_synth::{generate, MeshKind, Source, SynthSpec};
+use common::{dense, dist_to_polyline};
 use nalgebra::{Matrix4, Point3, Rotation3, Translation3, Unit, Vector3};
-
-fn dist_to_polyline(p: &Point3<f64>, line: &[Point3<f64>], closed: bool) -> f64 {
-    let n = line.len();
-    let segs = if closed { n } else { n.saturating_sub(1) };
-    (0..segs)
-        .map(|i| {
-            let (a, b) = (line[i], line[(i + 1) % n]);
-            let ab = b - a;
-            let t = ((p - a).dot(&ab) / ab.norm_squared().max(1e-18)).clamp(0.0, 1.0);
-            (p - (a + ab * t)).norm()
-        })
-        .fold(f64::INFINITY, f64::min)
-}
-fn dense(line: &[Point3<f64>], closed: bool) -> Vec<(Point3<f64>, f64)> {
-    let n = line.len();
-    let segs = if closed { n } else { n.saturating_sub(1) };
-    let mut out = Vec::new();
-    for i in 0..segs {
-        let (a, b) = (line[i], line[(i + 1) % n]);
-        let len = (b - a).norm();
-        let k = (len / 0.5).ceil().max(1.0) as usize;
-        for j in 0..k {
-            out.push((a + (b - a) * ((j as f64 + 0.5) / k as f64), len / k as f64));
-        }
-    }
-    out
-}
 
 /// Not yet met: with the fragments where the CT left them, the found lines of CT solids lie
 /// within 1 mm of the truth over 80 % of their length and cover 86 % of the true lines at up
