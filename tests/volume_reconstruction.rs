@@ -21,8 +21,54 @@ use serde_json::Value;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
+/// A volume format the case is uploaded in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Format {
+    /// The generator's own NIfTI-1 label map (RAS).
+    Nifti,
+    /// A 3D Slicer segmentation written by pynrrd (LPS).
+    Nrrd,
+    /// A DICOM SEG written by highdicom over a pydicom CT series (LPS).
+    Seg,
+}
+
+impl Format {
+    fn name(self) -> &'static str {
+        match self {
+            Format::Nifti => "nifti",
+            Format::Nrrd => "nrrd",
+            Format::Seg => "seg",
+        }
+    }
+
+    /// The formats of `BONESET_VOLUME_FORMATS` (comma-separated names), all three by default.
+    fn chosen() -> Vec<Format> {
+        let all = [Format::Nifti, Format::Nrrd, Format::Seg];
+        match std::env::var("BONESET_VOLUME_FORMATS") {
+            Err(_) => all.to_vec(),
+            Ok(v) => v
+                .split(',')
+                .map(|n| {
+                    *all.iter()
+                        .find(|f| f.name() == n.trim())
+                        .unwrap_or_else(|| panic!("BONESET_VOLUME_FORMATS: unknown format {n:?}"))
+                })
+                .collect(),
+        }
+    }
+
+    /// The world frame the format stores, as the result's `frame.axes` names it.
+    fn axes(self) -> &'static str {
+        match self {
+            Format::Nifti => "RAS",
+            Format::Nrrd | Format::Seg => "LPS",
+        }
+    }
+}
+
 struct Row {
     label: String,
+    format: Format,
     fragments: usize,
     worst_mm: f64,
     worst_deg: f64,
@@ -31,6 +77,18 @@ struct Row {
     refused: bool,
     warnings: Vec<String>,
     job_s: f64,
+}
+
+impl Row {
+    /// Wrong, and nothing but `incomplete_reconstruction` said so (see the test's comment).
+    fn silent(&self) -> bool {
+        !self.refused
+            && !self.acceptable
+            && self
+                .warnings
+                .iter()
+                .all(|w| w == "incomplete_reconstruction")
+    }
 }
 
 /// The fraction of the cases that must come back within 5 mm and 10 degrees.
@@ -54,15 +112,14 @@ fn warning_codes(v: &Value) -> Vec<String> {
         .unwrap_or_default()
 }
 
-async fn run_case(
-    c: &reqwest::Client,
-    s: &Server,
-    label: &str,
-    source: Source,
-    fragments: usize,
-    seed: u64,
-    must_succeed: bool,
-) -> Row {
+/// A generated CT-like case, its label map written as NIfTI into a temporary folder.
+struct Generated {
+    case: boneset_synth::SynthCase,
+    volume: boneset_synth::VolumeCase,
+    dir: tempfile::TempDir,
+}
+
+fn generate(source: Source, fragments: usize, seed: u64) -> Generated {
     let spec = SynthSpec {
         source,
         fragments,
@@ -71,26 +128,68 @@ async fn run_case(
         ..Default::default()
     };
     let case = boneset_synth::generate(&spec).expect("a CT-like case");
-    let v = case
+    let volume = case
         .volume_case(&VolumeDisplacement {
             max_shift_mm: env_f64("BONESET_VOLUME_SHIFT_MM", 4.0),
             max_rotation_deg: env_f64("BONESET_VOLUME_ROTATION_DEG", 8.0),
             seed,
         })
         .expect("its label map");
-    let tmp = tempfile::tempdir().unwrap();
-    v.write(tmp.path()).unwrap();
-    let case_dir = tmp.path().join("case");
+    let dir = tempfile::tempdir().unwrap();
+    volume.write(dir.path()).unwrap();
+    Generated { case, volume, dir }
+}
+
+/// The upload of `g` in `format`: case.json and the volume file, or `None` when the
+/// format's writer is missing (skipped loudly, a failure under BONESET_REQUIRE_TOOLS=1).
+fn parts(g: &Generated, format: Format) -> Option<Parts> {
+    let nifti = g.dir.path().join("case");
+    let case_dir = if format == Format::Nifti {
+        nifti
+    } else {
+        let out = g.dir.path().join(format.name());
+        if !convert_volume(&nifti, format.name(), &out) {
+            return None;
+        }
+        out
+    };
     let manifest = std::fs::read(case_dir.join("case.json")).unwrap();
-    let parts: Parts = vec![
-        ("manifest".into(), manifest),
-        (
-            "labels.nii.gz".into(),
-            std::fs::read(case_dir.join("labels.nii.gz")).unwrap(),
-        ),
-    ];
+    let m: Value = serde_json::from_slice(&manifest).unwrap();
+    let volume = m["volume"].as_str().expect("case.json names its volume");
+    let bytes = std::fs::read(case_dir.join(volume)).unwrap();
+    Some(vec![("manifest".into(), manifest), (volume.into(), bytes)])
+}
+
+/// `t` (volume frame to volume frame) in the generator's frame: the NIfTI's RAS is the
+/// generator's; LPS is RAS turned half a turn about z (F = diag(-1, -1, 1)), so F t F.
+fn to_generator_frame(t: [[f64; 4]; 4], axes: &str) -> [[f64; 4]; 4] {
+    if axes == "RAS" {
+        return t;
+    }
+    let f = [-1.0, -1.0, 1.0, 1.0];
+    let mut out = t;
+    for (r, row) in out.iter_mut().enumerate() {
+        for (c, v) in row.iter_mut().enumerate() {
+            *v *= f[r] * f[c];
+        }
+    }
+    out
+}
+
+async fn run_case(
+    c: &reqwest::Client,
+    s: &Server,
+    label: &str,
+    g: &Generated,
+    format: Format,
+    must_succeed: bool,
+) -> Option<Row> {
+    let label = format!("{label} {}", format.name());
+    let fragments = g.case.fragments.len();
+    let parts = parts(g, format)?;
+    let v = &g.volume;
     eprintln!(
-        "{label}: {} x {} x {} voxels, {} bytes gzipped, voxels {:?}, {} overlapping left empty",
+        "{label}: {} x {} x {} voxels, {} bytes, voxels {:?}, {} overlapping left empty",
         v.dims[0],
         v.dims[1],
         v.dims[2],
@@ -104,32 +203,43 @@ async fn run_case(
     let jid = job["id"].as_str().unwrap();
     let j = wait_job(c, s, None, jid, Duration::from_secs(900), terminal).await;
     let job_s = started.elapsed().as_secs_f64();
+    let mut row = Row {
+        label,
+        format,
+        fragments,
+        worst_mm: f64::NAN,
+        worst_deg: f64::NAN,
+        acceptable: false,
+        refused: false,
+        warnings: Vec::new(),
+        job_s,
+    };
     if !must_succeed && j["status"] == "failed" {
         eprintln!(
-            "{label}: {fragments} fragments, REFUSED: {}",
-            j["error"]["detail"]
+            "{}: {fragments} fragments, REFUSED: {}",
+            row.label, j["error"]["detail"]
         );
-        return Row {
-            label: label.to_string(),
-            fragments,
-            worst_mm: f64::NAN,
-            worst_deg: f64::NAN,
-            acceptable: false,
-            refused: true,
-            warnings: Vec::new(),
-            job_s,
-        };
+        row.refused = true;
+        return Some(row);
     }
-    assert_eq!(j["status"], "succeeded", "{label}: {j}");
+    assert_eq!(j["status"], "succeeded", "{}: {j}", row.label);
     let (st, result) = get_json(c, s, None, &format!("/v1/jobs/{jid}/result")).await;
     assert_eq!(st, 200, "{result}");
+    score(g, &result, &mut row);
+    Some(row)
+}
+
+/// Checks the result's frame and found lines, and scores its best solution into `row`.
+fn score(g: &Generated, result: &Value, row: &mut Row) {
+    let label = &row.label;
     assert_eq!(
         result["frame"]["source"], "volume",
         "{label}: {}",
         result["frame"]
     );
+    let axes = row.format.axes();
     assert_eq!(
-        result["frame"]["axes"], "RAS",
+        result["frame"]["axes"], axes,
         "{label}: {}",
         result["frame"]
     );
@@ -140,32 +250,44 @@ async fn run_case(
         .map(|f| f["id"].as_str().unwrap())
         .collect();
     found.sort_unstable();
-    let mut ids: Vec<String> = v.manifest.fragments.iter().map(|f| f.id.clone()).collect();
+    let mut ids: Vec<String> = g
+        .volume
+        .manifest
+        .fragments
+        .iter()
+        .map(|f| f.id.clone())
+        .collect();
     ids.sort_unstable();
     assert_eq!(found, ids, "{label}: found lines for every fragment");
 
     let best = &result["solutions"][0];
     let transforms: BTreeMap<String, [[f64; 4]; 4]> =
-        serde_json::from_value(best["transforms"].clone()).expect("transforms");
-    let points = case
+        serde_json::from_value::<BTreeMap<String, [[f64; 4]; 4]>>(best["transforms"].clone())
+            .expect("transforms")
+            .into_iter()
+            .map(|(id, t)| (id, to_generator_frame(t, axes)))
+            .collect();
+    let points = g
+        .case
         .fragments
         .iter()
         .map(|f| (f.id.clone(), f.outer_points.clone()))
         .collect();
-    let scorer = Scorer::new(&v.truth, &case.original, points).unwrap();
+    let scorer = Scorer::new(&g.volume.truth, &g.case.original, points).unwrap();
     let score = scorer.score(&transforms).expect("the best solution scores");
-    let mut warnings = warning_codes(&result["warnings"]);
-    warnings.extend(warning_codes(&best["warnings"]));
-    let worst_mm = score
+    row.warnings = warning_codes(&result["warnings"]);
+    row.warnings.extend(warning_codes(&best["warnings"]));
+    row.worst_mm = score
         .fragments
         .iter()
         .map(|f| f.displacement_mm)
         .fold(0.0, f64::max);
-    let worst_deg = score
+    row.worst_deg = score
         .fragments
         .iter()
         .map(|f| f.rotation_deg)
         .fold(0.0, f64::max);
+    row.acceptable = score.clinically_acceptable;
     for f in &score.fragments {
         eprintln!(
             "{label}:   {:<6} {:6.2} mm {:6.2} deg",
@@ -173,34 +295,34 @@ async fn run_case(
         );
     }
     eprintln!(
-        "{label}: {fragments} fragments, worst {worst_mm:.2} mm / {worst_deg:.2} deg, {}, warnings {warnings:?}, unplaced {:?}, upload to result {job_s:.1} s",
-        if score.clinically_acceptable { "within 5 mm / 10 deg" } else { "NOT within 5 mm / 10 deg" },
-        score.unplaced
+        "{label}: {} fragments, worst {:.2} mm / {:.2} deg, {}, warnings {:?}, unplaced {:?}, upload to result {:.1} s",
+        row.fragments,
+        row.worst_mm,
+        row.worst_deg,
+        if row.acceptable { "within 5 mm / 10 deg" } else { "NOT within 5 mm / 10 deg" },
+        row.warnings,
+        score.unplaced,
+        row.job_s
     );
-    Row {
-        label: label.to_string(),
-        fragments,
-        worst_mm,
-        worst_deg,
-        acceptable: score.clinically_acceptable,
-        refused: false,
-        warnings,
-        job_s,
-    }
 }
 
-/// At least 90 % of the cases within 5 mm / 10 degrees (the three above and
+/// Per format, at least 90 % of the cases within 5 mm / 10 degrees (the three above and
 /// `BONESET_VOLUME_CASES` phantoms, 12 by default), and never a wrong pose without a pose
-/// warning. Measured with 40 extra cases: 42 of 43 at the default displacement (4 mm, 8
+/// warning. Every case is uploaded in each format of `BONESET_VOLUME_FORMATS` (NIfTI as
+/// generated, and the same label map rewritten as a Slicer .seg.nrrd by pynrrd and as a DICOM
+/// SEG by highdicom; both in LPS, scored through the half turn to the generator's RAS).
+/// Measured with 40 extra cases (NIfTI): 42 of 43 at the default displacement (4 mm, 8
 /// degrees); at 20 degrees (`BONESET_VOLUME_ROTATION_DEG=20`) 37 of 43 with 2 wrong poses
 /// without a pose warning, which this test then reports as a failure.
 #[tokio::test(flavor = "multi_thread")]
 async fn a_labelled_volume_is_reconstructed_within_tolerance_or_warned() {
     let s = Server::start(&[], &[]);
     let c = client();
-    let mut rows = Vec::new();
-    rows.push(run_case(&c, &s, "phantom-3", Source::Phantom, 3, 11, true).await);
-    rows.push(run_case(&c, &s, "phantom-4", Source::Phantom, 4, 12, true).await);
+    let formats = Format::chosen();
+    let mut cases = vec![
+        ("phantom-3".to_string(), generate(Source::Phantom, 3, 11), true),
+        ("phantom-4".to_string(), generate(Source::Phantom, 4, 12), true),
+    ];
     if let Some(dir) = boneset_testkit::shared_path("data/humerus") {
         let mesh = boneset_io::read_mesh_file(
             &dir.join("U35_F_proximal_humerus.stl"),
@@ -208,35 +330,72 @@ async fn a_labelled_volume_is_reconstructed_within_tolerance_or_warned() {
         )
         .expect("the shared humerus reads");
         let bone = boneset_synth::prepare_mesh(&mesh, 2.0).expect("its frame");
-        rows.push(run_case(&c, &s, "U35-4", Source::Bone(Box::new(bone)), 4, 13, true).await);
+        cases.push(("U35-4".into(), generate(Source::Bone(Box::new(bone)), 4, 13), true));
     }
     let extra: usize = std::env::var("BONESET_VOLUME_CASES")
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(12);
+    let mut rows = Vec::new();
+    let run = |label: String, g: Generated, must_succeed: bool| {
+        let (c, s, formats) = (&c, &s, &formats);
+        async move {
+            let mut out = Vec::new();
+            for &f in formats {
+                out.extend(run_case(c, s, &label, &g, f, must_succeed).await);
+            }
+            out
+        }
+    };
+    for (label, g, must) in cases {
+        rows.extend(run(label, g, must).await);
+    }
     for k in 0..extra {
         let fragments = 2 + k % 4;
         let seed = 100 + k as u64;
-        rows.push(
-            run_case(
-                &c,
-                &s,
-                &format!("phantom-{fragments}-s{seed}"),
-                Source::Phantom,
-                fragments,
-                seed,
-                false,
-            )
-            .await,
+        let g = generate(Source::Phantom, fragments, seed);
+        rows.extend(run(format!("phantom-{fragments}-s{seed}"), g, false).await);
+    }
+    report(&rows);
+    // `incomplete_reconstruction` says a piece is missing; none is in these cases, and the
+    // engine raises it on nearly every case whose lines it found (their unmatched stretches),
+    // so it does not count as saying the pose may be wrong: a wrong pose needs a warning about
+    // the pose or the solution (uncertain_pose, ambiguous_solution, low_margin, ...).
+    for &f in &formats {
+        let of: Vec<&Row> = rows.iter().filter(|r| r.format == f).collect();
+        if of.is_empty() {
+            continue;
+        }
+        let within = of.iter().filter(|r| r.acceptable).count();
+        assert!(
+            within as f64 >= MIN_WITHIN * of.len() as f64,
+            "{}: {within} of {} within 5 mm / 10 deg, fewer than {:.0} %",
+            f.name(),
+            of.len(),
+            100.0 * MIN_WITHIN
         );
     }
-    eprintln!(
-        "case, fragments, worst mm, worst deg, within, refused, warnings, upload to result s"
-    );
     for r in &rows {
-        eprintln!(
-            "{}, {}, {:.2}, {:.2}, {}, {}, {:?}, {:.1}",
+        assert!(
+            !r.silent(),
+            "{}: a wrong pose ({:.2} mm / {:.2} deg) without a warning",
             r.label,
+            r.worst_mm,
+            r.worst_deg
+        );
+    }
+}
+
+/// The table of every case and, per format, the figures.
+fn report(rows: &[Row]) {
+    eprintln!(
+        "case, format, fragments, worst mm, worst deg, within, refused, warnings, upload to result s"
+    );
+    for r in rows {
+        eprintln!(
+            "{}, {}, {}, {:.2}, {:.2}, {}, {}, {:?}, {:.1}",
+            r.label,
+            r.format.name(),
             r.fragments,
             r.worst_mm,
             r.worst_deg,
@@ -246,49 +405,27 @@ async fn a_labelled_volume_is_reconstructed_within_tolerance_or_warned() {
             r.job_s
         );
     }
-    let refused = rows.iter().filter(|r| r.refused).count();
-    let silent: Vec<&str> = rows
-        .iter()
-        .filter(|r| {
-            !r.refused
-                && !r.acceptable
-                && r.warnings.iter().all(|w| w == "incomplete_reconstruction")
-        })
-        .map(|r| r.label.as_str())
-        .collect();
-    eprintln!("{refused} refused; wrong with no pose warning: {silent:?}");
-    let within = rows.iter().filter(|r| r.acceptable).count();
-    let warned = rows.iter().filter(|r| !r.warnings.is_empty()).count();
-    let incomplete = rows
-        .iter()
-        .filter(|r| r.warnings.iter().any(|w| w == "incomplete_reconstruction"))
-        .count();
-    eprintln!(
-        "{within} of {} within 5 mm / 10 deg; {warned} with warnings, {incomplete} of them incomplete_reconstruction (no piece is missing)",
-        rows.len()
-    );
-    // `incomplete_reconstruction` says a piece is missing; none is in these cases, and the
-    // engine raises it on nearly every case whose lines it found (their unmatched stretches),
-    // so it does not count as saying the pose may be wrong: a wrong pose needs a warning about
-    // the pose or the solution (uncertain_pose, ambiguous_solution, low_margin, ...).
-    assert!(
-        within as f64 >= MIN_WITHIN * rows.len() as f64,
-        "{within} of {} within 5 mm / 10 deg, fewer than {:.0} %",
-        rows.len(),
-        100.0 * MIN_WITHIN
-    );
-    for r in &rows {
-        let pose_warnings = r
-            .warnings
+    for f in [Format::Nifti, Format::Nrrd, Format::Seg] {
+        let of: Vec<&Row> = rows.iter().filter(|r| r.format == f).collect();
+        if of.is_empty() {
+            eprintln!("{}: not run", f.name());
+            continue;
+        }
+        let within = of.iter().filter(|r| r.acceptable).count();
+        let refused = of.iter().filter(|r| r.refused).count();
+        let silent: Vec<&str> = of
             .iter()
-            .filter(|w| *w != "incomplete_reconstruction")
-            .count();
-        assert!(
-            r.refused || r.acceptable || pose_warnings > 0,
-            "{}: a wrong pose ({:.2} mm / {:.2} deg) without a warning",
-            r.label,
-            r.worst_mm,
-            r.worst_deg
+            .filter(|r| r.silent())
+            .map(|r| r.label.as_str())
+            .collect();
+        let warned = of.iter().filter(|r| !r.warnings.is_empty()).count();
+        let mut times: Vec<f64> = of.iter().map(|r| r.job_s).collect();
+        times.sort_by(f64::total_cmp);
+        eprintln!(
+            "{}: {within} of {} within 5 mm / 10 deg, {refused} refused, {warned} with warnings, wrong with no pose warning: {silent:?}, median upload to result {:.1} s",
+            f.name(),
+            of.len(),
+            times[times.len() / 2]
         );
     }
 }

@@ -614,13 +614,37 @@ pub fn python_fixtures(script: &str) -> Option<(PathBuf, Value)> {
                     return Some((out, serde_json::from_slice(&e).expect("expected.json")));
                 }
             };
-            if std::env::var("BONESET_REQUIRE_TOOLS").as_deref() == Ok("1") {
-                panic!("{why}, and BONESET_REQUIRE_TOOLS=1 says the fixtures must be made");
-            }
-            eprintln!("\n*** SKIPPED: {why} ***\n");
-            None
+            boneset_testkit::missing(boneset_testkit::Input::Tools, why)
         })
         .clone()
+}
+
+/// `case_dir` (a generated volume case: case.json and labels.nii.gz) rewritten as `format`
+/// (`nrrd` or `seg`) into `out` by tests/support/convert_volume.py with that format's
+/// reference library (pynrrd, highdicom); `false` when the tools are missing (skipped loudly;
+/// a failure under BONESET_REQUIRE_TOOLS=1).
+pub fn convert_volume(case_dir: &Path, format: &str, out: &Path) -> bool {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/convert_volume.py");
+    let why = match Command::new("python3")
+        .arg(&script)
+        .arg(case_dir)
+        .arg(format)
+        .arg(out)
+        .output()
+    {
+        Err(e) => format!("python3 cannot be run ({e})"),
+        Ok(o) if !o.status.success() => format!(
+            "{} failed (pip install nibabel pynrrd highdicom): {}",
+            script.display(),
+            String::from_utf8_lossy(&o.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
+        ),
+        Ok(_) => return true,
+    };
+    boneset_testkit::skip(boneset_testkit::Input::Tools, why);
+    false
 }
 
 /// Triangles of a binary STL (asserting its size matches its count).
