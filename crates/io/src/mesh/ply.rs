@@ -104,18 +104,25 @@ pub(super) fn detect(file: &str, bytes: &[u8]) -> Result<MeshFormat, MeshError> 
     })
 }
 
+/// A header line that is not well-formed PLY.
+fn malformed_at(file: &str, line: usize, msg: String) -> MeshError {
+    MeshError::new(file, Place::Line(line), MeshErrorKind::Malformed, msg)
+}
+
+/// A header line that is PLY, but not what this reader reads.
+fn unsupported_at(file: &str, line: usize, msg: String) -> MeshError {
+    MeshError::new(file, Place::Line(line), MeshErrorKind::Unsupported, msg)
+}
+
+/// Reads the header up to `end_header`: the encoding, and the elements with their
+/// properties, which say how to read (or skip) every value of the body.
 fn parse_header(file: &str, bytes: &[u8]) -> Result<Header, MeshError> {
-    let malformed = |line: usize, msg: String| {
-        MeshError::new(file, Place::Line(line), MeshErrorKind::Malformed, msg)
-    };
-    let unsupported = |line: usize, msg: String| {
-        MeshError::new(file, Place::Line(line), MeshErrorKind::Unsupported, msg)
-    };
     let mut lines = Lines::new(bytes);
     match lines.next() {
         Some((_, b"ply")) => {}
         _ => {
-            return Err(malformed(
+            return Err(malformed_at(
+                file,
                 1,
                 "a PLY file must start with the line `ply`".into(),
             ))
@@ -140,111 +147,28 @@ fn parse_header(file: &str, bytes: &[u8]) -> Result<Header, MeshError> {
             None | Some("comment") | Some("obj_info") => {}
             Some("format") => {
                 if enc.is_some() {
-                    return Err(malformed(ln, "a second `format` line".into()));
+                    return Err(malformed_at(file, ln, "a second `format` line".into()));
                 }
-                enc = Some(match t.next() {
-                    Some("ascii") => Encoding::Ascii,
-                    Some("binary_little_endian") => Encoding::Le,
-                    Some("binary_big_endian") => Encoding::Be,
-                    other => {
-                        return Err(unsupported(
-                            ln,
-                            format!(
-                                "unknown PLY format `{}`; expected ascii, binary_little_endian \
-                                 or binary_big_endian",
-                                shorten(other.unwrap_or(""))
-                            ),
-                        ))
-                    }
-                });
-                match t.next() {
-                    Some("1.0") | Some("1") => {}
-                    v => {
-                        return Err(unsupported(
-                            ln,
-                            format!(
-                                "PLY version `{}`; only version 1.0 exists",
-                                shorten(v.unwrap_or(""))
-                            ),
-                        ))
-                    }
-                }
+                enc = Some(format_line(file, ln, t)?);
             }
             Some("element") => {
-                let (Some(name), Some(count), None) = (t.next(), t.next(), t.next()) else {
-                    return Err(malformed(ln, "expected `element <name> <count>`".into()));
-                };
-                let count = count.parse::<u64>().map_err(|_| {
-                    malformed(
-                        ln,
-                        format!("element count `{}` is not a whole number", shorten(count)),
-                    )
-                })?;
-                if elements.iter().any(|e| e.name == name) {
-                    return Err(malformed(
-                        ln,
-                        format!("a second element `{}`", shorten(name)),
-                    ));
-                }
-                elements.push(Element {
-                    name: name.to_string(),
-                    count,
-                    props: Vec::new(),
-                    line: ln,
-                });
+                let element = element_line(file, ln, t, &elements)?;
+                elements.push(element);
             }
             Some("property") => {
                 let Some(el) = elements.last_mut() else {
-                    return Err(malformed(ln, "a `property` before any `element`".into()));
+                    return Err(malformed_at(
+                        file,
+                        ln,
+                        "a `property` before any `element`".into(),
+                    ));
                 };
-                let words: Vec<&str> = t.collect();
-                let ty = |w: &str| {
-                    Scalar::parse(w).ok_or_else(|| {
-                        unsupported(
-                            ln,
-                            format!(
-                                "unknown property type `{}`; PLY types are char uchar short \
-                                 ushort int uint float double (or int8 ... float64)",
-                                shorten(w)
-                            ),
-                        )
-                    })
-                };
-                let (kind, name) = match words.as_slice() {
-                    ["list", c, i, name] => {
-                        let count = ty(c)?;
-                        if !count.is_int() {
-                            return Err(malformed(
-                                ln,
-                                format!("list count type `{c}` must be an integer type"),
-                            ));
-                        }
-                        (
-                            Kind::List {
-                                count,
-                                item: ty(i)?,
-                            },
-                            name,
-                        )
-                    }
-                    [t, name] if *t != "list" => (Kind::Scalar(ty(t)?), name),
-                    _ => {
-                        return Err(malformed(
-                            ln,
-                            "expected `property <type> <name>` or `property list <count type> \
-                             <item type> <name>`"
-                                .into(),
-                        ))
-                    }
-                };
-                el.props.push(Prop {
-                    name: name.to_string(),
-                    kind,
-                });
+                el.props.push(property_line(file, ln, t)?);
             }
             Some("end_header") => break,
             Some(other) => {
-                return Err(malformed(
+                return Err(malformed_at(
+                    file,
                     ln,
                     format!("unknown PLY header line starting with `{}`", shorten(other)),
                 ))
@@ -252,7 +176,8 @@ fn parse_header(file: &str, bytes: &[u8]) -> Result<Header, MeshError> {
         }
     }
     let Some(enc) = enc else {
-        return Err(malformed(
+        return Err(malformed_at(
+            file,
             last,
             "the PLY header has no `format` line".into(),
         ));
@@ -262,6 +187,133 @@ fn parse_header(file: &str, bytes: &[u8]) -> Result<Header, MeshError> {
         elements,
         body: lines.pos(),
         lines: last,
+    })
+}
+
+/// The rest of a `format` line: the encoding, then the version (only 1.0 exists).
+fn format_line(
+    file: &str,
+    ln: usize,
+    mut t: std::str::SplitAsciiWhitespace<'_>,
+) -> Result<Encoding, MeshError> {
+    let enc = match t.next() {
+        Some("ascii") => Encoding::Ascii,
+        Some("binary_little_endian") => Encoding::Le,
+        Some("binary_big_endian") => Encoding::Be,
+        other => {
+            return Err(unsupported_at(
+                file,
+                ln,
+                format!(
+                    "unknown PLY format `{}`; expected ascii, binary_little_endian \
+                     or binary_big_endian",
+                    shorten(other.unwrap_or(""))
+                ),
+            ))
+        }
+    };
+    match t.next() {
+        Some("1.0") | Some("1") => Ok(enc),
+        v => Err(unsupported_at(
+            file,
+            ln,
+            format!(
+                "PLY version `{}`; only version 1.0 exists",
+                shorten(v.unwrap_or(""))
+            ),
+        )),
+    }
+}
+
+/// The rest of an `element` line: a new element's name and count (its properties follow on
+/// their own lines).
+fn element_line(
+    file: &str,
+    ln: usize,
+    mut t: std::str::SplitAsciiWhitespace<'_>,
+    elements: &[Element],
+) -> Result<Element, MeshError> {
+    let (Some(name), Some(count), None) = (t.next(), t.next(), t.next()) else {
+        return Err(malformed_at(
+            file,
+            ln,
+            "expected `element <name> <count>`".into(),
+        ));
+    };
+    let count = count.parse::<u64>().map_err(|_| {
+        malformed_at(
+            file,
+            ln,
+            format!("element count `{}` is not a whole number", shorten(count)),
+        )
+    })?;
+    if elements.iter().any(|e| e.name == name) {
+        return Err(malformed_at(
+            file,
+            ln,
+            format!("a second element `{}`", shorten(name)),
+        ));
+    }
+    Ok(Element {
+        name: name.to_string(),
+        count,
+        props: Vec::new(),
+        line: ln,
+    })
+}
+
+/// The rest of a `property` line: a scalar property, or a list with its count and item types.
+fn property_line(
+    file: &str,
+    ln: usize,
+    t: std::str::SplitAsciiWhitespace<'_>,
+) -> Result<Prop, MeshError> {
+    let words: Vec<&str> = t.collect();
+    let ty = |w: &str| {
+        Scalar::parse(w).ok_or_else(|| {
+            unsupported_at(
+                file,
+                ln,
+                format!(
+                    "unknown property type `{}`; PLY types are char uchar short \
+                     ushort int uint float double (or int8 ... float64)",
+                    shorten(w)
+                ),
+            )
+        })
+    };
+    let (kind, name) = match words.as_slice() {
+        ["list", c, i, name] => {
+            let count = ty(c)?;
+            if !count.is_int() {
+                return Err(malformed_at(
+                    file,
+                    ln,
+                    format!("list count type `{c}` must be an integer type"),
+                ));
+            }
+            (
+                Kind::List {
+                    count,
+                    item: ty(i)?,
+                },
+                name,
+            )
+        }
+        [t, name] if *t != "list" => (Kind::Scalar(ty(t)?), name),
+        _ => {
+            return Err(malformed_at(
+                file,
+                ln,
+                "expected `property <type> <name>` or `property list <count type> \
+                 <item type> <name>`"
+                    .into(),
+            ))
+        }
+    };
+    Ok(Prop {
+        name: name.to_string(),
+        kind,
     })
 }
 

@@ -13,6 +13,7 @@ pub(super) fn binary_count(bytes: &[u8]) -> Option<u32> {
     Some(u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
 }
 
+/// Read a binary STL: its size checked against the declared count before anything is allocated.
 pub(super) fn read_binary(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, MeshError> {
     let len = bytes.len() as u64;
     let Some(n) = binary_count(bytes) else {
@@ -82,6 +83,7 @@ pub(super) fn read_binary(file: &str, bytes: &[u8], limits: &Limits) -> Result<M
     })
 }
 
+/// Where an ASCII STL reader is in the `solid` / `facet` / `outer loop` nesting.
 #[derive(Clone, Copy, PartialEq)]
 enum State {
     Outside,
@@ -91,6 +93,20 @@ enum State {
     AfterLoop,
 }
 
+impl State {
+    /// The keywords allowed next, for the message about a line that is none of them.
+    fn expected(self) -> &'static str {
+        match self {
+            State::Outside => "`solid`",
+            State::InSolid => "`facet` or `endsolid`",
+            State::InFacet => "`outer loop`",
+            State::InLoop => "`vertex` or `endloop`",
+            State::AfterLoop => "`endfacet`",
+        }
+    }
+}
+
+/// Read an ASCII STL, line by line through the nesting of its keywords.
 pub(super) fn read_ascii(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, MeshError> {
     let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes);
     let mut welder = Welder::with_capacity(1024);
@@ -98,96 +114,114 @@ pub(super) fn read_ascii(file: &str, bytes: &[u8], limits: &Limits) -> Result<Me
     let mut corners: Vec<u32> = Vec::with_capacity(3);
     let mut state = State::Outside;
     let mut last_line = 0;
-    let err = |line: usize, kind: MeshErrorKind, msg: String| {
-        MeshError::new(file, Place::Line(line), kind, msg)
-    };
     for (ln, raw) in Lines::new(bytes) {
         last_line = ln;
         let text = line_text(file, ln, raw)?;
         let mut toks = text.split_ascii_whitespace();
         let Some(word) = toks.next() else { continue };
         let kw = word.to_ascii_lowercase();
-        let expected = match state {
-            State::Outside => "`solid`",
-            State::InSolid => "`facet` or `endsolid`",
-            State::InFacet => "`outer loop`",
-            State::InLoop => "`vertex` or `endloop`",
-            State::AfterLoop => "`endfacet`",
-        };
-        let unexpected = || {
-            err(
-                ln,
-                MeshErrorKind::Malformed,
-                format!(
-                    "expected {expected}, found `{}`; the ASCII STL is damaged",
-                    shorten(word)
-                ),
-            )
-        };
         state = match (state, kw.as_str()) {
             (State::Outside, "solid") => State::InSolid,
             (State::InSolid, "facet") => State::InFacet,
             (State::InSolid, "endsolid") => State::Outside,
             (State::InFacet, "outer") => {
                 if !toks.next().is_some_and(|w| w.eq_ignore_ascii_case("loop")) {
-                    return Err(unexpected());
+                    return Err(unexpected(file, ln, state, word));
                 }
                 corners.clear();
                 State::InLoop
             }
             (State::InLoop, "vertex") => {
-                let mut p = [0f64; 3];
-                for (a, c) in p.iter_mut().enumerate() {
-                    let what = || format!("vertex coordinate {}", AXES[a]);
-                    let tok = toks.next().ok_or_else(|| {
-                        err(
-                            ln,
-                            MeshErrorKind::Malformed,
-                            "a `vertex` line needs 3 numbers".into(),
-                        )
-                    })?;
-                    *c = parse_number(file, ln, tok, what)?;
-                    check_coord(file, Place::Line(ln), *c, what)?;
-                }
-                corners.push(welder.index(p));
+                corners.push(welder.index(ascii_vertex(file, ln, toks)?));
                 State::InLoop
             }
             (State::InLoop, "endloop") => {
-                if corners.len() < 3 {
-                    return Err(err(
-                        ln,
-                        MeshErrorKind::Malformed,
-                        format!("a facet has {} vertices, a triangle needs 3", corners.len()),
-                    ));
-                }
-                // Some exporters write polygons: fan-triangulate them.
-                for i in 1..corners.len() - 1 {
-                    if triangles.len() >= limits.max_triangles_per_mesh {
-                        return Err(limit_error(
-                            file,
-                            Place::Line(ln),
-                            format!("more than {} triangles", limits.max_triangles_per_mesh),
-                            LimitName::MaxTrianglesPerMesh,
-                            limits.max_triangles_per_mesh as u64,
-                        ));
-                    }
-                    triangles.push([corners[0], corners[i], corners[i + 1]]);
-                }
+                push_facet(file, ln, &corners, &mut triangles, limits)?;
                 State::AfterLoop
             }
             (State::AfterLoop, "endfacet") => State::InSolid,
-            _ => return Err(unexpected()),
+            _ => return Err(unexpected(file, ln, state, word)),
         };
     }
     if state != State::Outside {
-        return Err(err(
-            last_line.max(1),
+        return Err(MeshError::new(
+            file,
+            Place::Line(last_line.max(1)),
             MeshErrorKind::Truncated,
-            "the file ends inside a `solid` (no `endsolid`): it is truncated".into(),
+            "the file ends inside a `solid` (no `endsolid`): it is truncated",
         ));
     }
     Ok(Mesh {
         vertices: welder.vertices,
         triangles,
     })
+}
+
+/// A line whose keyword does not belong where it is.
+fn unexpected(file: &str, ln: usize, state: State, word: &str) -> MeshError {
+    MeshError::new(
+        file,
+        Place::Line(ln),
+        MeshErrorKind::Malformed,
+        format!(
+            "expected {}, found `{}`; the ASCII STL is damaged",
+            state.expected(),
+            shorten(word)
+        ),
+    )
+}
+
+/// The point of a `vertex` line, each coordinate valid.
+fn ascii_vertex(
+    file: &str,
+    ln: usize,
+    mut toks: std::str::SplitAsciiWhitespace<'_>,
+) -> Result<[f64; 3], MeshError> {
+    let mut p = [0f64; 3];
+    for (a, c) in p.iter_mut().enumerate() {
+        let what = || format!("vertex coordinate {}", AXES[a]);
+        let tok = toks.next().ok_or_else(|| {
+            MeshError::new(
+                file,
+                Place::Line(ln),
+                MeshErrorKind::Malformed,
+                "a `vertex` line needs 3 numbers",
+            )
+        })?;
+        *c = parse_number(file, ln, tok, what)?;
+        check_coord(file, Place::Line(ln), *c, what)?;
+    }
+    Ok(p)
+}
+
+/// A facet's triangles at its `endloop`, within the triangle limit.
+fn push_facet(
+    file: &str,
+    ln: usize,
+    corners: &[u32],
+    triangles: &mut Vec<[u32; 3]>,
+    limits: &Limits,
+) -> Result<(), MeshError> {
+    if corners.len() < 3 {
+        return Err(MeshError::new(
+            file,
+            Place::Line(ln),
+            MeshErrorKind::Malformed,
+            format!("a facet has {} vertices, a triangle needs 3", corners.len()),
+        ));
+    }
+    // Some exporters write polygons: fan-triangulate them.
+    for i in 1..corners.len() - 1 {
+        if triangles.len() >= limits.max_triangles_per_mesh {
+            return Err(limit_error(
+                file,
+                Place::Line(ln),
+                format!("more than {} triangles", limits.max_triangles_per_mesh),
+                LimitName::MaxTrianglesPerMesh,
+                limits.max_triangles_per_mesh as u64,
+            ));
+        }
+        triangles.push([corners[0], corners[i], corners[i + 1]]);
+    }
+    Ok(())
 }
