@@ -198,11 +198,22 @@ fn code_item(value: &str, scheme: &str, meaning: &str) -> InMemDicomObject {
     item
 }
 
-/// Write the series of one solution.
-pub fn solution_series(
-    info: &SeriesInfo<'_>,
-    fragments: &[DicomFragment<'_>],
-) -> Result<DicomSeries, String> {
+/// The identifiers and texts every instance of one solution's series shares, worked out once
+/// so each instance is written from the same values.
+struct SeriesContext {
+    rank: String,
+    study: StudyContext,
+    study_uid: String,
+    series_uid: String,
+    frame_uid: String,
+    description: String,
+    date: String,
+    time: String,
+}
+
+/// Derives the series-wide UIDs, description and dates: the source study's where the case gave
+/// them, otherwise generated from the job id so a second export gives the same ones.
+fn series_context(info: &SeriesInfo<'_>) -> SeriesContext {
     let rank = info.solution.rank.to_string();
     let study = info.study.cloned().unwrap_or_default();
     let study_uid = study
@@ -216,158 +227,229 @@ pub fn solution_series(
         .unwrap_or_else(|| derived_uid(&["frame", info.job_id]));
     let description = series_description(info.solution, info.result_warnings);
     let (date, time) = dicom_date_time(info.finished_at_ms);
-    let version = env!("CARGO_PKG_VERSION");
+    SeriesContext {
+        rank,
+        study,
+        study_uid,
+        series_uid,
+        frame_uid,
+        description,
+        date,
+        time,
+    }
+}
+
+/// Write the series of one solution.
+pub fn solution_series(
+    info: &SeriesInfo<'_>,
+    fragments: &[DicomFragment<'_>],
+) -> Result<DicomSeries, String> {
+    let ctx = series_context(info);
     let mut labels = Vec::new();
     let mut instances = Vec::with_capacity(fragments.len());
     for (i, f) in fragments.iter().enumerate() {
-        let sop_uid = derived_uid(&["instance", info.job_id, &rank, f.id]);
-        let stl = boneset_io::encode_mesh(&moved(f.mesh, &f.transform), MeshFormat::StlBinary)
-            .map_err(|e| format!("fragment `{}`: {e}", f.id))?;
-        let stl_len = u32::try_from(stl.len())
-            .map_err(|_| format!("fragment `{}`: the STL exceeds 4 GiB", f.id))?;
-        let mut o = InMemDicomObject::new_empty();
-        // SOP Common. UTF-8 so patient names with any letters are written as given.
-        put_str(&mut o, tags::SPECIFIC_CHARACTER_SET, VR::CS, "ISO_IR 192");
-        put_str(&mut o, tags::SOP_CLASS_UID, VR::UI, ENCAPSULATED_STL);
-        put_str(&mut o, tags::SOP_INSTANCE_UID, VR::UI, &sop_uid);
-        put_str(&mut o, tags::INSTANCE_CREATION_DATE, VR::DA, &date);
-        put_str(&mut o, tags::INSTANCE_CREATION_TIME, VR::TM, &time);
-        // Patient (type 2: present, empty when unknown).
-        match &study.patient_name {
-            Some(n) => put_str(&mut o, tags::PATIENT_NAME, VR::PN, n),
-            None => put_empty(&mut o, tags::PATIENT_NAME, VR::PN),
-        }
-        match &study.patient_id {
-            Some(n) => put_str(&mut o, tags::PATIENT_ID, VR::LO, n),
-            None => put_empty(&mut o, tags::PATIENT_ID, VR::LO),
-        }
-        put_empty(&mut o, tags::PATIENT_BIRTH_DATE, VR::DA);
-        put_empty(&mut o, tags::PATIENT_SEX, VR::CS);
-        // General Study.
-        put_str(&mut o, tags::STUDY_INSTANCE_UID, VR::UI, &study_uid);
-        match study.study_date_da() {
-            Some(d) => put_str(&mut o, tags::STUDY_DATE, VR::DA, &d),
-            None => put_empty(&mut o, tags::STUDY_DATE, VR::DA),
-        }
-        put_empty(&mut o, tags::STUDY_TIME, VR::TM);
-        put_empty(&mut o, tags::REFERRING_PHYSICIAN_NAME, VR::PN);
-        put_empty(&mut o, tags::STUDY_ID, VR::SH);
-        match &study.accession_number {
-            Some(a) => put_str(&mut o, tags::ACCESSION_NUMBER, VR::SH, a),
-            None => put_empty(&mut o, tags::ACCESSION_NUMBER, VR::SH),
-        }
-        // Encapsulated Document Series.
-        put_str(&mut o, tags::MODALITY, VR::CS, "M3D");
-        put_str(&mut o, tags::SERIES_INSTANCE_UID, VR::UI, &series_uid);
-        o.put(DataElement::new(
-            tags::SERIES_NUMBER,
-            VR::IS,
-            PrimitiveValue::from((SERIES_NUMBER_BASE + info.solution.rank as u32).to_string()),
-        ));
-        put_str(&mut o, tags::SERIES_DESCRIPTION, VR::LO, &description);
-        // General and Enhanced General Equipment.
-        put_str(&mut o, tags::MANUFACTURER, VR::LO, "boneset");
-        put_str(
-            &mut o,
-            tags::MANUFACTURER_MODEL_NAME,
-            VR::LO,
-            "boneset fracture reconstruction",
-        );
-        put_str(&mut o, tags::DEVICE_SERIAL_NUMBER, VR::LO, "0");
-        put_str(&mut o, tags::SOFTWARE_VERSIONS, VR::LO, version);
-        // Frame of Reference: the CT's, since the poses are in its coordinates.
-        put_str(&mut o, tags::FRAME_OF_REFERENCE_UID, VR::UI, &frame_uid);
-        put_empty(&mut o, tags::POSITION_REFERENCE_INDICATOR, VR::LO);
-        // Manufacturing 3D Model: the STL's unit.
-        o.put(DataElement::new(
-            tags::MEASUREMENT_UNITS_CODE_SEQUENCE,
-            VR::SQ,
-            DataSetSequence::new(vec![code_item("mm", "UCUM", "mm")], Length::UNDEFINED),
-        ));
-        // Encapsulated Document.
-        o.put(DataElement::new(
-            tags::INSTANCE_NUMBER,
-            VR::IS,
-            PrimitiveValue::from((i + 1).to_string()),
-        ));
-        put_str(&mut o, tags::CONTENT_DATE, VR::DA, &date);
-        put_str(&mut o, tags::CONTENT_TIME, VR::TM, &time);
-        put_empty(&mut o, tags::ACQUISITION_DATE_TIME, VR::DT);
-        put_str(&mut o, tags::BURNED_IN_ANNOTATION, VR::CS, "NO");
-        // Content Label is not in the Encapsulated STL IOD (dciodvfy: a Standard Extended
-        // SOP Class); kept because a PACS shows it and it names the fragment in 16 characters.
-        put_str(
-            &mut o,
-            tags::CONTENT_LABEL,
-            VR::CS,
-            &content_label(f.id, i, &mut labels),
-        );
-        put_str(
-            &mut o,
-            tags::CONTENT_DESCRIPTION,
-            VR::LO,
-            &format!("fragment {} in its reduced pose", f.id)
-                .chars()
-                .take(64)
-                .collect::<String>(),
-        );
-        put_str(
-            &mut o,
-            tags::DOCUMENT_TITLE,
-            VR::ST,
-            &format!(
-                "Fragment {} (boneset job {}, rank {rank})",
-                f.id, info.job_id
-            ),
-        );
-        o.put(DataElement::new(
-            tags::CONCEPT_NAME_CODE_SEQUENCE,
-            VR::SQ,
-            DataSetSequence::<InMemDicomObject>::empty(),
-        ));
-        put_str(
-            &mut o,
-            tags::MIME_TYPE_OF_ENCAPSULATED_DOCUMENT,
-            VR::LO,
-            "model/stl",
-        );
-        o.put(DataElement::new(
-            tags::ENCAPSULATED_DOCUMENT_LENGTH,
-            VR::UL,
-            dicom_value!(U32, [stl_len]),
-        ));
-        o.put(DataElement::new(
-            tags::ENCAPSULATED_DOCUMENT,
-            VR::OB,
-            PrimitiveValue::from(stl),
-        ));
-        let file = o
-            .with_meta(
-                FileMetaTableBuilder::new()
-                    .transfer_syntax(uids::EXPLICIT_VR_LITTLE_ENDIAN)
-                    .implementation_class_uid(implementation_class_uid())
-                    .implementation_version_name(
-                        format!("BONESET_{}", version.replace('.', "_"))
-                            .chars()
-                            .take(16)
-                            .collect::<String>(),
-                    ),
-            )
-            .map_err(|e| format!("DICOM meta header: {e}"))?;
-        let mut bytes = Vec::new();
-        file.write_all(&mut bytes)
-            .map_err(|e| format!("writing the DICOM instance of `{}`: {e}", f.id))?;
-        instances.push(DicomInstance {
-            sop_instance_uid: sop_uid,
-            fragment: f.id.to_string(),
-            bytes,
-        });
+        instances.push(fragment_instance(info, &ctx, i, f, &mut labels)?);
     }
     Ok(DicomSeries {
-        study_instance_uid: study_uid,
-        series_instance_uid: series_uid,
+        study_instance_uid: ctx.study_uid,
+        series_instance_uid: ctx.series_uid,
         instances,
     })
+}
+
+/// One fragment's instance: its mesh moved into the pose as binary STL, wrapped in the
+/// Encapsulated STL data set and written as a Part 10 file. `labels` keeps the Content Labels
+/// unique across the series.
+fn fragment_instance(
+    info: &SeriesInfo<'_>,
+    ctx: &SeriesContext,
+    index: usize,
+    f: &DicomFragment<'_>,
+    labels: &mut Vec<String>,
+) -> Result<DicomInstance, String> {
+    let sop_uid = derived_uid(&["instance", info.job_id, &ctx.rank, f.id]);
+    let stl = boneset_io::encode_mesh(&moved(f.mesh, &f.transform), MeshFormat::StlBinary)
+        .map_err(|e| format!("fragment `{}`: {e}", f.id))?;
+    let stl_len = u32::try_from(stl.len())
+        .map_err(|_| format!("fragment `{}`: the STL exceeds 4 GiB", f.id))?;
+    let mut o = InMemDicomObject::new_empty();
+    put_sop_common(&mut o, ctx, &sop_uid);
+    put_patient_and_study(&mut o, ctx);
+    put_series_and_equipment(&mut o, info, ctx);
+    let label = content_label(f.id, index, labels);
+    put_document_description(&mut o, info, ctx, index, f.id, &label);
+    put_stl(&mut o, stl, stl_len);
+    let bytes = part10_bytes(o, f.id)?;
+    Ok(DicomInstance {
+        sop_instance_uid: sop_uid,
+        fragment: f.id.to_string(),
+        bytes,
+    })
+}
+
+/// The SOP Common module, UTF-8 so patient names with any letters are written as given.
+fn put_sop_common(o: &mut InMemDicomObject, ctx: &SeriesContext, sop_uid: &str) {
+    put_str(o, tags::SPECIFIC_CHARACTER_SET, VR::CS, "ISO_IR 192");
+    put_str(o, tags::SOP_CLASS_UID, VR::UI, ENCAPSULATED_STL);
+    put_str(o, tags::SOP_INSTANCE_UID, VR::UI, sop_uid);
+    put_str(o, tags::INSTANCE_CREATION_DATE, VR::DA, &ctx.date);
+    put_str(o, tags::INSTANCE_CREATION_TIME, VR::TM, &ctx.time);
+}
+
+/// The Patient and General Study modules: the source study's identifiers when the case gave
+/// them, the type 2 attributes present but empty when not.
+fn put_patient_and_study(o: &mut InMemDicomObject, ctx: &SeriesContext) {
+    let study = &ctx.study;
+    match &study.patient_name {
+        Some(n) => put_str(o, tags::PATIENT_NAME, VR::PN, n),
+        None => put_empty(o, tags::PATIENT_NAME, VR::PN),
+    }
+    match &study.patient_id {
+        Some(n) => put_str(o, tags::PATIENT_ID, VR::LO, n),
+        None => put_empty(o, tags::PATIENT_ID, VR::LO),
+    }
+    put_empty(o, tags::PATIENT_BIRTH_DATE, VR::DA);
+    put_empty(o, tags::PATIENT_SEX, VR::CS);
+    put_str(o, tags::STUDY_INSTANCE_UID, VR::UI, &ctx.study_uid);
+    match study.study_date_da() {
+        Some(d) => put_str(o, tags::STUDY_DATE, VR::DA, &d),
+        None => put_empty(o, tags::STUDY_DATE, VR::DA),
+    }
+    put_empty(o, tags::STUDY_TIME, VR::TM);
+    put_empty(o, tags::REFERRING_PHYSICIAN_NAME, VR::PN);
+    put_empty(o, tags::STUDY_ID, VR::SH);
+    match &study.accession_number {
+        Some(a) => put_str(o, tags::ACCESSION_NUMBER, VR::SH, a),
+        None => put_empty(o, tags::ACCESSION_NUMBER, VR::SH),
+    }
+}
+
+/// The series, equipment, frame of reference and 3D model modules, the same for every
+/// instance of the series.
+fn put_series_and_equipment(o: &mut InMemDicomObject, info: &SeriesInfo<'_>, ctx: &SeriesContext) {
+    // Encapsulated Document Series.
+    put_str(o, tags::MODALITY, VR::CS, "M3D");
+    put_str(o, tags::SERIES_INSTANCE_UID, VR::UI, &ctx.series_uid);
+    o.put(DataElement::new(
+        tags::SERIES_NUMBER,
+        VR::IS,
+        PrimitiveValue::from((SERIES_NUMBER_BASE + info.solution.rank as u32).to_string()),
+    ));
+    put_str(o, tags::SERIES_DESCRIPTION, VR::LO, &ctx.description);
+    // General and Enhanced General Equipment.
+    put_str(o, tags::MANUFACTURER, VR::LO, "boneset");
+    put_str(
+        o,
+        tags::MANUFACTURER_MODEL_NAME,
+        VR::LO,
+        "boneset fracture reconstruction",
+    );
+    put_str(o, tags::DEVICE_SERIAL_NUMBER, VR::LO, "0");
+    put_str(
+        o,
+        tags::SOFTWARE_VERSIONS,
+        VR::LO,
+        env!("CARGO_PKG_VERSION"),
+    );
+    // Frame of Reference: the CT's, since the poses are in its coordinates.
+    put_str(o, tags::FRAME_OF_REFERENCE_UID, VR::UI, &ctx.frame_uid);
+    put_empty(o, tags::POSITION_REFERENCE_INDICATOR, VR::LO);
+    // Manufacturing 3D Model: the STL's unit.
+    o.put(DataElement::new(
+        tags::MEASUREMENT_UNITS_CODE_SEQUENCE,
+        VR::SQ,
+        DataSetSequence::new(vec![code_item("mm", "UCUM", "mm")], Length::UNDEFINED),
+    ));
+}
+
+/// The Encapsulated Document module's descriptive attributes: what tells this instance's
+/// fragment apart from the others of the series.
+fn put_document_description(
+    o: &mut InMemDicomObject,
+    info: &SeriesInfo<'_>,
+    ctx: &SeriesContext,
+    index: usize,
+    fragment: &str,
+    label: &str,
+) {
+    o.put(DataElement::new(
+        tags::INSTANCE_NUMBER,
+        VR::IS,
+        PrimitiveValue::from((index + 1).to_string()),
+    ));
+    put_str(o, tags::CONTENT_DATE, VR::DA, &ctx.date);
+    put_str(o, tags::CONTENT_TIME, VR::TM, &ctx.time);
+    put_empty(o, tags::ACQUISITION_DATE_TIME, VR::DT);
+    put_str(o, tags::BURNED_IN_ANNOTATION, VR::CS, "NO");
+    // Content Label is not in the Encapsulated STL IOD (dciodvfy: a Standard Extended
+    // SOP Class); kept because a PACS shows it and it names the fragment in 16 characters.
+    put_str(o, tags::CONTENT_LABEL, VR::CS, label);
+    put_str(
+        o,
+        tags::CONTENT_DESCRIPTION,
+        VR::LO,
+        &format!("fragment {fragment} in its reduced pose")
+            .chars()
+            .take(64)
+            .collect::<String>(),
+    );
+    put_str(
+        o,
+        tags::DOCUMENT_TITLE,
+        VR::ST,
+        &format!(
+            "Fragment {fragment} (boneset job {}, rank {})",
+            info.job_id, ctx.rank
+        ),
+    );
+    o.put(DataElement::new(
+        tags::CONCEPT_NAME_CODE_SEQUENCE,
+        VR::SQ,
+        DataSetSequence::<InMemDicomObject>::empty(),
+    ));
+    put_str(
+        o,
+        tags::MIME_TYPE_OF_ENCAPSULATED_DOCUMENT,
+        VR::LO,
+        "model/stl",
+    );
+}
+
+/// The encapsulated STL and its length (the length before any padding to an even size).
+fn put_stl(o: &mut InMemDicomObject, stl: Vec<u8>, stl_len: u32) {
+    o.put(DataElement::new(
+        tags::ENCAPSULATED_DOCUMENT_LENGTH,
+        VR::UL,
+        dicom_value!(U32, [stl_len]),
+    ));
+    o.put(DataElement::new(
+        tags::ENCAPSULATED_DOCUMENT,
+        VR::OB,
+        PrimitiveValue::from(stl),
+    ));
+}
+
+/// The data set as a Part 10 file (preamble and meta header naming boneset), so a PACS or a
+/// viewer can read it on its own.
+fn part10_bytes(o: InMemDicomObject, fragment: &str) -> Result<Vec<u8>, String> {
+    let version = env!("CARGO_PKG_VERSION");
+    let file = o
+        .with_meta(
+            FileMetaTableBuilder::new()
+                .transfer_syntax(uids::EXPLICIT_VR_LITTLE_ENDIAN)
+                .implementation_class_uid(implementation_class_uid())
+                .implementation_version_name(
+                    format!("BONESET_{}", version.replace('.', "_"))
+                        .chars()
+                        .take(16)
+                        .collect::<String>(),
+                ),
+        )
+        .map_err(|e| format!("DICOM meta header: {e}"))?;
+    let mut bytes = Vec::new();
+    file.write_all(&mut bytes)
+        .map_err(|e| format!("writing the DICOM instance of `{fragment}`: {e}"))?;
+    Ok(bytes)
 }
 
 /// The instances as one `multipart/related; type="application/dicom"` body (PS3.18, the

@@ -122,46 +122,89 @@ fn finite_f32(p: &nalgebra::Point3<f64>) -> [f32; 3] {
     [p.x as f32, p.y as f32, p.z as f32]
 }
 
-/// The scene of one solution as GLB bytes. Fragments without triangles or lines without
-/// two points are left out (the readers refuse them, so this only guards).
-pub fn scene_glb(fragments: &[SceneFragment], case_id: &str, rank: usize, frem: f64) -> Vec<u8> {
-    let mut buf = Buffers::default();
-    let mut nodes = vec![json!({
-        "name": "case (mm)",
-        "scale": [0.001, 0.001, 0.001],
-        "children": [],
-        "extras": {"case_id": case_id, "rank": rank, "frem": frem, "units": "mm"},
-    })];
-    let mut meshes = Vec::new();
-    let mut materials = Vec::new();
-    for (i, f) in fragments.iter().enumerate() {
+/// The glTF document being built: the binary buffer and the JSON arrays that index into it,
+/// grown fragment by fragment so every index is the position an item was pushed at.
+struct Scene {
+    buf: Buffers,
+    nodes: Vec<Value>,
+    meshes: Vec<Value>,
+    materials: Vec<Value>,
+}
+
+impl Scene {
+    /// An empty scene under the root node that scales the case's millimetres to metres.
+    fn new(case_id: &str, rank: usize, frem: f64) -> Self {
+        Scene {
+            buf: Buffers::default(),
+            nodes: vec![json!({
+                "name": "case (mm)",
+                "scale": [0.001, 0.001, 0.001],
+                "children": [],
+                "extras": {"case_id": case_id, "rank": rank, "frem": frem, "units": "mm"},
+            })],
+            meshes: Vec::new(),
+            materials: Vec::new(),
+        }
+    }
+
+    /// Adds a fragment's mesh and node under the root; a fragment with nothing to draw adds
+    /// nothing.
+    fn add_fragment(&mut self, i: usize, f: &SceneFragment) {
         let mut primitives = Vec::new();
         if !f.mesh.triangles.is_empty() && !f.mesh.vertices.is_empty() {
-            let positions: Vec<[f32; 3]> = f.mesh.vertices.iter().map(finite_f32).collect();
-            let pos = buf.vec3(&positions);
-            let nrm = buf.vec3(&vertex_normals(f.mesh));
-            let idx: Vec<u32> = f.mesh.triangles.iter().flatten().copied().collect();
-            let ind = buf.indices(&idx);
-            let c = fragment_colour(i, 0.45, 0.95);
-            materials.push(json!({
-                "name": format!("{} surface", f.id),
-                "pbrMetallicRoughness": {"baseColorFactor": [c[0], c[1], c[2], 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.7},
-                "doubleSided": true,
-            }));
-            primitives.push(json!({"attributes": {"POSITION": pos, "NORMAL": nrm}, "indices": ind, "material": materials.len() - 1, "mode": MODE_TRIANGLES}));
+            primitives.push(self.surface(i, f));
         }
+        self.lines(i, f, &mut primitives);
+        if primitives.is_empty() {
+            return;
+        }
+        self.meshes
+            .push(json!({"name": f.id, "primitives": primitives}));
+        let mut node = json!({"name": f.id, "mesh": self.meshes.len() - 1});
+        if !is_identity(&f.transform) {
+            let t = &f.transform;
+            let col_major: Vec<f64> = (0..4).flat_map(|c| (0..4).map(move |r| t[r][c])).collect();
+            node["matrix"] = json!(col_major);
+        }
+        self.nodes.push(node);
+        let child = self.nodes.len() - 1;
+        self.nodes[0]["children"]
+            .as_array_mut()
+            .expect("children is an array")
+            .push(json!(child));
+    }
+
+    /// The fragment's surface as a triangles primitive, with a material of its own colour.
+    fn surface(&mut self, i: usize, f: &SceneFragment) -> Value {
+        let positions: Vec<[f32; 3]> = f.mesh.vertices.iter().map(finite_f32).collect();
+        let pos = self.buf.vec3(&positions);
+        let nrm = self.buf.vec3(&vertex_normals(f.mesh));
+        let idx: Vec<u32> = f.mesh.triangles.iter().flatten().copied().collect();
+        let ind = self.buf.indices(&idx);
+        let c = fragment_colour(i, 0.45, 0.95);
+        self.materials.push(json!({
+            "name": format!("{} surface", f.id),
+            "pbrMetallicRoughness": {"baseColorFactor": [c[0], c[1], c[2], 1.0], "metallicFactor": 0.0, "roughnessFactor": 0.7},
+            "doubleSided": true,
+        }));
+        json!({"attributes": {"POSITION": pos, "NORMAL": nrm}, "indices": ind, "material": self.materials.len() - 1, "mode": MODE_TRIANGLES})
+    }
+
+    /// The fragment's fracture lines as line primitives sharing one darker material, which is
+    /// only kept when the fragment has a line to draw.
+    fn lines(&mut self, i: usize, f: &SceneFragment, primitives: &mut Vec<Value>) {
         let line_material = {
             let c = fragment_colour(i, 0.9, 0.55);
-            materials.push(json!({
+            self.materials.push(json!({
                 "name": format!("{} fracture lines", f.id),
                 "pbrMetallicRoughness": {"baseColorFactor": [c[0], c[1], c[2], 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0},
             }));
-            materials.len() - 1
+            self.materials.len() - 1
         };
         let mut any_line = false;
         for line in f.lines.iter().filter(|l| l.points.len() >= 2) {
             let pts: Vec<[f32; 3]> = line.points.iter().map(finite_f32).collect();
-            let pos = buf.vec3(&pts);
+            let pos = self.buf.vec3(&pts);
             let mode = if line.closed {
                 MODE_LINE_LOOP
             } else {
@@ -173,51 +216,50 @@ pub fn scene_glb(fragments: &[SceneFragment], case_id: &str, rank: usize, frem: 
             any_line = true;
         }
         if !any_line {
-            materials.pop();
+            self.materials.pop();
         }
-        if primitives.is_empty() {
-            continue;
+    }
+
+    /// The finished document in its GLB container; an empty scene has no mesh, buffer or
+    /// empty `children`, which validators flag.
+    fn into_glb(mut self) -> Vec<u8> {
+        if self.nodes[0]["children"]
+            .as_array()
+            .is_some_and(|c| c.is_empty())
+        {
+            self.nodes[0]
+                .as_object_mut()
+                .expect("node is an object")
+                .remove("children");
         }
-        meshes.push(json!({"name": f.id, "primitives": primitives}));
-        let mut node = json!({"name": f.id, "mesh": meshes.len() - 1});
-        if !is_identity(&f.transform) {
-            let t = &f.transform;
-            let col_major: Vec<f64> = (0..4).flat_map(|c| (0..4).map(move |r| t[r][c])).collect();
-            node["matrix"] = json!(col_major);
+        let mut doc = json!({
+            "asset": {"version": "2.0", "generator": concat!("boneset ", env!("CARGO_PKG_VERSION"))},
+            "scene": 0,
+            "scenes": [{"name": "solution", "nodes": [0]}],
+            "nodes": self.nodes,
+        });
+        if !self.meshes.is_empty() {
+            doc["meshes"] = json!(self.meshes);
+            doc["materials"] = json!(self.materials);
+            doc["accessors"] = json!(self.buf.accessors);
+            doc["bufferViews"] = json!(self.buf.views);
+            doc["buffers"] = json!([{"byteLength": self.buf.bin.len()}]);
         }
-        nodes.push(node);
-        let child = nodes.len() - 1;
-        nodes[0]["children"]
-            .as_array_mut()
-            .expect("children is an array")
-            .push(json!(child));
+        glb(
+            &serde_json::to_vec(&doc).expect("JSON serialises"),
+            &self.buf.bin,
+        )
     }
-    if nodes[0]["children"]
-        .as_array()
-        .is_some_and(|c| c.is_empty())
-    {
-        nodes[0]
-            .as_object_mut()
-            .expect("node is an object")
-            .remove("children");
+}
+
+/// The scene of one solution as GLB bytes. Fragments without triangles or lines without
+/// two points are left out (the readers refuse them, so this only guards).
+pub fn scene_glb(fragments: &[SceneFragment], case_id: &str, rank: usize, frem: f64) -> Vec<u8> {
+    let mut scene = Scene::new(case_id, rank, frem);
+    for (i, f) in fragments.iter().enumerate() {
+        scene.add_fragment(i, f);
     }
-    let mut doc = json!({
-        "asset": {"version": "2.0", "generator": concat!("boneset ", env!("CARGO_PKG_VERSION"))},
-        "scene": 0,
-        "scenes": [{"name": "solution", "nodes": [0]}],
-        "nodes": nodes,
-    });
-    if !meshes.is_empty() {
-        doc["meshes"] = json!(meshes);
-        doc["materials"] = json!(materials);
-        doc["accessors"] = json!(buf.accessors);
-        doc["bufferViews"] = json!(buf.views);
-        doc["buffers"] = json!([{"byteLength": buf.bin.len()}]);
-    }
-    glb(
-        &serde_json::to_vec(&doc).expect("JSON serialises"),
-        &buf.bin,
-    )
+    scene.into_glb()
 }
 
 /// Assemble the GLB container: 12-byte header, JSON chunk (space-padded), BIN chunk
