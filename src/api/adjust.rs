@@ -2,10 +2,11 @@
 //! handler over `boneset_engine::adjust` (on the engine pool), optionally saved as a new
 //! solution of the job.
 
-use super::artifacts::{job_params, load_solution, with_case};
+use super::artifacts::{job_params, load_solution, with_case, Loaded};
 use super::auth::Caller;
 use super::extract::{ApiJson, ApiPath};
 use super::AppState;
+use crate::jobs::Runtime;
 use crate::problem::Problem;
 use crate::util::lock;
 use axum::extract::State;
@@ -14,7 +15,7 @@ use axum::Json;
 use boneset_engine::adjust::{adjust_prepared, Adjustment, PreparedCase};
 use boneset_engine::clinical::{measure, ClinicalMeasures};
 use boneset_engine::result::Matrix4Rows;
-use boneset_engine::{Case, EngineError};
+use boneset_engine::{Case, EngineError, Params, Reconstruction};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::{Arc, Mutex};
@@ -135,34 +136,72 @@ pub async fn adjust_solution(
     }
     let l = load_solution(&st, &caller.tenant, &id, &rank).await?;
     let params = job_params(&l)?;
-    let rt = st.rt.clone();
-    let result = l.result.clone();
     let from = l.solution.rank;
     let AdjustBody {
         transforms,
         locked,
         save,
     } = body;
+    let session = session_for(&st, &caller.tenant, &l, &params).await?;
+    let (adjustment, measures) = run_adjustment(
+        st.rt.clone(),
+        session,
+        params,
+        l.result.clone(),
+        from,
+        transforms,
+        locked,
+    )
+    .await?;
+    if save {
+        return save_adjustment(&st, &caller.tenant, &id, &l, adjustment, measures).await;
+    }
+    Ok(Json(AdjustDocument {
+        saved: false,
+        adjustment,
+        measures,
+    }))
+}
+
+/// The prepared case to adjust: this process's session for the same case and parameters when
+/// it has one (the surgeon's next nudge skips reading and analysing the meshes), otherwise a
+/// new one, kept for the next.
+async fn session_for(
+    st: &AppState,
+    tenant: &str,
+    l: &Loaded,
+    params: &Params,
+) -> Result<Arc<Session>, Problem> {
     // The case and the parameters decide the preparation (the tenant keeps tenants apart
     // even where ids could meet).
-    let key =
-        serde_json::json!([caller.tenant, l.case.id, l.case.manifest.sha256, params]).to_string();
-    let session = match st.adjust_sessions.get(&key) {
-        Some(s) => s,
-        None => {
-            let (rt, params, result) = (rt.clone(), params.clone(), result.clone());
-            let s = with_case(&st, &l.case, move |case| {
-                let prepared = rt
-                    .run_blocking_on_pool(|| PreparedCase::new(&case, &params, &result))?
-                    .map_err(|e| adjust_problem(&e))?;
-                Ok(Arc::new(Session { case, prepared }))
-            })
-            .await?;
-            st.adjust_sessions.put(key, l.case.id.clone(), s.clone());
-            s
-        }
-    };
-    let (mut adjustment, measures) = tokio::task::spawn_blocking(move || {
+    let key = serde_json::json!([tenant, l.case.id, l.case.manifest.sha256, params]).to_string();
+    if let Some(s) = st.adjust_sessions.get(&key) {
+        return Ok(s);
+    }
+    let (rt, params, result) = (st.rt.clone(), params.clone(), l.result.clone());
+    let s = with_case(st, &l.case, move |case| {
+        let prepared = rt
+            .run_blocking_on_pool(|| PreparedCase::new(&case, &params, &result))?
+            .map_err(|e| adjust_problem(&e))?;
+        Ok(Arc::new(Session { case, prepared }))
+    })
+    .await?;
+    st.adjust_sessions.put(key, l.case.id.clone(), s.clone());
+    Ok(s)
+}
+
+/// The adjustment and its clinical measures, computed on the engine pool off the async
+/// threads.
+async fn run_adjustment(
+    rt: Arc<Runtime>,
+    session: Arc<Session>,
+    params: Params,
+    result: Reconstruction,
+    from: usize,
+    transforms: BTreeMap<String, Matrix4Rows>,
+    locked: BTreeSet<String>,
+) -> Result<(Adjustment, ClinicalMeasures), Problem> {
+    tokio::task::spawn_blocking(move || {
         let s = &*session;
         let a = rt
             .run_blocking_on_pool(|| {
@@ -182,45 +221,52 @@ pub async fn adjust_solution(
         Ok::<_, Problem>((a, m))
     })
     .await
-    .map_err(|_| Problem::internal())??;
-    if save {
-        let mut stored = l.stored.clone();
-        let mut doc = l.result.clone();
-        for _ in 0..SAVE_ATTEMPTS {
-            adjustment.solution.rank = doc.solutions.iter().map(|s| s.rank).max().unwrap_or(0) + 1;
-            doc.solutions.push(adjustment.solution.clone());
-            let text = serde_json::to_string(&doc).map_err(|_| Problem::internal())?;
-            if st
-                .rt
-                .store
-                .replace_result(&caller.tenant, &id, &stored.sha256, text)
-                .await?
-            {
-                tracing::info!(target: "audit", action = "solution.saved", job_id = %id, tenant = %caller.tenant, rank = adjustment.solution.rank, from_rank = from, "adjustment saved");
-                return Ok(Json(AdjustDocument {
-                    saved: true,
-                    adjustment,
-                    measures,
-                }));
-            }
-            // Another save came first: append after it.
-            stored = st
-                .rt
-                .store
-                .get_result(&caller.tenant, &id)
-                .await?
-                .ok_or_else(|| Problem::not_found("job", &id))?;
-            doc = serde_json::from_str(&stored.body).map_err(|_| Problem::internal())?;
+    .map_err(|_| Problem::internal())?
+}
+
+/// Appends the adjustment to the job's result as its next rank. The store replaces the result
+/// only if it is still the one read, so concurrent saves each get their own rank: a save that
+/// lost the race re-reads and appends after the winner, a few times before answering busy.
+async fn save_adjustment(
+    st: &AppState,
+    tenant: &str,
+    id: &str,
+    l: &Loaded,
+    mut adjustment: Adjustment,
+    measures: ClinicalMeasures,
+) -> Result<Json<AdjustDocument>, Problem> {
+    let from = l.solution.rank;
+    let mut stored = l.stored.clone();
+    let mut doc = l.result.clone();
+    for _ in 0..SAVE_ATTEMPTS {
+        adjustment.solution.rank = doc.solutions.iter().map(|s| s.rank).max().unwrap_or(0) + 1;
+        doc.solutions.push(adjustment.solution.clone());
+        let text = serde_json::to_string(&doc).map_err(|_| Problem::internal())?;
+        if st
+            .rt
+            .store
+            .replace_result(tenant, id, &stored.sha256, text)
+            .await?
+        {
+            tracing::info!(target: "audit", action = "solution.saved", job_id = %id, tenant = %tenant, rank = adjustment.solution.rank, from_rank = from, "adjustment saved");
+            return Ok(Json(AdjustDocument {
+                saved: true,
+                adjustment,
+                measures,
+            }));
         }
-        return Err(Problem::unavailable(
-            "busy",
-            "other adjustments of this job are being saved at the same time; retry",
-            1,
-        ));
+        // Another save came first: append after it.
+        stored = st
+            .rt
+            .store
+            .get_result(tenant, id)
+            .await?
+            .ok_or_else(|| Problem::not_found("job", id))?;
+        doc = serde_json::from_str(&stored.body).map_err(|_| Problem::internal())?;
     }
-    Ok(Json(AdjustDocument {
-        saved: false,
-        adjustment,
-        measures,
-    }))
+    Err(Problem::unavailable(
+        "busy",
+        "other adjustments of this job are being saved at the same time; retry",
+        1,
+    ))
 }

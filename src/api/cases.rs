@@ -64,6 +64,21 @@ async fn drain(body: axum::body::Body) {
 /// case's bytes and the `labels` part, if sent.
 async fn read_parts(req: Request, st: &AppState) -> Result<(CaseBytes, Option<Vec<u8>>), Problem> {
     let limit = st.cfg.args.max_body_bytes;
+    let req = refuse_oversized(req, limit).await?;
+    let mp = open_multipart(req, st).await?;
+    let parts = collect_parts(mp, limit).await?;
+    let manifest = manifest_or_volume(parts.manifest, &parts.files)?;
+    Ok((
+        CaseBytes {
+            manifest,
+            files: parts.files,
+        },
+        parts.labels,
+    ))
+}
+
+/// Answers `413` before reading a body its `Content-Length` already says is too large.
+async fn refuse_oversized(req: Request, limit: usize) -> Result<Request, Problem> {
     if let Some(len) = req
         .headers()
         .get(header::CONTENT_LENGTH)
@@ -79,7 +94,13 @@ async fn read_parts(req: Request, st: &AppState) -> Result<(CaseBytes, Option<Ve
             return Err(Problem::too_large(limit));
         }
     }
-    let mut mp = Multipart::from_request(req, st).await.map_err(|rej| {
+    Ok(req)
+}
+
+/// The body as multipart, or a `415` that says what an upload looks like (a body that is
+/// not multipart/form-data is the likeliest client mistake).
+async fn open_multipart(req: Request, st: &AppState) -> Result<Multipart, Problem> {
+    Multipart::from_request(req, st).await.map_err(|rej| {
         if rej.status() == StatusCode::UNSUPPORTED_MEDIA_TYPE || rej.status() == StatusCode::BAD_REQUEST {
             Problem::new(
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
@@ -90,10 +111,24 @@ async fn read_parts(req: Request, st: &AppState) -> Result<(CaseBytes, Option<Ve
         } else {
             Problem::bad_request(rej.body_text())
         }
-    })?;
-    let mut manifest = None;
-    let mut labels = None;
-    let mut files = BTreeMap::new();
+    })
+}
+
+/// The parts of an upload, sorted by their role.
+struct Parts {
+    manifest: Option<Vec<u8>>,
+    labels: Option<Vec<u8>>,
+    files: BTreeMap<String, Vec<u8>>,
+}
+
+/// Reads the parts one by one, refusing an unnamed, badly named or repeated part as soon as
+/// it arrives.
+async fn collect_parts(mut mp: Multipart, limit: usize) -> Result<Parts, Problem> {
+    let mut parts = Parts {
+        manifest: None,
+        labels: None,
+        files: BTreeMap::new(),
+    };
     while let Some(field) = mp
         .next_field()
         .await
@@ -110,34 +145,15 @@ async fn read_parts(req: Request, st: &AppState) -> Result<(CaseBytes, Option<Ve
             .bytes()
             .await
             .map_err(|e| multipart_problem(e, limit))?;
-        if name == MANIFEST_PART {
-            if manifest.replace(data.to_vec()).is_some() {
-                return Err(upload_problem(
-                    "duplicate_part",
-                    Some(&name),
-                    "the part `manifest` was sent twice".into(),
-                ));
+        let slot = match name.as_str() {
+            MANIFEST_PART => &mut parts.manifest,
+            LABELS_PART => &mut parts.labels,
+            _ => {
+                add_file(&mut parts.files, name, data.to_vec())?;
+                continue;
             }
-            continue;
-        }
-        if name == LABELS_PART {
-            if labels.replace(data.to_vec()).is_some() {
-                return Err(upload_problem(
-                    "duplicate_part",
-                    Some(&name),
-                    "the part `labels` was sent twice".into(),
-                ));
-            }
-            continue;
-        }
-        if let Err(why) = boneset_io::check_part_name(&name) {
-            return Err(upload_problem(
-                "bad_part_name",
-                Some(&name),
-                format!("part `{}`: {why}", name.escape_debug()),
-            ));
-        }
-        if files.insert(name.clone(), data.to_vec()).is_some() {
+        };
+        if slot.replace(data.to_vec()).is_some() {
             return Err(upload_problem(
                 "duplicate_part",
                 Some(&name),
@@ -145,23 +161,51 @@ async fn read_parts(req: Request, st: &AppState) -> Result<(CaseBytes, Option<Ve
             ));
         }
     }
-    let manifest = match manifest {
-        Some(m) => m,
+    Ok(parts)
+}
+
+/// Adds a mesh or volume part, whose name becomes a file name of the stored case.
+fn add_file(
+    files: &mut BTreeMap<String, Vec<u8>>,
+    name: String,
+    data: Vec<u8>,
+) -> Result<(), Problem> {
+    if let Err(why) = boneset_io::check_part_name(&name) {
+        return Err(upload_problem(
+            "bad_part_name",
+            Some(&name),
+            format!("part `{}`: {why}", name.escape_debug()),
+        ));
+    }
+    if files.insert(name.clone(), data).is_some() {
+        return Err(upload_problem(
+            "duplicate_part",
+            Some(&name),
+            format!("the part `{name}` was sent twice"),
+        ));
+    }
+    Ok(())
+}
+
+/// The manifest sent, or the one written for a labelled volume sent alone.
+fn manifest_or_volume(
+    manifest: Option<Vec<u8>>,
+    files: &BTreeMap<String, Vec<u8>>,
+) -> Result<Vec<u8>, Problem> {
+    match manifest {
+        Some(m) => Ok(m),
         // A labelled volume alone (a DICOM SEG as the PACS has it) is a case: every label a
         // fragment, named by its segment. The manifest written for it is stored like an
         // uploaded one, so the case reads back the same.
         None if files.len() == 1 && files.keys().all(|n| boneset_io::is_volume_name(n)) => {
-            boneset_io::volume_manifest(files.keys().next().map(String::as_str).unwrap_or_default())
+            Ok(boneset_io::volume_manifest(files.keys().next().map(String::as_str).unwrap_or_default()))
         }
-        None => {
-            return Err(upload_problem(
-                "missing_manifest",
-                Some(MANIFEST_PART),
-                "no part `manifest`: send case.json in a part named `manifest` (only a labelled volume sent alone needs none)".into(),
-            ))
-        }
-    };
-    Ok((CaseBytes { manifest, files }, labels))
+        None => Err(upload_problem(
+            "missing_manifest",
+            Some(MANIFEST_PART),
+            "no part `manifest`: send case.json in a part named `manifest` (only a labelled volume sent alone needs none)".into(),
+        )),
+    }
 }
 
 /// The labels of an upload: the part `labels`, a JSON object of strings.
@@ -321,6 +365,38 @@ async fn from_archive(
     st: &AppState,
     caller: &Caller,
 ) -> Result<(CaseBytes, Labels), Problem> {
+    let (ask, labels) = archive_request(req).await?;
+    let (study, series) = (&ask.study_instance_uid, &ask.series_instance_uid);
+    let started = std::time::Instant::now();
+    let instances = crate::jobs::wado::retrieve_series(
+        &st.rt.cfg.dicomweb,
+        &caller.tenant,
+        study,
+        series,
+        st.cfg.args.max_body_bytes as u64,
+    )
+    .await
+    .map_err(|e| archive_problem(&e, study, series))?;
+    let (segs, others): (Vec<Vec<u8>>, Vec<Vec<u8>>) = instances
+        .into_iter()
+        .partition(|b| boneset_io::is_segmentation(b));
+    tracing::info!(
+        instances = segs.len() + others.len(),
+        segmentations = segs.len(),
+        ms = started.elapsed().as_millis() as u64,
+        "series retrieved from the archive"
+    );
+    let seg = only_segmentation(segs, others.len(), series)?;
+    let bytes = CaseBytes {
+        manifest: boneset_io::volume_manifest(RETRIEVED_SEG),
+        files: BTreeMap::from([(RETRIEVED_SEG.to_string(), seg)]),
+    };
+    Ok((bytes, labels))
+}
+
+/// The series named and the labels of a JSON upload, checked before the archive is asked
+/// anything.
+async fn archive_request(req: Request) -> Result<(ArchiveSeries, Labels), Problem> {
     let body = axum::body::to_bytes(req.into_body(), ARCHIVE_REQUEST_MAX)
         .await
         .map_err(|_| {
@@ -352,57 +428,32 @@ async fn from_archive(
         Some(v) => super::labels::parse(v, LABELS_PART)?,
         None => Labels::new(),
     };
-    let (study, series) = (
-        &ask.dicomweb.study_instance_uid,
-        &ask.dicomweb.series_instance_uid,
-    );
-    let started = std::time::Instant::now();
-    let instances = crate::jobs::wado::retrieve_series(
-        &st.rt.cfg.dicomweb,
-        &caller.tenant,
-        study,
-        series,
-        st.cfg.args.max_body_bytes as u64,
-    )
-    .await
-    .map_err(|e| archive_problem(&e, study, series))?;
-    let (segs, others): (Vec<Vec<u8>>, Vec<Vec<u8>>) = instances
-        .into_iter()
-        .partition(|b| boneset_io::is_segmentation(b));
-    tracing::info!(
-        instances = segs.len() + others.len(),
-        segmentations = segs.len(),
-        ms = started.elapsed().as_millis() as u64,
-        "series retrieved from the archive"
-    );
-    let seg = match <[Vec<u8>; 1]>::try_from(segs) {
-        Ok([seg]) => seg,
-        Err(segs) => {
-            return Err(Problem::new(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                "invalid-case",
-                "The case is not valid",
-                if segs.is_empty() {
-                    format!(
-                        "series {series} holds {} instances and no Segmentation (SEG, SOP class {}); name the SEG's series, not the CT's",
-                        others.len(),
-                        boneset_io::SEGMENTATION_STORAGE
-                    )
-                } else {
-                    format!(
-                        "series {series} holds {} Segmentation instances; a case is one SEG: store each in its own series",
-                        segs.len()
-                    )
-                },
-            )
-            .with("fault", if segs.is_empty() { "no_segmentation" } else { "several_segmentations" }))
-        }
-    };
-    let bytes = CaseBytes {
-        manifest: boneset_io::volume_manifest(RETRIEVED_SEG),
-        files: BTreeMap::from([(RETRIEVED_SEG.to_string(), seg)]),
-    };
-    Ok((bytes, labels))
+    Ok((ask.dicomweb, labels))
+}
+
+/// The series' one Segmentation instance: a case is one SEG, so a series with none (the CT's,
+/// named by mistake) or several is refused.
+fn only_segmentation(segs: Vec<Vec<u8>>, others: usize, series: &str) -> Result<Vec<u8>, Problem> {
+    match <[Vec<u8>; 1]>::try_from(segs) {
+        Ok([seg]) => Ok(seg),
+        Err(segs) => Err(Problem::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid-case",
+            "The case is not valid",
+            if segs.is_empty() {
+                format!(
+                    "series {series} holds {others} instances and no Segmentation (SEG, SOP class {}); name the SEG's series, not the CT's",
+                    boneset_io::SEGMENTATION_STORAGE
+                )
+            } else {
+                format!(
+                    "series {series} holds {} Segmentation instances; a case is one SEG: store each in its own series",
+                    segs.len()
+                )
+            },
+        )
+        .with("fault", if segs.is_empty() { "no_segmentation" } else { "several_segmentations" })),
+    }
 }
 
 fn archive_problem(e: &crate::jobs::wado::RetrieveError, study: &str, series: &str) -> Problem {

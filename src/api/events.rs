@@ -62,6 +62,14 @@ fn progress_event(seq: Option<u64>, v: Value) -> Event {
     }
 }
 
+/// Whether a stream goes on after one round of following the job.
+enum Flow {
+    /// Keep following.
+    Go,
+    /// The stream is over: terminal event sent, job gone, or client gone.
+    Stop,
+}
+
 /// Feed one client's stream; returns when the job is terminal or the client went away.
 async fn produce(
     st: AppState,
@@ -74,19 +82,7 @@ async fn produce(
         let tx = tx.clone();
         async move { tx.send(e).await.is_ok() }
     };
-    let mut ch: Option<Arc<JobChannel>> = st.rt.hub.get(&job.id);
-    let mut doc = job_document(&job);
-    let mut cursor = 0;
-    if let Some(c) = &ch {
-        cursor = c.last_seq();
-        if let (false, Some(s)) = (job.status.is_terminal(), c.last_step()) {
-            doc["progress"] = json!(s.progress);
-            doc["stage"] = json!(s.stage);
-        }
-    }
-    if let Some(l) = last_id {
-        cursor = cursor.min(l);
-    }
+    let (mut ch, mut cursor, doc) = opening(&st, &job, last_id);
     if !send(
         Event::default()
             .event("snapshot")
@@ -113,72 +109,135 @@ async fn produce(
         if st.rt.is_draining() || tx.is_closed() {
             return;
         }
-        // A run that started (or restarted) here since: follow its log from the start.
-        match st.rt.hub.get(&job.id) {
-            Some(now) if !ch.as_ref().is_some_and(|c| Arc::ptr_eq(c, &now)) => {
-                ch = Some(now);
-                cursor = 0;
-            }
-            Some(_) => {}
-            // The run here ended without a terminal event (handed back): follow the store.
-            None if ch.as_ref().is_some_and(|c| c.last_seq() <= cursor) => ch = None,
-            None => {}
+        rebind_channel(&st, &job.id, &mut ch, &mut cursor);
+        let flow = match &ch {
+            Some(c) => follow_hub(&st, &tenant, &job.id, c, &mut cursor, &send).await,
+            None => poll_store(&st, &tenant, &job.id, &tx, &mut last_progress, &send).await,
+        };
+        if let Flow::Stop = flow {
+            return;
         }
-        match &ch {
-            Some(c) => {
-                for (seq, e) in c.events_after(cursor) {
-                    cursor = seq;
-                    match e {
-                        HubEvent::Progress(step) => {
-                            let v = json!({"status": "running", "done": step.done, "total": step.total, "stage": step.stage, "progress": step.progress});
-                            if !send(progress_event(Some(seq), v)).await {
-                                return;
-                            }
-                        }
-                        HubEvent::Terminal => {
-                            terminal(&st, &tenant, &job.id, Some(seq), &send).await;
-                            return;
-                        }
-                    }
-                }
-                c.wait_after(cursor, Duration::from_secs(2)).await;
-                // The run may have been taken over elsewhere (lost lease): the store decides.
-                if c.last_seq() == cursor && store_terminal(&st, &tenant, &job.id).await {
-                    terminal(&st, &tenant, &job.id, Some(cursor), &send).await;
-                    return;
+    }
+}
+
+/// The snapshot a stream opens with and where it resumes: the job as stored, with the live
+/// step of a run here, and the cursor no later than the client's `Last-Event-ID`.
+fn opening(
+    st: &AppState,
+    job: &JobRecord,
+    last_id: Option<u64>,
+) -> (Option<Arc<JobChannel>>, u64, Value) {
+    let ch: Option<Arc<JobChannel>> = st.rt.hub.get(&job.id);
+    let mut doc = job_document(job);
+    let mut cursor = 0;
+    if let Some(c) = &ch {
+        cursor = c.last_seq();
+        if let (false, Some(s)) = (job.status.is_terminal(), c.last_step()) {
+            doc["progress"] = json!(s.progress);
+            doc["stage"] = json!(s.stage);
+        }
+    }
+    if let Some(l) = last_id {
+        cursor = cursor.min(l);
+    }
+    (ch, cursor, doc)
+}
+
+/// Keeps the stream on the run that is live here now: a run that started (or restarted)
+/// here since is followed from the start of its log, and a run that ended here without a
+/// terminal event (handed back) leaves the stream to follow the store.
+fn rebind_channel(st: &AppState, id: &str, ch: &mut Option<Arc<JobChannel>>, cursor: &mut u64) {
+    match st.rt.hub.get(id) {
+        Some(now) if !ch.as_ref().is_some_and(|c| Arc::ptr_eq(c, &now)) => {
+            *ch = Some(now);
+            *cursor = 0;
+        }
+        Some(_) => {}
+        None if ch.as_ref().is_some_and(|c| c.last_seq() <= *cursor) => *ch = None,
+        None => {}
+    }
+}
+
+/// One round of following a run here: send its log after `cursor`, then wait for more; the
+/// store has the last word when the run went quiet (it may have been taken over elsewhere).
+async fn follow_hub<F, Fut>(
+    st: &AppState,
+    tenant: &str,
+    id: &str,
+    c: &JobChannel,
+    cursor: &mut u64,
+    send: &F,
+) -> Flow
+where
+    F: Fn(Event) -> Fut,
+    Fut: std::future::Future<Output = bool>,
+{
+    for (seq, e) in c.events_after(*cursor) {
+        *cursor = seq;
+        match e {
+            HubEvent::Progress(step) => {
+                let v = json!({"status": "running", "done": step.done, "total": step.total, "stage": step.stage, "progress": step.progress});
+                if !send(progress_event(Some(seq), v)).await {
+                    return Flow::Stop;
                 }
             }
-            None => {
-                tokio::time::sleep(POLL).await;
-                if tx.is_closed() {
-                    return;
-                }
-                // The run may have started here during the sleep (and even finished: the hub
-                // keeps its log a while); replay its log rather than skip to the store's end.
-                if st.rt.hub.get(&job.id).is_some() {
-                    continue;
-                }
-                match st.rt.store.get_job(&tenant, &job.id).await {
-                    Ok(Some(j)) if j.status.is_terminal() => {
-                        let doc = job_document(&j);
-                        let _ = send(Event::default().event("terminal").data(data(&doc))).await;
-                        return;
-                    }
-                    Ok(Some(j)) => {
-                        if j.progress != last_progress && st.rt.hub.get(&job.id).is_none() {
-                            last_progress = j.progress;
-                            let v = json!({"status": j.status, "progress": j.progress, "stage": j.stage});
-                            if !send(progress_event(None, v)).await {
-                                return;
-                            }
-                        }
-                    }
-                    Ok(None) => return,
-                    Err(e) => tracing::warn!(error = %e, "SSE: reading the job failed"),
-                }
+            HubEvent::Terminal => {
+                terminal(st, tenant, id, Some(seq), send).await;
+                return Flow::Stop;
             }
         }
     }
+    c.wait_after(*cursor, Duration::from_secs(2)).await;
+    // The run may have been taken over elsewhere (lost lease): the store decides.
+    if c.last_seq() == *cursor && store_terminal(st, tenant, id).await {
+        terminal(st, tenant, id, Some(*cursor), send).await;
+        return Flow::Stop;
+    }
+    Flow::Go
+}
+
+/// One round of following a job that runs on another replica (or waits): re-read the store
+/// after a pause and pass on a changed progress or the terminal job.
+async fn poll_store<F, Fut>(
+    st: &AppState,
+    tenant: &str,
+    id: &str,
+    tx: &mpsc::Sender<Event>,
+    last_progress: &mut f64,
+    send: &F,
+) -> Flow
+where
+    F: Fn(Event) -> Fut,
+    Fut: std::future::Future<Output = bool>,
+{
+    tokio::time::sleep(POLL).await;
+    if tx.is_closed() {
+        return Flow::Stop;
+    }
+    // The run may have started here during the sleep (and even finished: the hub
+    // keeps its log a while); replay its log rather than skip to the store's end.
+    if st.rt.hub.get(id).is_some() {
+        return Flow::Go;
+    }
+    match st.rt.store.get_job(tenant, id).await {
+        Ok(Some(j)) if j.status.is_terminal() => {
+            let doc = job_document(&j);
+            let _ = send(Event::default().event("terminal").data(data(&doc))).await;
+            return Flow::Stop;
+        }
+        Ok(Some(j)) => {
+            if j.progress != *last_progress && st.rt.hub.get(id).is_none() {
+                *last_progress = j.progress;
+                let v = json!({"status": j.status, "progress": j.progress, "stage": j.stage});
+                if !send(progress_event(None, v)).await {
+                    return Flow::Stop;
+                }
+            }
+        }
+        Ok(None) => return Flow::Stop,
+        Err(e) => tracing::warn!(error = %e, "SSE: reading the job failed"),
+    }
+    Flow::Go
 }
 
 async fn store_terminal(st: &AppState, tenant: &str, id: &str) -> bool {

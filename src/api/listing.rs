@@ -112,84 +112,105 @@ fn parse_request(pairs: Vec<(String, String)>, kind: Kind) -> Result<Request, Pr
     };
     let mut seen: Vec<String> = Vec::new();
     for (k, v) in pairs {
-        if !kind.allowed().contains(&k.as_str()) {
-            return Err(Problem::invalid(
-                &k,
-                format!(
-                    "unknown query parameter `{}`; GET /v1/{} takes {}",
-                    k.escape_debug(),
-                    kind.name(),
-                    kind.allowed().join(", ")
-                ),
-            ));
-        }
-        let repeatable = matches!(k.as_str(), "label" | "status");
-        if !repeatable && seen.contains(&k) {
-            return Err(Problem::invalid(
-                &k,
-                format!("`{k}` is given twice; give it once"),
-            ));
-        }
+        check_parameter(kind, &k, &seen)?;
         seen.push(k.clone());
         match k.as_str() {
-            "page_size" => {
-                r.page_size = v
-                    .parse::<u32>()
-                    .ok()
-                    .filter(|n| (1..=MAX_PAGE_SIZE).contains(n))
-                    .ok_or_else(|| {
-                        Problem::invalid(
-                            "page_size",
-                            format!("`page_size` must be a whole number from 1 to {MAX_PAGE_SIZE} (default {DEFAULT_PAGE_SIZE})"),
-                        )
-                    })?
-            }
+            "page_size" => r.page_size = parse_page_size(&v)?,
             "page_token" => r.token = Some(v),
-            "label" => {
-                if r.labels.len() == MAX_LABEL_FILTERS {
-                    return Err(Problem::invalid(
-                        "label",
-                        format!("at most {MAX_LABEL_FILTERS} `label` filters are allowed"),
-                    ));
-                }
-                r.labels.push(labels::parse_filter(&v)?);
-            }
+            "label" => add_label(&mut r, &v)?,
             "created_after" => r.created_after = Some(parse_time("created_after", &v)?),
             "created_before" => r.created_before = Some(parse_time("created_before", &v)?),
-            "status" => {
-                // Counted as given: repeated values are merged below, but still count.
-                if seen.iter().filter(|s| *s == "status").count() > MAX_STATUS_FILTERS {
-                    return Err(Problem::invalid(
-                        "status",
-                        format!("at most {MAX_STATUS_FILTERS} `status` values are allowed, one per status"),
-                    ));
-                }
-                let st = JobStatus::parse(&v).ok_or_else(|| {
-                    Problem::invalid(
-                        "status",
-                        format!(
-                            "unknown status `{}`; one of queued, running, succeeded, failed, canceled (repeat `status` for several)",
-                            v.escape_debug()
-                        ),
-                    )
-                })?;
-                if !r.statuses.contains(&st) {
-                    r.statuses.push(st);
-                }
-            }
-            "case_id" => {
-                if !is_id(&v, "case") {
-                    return Err(Problem::invalid(
-                        "case_id",
-                        "`case_id` must be a case id as POST /v1/cases returned it (case_ and 32 lowercase hex digits)",
-                    ));
-                }
-                r.case_id = Some(v)
-            }
+            "status" => add_status(&mut r, &v, &seen)?,
+            "case_id" => r.case_id = Some(parse_case_id(v)?),
             _ => unreachable!("checked against the allowed parameters"),
         }
     }
     Ok(r)
+}
+
+/// Refuses a parameter the listing does not take, or a single-valued one given again, so a
+/// misspelt or doubled filter is not silently ignored.
+fn check_parameter(kind: Kind, k: &str, seen: &[String]) -> Result<(), Problem> {
+    if !kind.allowed().contains(&k) {
+        return Err(Problem::invalid(
+            k,
+            format!(
+                "unknown query parameter `{}`; GET /v1/{} takes {}",
+                k.escape_debug(),
+                kind.name(),
+                kind.allowed().join(", ")
+            ),
+        ));
+    }
+    let repeatable = matches!(k, "label" | "status");
+    if !repeatable && seen.iter().any(|s| s == k) {
+        return Err(Problem::invalid(
+            k,
+            format!("`{k}` is given twice; give it once"),
+        ));
+    }
+    Ok(())
+}
+
+/// `page_size`, within the bounds the store is asked for.
+fn parse_page_size(v: &str) -> Result<u32, Problem> {
+    v.parse::<u32>()
+        .ok()
+        .filter(|n| (1..=MAX_PAGE_SIZE).contains(n))
+        .ok_or_else(|| {
+            Problem::invalid(
+                "page_size",
+                format!("`page_size` must be a whole number from 1 to {MAX_PAGE_SIZE} (default {DEFAULT_PAGE_SIZE})"),
+            )
+        })
+}
+
+/// One more `label` filter, up to as many as an item can carry.
+fn add_label(r: &mut Request, v: &str) -> Result<(), Problem> {
+    if r.labels.len() == MAX_LABEL_FILTERS {
+        return Err(Problem::invalid(
+            "label",
+            format!("at most {MAX_LABEL_FILTERS} `label` filters are allowed"),
+        ));
+    }
+    r.labels.push(labels::parse_filter(v)?);
+    Ok(())
+}
+
+/// One more `status` filter; `seen` (the parameters so far, this one included) bounds how
+/// many are given, repeats included, though a repeated status filters once.
+fn add_status(r: &mut Request, v: &str, seen: &[String]) -> Result<(), Problem> {
+    // Counted as given: repeated values are merged below, but still count.
+    if seen.iter().filter(|s| *s == "status").count() > MAX_STATUS_FILTERS {
+        return Err(Problem::invalid(
+            "status",
+            format!("at most {MAX_STATUS_FILTERS} `status` values are allowed, one per status"),
+        ));
+    }
+    let st = JobStatus::parse(v).ok_or_else(|| {
+        Problem::invalid(
+            "status",
+            format!(
+                "unknown status `{}`; one of queued, running, succeeded, failed, canceled (repeat `status` for several)",
+                v.escape_debug()
+            ),
+        )
+    })?;
+    if !r.statuses.contains(&st) {
+        r.statuses.push(st);
+    }
+    Ok(())
+}
+
+/// `case_id`, refused unless it has the form of a case id (it goes into the store's query).
+fn parse_case_id(v: String) -> Result<String, Problem> {
+    if !is_id(&v, "case") {
+        return Err(Problem::invalid(
+            "case_id",
+            "`case_id` must be a case id as POST /v1/cases returned it (case_ and 32 lowercase hex digits)",
+        ));
+    }
+    Ok(v)
 }
 
 /// A page token: `<created_at ms>-<id>` of the last item served. Any token of this form is
