@@ -22,58 +22,91 @@ pub(super) async fn create_job(
     job: NewJob,
     limits: QueueLimits,
 ) -> StoreResult<CreateJob> {
+    // One transaction under the queue lock: the checks and the insert see the same queue, and
+    // a refusal (returned before the commit) rolls back with nothing written.
     let mut tx = s.pool.begin().await.map_err(db_err)?;
     sqlx::query("SELECT pg_advisory_xact_lock($1)")
         .bind(QUEUE_LOCK)
         .execute(&mut *tx)
         .await
         .map_err(db_err)?;
-    if let Some((key, hash)) = &job.idempotency {
-        let seen: Option<(String, String)> = sqlx::query_as(
-            "SELECT request_sha256, job_id FROM idempotency_keys WHERE tenant = $1 AND key = $2",
-        )
-        .bind(&job.tenant)
-        .bind(key)
-        .fetch_optional(&mut *tx)
+    if let Some(answer) = replay(&mut tx, &job).await? {
+        return Ok(answer);
+    }
+    if let Some(refusal) = admission(&mut tx, &job, limits).await? {
+        return Ok(refusal);
+    }
+    let record = insert_job(&mut tx, &job).await?;
+    notify_work(&mut tx).await?;
+    tx.commit().await.map_err(db_err)?;
+    Ok(CreateJob::Created(record))
+}
+
+/// The answer to a request whose idempotency key was seen before: the job it created, or a
+/// refusal when the key comes with a different request; `None` for a new request.
+async fn replay(conn: &mut sqlx::PgConnection, job: &NewJob) -> StoreResult<Option<CreateJob>> {
+    let Some((key, hash)) = &job.idempotency else {
+        return Ok(None);
+    };
+    let seen: Option<(String, String)> = sqlx::query_as(
+        "SELECT request_sha256, job_id FROM idempotency_keys WHERE tenant = $1 AND key = $2",
+    )
+    .bind(&job.tenant)
+    .bind(key)
+    .fetch_optional(&mut *conn)
+    .await
+    .map_err(db_err)?;
+    let Some((seen_hash, job_id)) = seen else {
+        return Ok(None);
+    };
+    if &seen_hash != hash {
+        return Ok(Some(CreateJob::KeyReused));
+    }
+    let row = sqlx::query_as::<_, JobRow>(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = $1"))
+        .bind(&job_id)
+        .fetch_one(&mut *conn)
         .await
         .map_err(db_err)?;
-        if let Some((seen_hash, job_id)) = seen {
-            if &seen_hash != hash {
-                return Ok(CreateJob::KeyReused);
-            }
-            let row =
-                sqlx::query_as::<_, JobRow>(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = $1"))
-                    .bind(&job_id)
-                    .fetch_one(&mut *tx)
-                    .await
-                    .map_err(db_err)?;
-            return Ok(CreateJob::Replayed(JobRecord::try_from(row)?));
-        }
-    }
+    Ok(Some(CreateJob::Replayed(JobRecord::try_from(row)?)))
+}
+
+/// Why a new job cannot be queued (its case is gone, or a queue bound is reached), or `None`
+/// when it can. The case row stays locked until the transaction ends.
+async fn admission(
+    conn: &mut sqlx::PgConnection,
+    job: &NewJob,
+    limits: QueueLimits,
+) -> StoreResult<Option<CreateJob>> {
     // FOR KEY SHARE: the case cannot be deleted under the job being created.
     let case: Option<i32> =
         sqlx::query_scalar("SELECT 1 FROM cases WHERE tenant = $1 AND id = $2 FOR KEY SHARE")
             .bind(&job.tenant)
             .bind(&job.case_id)
-            .fetch_optional(&mut *tx)
+            .fetch_optional(&mut *conn)
             .await
             .map_err(db_err)?;
     if case.is_none() {
-        return Ok(CreateJob::CaseNotFound);
+        return Ok(Some(CreateJob::CaseNotFound));
     }
     let (all, mine): (i64, i64) = sqlx::query_as(
         "SELECT COUNT(*), COUNT(*) FILTER (WHERE tenant = $1) FROM jobs WHERE status = 'queued'",
     )
     .bind(&job.tenant)
-    .fetch_one(&mut *tx)
+    .fetch_one(&mut *conn)
     .await
     .map_err(db_err)?;
     if all as u64 >= limits.max_queued {
-        return Ok(CreateJob::QueueFull);
+        return Ok(Some(CreateJob::QueueFull));
     }
     if mine as u64 >= limits.max_queued_per_tenant {
-        return Ok(CreateJob::TenantQueueFull);
+        return Ok(Some(CreateJob::TenantQueueFull));
     }
+    Ok(None)
+}
+
+/// Writes the queued job with its labels and, when it has one, its idempotency key (so a
+/// repeated request finds this job).
+async fn insert_job(conn: &mut sqlx::PgConnection, job: &NewJob) -> StoreResult<JobRecord> {
     let row = sqlx::query_as::<_, JobRow>(&format!(
         "INSERT INTO jobs (id, tenant, case_id, status, parameters, created_at, webhook_url, webhook_secret, labels) \
          VALUES ($1, $2, $3, 'queued', $4, boneset_now_ms(), $5, $6, $7) RETURNING {JOB_COLS}"
@@ -85,11 +118,11 @@ pub(super) async fn create_job(
     .bind(job.webhook.as_ref().map(|w| w.url.clone()))
     .bind(job.webhook.as_ref().map(|w| w.secret.clone()))
     .bind(labels_json(&job.labels))
-    .fetch_one(&mut *tx)
+    .fetch_one(&mut *conn)
     .await
     .map_err(db_err)?;
     let record = JobRecord::try_from(row)?;
-    listing::insert_labels(&mut tx, "job_labels", "job_id", &job.id, &job.labels).await?;
+    listing::insert_labels(&mut *conn, "job_labels", "job_id", &job.id, &job.labels).await?;
     if let Some((key, hash)) = &job.idempotency {
         sqlx::query(
             "INSERT INTO idempotency_keys (tenant, key, request_sha256, job_id, created_at) VALUES ($1, $2, $3, $4, $5)",
@@ -99,13 +132,11 @@ pub(super) async fn create_job(
         .bind(hash)
         .bind(&job.id)
         .bind(record.created_at)
-        .execute(&mut *tx)
+        .execute(&mut *conn)
         .await
         .map_err(db_err)?;
     }
-    notify_work(&mut tx).await?;
-    tx.commit().await.map_err(db_err)?;
-    Ok(CreateJob::Created(record))
+    Ok(record)
 }
 
 pub(super) async fn get_job(s: &PgStore, tenant: &str, id: &str) -> StoreResult<Option<JobRecord>> {

@@ -23,51 +23,83 @@ pub(super) async fn create_job(
     job: NewJob,
     limits: QueueLimits,
 ) -> StoreResult<CreateJob> {
+    // One transaction on the single writer: the checks and the insert see the same queue,
+    // and a refusal (returned before the commit) rolls back with nothing written.
     let mut tx = s.writer.begin().await.map_err(db_err)?;
-    if let Some((key, hash)) = &job.idempotency {
-        let seen: Option<(String, String)> = sqlx::query_as(
-            "SELECT request_sha256, job_id FROM idempotency_keys WHERE tenant = ? AND key = ?",
-        )
-        .bind(&job.tenant)
-        .bind(key)
-        .fetch_optional(&mut *tx)
+    if let Some(answer) = replay(&mut tx, &job).await? {
+        return Ok(answer);
+    }
+    if let Some(refusal) = admission(&mut tx, &job, limits).await? {
+        return Ok(refusal);
+    }
+    let record = insert_job(&mut tx, &job).await?;
+    tx.commit().await.map_err(db_err)?;
+    Ok(CreateJob::Created(record))
+}
+
+/// The answer to a request whose idempotency key was seen before: the job it created, or a
+/// refusal when the key comes with a different request; `None` for a new request.
+async fn replay(conn: &mut sqlx::SqliteConnection, job: &NewJob) -> StoreResult<Option<CreateJob>> {
+    let Some((key, hash)) = &job.idempotency else {
+        return Ok(None);
+    };
+    let seen: Option<(String, String)> = sqlx::query_as(
+        "SELECT request_sha256, job_id FROM idempotency_keys WHERE tenant = ? AND key = ?",
+    )
+    .bind(&job.tenant)
+    .bind(key)
+    .fetch_optional(&mut *conn)
+    .await
+    .map_err(db_err)?;
+    let Some((seen_hash, job_id)) = seen else {
+        return Ok(None);
+    };
+    if &seen_hash != hash {
+        return Ok(Some(CreateJob::KeyReused));
+    }
+    let row = sqlx::query_as::<_, JobRow>(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = ?"))
+        .bind(&job_id)
+        .fetch_one(&mut *conn)
         .await
         .map_err(db_err)?;
-        if let Some((seen_hash, job_id)) = seen {
-            if &seen_hash != hash {
-                return Ok(CreateJob::KeyReused);
-            }
-            let row =
-                sqlx::query_as::<_, JobRow>(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = ?"))
-                    .bind(&job_id)
-                    .fetch_one(&mut *tx)
-                    .await
-                    .map_err(db_err)?;
-            return Ok(CreateJob::Replayed(JobRecord::try_from(row)?));
-        }
-    }
+    Ok(Some(CreateJob::Replayed(JobRecord::try_from(row)?)))
+}
+
+/// Why a new job cannot be queued (its case is gone, or a queue bound is reached), or `None`
+/// when it can.
+async fn admission(
+    conn: &mut sqlx::SqliteConnection,
+    job: &NewJob,
+    limits: QueueLimits,
+) -> StoreResult<Option<CreateJob>> {
     let case: Option<i64> = sqlx::query_scalar("SELECT 1 FROM cases WHERE tenant = ? AND id = ?")
         .bind(&job.tenant)
         .bind(&job.case_id)
-        .fetch_optional(&mut *tx)
+        .fetch_optional(&mut *conn)
         .await
         .map_err(db_err)?;
     if case.is_none() {
-        return Ok(CreateJob::CaseNotFound);
+        return Ok(Some(CreateJob::CaseNotFound));
     }
     let (all, mine): (i64, i64) = sqlx::query_as(
         "SELECT COUNT(*), COALESCE(SUM(tenant = ?), 0) FROM jobs WHERE status = 'queued'",
     )
     .bind(&job.tenant)
-    .fetch_one(&mut *tx)
+    .fetch_one(&mut *conn)
     .await
     .map_err(db_err)?;
     if all as u64 >= limits.max_queued {
-        return Ok(CreateJob::QueueFull);
+        return Ok(Some(CreateJob::QueueFull));
     }
     if mine as u64 >= limits.max_queued_per_tenant {
-        return Ok(CreateJob::TenantQueueFull);
+        return Ok(Some(CreateJob::TenantQueueFull));
     }
+    Ok(None)
+}
+
+/// Writes the queued job with its labels and, when it has one, its idempotency key (so a
+/// repeated request finds this job), both stamped with the same time.
+async fn insert_job(conn: &mut sqlx::SqliteConnection, job: &NewJob) -> StoreResult<JobRecord> {
     let now = now_ms();
     let row = sqlx::query_as::<_, JobRow>(&format!(
         "INSERT INTO jobs (id, tenant, case_id, status, parameters, created_at, webhook_url, webhook_secret, labels) VALUES (?, ?, ?, 'queued', ?, ?, ?, ?, ?) RETURNING {JOB_COLS}"
@@ -80,11 +112,11 @@ pub(super) async fn create_job(
     .bind(job.webhook.as_ref().map(|w| w.url.clone()))
     .bind(job.webhook.as_ref().map(|w| w.secret.clone()))
     .bind(labels_json(&job.labels))
-    .fetch_one(&mut *tx)
+    .fetch_one(&mut *conn)
     .await
     .map_err(db_err)?;
     let record = JobRecord::try_from(row)?;
-    listing::insert_labels(&mut tx, "job_labels", "job_id", &job.id, &job.labels).await?;
+    listing::insert_labels(&mut *conn, "job_labels", "job_id", &job.id, &job.labels).await?;
     if let Some((key, hash)) = &job.idempotency {
         sqlx::query("INSERT INTO idempotency_keys (tenant, key, request_sha256, job_id, created_at) VALUES (?, ?, ?, ?, ?)")
             .bind(&job.tenant)
@@ -92,12 +124,11 @@ pub(super) async fn create_job(
             .bind(hash)
             .bind(&job.id)
             .bind(now)
-            .execute(&mut *tx)
+            .execute(&mut *conn)
             .await
             .map_err(db_err)?;
     }
-    tx.commit().await.map_err(db_err)?;
-    Ok(CreateJob::Created(record))
+    Ok(record)
 }
 
 pub(super) async fn get_job(
