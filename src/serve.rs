@@ -8,6 +8,7 @@ use crate::jobs::failpoint::Failpoint;
 use crate::jobs::webhook::WebhookConfig;
 use crate::jobs::{Runtime, WorkerConfig};
 use crate::metrics::Metrics;
+use crate::store::JobStore;
 use std::sync::Arc;
 use std::time::Duration;
 use tracing::{info, warn};
@@ -31,6 +32,51 @@ pub async fn serve(args: ServeArgs) -> Result<(), String> {
     let cfg = Config::from_args(args)?;
     #[cfg(any(test, feature = "test-support"))]
     let failpoint = Failpoint::parse(cfg.args.failpoint.as_deref())?;
+    log_mode(&cfg);
+    #[cfg(any(test, feature = "test-support"))]
+    if failpoint != Failpoint::None {
+        warn!(failpoint = ?failpoint, "fault injection is on (tests only)");
+    }
+    let store = open_store(&cfg).await?;
+    let engine_threads = cfg.args.engine_threads.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    let wcfg = worker_config(
+        &cfg,
+        #[cfg(any(test, feature = "test-support"))]
+        failpoint,
+    );
+    let rt = Runtime::new(store, Arc::new(Metrics::default()), wcfg, engine_threads)?;
+    let listener = tokio::net::TcpListener::bind(cfg.listen)
+        .await
+        .map_err(|e| format!("listen on {}: {e}", cfg.listen))?;
+    let local = listener.local_addr().map_err(|e| e.to_string())?;
+    let cfg = Arc::new(cfg);
+    let mut background = rt.start();
+    spawn_waker(rt.clone());
+    let app = router(AppState::new(rt.clone(), cfg.clone()));
+    // Tests and scripts read this line to learn the port when listening on port 0.
+    info!(addr = %local, concurrent_jobs = cfg.args.concurrent_jobs, engine_threads, engine_nice = cfg.args.engine_nice, "listening");
+    let shutdown_rt = rt.clone();
+    axum::serve(listener, app)
+        .with_graceful_shutdown(async move {
+            shutdown_signal().await;
+            info!("shutdown: no new requests or claims; readiness is now false");
+            shutdown_rt.shutdown();
+        })
+        .await
+        .map_err(|e| format!("server: {e}"))?;
+    while background.join_next().await.is_some() {}
+    rt.store.close().await;
+    info!("stopped");
+    Ok(())
+}
+
+/// Says at start-up which mode the service runs in, loudly when it is development mode, which
+/// is not for real patients' data.
+fn log_mode(cfg: &Config) {
     match cfg.args.mode {
         Mode::Development => warn!(
             listen = %cfg.listen,
@@ -42,10 +88,11 @@ pub async fn serve(args: ServeArgs) -> Result<(), String> {
             info!(listen = %cfg.listen, data_dir = %cfg.args.data_dir.display(), tenants = cfg.keys.values().collect::<std::collections::BTreeSet<_>>().len(), "production mode")
         }
     }
-    #[cfg(any(test, feature = "test-support"))]
-    if failpoint != Failpoint::None {
-        warn!(failpoint = ?failpoint, "fault injection is on (tests only)");
-    }
+}
+
+/// The store the configuration names (PostgreSQL, or SQLite in the data directory), its
+/// errors naming which one failed.
+async fn open_store(cfg: &Config) -> Result<Arc<dyn JobStore>, String> {
     let backend = match cfg.args.database.as_deref() {
         Some(_) => "postgres".to_string(),
         None => format!("sqlite in {}", cfg.args.data_dir.display()),
@@ -59,12 +106,16 @@ pub async fn serve(args: ServeArgs) -> Result<(), String> {
     .await
     .map_err(|e| format!("store ({backend}): {e}"))?;
     info!(store = %backend, "store open");
-    let engine_threads = cfg.args.engine_threads.unwrap_or_else(|| {
-        std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1)
-    });
-    let wcfg = WorkerConfig {
+    Ok(store)
+}
+
+/// The workers' settings from the command line, with the floors that keep a zero from
+/// spinning or never trying.
+fn worker_config(
+    cfg: &Config,
+    #[cfg(any(test, feature = "test-support"))] failpoint: Failpoint,
+) -> WorkerConfig {
+    WorkerConfig {
         concurrent_jobs: cfg.args.concurrent_jobs,
         engine_nice: cfg.args.engine_nice,
         lease: cfg.lease(),
@@ -87,39 +138,18 @@ pub async fn serve(args: ServeArgs) -> Result<(), String> {
             backoff: Duration::from_millis(cfg.args.dicomweb_backoff_ms),
             timeout: Duration::from_secs(cfg.args.dicomweb_timeout_seconds.max(1)),
         },
-    };
-    let rt = Runtime::new(store, Arc::new(Metrics::default()), wcfg, engine_threads)?;
-    let listener = tokio::net::TcpListener::bind(cfg.listen)
-        .await
-        .map_err(|e| format!("listen on {}: {e}", cfg.listen))?;
-    let local = listener.local_addr().map_err(|e| e.to_string())?;
-    let cfg = Arc::new(cfg);
-    let mut background = rt.start();
-    // Work queued or handed back by another replica (PostgreSQL NOTIFY) wakes this one's
-    // idle workers at once; with SQLite this never fires and the poll covers the rest.
-    let waker = rt.clone();
+    }
+}
+
+/// Work queued or handed back by another replica (PostgreSQL NOTIFY) wakes this one's idle
+/// workers at once; with SQLite this never fires and the poll covers the rest.
+fn spawn_waker(rt: Arc<Runtime>) {
     tokio::spawn(async move {
         loop {
-            waker.store.work_available().await;
-            waker.wake();
+            rt.store.work_available().await;
+            rt.wake();
         }
     });
-    let app = router(AppState::new(rt.clone(), cfg.clone()));
-    // Tests and scripts read this line to learn the port when listening on port 0.
-    info!(addr = %local, concurrent_jobs = cfg.args.concurrent_jobs, engine_threads, engine_nice = cfg.args.engine_nice, "listening");
-    let shutdown_rt = rt.clone();
-    axum::serve(listener, app)
-        .with_graceful_shutdown(async move {
-            shutdown_signal().await;
-            info!("shutdown: no new requests or claims; readiness is now false");
-            shutdown_rt.shutdown();
-        })
-        .await
-        .map_err(|e| format!("server: {e}"))?;
-    while background.join_next().await.is_some() {}
-    rt.store.close().await;
-    info!("stopped");
-    Ok(())
 }
 
 async fn shutdown_signal() {

@@ -12,6 +12,7 @@
 
 use super::webhook::{check_url, resolve, Failure};
 use super::Runtime;
+use crate::export::dicom::DicomSeries;
 use crate::store::{DicomAttempt, DueDicomDelivery, StoredSeries};
 use serde::Deserialize;
 use std::collections::HashMap;
@@ -191,6 +192,8 @@ fn answer_excerpt(status: reqwest::StatusCode, body: &[u8]) -> String {
     }
 }
 
+/// One STOW-RS push of a delivery's series (its first solution); the series the archive now
+/// holds and its answer's status, or why not and whether trying again can help.
 async fn push(rt: &Runtime, d: &DueDicomDelivery) -> Result<(StoredSeries, String), Failure> {
     let cfg = &rt.cfg.dicomweb;
     let ep = cfg.endpoints.get(&d.job.tenant).ok_or_else(|| {
@@ -199,7 +202,21 @@ async fn push(rt: &Runtime, d: &DueDicomDelivery) -> Result<(StoredSeries, Strin
                 .into(),
         )
     })?;
-    let series = crate::export::dicom::load_series(rt.store.as_ref(), &rt.cfg.limits, &d.job, "1")
+    let series = series_to_push(rt, d).await?;
+    let expected: Vec<String> = series
+        .instances
+        .iter()
+        .map(|i| i.sop_instance_uid.clone())
+        .collect();
+    let (content_type, body) = crate::export::dicom::multipart_related(&series);
+    let (status, answer) = stow(cfg, ep, content_type, body).await?;
+    judge_answer(status, &answer, series, expected)
+}
+
+/// The series of the job's first solution; a store failure is worth retrying, a deleted case
+/// or an unwritable series is not.
+async fn series_to_push(rt: &Runtime, d: &DueDicomDelivery) -> Result<DicomSeries, Failure> {
+    crate::export::dicom::load_series(rt.store.as_ref(), &rt.cfg.limits, &d.job, "1")
         .await
         .map_err(|e| match e {
             crate::export::dicom::LoadError::Store(e) => {
@@ -211,13 +228,17 @@ async fn push(rt: &Runtime, d: &DueDicomDelivery) -> Result<(StoredSeries, Strin
             other => {
                 Failure::Permanent(format!("the DICOM series could not be written: {other:?}"))
             }
-        })?;
-    let expected: Vec<String> = series
-        .instances
-        .iter()
-        .map(|i| i.sop_instance_uid.clone())
-        .collect();
-    let (content_type, body) = crate::export::dicom::multipart_related(&series);
+        })
+}
+
+/// Sends the STOW-RS request under the SSRF rules (to the address checked, no redirects),
+/// with the endpoint's credentials; the answer's status and body.
+async fn stow(
+    cfg: &DicomwebConfig,
+    ep: &Endpoint,
+    content_type: String,
+    body: Vec<u8>,
+) -> Result<(reqwest::StatusCode, axum::body::Bytes), Failure> {
     let url = reqwest::Url::parse(&ep.url).map_err(|e| Failure::Permanent(e.to_string()))?;
     let addr = resolve(&url, cfg.allow_private, "BONESET_DICOMWEB_ALLOW_PRIVATE").await?;
     let client = reqwest::Client::builder()
@@ -251,11 +272,23 @@ async fn push(rt: &Runtime, d: &DueDicomDelivery) -> Result<(StoredSeries, Strin
         .bytes()
         .await
         .map_err(|e| Failure::Retry(format!("reading the answer: {e}")))?;
-    let excerpt = answer_excerpt(status, &answer);
+    Ok((status, answer))
+}
+
+/// Whether the archive stored every instance sent: only then is the delivery done; a partial
+/// store, bad credentials or a wrong URL will not get better by retrying, an overloaded or
+/// failing archive may.
+fn judge_answer(
+    status: reqwest::StatusCode,
+    answer: &[u8],
+    series: DicomSeries,
+    expected: Vec<String>,
+) -> Result<(StoredSeries, String), Failure> {
+    let excerpt = answer_excerpt(status, answer);
     if status.is_success() || status == reqwest::StatusCode::CONFLICT {
         // 200: all stored; 202: some stored with warnings or failures; 409: none stored.
         let (stored, failed) =
-            stored_instances(&answer).map_err(|why| Failure::Retry(format!("{why}; {excerpt}")))?;
+            stored_instances(answer).map_err(|why| Failure::Retry(format!("{why}; {excerpt}")))?;
         let missing: Vec<&String> = expected.iter().filter(|u| !stored.contains(u)).collect();
         if missing.is_empty() {
             let stored = StoredSeries {

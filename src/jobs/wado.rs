@@ -6,7 +6,7 @@
 //! resource. The same SSRF rules as the push apply (checked on the address connected to, no
 //! redirects), the answer is read up to a byte limit, and nothing of it is logged.
 
-use super::dicomweb::{Credentials, DicomwebConfig};
+use super::dicomweb::{Credentials, DicomwebConfig, Endpoint};
 use super::webhook::{resolve, Failure};
 
 /// Why a series could not be retrieved.
@@ -59,7 +59,25 @@ pub async fn retrieve_series(
         "{}/{study_uid}/series/{series_uid}",
         ep.retrieve_url.trim_end_matches('/')
     );
-    let url = reqwest::Url::parse(&url).map_err(|e| RetrieveError::Refused(e.to_string()))?;
+    let mut resp = send_retrieve(cfg, ep, &url).await?;
+    check_status(resp.status())?;
+    let boundary = answer_boundary(&resp)?;
+    let body = read_answer(&mut resp, max_bytes).await?;
+    let parts = multipart_parts(&body, &boundary).map_err(RetrieveError::Refused)?;
+    if parts.is_empty() {
+        return Err(RetrieveError::NotFound);
+    }
+    Ok(parts)
+}
+
+/// Sends the WADO-RS request under the push's SSRF rules: to the address checked (pinned, so
+/// a second lookup cannot swap it), no redirects, with the endpoint's credentials.
+async fn send_retrieve(
+    cfg: &DicomwebConfig,
+    ep: &Endpoint,
+    url: &str,
+) -> Result<reqwest::Response, RetrieveError> {
+    let url = reqwest::Url::parse(url).map_err(|e| RetrieveError::Refused(e.to_string()))?;
     let addr = resolve(&url, cfg.allow_private, "BONESET_DICOMWEB_ALLOW_PRIVATE")
         .await
         .map_err(|f| match f {
@@ -83,7 +101,7 @@ pub async fn retrieve_series(
         Some(Credentials::Basic { username, password }) => req.basic_auth(username, Some(password)),
         None => req,
     };
-    let mut resp = req.send().await.map_err(|e| {
+    req.send().await.map_err(|e| {
         RetrieveError::Unavailable(if e.is_timeout() {
             format!("no answer within {} s", cfg.timeout.as_secs())
         } else if e.is_connect() {
@@ -91,8 +109,11 @@ pub async fn retrieve_series(
         } else {
             format!("request failed: {e}")
         })
-    })?;
-    let status = resp.status();
+    })
+}
+
+/// Sorts the archive's status into no such series, worth retrying, or refused.
+fn check_status(status: reqwest::StatusCode) -> Result<(), RetrieveError> {
     if status == reqwest::StatusCode::NOT_FOUND {
         return Err(RetrieveError::NotFound);
     }
@@ -105,18 +126,32 @@ pub async fn retrieve_series(
     if !status.is_success() {
         return Err(RetrieveError::Refused(format!("HTTP {status}")));
     }
+    Ok(())
+}
+
+/// The answer's multipart boundary, checked before its body is read: an archive that answers
+/// something else (an HTML login page, say) is refused without reading it.
+fn answer_boundary(resp: &reqwest::Response) -> Result<String, RetrieveError> {
     let content_type = resp
         .headers()
         .get(reqwest::header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .unwrap_or_default()
         .to_string();
-    let boundary = boundary(&content_type).ok_or_else(|| {
+    boundary(&content_type).ok_or_else(|| {
         RetrieveError::Refused(format!(
             "the answer is not multipart/related with a boundary (Content-Type {:?})",
             content_type.chars().take(100).collect::<String>()
         ))
-    })?;
+    })
+}
+
+/// The whole answer, stopped as soon as it passes the limit so a huge series is not held in
+/// memory.
+async fn read_answer(
+    resp: &mut reqwest::Response,
+    max_bytes: u64,
+) -> Result<Vec<u8>, RetrieveError> {
     let mut body = Vec::new();
     loop {
         match resp.chunk().await {
@@ -126,7 +161,7 @@ pub async fn retrieve_series(
                 }
                 body.extend_from_slice(&c);
             }
-            Ok(None) => break,
+            Ok(None) => return Ok(body),
             Err(e) => {
                 return Err(RetrieveError::Unavailable(format!(
                     "the answer was cut off: {e}"
@@ -134,11 +169,6 @@ pub async fn retrieve_series(
             }
         }
     }
-    let parts = multipart_parts(&body, &boundary).map_err(RetrieveError::Refused)?;
-    if parts.is_empty() {
-        return Err(RetrieveError::NotFound);
-    }
-    Ok(parts)
 }
 
 /// The `boundary` parameter of a `multipart/related` content type.
