@@ -476,13 +476,62 @@ fn fix_cube(bits: u8) -> Option<u8> {
 /// Surface nets on the mask, smoothed within the cells, mapped to world mm.
 fn surface_nets(g: &Grid, lin: &Matrix3<f64>, v: &LabelVolume) -> Mesh {
     let n = g.n;
-    let on = |i: usize, j: usize, k: usize| g.mask[g.idx(i, j, k)] != 0;
     // Vertices of two cell slices at a time: cells (i, j, k) span voxels i..=i+1 etc.
     let slice = n[0] * n[1];
     let mut ring = vec![u32::MAX; 2 * slice];
     let mut pos: Vec<Vector3<f64>> = Vec::new();
     let mut cell: Vec<[u32; 3]> = Vec::new();
     let mut quads: Vec<[u32; 4]> = Vec::new();
+    for k in 0..n[2] - 1 {
+        let cur = (k % 2) * slice;
+        ring[cur..cur + slice]
+            .iter_mut()
+            .for_each(|x| *x = u32::MAX);
+        slice_vertices(g, k, &mut ring[cur..cur + slice], &mut pos, &mut cell);
+        let prev = ((k + 1) % 2) * slice;
+        let (cur, prev) = (&ring[cur..cur + slice], &ring[prev..prev + slice]);
+        slice_quads(g, k, cur, prev, &mut quads);
+    }
+    smooth(&mut pos, &cell, &quads);
+    world_mesh(g, lin, v, &pos, &quads)
+}
+
+/// Corner `q` of a cell (or of a 2x2x2 cube) as offsets (q & 1, q >> 1 & 1, q >> 2 & 1).
+fn corner(q: usize) -> [usize; 3] {
+    [(q & 1), (q >> 1) & 1, (q >> 2) & 1]
+}
+
+/// The vertices of cell slice `k`: one per cell the surface crosses, its index kept in
+/// `slab` (the slice's cells) for the quads that join them.
+fn slice_vertices(
+    g: &Grid,
+    k: usize,
+    slab: &mut [u32],
+    pos: &mut Vec<Vector3<f64>>,
+    cell: &mut Vec<[u32; 3]>,
+) {
+    let n = g.n;
+    let on = |i: usize, j: usize, k: usize| g.mask[g.idx(i, j, k)] != 0;
+    for j in 0..n[1] - 1 {
+        for i in 0..n[0] - 1 {
+            let s = [0, 1, 2, 3, 4, 5, 6, 7].map(|q| {
+                let c = corner(q);
+                on(i + c[0], j + c[1], k + c[2])
+            });
+            let ins = s.iter().filter(|&&x| x).count();
+            if ins == 0 || ins == 8 {
+                continue;
+            }
+            slab[i + n[0] * j] = pos.len() as u32;
+            pos.push(Vector3::new(i as f64, j as f64, k as f64) + cell_offset(&s));
+            cell.push([i as u32, j as u32, k as u32]);
+        }
+    }
+}
+
+/// Where a crossed cell's vertex lies within it: the mean of the midpoints of the cell
+/// edges whose ends differ (`s`: which corners are inside).
+fn cell_offset(s: &[bool; 8]) -> Vector3<f64> {
     const EDGES: [[usize; 2]; 12] = [
         [0, 1],
         [2, 3],
@@ -497,98 +546,90 @@ fn surface_nets(g: &Grid, lin: &Matrix3<f64>, v: &LabelVolume) -> Mesh {
         [2, 6],
         [3, 7],
     ];
-    let corner = |q: usize| [(q & 1), (q >> 1) & 1, (q >> 2) & 1];
-    for k in 0..n[2] - 1 {
-        let cur = (k % 2) * slice;
-        ring[cur..cur + slice]
-            .iter_mut()
-            .for_each(|x| *x = u32::MAX);
-        for j in 0..n[1] - 1 {
-            for i in 0..n[0] - 1 {
-                let s = [0, 1, 2, 3, 4, 5, 6, 7].map(|q| {
-                    let c = corner(q);
-                    on(i + c[0], j + c[1], k + c[2])
-                });
-                let ins = s.iter().filter(|&&x| x).count();
-                if ins == 0 || ins == 8 {
-                    continue;
-                }
-                let mut sum = Vector3::zeros();
-                let mut cnt = 0.0;
-                for e in EDGES {
-                    if s[e[0]] != s[e[1]] {
-                        let (a, b) = (corner(e[0]), corner(e[1]));
-                        sum += Vector3::new(
-                            (a[0] + b[0]) as f64 * 0.5,
-                            (a[1] + b[1]) as f64 * 0.5,
-                            (a[2] + b[2]) as f64 * 0.5,
-                        );
-                        cnt += 1.0;
-                    }
-                }
-                ring[cur + i + n[0] * j] = pos.len() as u32;
-                pos.push(Vector3::new(i as f64, j as f64, k as f64) + sum / cnt);
-                cell.push([i as u32, j as u32, k as u32]);
-            }
+    let mut sum = Vector3::zeros();
+    let mut cnt = 0.0;
+    for e in EDGES {
+        if s[e[0]] != s[e[1]] {
+            let (a, b) = (corner(e[0]), corner(e[1]));
+            sum += Vector3::new(
+                (a[0] + b[0]) as f64 * 0.5,
+                (a[1] + b[1]) as f64 * 0.5,
+                (a[2] + b[2]) as f64 * 0.5,
+            );
+            cnt += 1.0;
         }
-        // Quads of the voxel edges whose four cells are now known: edges along z from voxel
-        // slice k to k + 1 (cells of slice k), and edges along x and y in voxel slice k
-        // (cells of slices k - 1 and k).
-        let prev = ((k + 1) % 2) * slice;
-        let cell_at = |ci: usize, cj: usize, ck: usize| {
-            let base = if ck == k { cur } else { prev };
-            ring[base + ci + n[0] * cj]
-        };
-        for j in 1..n[1] - 1 {
-            for i in 1..n[0] - 1 {
-                let here = on(i, j, k);
-                // Along z: voxel (i, j, k) to (i, j, k + 1); cells (i-1..i, j-1..j, k).
-                if here != on(i, j, k + 1) {
-                    let mut q = [
-                        cell_at(i - 1, j - 1, k),
-                        cell_at(i, j - 1, k),
-                        cell_at(i, j, k),
-                        cell_at(i - 1, j, k),
-                    ];
-                    if !here {
-                        q.reverse();
-                    }
-                    quads.push(q);
+    }
+    sum / cnt
+}
+
+/// The quads of the voxel edges whose four cells are now known: edges along z from voxel
+/// slice k to k + 1 (cells of slice k), and edges along x and y in voxel slice k (cells of
+/// slices k - 1 and k, in `prev` and `cur`), each wound with the inside behind it.
+fn slice_quads(g: &Grid, k: usize, cur: &[u32], prev: &[u32], quads: &mut Vec<[u32; 4]>) {
+    let n = g.n;
+    let on = |i: usize, j: usize, k: usize| g.mask[g.idx(i, j, k)] != 0;
+    let cell_at = |ci: usize, cj: usize, ck: usize| {
+        let slab = if ck == k { cur } else { prev };
+        slab[ci + n[0] * cj]
+    };
+    for j in 1..n[1] - 1 {
+        for i in 1..n[0] - 1 {
+            let here = on(i, j, k);
+            // Along z: voxel (i, j, k) to (i, j, k + 1); cells (i-1..i, j-1..j, k).
+            if here != on(i, j, k + 1) {
+                let mut q = [
+                    cell_at(i - 1, j - 1, k),
+                    cell_at(i, j - 1, k),
+                    cell_at(i, j, k),
+                    cell_at(i - 1, j, k),
+                ];
+                if !here {
+                    q.reverse();
                 }
-                if k == 0 {
-                    continue;
+                quads.push(q);
+            }
+            if k == 0 {
+                continue;
+            }
+            // Along x: voxel (i, j, k) to (i + 1, j, k); cells (i, j-1..j, k-1..k).
+            if here != on(i + 1, j, k) {
+                let mut q = [
+                    cell_at(i, j - 1, k - 1),
+                    cell_at(i, j, k - 1),
+                    cell_at(i, j, k),
+                    cell_at(i, j - 1, k),
+                ];
+                if !here {
+                    q.reverse();
                 }
-                // Along x: voxel (i, j, k) to (i + 1, j, k); cells (i, j-1..j, k-1..k).
-                if here != on(i + 1, j, k) {
-                    let mut q = [
-                        cell_at(i, j - 1, k - 1),
-                        cell_at(i, j, k - 1),
-                        cell_at(i, j, k),
-                        cell_at(i, j - 1, k),
-                    ];
-                    if !here {
-                        q.reverse();
-                    }
-                    quads.push(q);
+                quads.push(q);
+            }
+            // Along y: voxel (i, j, k) to (i, j + 1, k); cells (i-1..i, j, k-1..k).
+            if here != on(i, j + 1, k) {
+                let mut q = [
+                    cell_at(i - 1, j, k - 1),
+                    cell_at(i - 1, j, k),
+                    cell_at(i, j, k),
+                    cell_at(i, j, k - 1),
+                ];
+                if !here {
+                    q.reverse();
                 }
-                // Along y: voxel (i, j, k) to (i, j + 1, k); cells (i-1..i, j, k-1..k).
-                if here != on(i, j + 1, k) {
-                    let mut q = [
-                        cell_at(i - 1, j, k - 1),
-                        cell_at(i - 1, j, k),
-                        cell_at(i, j, k),
-                        cell_at(i, j, k - 1),
-                    ];
-                    if !here {
-                        q.reverse();
-                    }
-                    quads.push(q);
-                }
+                quads.push(q);
             }
         }
     }
-    smooth(&mut pos, &cell, &quads);
-    // To world mm; triangles split along the shorter world diagonal, wound outwards.
+}
+
+/// The net in world mm; each quad split into two triangles along its shorter world
+/// diagonal, wound outwards (a mirroring transform reverses the winding).
+fn world_mesh(
+    g: &Grid,
+    lin: &Matrix3<f64>,
+    v: &LabelVolume,
+    pos: &[Vector3<f64>],
+    quads: &[[u32; 4]],
+) -> Mesh {
     let t = v.affine.fixed_view::<3, 1>(0, 3).into_owned();
     let o = Vector3::new(g.origin[0] as f64, g.origin[1] as f64, g.origin[2] as f64);
     let vertices: Vec<Point3<f64>> = pos
@@ -597,7 +638,7 @@ fn surface_nets(g: &Grid, lin: &Matrix3<f64>, v: &LabelVolume) -> Mesh {
         .collect();
     let flip = lin.determinant() < 0.0;
     let mut triangles = Vec::with_capacity(quads.len() * 2);
-    for q in &quads {
+    for q in quads {
         let d02 = (vertices[q[0] as usize] - vertices[q[2] as usize]).norm_squared();
         let d13 = (vertices[q[1] as usize] - vertices[q[3] as usize]).norm_squared();
         let (a, b) = if d02 <= d13 {

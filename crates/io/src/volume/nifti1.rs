@@ -19,44 +19,72 @@ pub(super) fn looks_like_nifti(bytes: &[u8]) -> bool {
         && (&bytes[344..348] == b"n+1\0" || &bytes[344..348] == b"ni1\0")
 }
 
+/// Read a NIfTI-1 single file, plain or gzip-compressed, into a label volume.
 pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVolume, VolumeError> {
-    let err = |place: &str, kind, detail: String| VolumeError::new(file, place, kind, detail);
     let mut input: Box<dyn Read + '_> = if bytes.starts_with(&[0x1f, 0x8b]) {
         Box::new(flate2::read::MultiGzDecoder::new(bytes))
     } else {
         Box::new(bytes)
     };
+    let h = read_header(file, &mut input)?;
+    let dims = grid_dims(file, &h)?;
+    let count = checked_voxels(file, "dim", dims, limits)?;
+    let dt = voxel_type(file, &h)?;
+    let off = skip_extensions(file, &h, &mut input)?;
+    let scale = scaling(&h);
+    let big = h.endianness == Endianness::Big;
+    let labels = decode(file, &mut input, dims, count, dt, big, scale, off as u64)?;
+    let (affine, frame) = world(&h);
+    Ok(LabelVolume {
+        dims,
+        affine: in_mm(affine, h.xyzt_units),
+        frame,
+        format: VolumeFormat::Nifti1,
+        labels,
+        segments: Vec::new(),
+        study: None,
+    })
+}
+
+/// The 348-byte header, parsed by the `nifti` crate once it is known to be a single-file
+/// NIfTI-1 (NIfTI-2 and .hdr/.img pairs are refused by name).
+fn read_header(file: &str, input: &mut dyn Read) -> Result<NiftiHeader, VolumeError> {
     let mut head = vec![0u8; HEADER_BYTES];
-    read_exact(&mut input, &mut head).map_err(|got| {
-        err(
+    read_exact(input, &mut head).map_err(|got| {
+        VolumeError::new(
+            file,
             "header",
             VolumeErrorKind::Truncated,
             format!("the file ends after {got} bytes, inside the 348-byte NIfTI-1 header"),
         )
     })?;
     if head[..4] == 540i32.to_le_bytes() || head[..4] == 540i32.to_be_bytes() {
-        return Err(err(
+        return Err(VolumeError::new(
+            file,
             "header",
             VolumeErrorKind::Unsupported,
-            "this is a NIfTI-2 file; save the label map as NIfTI-1 (nibabel: Nifti1Image)".into(),
+            "this is a NIfTI-2 file; save the label map as NIfTI-1 (nibabel: Nifti1Image)",
         ));
     }
     let h = NiftiHeader::from_reader(head.as_slice()).map_err(|e| {
-        err(
+        VolumeError::new(
+            file,
             "header",
             VolumeErrorKind::Malformed,
             format!("not a NIfTI-1 header: {e}"),
         )
     })?;
     if &h.magic == b"ni1\0" {
-        return Err(err(
+        return Err(VolumeError::new(
+            file,
             "magic",
             VolumeErrorKind::Unsupported,
-            "a header of a .hdr/.img pair; upload the volume as one .nii or .nii.gz file".into(),
+            "a header of a .hdr/.img pair; upload the volume as one .nii or .nii.gz file",
         ));
     }
     if &h.magic != b"n+1\0" {
-        return Err(err(
+        return Err(VolumeError::new(
+            file,
             "magic",
             VolumeErrorKind::Malformed,
             format!(
@@ -65,9 +93,15 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
             ),
         ));
     }
+    Ok(h)
+}
+
+/// The grid's three dimensions; more are allowed only as trailing singletons.
+fn grid_dims(file: &str, h: &NiftiHeader) -> Result<[usize; 3], VolumeError> {
     let rank = usize::from(h.dim[0]);
     if !(1..=7).contains(&rank) {
-        return Err(err(
+        return Err(VolumeError::new(
+            file,
             "dim",
             VolumeErrorKind::Malformed,
             format!("dim[0] is {rank}, expected 1 to 7"),
@@ -79,7 +113,8 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
         *d = usize::from(h.dim[a + 1]);
     }
     if let Some(a) = (4..=rank).find(|&a| h.dim[a] > 1) {
-        return Err(err(
+        return Err(VolumeError::new(
+            file,
             "dim",
             VolumeErrorKind::Unsupported,
             format!(
@@ -88,9 +123,14 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
             ),
         ));
     }
-    let count = checked_voxels(file, "dim", dims, limits)?;
+    Ok(dims)
+}
+
+/// The voxel type, which must agree with `bitpix`.
+fn voxel_type(file: &str, h: &NiftiHeader) -> Result<DataType, VolumeError> {
     let dt = DataType::from_code(h.datatype).ok_or_else(|| {
-        err(
+        VolumeError::new(
+            file,
             "datatype",
             VolumeErrorKind::Unsupported,
             format!(
@@ -100,7 +140,8 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
         )
     })?;
     if i32::from(h.bitpix) != dt.size() as i32 * 8 {
-        return Err(err(
+        return Err(VolumeError::new(
+            file,
             "bitpix",
             VolumeErrorKind::Malformed,
             format!(
@@ -111,9 +152,16 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
             ),
         ));
     }
+    Ok(dt)
+}
+
+/// Skips the header extensions up to `vox_offset` (bounded above, so a header cannot make
+/// us read through a payload), returning the offset of the voxels.
+fn skip_extensions(file: &str, h: &NiftiHeader, input: &mut dyn Read) -> Result<f64, VolumeError> {
     let off = f64::from(h.vox_offset);
     if !off.is_finite() || off < HEADER_BYTES as f64 || off > MAX_VOX_OFFSET as f64 {
-        return Err(err(
+        return Err(VolumeError::new(
+            file,
             "vox_offset",
             VolumeErrorKind::Malformed,
             format!("vox_offset is {off}, expected 348 to {MAX_VOX_OFFSET}"),
@@ -121,43 +169,47 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<LabelVol
     }
     // Header extensions lie between the header and the voxels: skipped, bounded above.
     let skip = off as u64 - HEADER_BYTES as u64;
-    let skipped = std::io::copy(&mut (&mut input).take(skip), &mut std::io::sink())
-        .map_err(|e| err("extensions", VolumeErrorKind::Malformed, e.to_string()))?;
+    let skipped = std::io::copy(&mut input.take(skip), &mut std::io::sink()).map_err(|e| {
+        VolumeError::new(
+            file,
+            "extensions",
+            VolumeErrorKind::Malformed,
+            e.to_string(),
+        )
+    })?;
     if skipped < skip {
-        return Err(err(
+        return Err(VolumeError::new(
+            file,
             "vox_offset",
             VolumeErrorKind::Truncated,
             format!("the file ends before vox_offset {off}"),
         ));
     }
+    Ok(off)
+}
+
+/// The value scaling (slope, intercept) to apply to the stored voxels, if any.
+fn scaling(h: &NiftiHeader) -> Option<(f64, f64)> {
     let slope = f64::from(h.scl_slope);
     let inter = f64::from(h.scl_inter);
     // slope 0 means "no scaling" (NIfTI-1 standard).
-    let scale = (slope != 0.0 && slope.is_finite() && (slope != 1.0 || inter != 0.0))
-        .then_some((slope, if inter.is_finite() { inter } else { 0.0 }));
-    let big = h.endianness == Endianness::Big;
-    let labels = decode(file, &mut input, dims, count, dt, big, scale, off as u64)?;
-    let (affine, frame) = world(&h);
-    let units = match h.xyzt_units & 0x07 {
+    (slope != 0.0 && slope.is_finite() && (slope != 1.0 || inter != 0.0))
+        .then_some((slope, if inter.is_finite() { inter } else { 0.0 }))
+}
+
+/// The transform scaled to mm from the header's spatial unit.
+fn in_mm(mut affine: Matrix4<f64>, xyzt_units: u8) -> Matrix4<f64> {
+    let units = match xyzt_units & 0x07 {
         1 => 1000.0, // metres
         3 => 0.001,  // micrometres
         _ => 1.0,    // mm, or unknown (taken as mm, as every CT tool writes)
     };
-    let mut affine = affine;
     for r in 0..3 {
         for c in 0..4 {
             affine[(r, c)] *= units;
         }
     }
-    Ok(LabelVolume {
-        dims,
-        affine,
-        frame,
-        format: VolumeFormat::Nifti1,
-        labels,
-        segments: Vec::new(),
-        study: None,
-    })
+    affine
 }
 
 /// Read as much of `buf` as the input holds; `Err(bytes read)` when it ends early.
