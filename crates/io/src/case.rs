@@ -123,55 +123,10 @@ pub fn build_case(
 /// bytes dropped once parsed (kept until hashed when the manifest has no `case_id`).
 pub fn load_case_dir(dir: &Path, limits: &Limits) -> Result<LoadedCase, CaseError> {
     limits.validate()?;
-    let manifest_path = dir.join(MANIFEST_FILE);
-    let manifest_bytes =
-        read_bounded(&manifest_path, limits.max_manifest_bytes).map_err(|e| match e {
-            ReadError::Io(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                CaseError::MissingManifest {
-                    path: manifest_path.display().to_string(),
-                }
-            }
-            ReadError::Io(e) => io_error(&manifest_path, &e),
-            ReadError::TooLarge(len) => CaseError::LimitExceeded {
-                limit: LimitName::MaxManifestBytes,
-                max: limits.max_manifest_bytes,
-                detail: limit_detail(
-                    format!("a manifest of {len} bytes"),
-                    LimitName::MaxManifestBytes,
-                    limits.max_manifest_bytes,
-                    LIMIT_ADVICE_CASE,
-                ),
-                fragment: None,
-                part: None,
-                place: String::new(),
-            },
-        })?;
+    let manifest_bytes = read_manifest_file(dir, limits)?;
     let manifest = parse_manifest(&manifest_bytes, limits)?;
     if let Some(volume) = manifest.volume.clone() {
-        let path = dir.join(&volume);
-        let bytes = read_bounded(&path, limits.max_mesh_bytes).map_err(|e| match e {
-            ReadError::Io(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                CaseError::MissingVolume {
-                    volume: volume.clone(),
-                    where_: format!("does not exist at `{}`", path.display()),
-                    hint: "put the volume file beside case.json, or correct the name".into(),
-                }
-            }
-            ReadError::Io(e) => io_error(&path, &e),
-            ReadError::TooLarge(len) => CaseError::LimitExceeded {
-                limit: LimitName::MaxMeshBytes,
-                max: limits.max_mesh_bytes,
-                detail: limit_detail(
-                    format!("a file of {len} bytes"),
-                    LimitName::MaxMeshBytes,
-                    limits.max_mesh_bytes,
-                    crate::error::LIMIT_ADVICE_MESH,
-                ),
-                fragment: None,
-                part: Some(volume.clone()),
-                place: String::new(),
-            },
-        })?;
+        let bytes = read_volume_file(dir, &volume, limits)?;
         return assemble_volume(&manifest_bytes, manifest, limits, &bytes);
     }
     let fragment_of: BTreeMap<String, String> = manifest
@@ -180,35 +135,86 @@ pub fn load_case_dir(dir: &Path, limits: &Limits) -> Result<LoadedCase, CaseErro
         .map(|f| (mesh_name(f).to_string(), f.id.clone()))
         .collect();
     assemble(&manifest_bytes, manifest, limits, |name| {
-        let path = dir.join(name);
         let fragment = fragment_of.get(name).cloned().unwrap_or_default();
-        read_bounded(&path, limits.max_mesh_bytes)
-            .map(Cow::Owned)
-            .map_err(|e| match e {
-                ReadError::Io(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                    CaseError::MissingMesh {
-                        fragment,
-                        mesh: name.to_string(),
-                        where_: format!("does not exist at `{}`", path.display()),
-                        hint: "put the mesh file beside case.json, or correct the name".into(),
-                    }
-                }
-                ReadError::Io(e) => io_error(&path, &e),
-                ReadError::TooLarge(len) => CaseError::LimitExceeded {
-                    limit: LimitName::MaxMeshBytes,
-                    max: limits.max_mesh_bytes,
-                    detail: limit_detail(
-                        format!("a file of {len} bytes"),
-                        LimitName::MaxMeshBytes,
-                        limits.max_mesh_bytes,
-                        crate::error::LIMIT_ADVICE_MESH,
-                    ),
-                    fragment: Some(fragment),
-                    part: Some(name.to_string()),
-                    place: String::new(),
-                },
-            })
+        read_mesh_part(dir, name, fragment, limits).map(Cow::Owned)
     })
+}
+
+/// The directory's `case.json`, within the manifest size limit.
+fn read_manifest_file(dir: &Path, limits: &Limits) -> Result<Vec<u8>, CaseError> {
+    let manifest_path = dir.join(MANIFEST_FILE);
+    read_bounded(&manifest_path, limits.max_manifest_bytes).map_err(|e| match e {
+        ReadError::Io(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            CaseError::MissingManifest {
+                path: manifest_path.display().to_string(),
+            }
+        }
+        ReadError::Io(e) => io_error(&manifest_path, &e),
+        ReadError::TooLarge(len) => CaseError::LimitExceeded {
+            limit: LimitName::MaxManifestBytes,
+            max: limits.max_manifest_bytes,
+            detail: limit_detail(
+                format!("a manifest of {len} bytes"),
+                LimitName::MaxManifestBytes,
+                limits.max_manifest_bytes,
+                LIMIT_ADVICE_CASE,
+            ),
+            fragment: None,
+            part: None,
+            place: String::new(),
+        },
+    })
+}
+
+/// The volume file the manifest names, beside it, within the file size limit.
+fn read_volume_file(dir: &Path, volume: &str, limits: &Limits) -> Result<Vec<u8>, CaseError> {
+    let path = dir.join(volume);
+    read_bounded(&path, limits.max_mesh_bytes).map_err(|e| match e {
+        ReadError::Io(e) if e.kind() == std::io::ErrorKind::NotFound => CaseError::MissingVolume {
+            volume: volume.to_string(),
+            where_: format!("does not exist at `{}`", path.display()),
+            hint: "put the volume file beside case.json, or correct the name".into(),
+        },
+        ReadError::Io(e) => io_error(&path, &e),
+        ReadError::TooLarge(len) => file_too_large(len, limits, None, volume),
+    })
+}
+
+/// A mesh file the manifest names (for `fragment`), beside it, within the file size limit.
+fn read_mesh_part(
+    dir: &Path,
+    name: &str,
+    fragment: String,
+    limits: &Limits,
+) -> Result<Vec<u8>, CaseError> {
+    let path = dir.join(name);
+    read_bounded(&path, limits.max_mesh_bytes).map_err(|e| match e {
+        ReadError::Io(e) if e.kind() == std::io::ErrorKind::NotFound => CaseError::MissingMesh {
+            fragment,
+            mesh: name.to_string(),
+            where_: format!("does not exist at `{}`", path.display()),
+            hint: "put the mesh file beside case.json, or correct the name".into(),
+        },
+        ReadError::Io(e) => io_error(&path, &e),
+        ReadError::TooLarge(len) => file_too_large(len, limits, Some(fragment), name),
+    })
+}
+
+/// A mesh or volume file of `len` bytes over the file size limit.
+fn file_too_large(len: u64, limits: &Limits, fragment: Option<String>, part: &str) -> CaseError {
+    CaseError::LimitExceeded {
+        limit: LimitName::MaxMeshBytes,
+        max: limits.max_mesh_bytes,
+        detail: limit_detail(
+            format!("a file of {len} bytes"),
+            LimitName::MaxMeshBytes,
+            limits.max_mesh_bytes,
+            crate::error::LIMIT_ADVICE_MESH,
+        ),
+        fragment,
+        part: Some(part.to_string()),
+        place: String::new(),
+    }
 }
 
 /// Write a case directory: the meshes (file name -> bytes, e.g. from
@@ -486,39 +492,7 @@ fn assemble_volume(
         })?;
         let n = mesh.triangles.len();
         total_triangles += n;
-        let over = if n > limits.max_triangles_per_mesh {
-            Some((
-                LimitName::MaxTrianglesPerMesh,
-                limits.max_triangles_per_mesh,
-                n,
-            ))
-        } else if total_triangles > limits.max_total_triangles {
-            Some((
-                LimitName::MaxTotalTriangles,
-                limits.max_total_triangles,
-                total_triangles,
-            ))
-        } else {
-            None
-        };
-        if let Some((limit, max, found)) = over {
-            return Err(CaseError::LimitExceeded {
-                limit,
-                max: max as u64,
-                detail: limit_detail(
-                    format!(
-                        "the surface of label {} has {found} triangles (up to this fragment)",
-                        wanted[i]
-                    ),
-                    limit,
-                    max as u64,
-                    "resample the volume to coarser voxels, or ask the operator to raise the limit",
-                ),
-                fragment: Some(spec.id.clone()),
-                part: Some(file.clone()),
-                place: String::new(),
-            });
-        }
+        check_label_triangles(limits, n, total_triangles, wanted[i], &spec.id, &file)?;
         check_lines_near_mesh(i, spec, &file, &mesh)?;
         fragments.push(engine_fragment(spec, mesh));
     }
@@ -540,6 +514,49 @@ fn assemble_volume(
         manifest,
         volume: Some(summary),
     })
+}
+
+/// A label's surface within the triangle limits: its own (`n`) and the case's so far
+/// (`total`). The volume, not a mesh, is what the client can change, hence the advice.
+fn check_label_triangles(
+    limits: &Limits,
+    n: usize,
+    total: usize,
+    label: u16,
+    fragment: &str,
+    file: &str,
+) -> Result<(), CaseError> {
+    let over = if n > limits.max_triangles_per_mesh {
+        Some((
+            LimitName::MaxTrianglesPerMesh,
+            limits.max_triangles_per_mesh,
+            n,
+        ))
+    } else if total > limits.max_total_triangles {
+        Some((
+            LimitName::MaxTotalTriangles,
+            limits.max_total_triangles,
+            total,
+        ))
+    } else {
+        None
+    };
+    if let Some((limit, max, found)) = over {
+        return Err(CaseError::LimitExceeded {
+            limit,
+            max: max as u64,
+            detail: limit_detail(
+                format!("the surface of label {label} has {found} triangles (up to this fragment)"),
+                limit,
+                max as u64,
+                "resample the volume to coarser voxels, or ask the operator to raise the limit",
+            ),
+            fragment: Some(fragment.to_string()),
+            part: Some(file.to_string()),
+            place: String::new(),
+        });
+    }
+    Ok(())
 }
 
 /// The study context of case.json completed by the volume's (a SEG's): a field case.json
