@@ -223,6 +223,84 @@ fn adjust_with(
 ) -> Result<Adjustment, EngineError> {
     params.validate().map_err(EngineError::BadParameters)?;
     let params = &as_reconstructed(params, result);
+    let (base, members, reference) = checked_request(case, result, rank, edits, locked)?;
+    let reusable = prepared.filter(|p| {
+        p.params == *params
+            && p.frags.len() == members.len()
+            && p.frags
+                .iter()
+                .zip(&members)
+                .all(|(f, &ci)| f.case_index == ci && f.id == case.fragments[ci].id)
+    });
+    let fresh;
+    let frags: &[PreparedFragment] = match reusable {
+        Some(p) => &p.frags,
+        None => {
+            fresh = prepare_members(case, params, &members)?;
+            &fresh
+        }
+    };
+    let mut poses: Vec<Rigid> = frags
+        .iter()
+        .map(|f| from_rows(edits.get(&f.id).unwrap_or(&base.transforms[&f.id])))
+        .collect();
+    let n = frags.len();
+    let full: Members = (1 << n) - 1;
+    let mut locked_mask: Members = 1 << reference;
+    for (k, f) in frags.iter().enumerate() {
+        if locked.contains(&f.id) {
+            locked_mask |= 1 << k;
+        }
+    }
+    refine_locked(
+        frags,
+        &mut poses,
+        full,
+        locked_mask,
+        ITERATIONS,
+        START_TRIM_MM,
+    );
+    // The reference was locked, so its pose is still the solution's identity; relative
+    // transforms are the poses themselves (kept relative for safety against rounding).
+    let to_ref = poses[reference].inverse();
+    let rel: Vec<Rigid> = poses.iter().map(|p| to_ref * p).collect();
+
+    let frem_mm = frem(frags, &rel, full);
+    if !frem_mm.is_finite() {
+        return Err(EngineError::BadParameters(
+            "the adjusted fragments are too far apart to measure; move them near their contacts"
+                .into(),
+        ));
+    }
+    let contacts = contacts(frags, &rel, full, params.unmatched_distance, params.r_fl);
+    let uncertainty = uncertainty(frags, &rel, full, locked_mask, params.unmatched_distance);
+    let origin = Origin {
+        kind: "adjustment".into(),
+        from_rank: rank,
+        edited: edits.keys().cloned().collect(),
+        locked: members_of(locked_mask)
+            .map(|k| frags[k].id.clone())
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect(),
+    };
+    Ok(Adjustment {
+        solution: adjusted_solution(frags, &rel, frem_mm, result, base, params, origin),
+        contacts,
+        uncertainty,
+    })
+}
+
+/// The solution of rank `rank`, the case indices of its fragments and the reference's
+/// position among them, once the request is checked: every edit a rigid transform of a
+/// non-reference fragment of that solution, every locked fragment one of it.
+fn checked_request<'r>(
+    case: &Case,
+    result: &'r Reconstruction,
+    rank: usize,
+    edits: &BTreeMap<String, Matrix4Rows>,
+    locked: &BTreeSet<String>,
+) -> Result<(&'r Solution, Vec<usize>, usize), EngineError> {
     let base = result
         .solutions
         .iter()
@@ -285,60 +363,22 @@ fn adjust_with(
             ));
         }
     }
+    Ok((base, members, reference))
+}
 
-    let reusable = prepared.filter(|p| {
-        p.params == *params
-            && p.frags.len() == members.len()
-            && p.frags
-                .iter()
-                .zip(&members)
-                .all(|(f, &ci)| f.case_index == ci && f.id == case.fragments[ci].id)
-    });
-    let fresh;
-    let frags: &[PreparedFragment] = match reusable {
-        Some(p) => &p.frags,
-        None => {
-            fresh = prepare_members(case, params, &members)?;
-            &fresh
-        }
-    };
-    let mut poses: Vec<Rigid> = frags
-        .iter()
-        .map(|f| from_rows(edits.get(&f.id).unwrap_or(&base.transforms[&f.id])))
-        .collect();
-    let n = frags.len();
-    let full: Members = (1 << n) - 1;
-    let mut locked_mask: Members = 1 << reference;
-    for (k, f) in frags.iter().enumerate() {
-        if locked.contains(&f.id) {
-            locked_mask |= 1 << k;
-        }
-    }
-    refine_locked(
-        frags,
-        &mut poses,
-        full,
-        locked_mask,
-        ITERATIONS,
-        START_TRIM_MM,
-    );
-    // The reference was locked, so its pose is still the solution's identity; relative
-    // transforms are the poses themselves (kept relative for safety against rounding).
-    let to_ref = poses[reference].inverse();
-    let rel: Vec<Rigid> = poses.iter().map(|p| to_ref * p).collect();
-
-    let frem_mm = frem(frags, &rel, full);
-    if !frem_mm.is_finite() {
-        return Err(EngineError::BadParameters(
-            "the adjusted fragments are too far apart to measure; move them near their contacts"
-                .into(),
-        ));
-    }
-    let contacts = contacts(frags, &rel, full, params.unmatched_distance, params.r_fl);
-    let uncertainty = uncertainty(frags, &rel, full, locked_mask, params.unmatched_distance);
-
-    // Confidence as for the engine's solutions: the margin of frem to the best existing
-    // solution that puts some fragment elsewhere.
+/// The adjusted poses `rel` as a solution ranked after the existing ones, with a confidence
+/// as for the engine's solutions: the margin of its frem to the best existing solution that
+/// puts some fragment elsewhere.
+fn adjusted_solution(
+    frags: &[PreparedFragment],
+    rel: &[Rigid],
+    frem_mm: f64,
+    result: &Reconstruction,
+    base: &Solution,
+    params: &Params,
+    origin: Origin,
+) -> Solution {
+    let full: Members = (1 << frags.len()) - 1;
     let different = result
         .solutions
         .iter()
@@ -365,48 +405,34 @@ fn adjust_with(
         ));
     }
     let unmatched_line_mm =
-        unmatched_length(frags, &rel, full, params.unmatched_distance, params.r_fl)
+        unmatched_length(frags, rel, full, params.unmatched_distance, params.r_fl)
             .into_iter()
             .map(|(g, len)| (frags[g].id.clone(), (len * 10.0).round() / 10.0))
             .collect();
     let transforms = frags
         .iter()
-        .zip(&rel)
+        .zip(rel)
         .map(|(f, p)| (f.id.clone(), to_rows(p)))
         .collect();
     let next_rank = result.solutions.iter().map(|s| s.rank).max().unwrap_or(0) + 1;
-    let origin = Origin {
-        kind: "adjustment".into(),
-        from_rank: rank,
-        edited: edits.keys().cloned().collect(),
-        locked: members_of(locked_mask)
-            .map(|k| frags[k].id.clone())
-            .collect::<BTreeSet<_>>()
-            .into_iter()
-            .collect(),
-    };
     let summary =
-        crate::contacts::summarise(frags, &rel, full, params.unmatched_distance, params.r_fl);
-    Ok(Adjustment {
-        solution: Solution {
-            rank: next_rank,
-            frem: frem_mm,
-            transforms,
-            merge_tree: base.merge_tree.clone(),
-            warnings,
-            confidence,
-            unmatched_line_mm,
-            origin: Some(origin),
-            frem_all: crate::assembly::frem(frags, &rel, full),
-            contact_mm: (summary.contact_mm * 10.0).round() / 10.0,
-            // The adjustment's own per-fragment uncertainty is in `Adjustment::uncertainty`.
-            uncertainty: Default::default(),
-            contacts: crate::contacts::contacts_out(frags, &summary),
-            unexplained_line: crate::contacts::stretches_out(frags, &summary),
-        },
-        contacts,
-        uncertainty,
-    })
+        crate::contacts::summarise(frags, rel, full, params.unmatched_distance, params.r_fl);
+    Solution {
+        rank: next_rank,
+        frem: frem_mm,
+        transforms,
+        merge_tree: base.merge_tree.clone(),
+        warnings,
+        confidence,
+        unmatched_line_mm,
+        origin: Some(origin),
+        frem_all: crate::assembly::frem(frags, rel, full),
+        contact_mm: (summary.contact_mm * 10.0).round() / 10.0,
+        // The adjustment's own per-fragment uncertainty is in `Adjustment::uncertainty`.
+        uncertainty: Default::default(),
+        contacts: crate::contacts::contacts_out(frags, &summary),
+        unexplained_line: crate::contacts::stretches_out(frags, &summary),
+    }
 }
 
 /// One line point of `f` and its partner on another member within `dist` whose outer cortex
@@ -511,6 +537,62 @@ fn uncertainty(
     for (s, &f) in free.iter().enumerate() {
         slot[f] = s;
     }
+    let dim = 6 * free.len();
+    let normal = normal_equations(frags, poses, members, dist, &slot, dim);
+    let dof = normal.rows.saturating_sub(dim).max(1) as f64;
+    let sigma2 = normal.sq / dof;
+    let cov = if dim > 0 {
+        normal.h.cholesky().map(|c| c.inverse() * sigma2)
+    } else {
+        None
+    };
+    members_of(members)
+        .map(|f| {
+            let u = if slot[f] == usize::MAX {
+                Uncertainty {
+                    locked: true,
+                    translation_mm: Some(0.0),
+                    rotation_deg: Some(0.0),
+                }
+            } else {
+                // Fewer than 3 partner points cannot hold 6 degrees of freedom.
+                let (t, r) = match &cov {
+                    Some(c) if normal.per_fragment[f] >= 3 => bounds(c, slot[f]),
+                    _ => (None, None),
+                };
+                Uncertainty {
+                    locked: false,
+                    translation_mm: t,
+                    rotation_deg: r,
+                }
+            };
+            (frags[f].id.clone(), u)
+        })
+        .collect()
+}
+
+/// The Gauss-Newton normal equations of the free poses over every contact pair.
+struct NormalEquations {
+    /// JᵀJ, 6 rows and columns per free fragment (rotation, then translation).
+    h: DMatrix<f64>,
+    /// Sum of the squared projected residuals.
+    sq: f64,
+    /// Residual rows (two per contact pair: the component along the partner line dropped).
+    rows: usize,
+    /// Contact pairs per fragment.
+    per_fragment: Vec<usize>,
+}
+
+/// [`NormalEquations`] of the contacts of `members` within `dist`, each free fragment's pose
+/// (in `slot`, `usize::MAX` when locked) linearised about its own line centroid.
+fn normal_equations(
+    frags: &[PreparedFragment],
+    poses: &[Rigid],
+    members: Members,
+    dist: f64,
+    slot: &[usize],
+    dim: usize,
+) -> NormalEquations {
     let centre: Vec<Vector3<f64>> = frags
         .iter()
         .zip(poses)
@@ -522,11 +604,12 @@ fn uncertainty(
                 / n
         })
         .collect();
-    let dim = 6 * free.len();
-    let mut h = DMatrix::<f64>::zeros(dim, dim);
-    let mut sq = 0.0;
-    let mut rows = 0usize;
-    let mut per_fragment = vec![0usize; frags.len()];
+    let mut out = NormalEquations {
+        h: DMatrix::<f64>::zeros(dim, dim),
+        sq: 0.0,
+        rows: 0,
+        per_fragment: vec![0usize; frags.len()],
+    };
     for (f, i, g, k, r) in partners(frags, poses, members, dist) {
         let t = tangent(&frags[g], &poses[g], k);
         let proj = Matrix3::identity() - t * t.transpose();
@@ -543,61 +626,42 @@ fn uncertainty(
             j.fixed_view_mut::<3, 3>(0, 3)
                 .copy_from(&(Matrix3::identity() * sign));
             blocks.push((slot[m], proj * j));
-            per_fragment[m] += 1;
+            out.per_fragment[m] += 1;
         }
-        sq += (proj * r).norm_squared();
-        rows += 2;
+        out.sq += (proj * r).norm_squared();
+        out.rows += 2;
         for (a, ja) in &blocks {
             for (b, jb) in &blocks {
                 let hab = ja.transpose() * jb;
                 for u in 0..6 {
                     for v in 0..6 {
-                        h[(6 * a + u, 6 * b + v)] += hab[(u, v)];
+                        out.h[(6 * a + u, 6 * b + v)] += hab[(u, v)];
                     }
                 }
             }
         }
     }
-    let dof = rows.saturating_sub(dim).max(1) as f64;
-    let sigma2 = sq / dof;
-    let cov = if dim > 0 {
-        h.cholesky().map(|c| c.inverse() * sigma2)
-    } else {
-        None
-    };
+    out
+}
+
+/// A free fragment's bounds from the covariance `c` (its block at `6 s`): the largest
+/// standard deviation of its translation (mm) and of its rotation (degrees), none where the
+/// contacts do not hold it at all.
+fn bounds(c: &DMatrix<f64>, s: usize) -> (Option<f64>, Option<f64>) {
     let largest = |m: Matrix3<f64>| -> Option<f64> {
         let e = m.symmetric_eigen().eigenvalues.max();
         (e.is_finite() && e >= 0.0).then(|| e.sqrt())
     };
-    members_of(members)
-        .map(|f| {
-            let u = if slot[f] == usize::MAX {
-                Uncertainty {
-                    locked: true,
-                    translation_mm: Some(0.0),
-                    rotation_deg: Some(0.0),
-                }
-            } else {
-                let s = slot[f];
-                // Fewer than 3 partner points cannot hold 6 degrees of freedom.
-                let (t, r) = match &cov {
-                    Some(c) if per_fragment[f] >= 3 => {
-                        let rot = c.fixed_view::<3, 3>(6 * s, 6 * s).into_owned();
-                        let tr = c.fixed_view::<3, 3>(6 * s + 3, 6 * s + 3).into_owned();
-                        (
-                            largest(tr).filter(|v| *v < 1000.0),
-                            largest(rot).map(f64::to_degrees).filter(|v| *v < 180.0),
-                        )
-                    }
-                    _ => (None, None),
-                };
-                Uncertainty {
-                    locked: false,
-                    translation_mm: t,
-                    rotation_deg: r,
-                }
-            };
-            (frags[f].id.clone(), u)
-        })
-        .collect()
+    let rot = c.fixed_view::<3, 3>(6 * s, 6 * s).into_owned();
+    let tr = c.fixed_view::<3, 3>(6 * s + 3, 6 * s + 3).into_owned();
+    (
+        largest(tr).filter(|v| *v < UNHELD_MM),
+        largest(rot)
+            .map(f64::to_degrees)
+            .filter(|v| *v < UNHELD_DEG),
+    )
 }
+
+/// A bound at or beyond this (mm, degrees) means the contacts do not hold the fragment.
+const UNHELD_MM: f64 = 1000.0;
+const UNHELD_DEG: f64 = 180.0;

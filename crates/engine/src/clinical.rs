@@ -142,6 +142,11 @@ fn principal_axis(parts: &[(Point3<f64>, f64)]) -> Option<(Point3<f64>, Vector3<
     Some((Point3::from(m), eig.eigenvectors.column(k).into_owned()))
 }
 
+/// The head sphere's refits keep the points within this many median residuals of it...
+const SPHERE_INLIER_MEDIANS: f64 = 2.5;
+/// ...or within this many mm, whichever is more (a well-fitting sphere's median is tiny).
+const SPHERE_MIN_INLIER_MM: f64 = 0.5;
+
 /// A sphere through `points`, re-fitted on the points near it (fracture surfaces and other
 /// bone are off the sphere and would pull a plain fit).
 fn robust_sphere(points: &[Point3<f64>]) -> Option<(Point3<f64>, f64)> {
@@ -154,7 +159,7 @@ fn robust_sphere(points: &[Point3<f64>]) -> Option<(Point3<f64>, f64)> {
         let inliers: Vec<Point3<f64>> = {
             let mut sorted = res.clone();
             sorted.sort_by(f64::total_cmp);
-            let thr = (2.5 * sorted[sorted.len() / 2]).max(0.5);
+            let thr = (SPHERE_INLIER_MEDIANS * sorted[sorted.len() / 2]).max(SPHERE_MIN_INLIER_MM);
             points
                 .iter()
                 .zip(&res)
@@ -199,42 +204,12 @@ pub fn measure(
     for &(i, _) in &parts {
         roles.insert(case.fragments[i].id.clone(), role(i));
     }
-    let displacement = parts
-        .iter()
-        .map(|&(i, t)| {
-            let c = area_centroid(&case.fragments[i].mesh);
-            (
-                case.fragments[i].id.clone(),
-                Displacement {
-                    translation_mm: (t * c - c).norm(),
-                    rotation_deg: t.rotation.angle().to_degrees(),
-                },
-            )
-        })
-        .collect();
+    let displacement = displacements(case, &parts);
     let heads = with_role(Role::Head);
     let shafts = with_role(Role::Shaft);
     let gts = with_role(Role::GreaterTuberosity);
 
-    // The head's outer cortex only (the engine's own analysis of the surface): a shell's inner
-    // cortex is another, smaller sphere, and its fracture surfaces are no sphere at all.
-    let head_outer: Vec<(Point3<f64>, f64)> = heads
-        .iter()
-        .flat_map(|&(i, t)| {
-            let f = &case.fragments[i];
-            let line: Vec<Point3<f64>> = f
-                .fracture_lines
-                .iter()
-                .flat_map(|l| resample(&dedup(&l.points, l.closed), l.closed, params.r_fl))
-                .collect();
-            let s = Surface::new(&f.mesh, &line);
-            s.outer_points
-                .into_iter()
-                .zip(s.outer_areas)
-                .map(move |(p, a)| (t * p, a))
-                .collect::<Vec<_>>()
-        })
-        .collect();
+    let head_outer = head_outer_cortex(case, params, &heads);
     let head_points: Vec<Point3<f64>> = head_outer.iter().map(|p| p.0).collect();
     let sphere = robust_sphere(&head_points);
     let shaft_tris: Vec<(Point3<f64>, f64)> = shafts
@@ -259,12 +234,9 @@ pub fn measure(
         displacement,
     };
     let (Some((centre, radius)), Some((shaft_mid, axis))) = (sphere, axis) else {
-        let why = undefined_head.unwrap_or(
+        out.undefined_angles(undefined_head.unwrap_or(
             "no fragment of the solution has role `shaft` with a surface: set it in the manifest",
-        );
-        out.head_shaft_angle_deg = Measure::undefined(why);
-        out.head_retroversion_deg = Measure::undefined(why);
-        out.head_height_above_greater_tuberosity_mm = Measure::undefined(why);
+        ));
         return Ok(out);
     };
     // Proximal is towards the head.
@@ -273,45 +245,119 @@ pub fn measure(
     } else {
         -axis
     };
-
-    // Articular surface: the head's triangles on its sphere.
-    let tol = (0.05 * radius).max(1.0);
-    let (mut cap, mut cap_area) = (Vector3::zeros(), 0.0);
-    for (c, ar) in &head_outer {
-        if ((c - centre).norm() - radius).abs() <= tol {
-            cap += c.coords * *ar;
-            cap_area += ar;
-        }
-    }
-    let h = (cap_area > 0.0)
-        .then(|| (cap / cap_area - centre.coords).try_normalize(1e-9))
-        .flatten();
-    let Some(h) = h else {
-        let why = "the head fragment has no articular surface on its sphere";
-        out.head_shaft_angle_deg = Measure::undefined(why);
-        out.head_retroversion_deg = Measure::undefined(why);
-        out.head_height_above_greater_tuberosity_mm = Measure::undefined(why);
+    let Some(h) = articular_direction(&head_outer, centre, radius) else {
+        out.undefined_angles("the head fragment has no articular surface on its sphere");
         return Ok(out);
     };
     out.head_shaft_angle_deg = Measure::of((-a).angle(&h).to_degrees());
     out.head_retroversion_deg = retroversion(&shaft_tris, &a, &h);
 
-    out.head_height_above_greater_tuberosity_mm = if gts.is_empty() {
-        Measure::undefined(
-            "no fragment of the solution has role `greater_tuberosity`: set it in the manifest",
-        )
-    } else {
-        let top = |parts: &[(usize, Rigid)]| {
-            parts
-                .iter()
-                .flat_map(|&(i, t)| case.fragments[i].mesh.vertices.iter().map(move |p| t * p))
-                .map(|p| p.coords.dot(&a))
-                .fold(f64::NEG_INFINITY, f64::max)
-        };
-        Measure::of(top(&heads) - top(&gts))
-    };
+    out.head_height_above_greater_tuberosity_mm = head_height(case, &heads, &gts, &a);
     Ok(out)
 }
+
+/// How far each placed fragment moved from where it was uploaded: its area centroid's
+/// translation and its rotation angle.
+fn displacements(case: &Case, parts: &[(usize, Rigid)]) -> BTreeMap<String, Displacement> {
+    parts
+        .iter()
+        .map(|&(i, t)| {
+            let c = area_centroid(&case.fragments[i].mesh);
+            (
+                case.fragments[i].id.clone(),
+                Displacement {
+                    translation_mm: (t * c - c).norm(),
+                    rotation_deg: t.rotation.angle().to_degrees(),
+                },
+            )
+        })
+        .collect()
+}
+
+/// The head's top above the greater tuberosity's along the proximal shaft axis `a`, or why
+/// it is undefined.
+fn head_height(
+    case: &Case,
+    heads: &[(usize, Rigid)],
+    gts: &[(usize, Rigid)],
+    a: &Vector3<f64>,
+) -> Measure {
+    if gts.is_empty() {
+        return Measure::undefined(
+            "no fragment of the solution has role `greater_tuberosity`: set it in the manifest",
+        );
+    }
+    let top = |parts: &[(usize, Rigid)]| {
+        parts
+            .iter()
+            .flat_map(|&(i, t)| case.fragments[i].mesh.vertices.iter().map(move |p| t * p))
+            .map(|p| p.coords.dot(a))
+            .fold(f64::NEG_INFINITY, f64::max)
+    };
+    Measure::of(top(heads) - top(gts))
+}
+
+impl ClinicalMeasures {
+    /// The three head measures undefined, for the reason `why`.
+    fn undefined_angles(&mut self, why: &str) {
+        self.head_shaft_angle_deg = Measure::undefined(why);
+        self.head_retroversion_deg = Measure::undefined(why);
+        self.head_height_above_greater_tuberosity_mm = Measure::undefined(why);
+    }
+}
+
+/// The head fragments' outer cortex only (the engine's own analysis of the surface), placed
+/// by their transforms: face centres and areas. A shell's inner cortex is another, smaller
+/// sphere, and its fracture surfaces are no sphere at all.
+fn head_outer_cortex(
+    case: &Case,
+    params: &Params,
+    heads: &[(usize, Rigid)],
+) -> Vec<(Point3<f64>, f64)> {
+    heads
+        .iter()
+        .flat_map(|&(i, t)| {
+            let f = &case.fragments[i];
+            let line: Vec<Point3<f64>> = f
+                .fracture_lines
+                .iter()
+                .flat_map(|l| resample(&dedup(&l.points, l.closed), l.closed, params.r_fl))
+                .collect();
+            let s = Surface::new(&f.mesh, &line);
+            s.outer_points
+                .into_iter()
+                .zip(s.outer_areas)
+                .map(move |(p, a)| (t * p, a))
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+/// The direction from the head sphere's centre to the area centroid of the articular
+/// surface (the head's outer faces on its sphere), if any face is on it.
+fn articular_direction(
+    head_outer: &[(Point3<f64>, f64)],
+    centre: Point3<f64>,
+    radius: f64,
+) -> Option<Vector3<f64>> {
+    let tol = (ARTICULAR_TOLERANCE * radius).max(ARTICULAR_MIN_TOLERANCE_MM);
+    let (mut cap, mut cap_area) = (Vector3::zeros(), 0.0);
+    for (c, ar) in head_outer {
+        if ((c - centre).norm() - radius).abs() <= tol {
+            cap += c.coords * *ar;
+            cap_area += ar;
+        }
+    }
+    (cap_area > 0.0)
+        .then(|| (cap / cap_area - centre.coords).try_normalize(1e-9))
+        .flatten()
+}
+
+/// A head face is on the articular surface when its distance from the sphere is within this
+/// fraction of the radius (a real head is not a perfect sphere)...
+const ARTICULAR_TOLERANCE: f64 = 0.05;
+/// ...or within this many mm, whichever is more (mesh and segmentation noise).
+const ARTICULAR_MIN_TOLERANCE_MM: f64 = 1.0;
 
 /// Retroversion (see the module documentation), or why it is not defined.
 fn retroversion(shaft: &[(Point3<f64>, f64)], a: &Vector3<f64>, h: &Vector3<f64>) -> Measure {

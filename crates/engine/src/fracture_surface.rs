@@ -613,25 +613,7 @@ fn shell(
         .into_par_iter()
         .map(|t| has_wall_behind(&faces.index, &faces.centroids, &normals, t))
         .collect();
-    // Which way a face looks from the fragment's centre (the centre of the sphere through
-    // its faces): the outer cortex away from it, the inner towards it. Noise can turn normals
-    // gradually across a thin band, but not this sign.
-    let step = (nt / 3000).max(1);
-    let sample: Vec<Point3<f64>> = faces.centroids.iter().step_by(step).copied().collect();
-    let centre = fit_sphere(&sample).map_or_else(|| Obb::of(&sample).center, |s| s.center);
-    let outward: Vec<bool> = (0..nt)
-        .map(|t| normals[t].dot(&(faces.centroids[t] - centre)) >= 0.0)
-        .collect();
-    let cos_sharp = libm::cos(WALL_JOIN_DEG.to_radians());
-    let comp = components(nt, &faces.adjacency, |a, b| {
-        paired[a]
-            && paired[b]
-            && outward[a] == outward[b]
-            && normals[a].dot(&normals[b]) > cos_sharp
-    });
-    let area = component_areas(&comp, &faces.areas);
-    let mut walls: Vec<usize> = (0..nt).filter(|&t| paired[t] && comp[t] == t).collect();
-    walls.sort_by(|&a, &b| area[b].total_cmp(&area[a]).then(a.cmp(&b)));
+    let (comp, area, walls) = wall_components(faces, &normals, &paired);
     let Some(&outer) = walls.first() else {
         return (Vec::new(), 0);
     };
@@ -643,23 +625,7 @@ fn shell(
         .flat_map(|(chain, closed)| chain_points(mesh, &chain, closed))
         .collect();
     let inside: Vec<bool> = (0..nt).map(|t| paired[t] && comp[t] == outer).collect();
-    // A rim edge whose other side is another wall (an inner wall touching the outer one where
-    // noise flips a normal's sign) is not where the wall meets the band: the guide is split
-    // there, unless only for a few mm (a speck of band with a wall behind it). Each guide point keeps whether its edge borders the band.
-    let mut candidates: Vec<(Vec<Point3<f64>>, Vec<bool>, bool)> =
-        rims(mesh, faces, edges, &inside)
-            .into_iter()
-            .map(|(chain, closed)| {
-                let on_band = chain
-                    .iter()
-                    .map(|e| e.across == NONE || !paired[e.across as usize])
-                    .chain((!closed).then_some(true))
-                    .collect();
-                let on_band = bridged(on_band, closed, (BRIDGE_MM / median_edge).ceil() as usize);
-                (chain_points(mesh, &chain, closed), on_band, closed)
-            })
-            .filter(|(pts, _, closed)| line_length(pts, *closed) >= min_guide(*closed))
-            .collect();
+    let mut candidates = rim_guides(mesh, faces, edges, &inside, &paired, median_edge);
     let mut crops = 0;
     if let Some(k) = flattest_crop(candidates.iter().map(|c| c.0.as_slice()), obb) {
         candidates.remove(k);
@@ -682,6 +648,69 @@ fn shell(
         }
     }
     (lines, crops)
+}
+
+/// The walls of a shell: faces with a wall behind them (`paired`) joined across smooth edges
+/// where they look the same way from the fragment's centre. Component ids, areas by id, and
+/// the walls (component ids) largest first.
+fn wall_components(
+    faces: &FaceGeometry,
+    normals: &[Vector3<f64>],
+    paired: &[bool],
+) -> (Vec<usize>, Vec<f64>, Vec<usize>) {
+    let nt = normals.len();
+    // Which way a face looks from the fragment's centre (the centre of the sphere through
+    // its faces): the outer cortex away from it, the inner towards it. Noise can turn normals
+    // gradually across a thin band, but not this sign.
+    let step = (nt / CENTRE_SAMPLE_FACES).max(1);
+    let sample: Vec<Point3<f64>> = faces.centroids.iter().step_by(step).copied().collect();
+    let centre = fit_sphere(&sample).map_or_else(|| Obb::of(&sample).center, |s| s.center);
+    let outward: Vec<bool> = (0..nt)
+        .map(|t| normals[t].dot(&(faces.centroids[t] - centre)) >= 0.0)
+        .collect();
+    let cos_sharp = libm::cos(WALL_JOIN_DEG.to_radians());
+    let comp = components(nt, &faces.adjacency, |a, b| {
+        paired[a]
+            && paired[b]
+            && outward[a] == outward[b]
+            && normals[a].dot(&normals[b]) > cos_sharp
+    });
+    let area = component_areas(&comp, &faces.areas);
+    let mut walls: Vec<usize> = (0..nt).filter(|&t| paired[t] && comp[t] == t).collect();
+    walls.sort_by(|&a, &b| area[b].total_cmp(&area[a]).then(a.cmp(&b)));
+    (comp, area, walls)
+}
+
+/// The fragment's centre is fitted to about this many face centroids (every n-th face of a
+/// larger mesh): enough for a sphere, and quick on a CT mesh of a million faces.
+const CENTRE_SAMPLE_FACES: usize = 3000;
+
+/// The rims of the outer wall (`inside`) long enough to guide a line, each with, per point,
+/// whether its edge borders the band, and whether it is closed.
+fn rim_guides(
+    mesh: &Mesh,
+    faces: &FaceGeometry,
+    edges: &EdgeFaces,
+    inside: &[bool],
+    paired: &[bool],
+    median_edge: f64,
+) -> Vec<(Vec<Point3<f64>>, Vec<bool>, bool)> {
+    // A rim edge whose other side is another wall (an inner wall touching the outer one where
+    // noise flips a normal's sign) is not where the wall meets the band: the guide is split
+    // there, unless only for a few mm (a speck of band with a wall behind it). Each guide point keeps whether its edge borders the band.
+    rims(mesh, faces, edges, inside)
+        .into_iter()
+        .map(|(chain, closed)| {
+            let on_band = chain
+                .iter()
+                .map(|e| e.across == NONE || !paired[e.across as usize])
+                .chain((!closed).then_some(true))
+                .collect();
+            let on_band = bridged(on_band, closed, (BRIDGE_MM / median_edge).ceil() as usize);
+            (chain_points(mesh, &chain, closed), on_band, closed)
+        })
+        .filter(|(pts, _, closed)| line_length(pts, *closed) >= min_guide(*closed))
+        .collect()
 }
 
 /// `keep` with its runs of `false` no longer than `max` filled in (wrapping on a loop).

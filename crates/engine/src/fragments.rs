@@ -104,52 +104,10 @@ pub fn select(case: &Case, params: &Params) -> Result<Selection, EngineError> {
         .collect();
     let given = |r: Role| case.fragments.iter().any(|f| f.role == Some(r));
     if !given(Role::Shaft) {
-        // The shaft is the most elongated fragment (its length depends on the scan).
-        if let Some(&s) = included.iter().max_by(|&&a, &&b| {
-            obbs[a]
-                .elongation()
-                .total_cmp(&obbs[b].elongation())
-                .then(b.cmp(&a))
-        }) {
-            if case.fragments[s].role.is_none() {
-                roles[s] = Role::Shaft;
-                warnings.push(Warning::new(
-                    crate::result::WarningCode::RoleInferred,
-                    format!(
-                        "no fragment has role `shaft`; `{}` was taken as the shaft (most elongated, \
-                         {:.1}:1). Set `role` in the manifest if this is wrong",
-                        case.fragments[s].id,
-                        obbs[s].elongation()
-                    ),
-                ));
-            }
-        }
+        warnings.extend(infer_shaft(case, &included, &obbs, &mut roles));
     }
     if !given(Role::Head) {
-        // The head is the fragment whose surface is best fitted by a sphere of humeral size.
-        let best = included
-            .iter()
-            .filter(|&&i| roles[i] != Role::Shaft && case.fragments[i].role.is_none())
-            .filter_map(|&i| {
-                let s = fit_sphere(&case.fragments[i].mesh.vertices)?;
-                HEAD_RADIUS_MM
-                    .contains(&s.radius)
-                    .then_some((i, s.rms / s.radius))
-            })
-            .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-        if let Some((h, rel)) = best {
-            if rel < HEAD_MAX_RELATIVE_RMS {
-                roles[h] = Role::Head;
-                warnings.push(Warning::new(
-                    crate::result::WarningCode::RoleInferred,
-                    format!(
-                        "no fragment has role `head`; `{}` was taken as the head (best sphere fit). \
-                         Set `role` in the manifest if this is wrong",
-                        case.fragments[h].id
-                    ),
-                ));
-            }
-        }
+        warnings.extend(infer_head(case, &included, &mut roles));
     }
     let reference = included
         .iter()
@@ -169,6 +127,62 @@ pub fn select(case: &Case, params: &Params) -> Result<Selection, EngineError> {
         excluded,
         warnings,
     })
+}
+
+/// The shaft, when no fragment has its role: the most elongated included one (its length
+/// depends on the scan), unless that one has a role of its own.
+fn infer_shaft(
+    case: &Case,
+    included: &[usize],
+    obbs: &[Obb],
+    roles: &mut [Role],
+) -> Option<Warning> {
+    let &s = included.iter().max_by(|&&a, &&b| {
+        obbs[a]
+            .elongation()
+            .total_cmp(&obbs[b].elongation())
+            .then(b.cmp(&a))
+    })?;
+    if case.fragments[s].role.is_some() {
+        return None;
+    }
+    roles[s] = Role::Shaft;
+    Some(Warning::new(
+        crate::result::WarningCode::RoleInferred,
+        format!(
+            "no fragment has role `shaft`; `{}` was taken as the shaft (most elongated, \
+             {:.1}:1). Set `role` in the manifest if this is wrong",
+            case.fragments[s].id,
+            obbs[s].elongation()
+        ),
+    ))
+}
+
+/// The head, when no fragment has its role: the fragment without a role whose surface is
+/// best fitted by a sphere of humeral size, if the fit is close enough.
+fn infer_head(case: &Case, included: &[usize], roles: &mut [Role]) -> Option<Warning> {
+    let (h, rel) = included
+        .iter()
+        .filter(|&&i| roles[i] != Role::Shaft && case.fragments[i].role.is_none())
+        .filter_map(|&i| {
+            let s = fit_sphere(&case.fragments[i].mesh.vertices)?;
+            HEAD_RADIUS_MM
+                .contains(&s.radius)
+                .then_some((i, s.rms / s.radius))
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)))?;
+    if rel >= HEAD_MAX_RELATIVE_RMS {
+        return None;
+    }
+    roles[h] = Role::Head;
+    Some(Warning::new(
+        crate::result::WarningCode::RoleInferred,
+        format!(
+            "no fragment has role `head`; `{}` was taken as the head (best sphere fit). \
+             Set `role` in the manifest if this is wrong",
+            case.fragments[h].id
+        ),
+    ))
 }
 
 /// A closed fragment's other wall is tried as its outer cortex (the pipeline's stage 3b) only

@@ -131,109 +131,21 @@ pub fn pairwise_reduction(
     counter: &mut u64,
 ) -> Vec<MatchingInterval> {
     let mut per_scale: Vec<Vec<MatchingInterval>> = vec![Vec::new(); params.scales.len()];
-    let mut src: Vec<Point3<f64>> = Vec::new();
-    let mut dst: Vec<Point3<f64>> = Vec::new();
-    let dirs: &[isize] = match params.orientation {
-        Orientation::Consistent => &[-1],
-        Orientation::BothDirections => &[-1, 1],
-    };
-    // Every line twice over (b's also backwards): an interval, at most one lap, is then a
-    // contiguous slice of them in the order it pairs its points, where gathering its points
-    // into `src` and `dst` was two fifths of this function's own time.
-    let a_twice: Vec<Vec<Point3<f64>>> = lines_a
-        .iter()
-        .map(|(l, _)| twice(&l.points, false))
-        .collect();
-    let b_twice_back: Vec<Vec<Point3<f64>>> = lines_b
-        .iter()
-        .map(|(l, _)| twice(&l.points, true))
-        .collect();
-    let b_twice: Vec<Vec<Point3<f64>>> = if dirs.contains(&1) {
-        lines_b
-            .iter()
-            .map(|(l, _)| twice(&l.points, false))
-            .collect()
-    } else {
-        Vec::new()
-    };
+    let pairing = Pairing::new(lines_a, lines_b, params);
     for (ia, (la, sa)) in lines_a.iter().enumerate() {
         for (ib, (lb, sb)) in lines_b.iter().enumerate() {
             for (s, bucket) in per_scale.iter_mut().enumerate() {
-                let (ka, kb) = (&sa.k[s], &sb.k[s]);
-                // Membership only, never iterated: its per-process seed cannot reach a result.
-                let mut seen: HashSet<(usize, usize, usize, bool)> = HashSet::new();
-                for &dir in dirs {
-                    // Traversing b in the same direction as a flips the conormal sign vector.
-                    let sign_b = if dir == 1 && params.sign_vector == SignVector::Conormal {
-                        -1.0
-                    } else {
-                        1.0
-                    };
-                    for &u in &sa.peaks[s] {
-                        for &v in &sb.peaks[s] {
-                            if ka[u] * sign_b * kb[v] >= 0.0 {
-                                continue;
-                            }
-                            let (l1, l2) = grow(ka, kb, la, lb, u, v, dir, sign_b);
-                            let len = l1 + l2;
-                            if len < params.min_interval {
-                                continue;
-                            }
-                            let a_start = u as isize - l1 as isize;
-                            let b_start = v as isize - dir * l1 as isize;
-                            let key = (la.wrap(a_start), lb.wrap(b_start), len, dir == -1);
-                            if !seen.insert(key) {
-                                continue;
-                            }
-                            // Position t pairs a's point a_start + t (wrapped) with b's
-                            // b_start + dir t: from key.0 on in a twice over, from key.1 on
-                            // in b twice over, or from (|b| - 1 - key.1) on backwards.
-                            let dst_pts = &a_twice[ia][key.0..=key.0 + len];
-                            let src_pts = if dir == -1 {
-                                let k0 = lb.len() - 1 - key.1;
-                                &b_twice_back[ib][k0..=k0 + len]
-                            } else {
-                                &b_twice[ib][key.1..=key.1 + len]
-                            };
-                            // The transform only for the intervals kept (below).
-                            let e = aligned_rmse(src_pts, dst_pts);
-                            *counter += 1;
-                            bucket.push(MatchingInterval {
-                                line_a: ia,
-                                line_b: ib,
-                                scale: s,
-                                a_start,
-                                b_start,
-                                len,
-                                reversed: dir == -1,
-                                transform: Rigid::identity(),
-                                prem: e / len as f64,
-                                rmse: e,
-                            });
-                        }
-                    }
-                }
+                pairing.intervals_at_scale((ia, la, sa), (ib, lb, sb), s, counter, bucket);
             }
         }
     }
-    let order = |x: &MatchingInterval, y: &MatchingInterval| {
-        x.prem
-            .total_cmp(&y.prem)
-            .then(x.line_a.cmp(&y.line_a))
-            .then(x.line_b.cmp(&y.line_b))
-            .then(x.a_start.cmp(&y.a_start))
-            .then(x.b_start.cmp(&y.b_start))
-            .then(x.len.cmp(&y.len))
-            .then(x.reversed.cmp(&y.reversed))
-            .then(x.scale.cmp(&y.scale))
-    };
     let mut all = Vec::new();
     for mut bucket in per_scale {
-        bucket.sort_by(order);
+        bucket.sort_by(by_prem);
         bucket.truncate(params.b_max);
         all.extend(bucket);
     }
-    all.sort_by(order);
+    all.sort_by(by_prem);
     // The same interval found at several scales counts once.
     let mut seen = HashSet::new();
     all.retain(|c| {
@@ -249,9 +161,34 @@ pub fn pairwise_reduction(
         ))
     });
     all.truncate(params.b_max);
-    // The kept intervals get their transform, and their error exactly as Horn's transform
-    // gives it (the ranking above agrees to ~1e-12 mm).
-    for c in &mut all {
+    with_transforms(&mut all, lines_a, lines_b);
+    all.sort_by(by_prem);
+    all
+}
+
+/// The ranking of matching intervals: smallest prem first, ties in a fixed order.
+fn by_prem(x: &MatchingInterval, y: &MatchingInterval) -> std::cmp::Ordering {
+    x.prem
+        .total_cmp(&y.prem)
+        .then(x.line_a.cmp(&y.line_a))
+        .then(x.line_b.cmp(&y.line_b))
+        .then(x.a_start.cmp(&y.a_start))
+        .then(x.b_start.cmp(&y.b_start))
+        .then(x.len.cmp(&y.len))
+        .then(x.reversed.cmp(&y.reversed))
+        .then(x.scale.cmp(&y.scale))
+}
+
+/// The kept intervals get their transform, and their error exactly as Horn's transform
+/// gives it (the ranking agrees to ~1e-12 mm).
+fn with_transforms(
+    all: &mut [MatchingInterval],
+    lines_a: &[(&FractureLine, &ScaleSpace)],
+    lines_b: &[(&FractureLine, &ScaleSpace)],
+) {
+    let mut src: Vec<Point3<f64>> = Vec::new();
+    let mut dst: Vec<Point3<f64>> = Vec::new();
+    for c in all {
         let (la, lb) = (lines_a[c.line_a].0, lines_b[c.line_b].0);
         let dir: isize = if c.reversed { -1 } else { 1 };
         src.clear();
@@ -264,8 +201,118 @@ pub fn pairwise_reduction(
         c.rmse = rmse(&c.transform, &src, &dst);
         c.prem = c.rmse / c.len as f64;
     }
-    all.sort_by(order);
-    all
+}
+
+/// What the intervals of every pair of lines are gathered from: the directions b is
+/// traversed in, and every line twice over (b's also backwards), so that an interval, at most
+/// one lap, is a contiguous slice of them in the order it pairs its points (gathering its
+/// points point by point was two fifths of the reduction's own time).
+struct Pairing<'a> {
+    params: &'a Params,
+    dirs: &'static [isize],
+    a_twice: Vec<Vec<Point3<f64>>>,
+    b_twice_back: Vec<Vec<Point3<f64>>>,
+    b_twice: Vec<Vec<Point3<f64>>>,
+}
+
+/// A line of one side with its index on that side and its scale space.
+type IndexedLine<'l> = (usize, &'l FractureLine, &'l ScaleSpace);
+
+impl<'a> Pairing<'a> {
+    fn new(
+        lines_a: &[(&FractureLine, &ScaleSpace)],
+        lines_b: &[(&FractureLine, &ScaleSpace)],
+        params: &'a Params,
+    ) -> Pairing<'a> {
+        let dirs: &'static [isize] = match params.orientation {
+            Orientation::Consistent => &[-1],
+            Orientation::BothDirections => &[-1, 1],
+        };
+        let twice_all = |lines: &[(&FractureLine, &ScaleSpace)], backwards: bool| {
+            lines
+                .iter()
+                .map(|(l, _)| twice(&l.points, backwards))
+                .collect::<Vec<_>>()
+        };
+        Pairing {
+            params,
+            dirs,
+            a_twice: twice_all(lines_a, false),
+            b_twice_back: twice_all(lines_b, true),
+            b_twice: if dirs.contains(&1) {
+                twice_all(lines_b, false)
+            } else {
+                Vec::new()
+            },
+        }
+    }
+
+    /// Every matching interval of lines `a` and `b` at scale `s` grown from a pair of
+    /// curvature peaks of opposite sign, each once, into `bucket` with its alignment error
+    /// (the transform follows for the kept ones only); `counter` counts them.
+    fn intervals_at_scale(
+        &self,
+        (ia, la, sa): IndexedLine,
+        (ib, lb, sb): IndexedLine,
+        s: usize,
+        counter: &mut u64,
+        bucket: &mut Vec<MatchingInterval>,
+    ) {
+        let params = self.params;
+        let (ka, kb) = (&sa.k[s], &sb.k[s]);
+        // Membership only, never iterated: its per-process seed cannot reach a result.
+        let mut seen: HashSet<(usize, usize, usize, bool)> = HashSet::new();
+        for &dir in self.dirs {
+            // Traversing b in the same direction as a flips the conormal sign vector.
+            let sign_b = if dir == 1 && params.sign_vector == SignVector::Conormal {
+                -1.0
+            } else {
+                1.0
+            };
+            for &u in &sa.peaks[s] {
+                for &v in &sb.peaks[s] {
+                    if ka[u] * sign_b * kb[v] >= 0.0 {
+                        continue;
+                    }
+                    let (l1, l2) = grow(ka, kb, la, lb, u, v, dir, sign_b);
+                    let len = l1 + l2;
+                    if len < params.min_interval {
+                        continue;
+                    }
+                    let a_start = u as isize - l1 as isize;
+                    let b_start = v as isize - dir * l1 as isize;
+                    let key = (la.wrap(a_start), lb.wrap(b_start), len, dir == -1);
+                    if !seen.insert(key) {
+                        continue;
+                    }
+                    // Position t pairs a's point a_start + t (wrapped) with b's
+                    // b_start + dir t: from key.0 on in a twice over, from key.1 on in b
+                    // twice over, or from (|b| - 1 - key.1) on backwards.
+                    let dst_pts = &self.a_twice[ia][key.0..=key.0 + len];
+                    let src_pts = if dir == -1 {
+                        let k0 = lb.len() - 1 - key.1;
+                        &self.b_twice_back[ib][k0..=k0 + len]
+                    } else {
+                        &self.b_twice[ib][key.1..=key.1 + len]
+                    };
+                    let e = aligned_rmse(src_pts, dst_pts);
+                    *counter += 1;
+                    bucket.push(MatchingInterval {
+                        line_a: ia,
+                        line_b: ib,
+                        scale: s,
+                        a_start,
+                        b_start,
+                        len,
+                        reversed: dir == -1,
+                        transform: Rigid::identity(),
+                        prem: e / len as f64,
+                        rmse: e,
+                    });
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]

@@ -5,7 +5,7 @@ use crate::assembly::{frem, members_of, oriented_contact, pose_difference, Assem
 use crate::bone_loss::{self, Estimate};
 use crate::contacts::{contacts_out, stretches_out, summarise, ContactSummary};
 use crate::fracture_surface::LineFinding;
-use crate::fragments::{prepare_sides, select, PreparedFragment, MIN_OTHER_SIDE_MM2};
+use crate::fragments::{prepare_sides, select, PreparedFragment, Selection, MIN_OTHER_SIDE_MM2};
 use crate::geometry::{fit_sphere, to_rows, Rigid};
 use crate::params::Ranking;
 use crate::refine::{pose_sigma, refine};
@@ -142,10 +142,7 @@ fn run_once(
     let selection = select(case, params)?;
     let n = selection.included.len();
     if n > MAX_FRAGMENTS {
-        return Err(EngineError::TooManyFragments(format!(
-            "{n} fragments take part; the search handles at most {MAX_FRAGMENTS}. Raise min_fragment_area \
-             or leave small fragments out"
-        )));
+        return Err(too_many(n));
     }
     let refine_units = final_candidates(params) as u64;
     let tracker = Tracker::new(
@@ -153,8 +150,91 @@ fn run_once(
         n as u64 + search_units(n, params.search) + refine_units,
     );
 
-    // Stage 1: fracture lines, outer cortex, scale spaces (per fragment, in parallel). A
-    // closed fragment's other wall is prepared with it for stage 3b; the reference never moves.
+    // Stage 1: fracture lines, outer cortex, scale spaces (per fragment, in parallel).
+    let (mut frags, mut other_sides) =
+        prepare_all(case, findings, &selection, params, &tracker, cancel)?;
+    let reference = frags
+        .iter()
+        .position(|f| f.case_index == selection.reference)
+        .expect("reference is included");
+
+    let ctx = RankContext {
+        full: (1 << n) - 1,
+        reference,
+        cancel,
+    };
+    let (ranked, loss, work) =
+        ctx.search_and_rank(&mut frags, &mut other_sides, params, &tracker, refine_units)?;
+    let distinct = distinct_solutions(&frags, ranked, ctx.full, reference);
+    if distinct.is_empty() {
+        return Err(no_match());
+    }
+
+    // Stage 4: what the best solutions leave open, how firmly each fragment is pinned, and the
+    // warnings that follow.
+    let mut warnings = selection.warnings.clone();
+    let solutions = ctx.solutions(&frags, &distinct, &loss, params, &mut warnings);
+    let stats = Stats {
+        elapsed_ms: started.elapsed().as_millis() as u64,
+        pairwise_reductions: work.reductions,
+        merges: work.merges,
+        fragments: n,
+        search: match params.search {
+            crate::SearchMode::Subsets => "subsets".into(),
+            crate::SearchMode::Exhaustive => "exhaustive".into(),
+        },
+    };
+    let best_score = distinct[0].score;
+    Ok((
+        Reconstruction {
+            format: RESULT_FORMAT.to_string(),
+            case_id: case.id.clone(),
+            reference_fragment: frags[reference].id.clone(),
+            excluded_fragments: selection.excluded,
+            warnings,
+            solutions,
+            stats,
+            mesh_kinds: frags
+                .iter()
+                .map(|f| (f.id.clone(), f.surface.kind))
+                .collect(),
+            bone_loss: loss.reported,
+            found_lines: Vec::new(),
+            frame: None,
+        },
+        best_score,
+    ))
+}
+
+/// The error of a case with more fragments taking part than the search handles.
+fn too_many(n: usize) -> EngineError {
+    EngineError::TooManyFragments(format!(
+        "{n} fragments take part; the search handles at most {MAX_FRAGMENTS}. Raise min_fragment_area \
+         or leave small fragments out"
+    ))
+}
+
+/// The error of a case where no pairwise reduction matched.
+fn no_match() -> EngineError {
+    EngineError::NoMatch(
+        "no pairwise reduction matched: the fracture lines share no matching interval. Check \
+         that every fragment's line follows its fracture, in millimetres, and that each \
+         fragment's mesh is the fragment the line was drawn on"
+            .into(),
+    )
+}
+
+/// Each included fragment prepared (stage 1, in parallel), with its other wall when it is a
+/// closed fragment whose other wall could be its outer cortex (for stage 3b); the reference
+/// never moves, so it has none.
+fn prepare_all(
+    case: &Case,
+    findings: &BTreeMap<String, LineFinding>,
+    selection: &Selection,
+    params: &Params,
+    tracker: &Tracker,
+    cancel: &CancelToken,
+) -> Result<(Vec<PreparedFragment>, Vec<Option<PreparedFragment>>), EngineError> {
     type Sides = (PreparedFragment, Option<PreparedFragment>);
     let prepared: Vec<Result<Sides, EngineError>> = selection
         .included
@@ -182,233 +262,301 @@ fn run_once(
             p
         })
         .collect();
-    let (mut frags, mut other_sides): (Vec<PreparedFragment>, Vec<Option<PreparedFragment>>) =
-        prepared
-            .into_iter()
-            .collect::<Result<Vec<Sides>, _>>()?
-            .into_iter()
-            .unzip();
-    let reference = frags
-        .iter()
-        .position(|f| f.case_index == selection.reference)
-        .expect("reference is included");
+    Ok(prepared
+        .into_iter()
+        .collect::<Result<Vec<Sides>, _>>()?
+        .into_iter()
+        .unzip())
+}
 
-    // Stage 2: the merge-order search.
-    let mut found = search(&frags, params, &tracker, cancel)?;
-    // Every search below (screens, full stages, re-searches) adds its work to the stats.
-    let (mut reductions, mut merges) = (found.reductions, found.merges);
-    let after_search = tracker.done();
+/// The search work of a run, summed over every search it made (the stats report it).
+struct Work {
+    reductions: u64,
+    merges: u64,
+}
 
-    // Stage 3: refine the best complete assemblies over all contacts and rank them.
-    let full: Members = (1 << n) - 1;
-    let best_k = final_candidates(params);
-    let rank = |frags: &[PreparedFragment],
-                complete: Vec<Assembly>,
-                k: usize,
-                params: &Params,
-                tracker: &Tracker| {
-        let finals = complete.into_iter().take(k).collect();
-        rank_finals(frags, finals, full, reference, params, tracker, cancel)
-    };
-    let mut ranked = rank(
-        &frags,
-        std::mem::take(&mut found.complete),
-        best_k,
-        params,
-        &tracker,
-    )?;
-    tracker.finish_to(after_search + refine_units, Stage::Refine);
+impl Work {
+    fn add(&mut self, out: &crate::search::SearchOutput) {
+        self.reductions += out.reductions;
+        self.merges += out.merges;
+    }
+}
 
-    // Stage 3b (beyond the paper): a closed fragment whose other wall could be its outer
-    // cortex (a piece from a concave stretch, where the inner cortex bulges) is placed again
-    // with that wall outside, onto the best assemblies of all the others; the side whose best
-    // solution has more oriented contact is kept.
-    let quiet = Tracker::new(&crate::progress::NoProgress, 0);
-    let beats = |alt: &[Ranked], best: &[Ranked]| match (alt.first(), best.first()) {
+/// What every ranking of one run shares: the complete assembly's members, the reference
+/// fragment and the cancel token.
+struct RankContext<'a> {
+    full: Members,
+    reference: usize,
+    cancel: &'a CancelToken,
+}
+
+/// Whether the best of `alt` ranks above the best of `best`.
+fn beats(alt: &[Ranked], best: &[Ranked]) -> bool {
+    match (alt.first(), best.first()) {
         (Some(a), Some(b)) => a.score > b.score,
         (Some(_), None) => true,
         _ => false,
-    };
-    // A narrow screen first (most fragments keep their side), then the full stage.
-    let screen = Params {
-        subset_beam: OTHER_SIDE_SCREEN_BEAM,
-        ..params.clone()
-    };
-    // A swap found on assemblies built with another fragment's wrong side can fail to beat
-    // (two fragments of a comminuted case turned over): after every accepted swap the search
-    // runs again with the new side, and the fragments not swapped yet are screened anew.
-    let mut pending: Vec<usize> = (0..n).filter(|&f| other_sides[f].is_some()).collect();
-    let mut next = 0;
-    while next < pending.len() {
-        let f = pending[next];
-        let other = other_sides[f]
-            .take()
-            .expect("pending fragments have another side");
-        let likely = std::mem::replace(&mut frags[f], other);
-        let screen_out = complete_with(&frags, &screen, &found.partial, f, cancel)?;
-        reductions += screen_out.reductions;
-        merges += screen_out.merges;
-        let screened = rank(
-            &frags,
-            screen_out.complete,
-            OTHER_SIDE_SCREEN_BEAM,
-            &screen,
-            &quiet,
-        )?;
-        let alt_ranked = if beats(&screened, &ranked) {
-            let full_out = complete_with(&frags, params, &found.partial, f, cancel)?;
-            reductions += full_out.reductions;
-            merges += full_out.merges;
-            rank(&frags, full_out.complete, best_k, params, &quiet)?
-        } else {
-            Vec::new()
+    }
+}
+
+impl RankContext<'_> {
+    /// Stages 2 and 3: the merge-order search, then the best complete assemblies refined over
+    /// all contacts and ranked, other sides tried, turns about the reference tried, and the
+    /// bone loss estimated; with the search work of them all.
+    fn search_and_rank(
+        &self,
+        frags: &mut [PreparedFragment],
+        other_sides: &mut [Option<PreparedFragment>],
+        params: &Params,
+        tracker: &Tracker,
+        refine_units: u64,
+    ) -> Result<(Vec<Ranked>, Estimate, Work), EngineError> {
+        let mut found = search(frags, params, tracker, self.cancel)?;
+        // Every search below (screens, full stages, re-searches) adds its work to the stats.
+        let mut work = Work {
+            reductions: found.reductions,
+            merges: found.merges,
         };
-        if !beats(&alt_ranked, &ranked) {
-            other_sides[f] = Some(std::mem::replace(&mut frags[f], likely));
-            next += 1;
-            continue;
-        }
-        ranked = alt_ranked;
-        pending.remove(next);
-        if pending.is_empty() {
-            break;
-        }
-        let again = search(&frags, params, &quiet, cancel)?;
-        reductions += again.reductions;
-        merges += again.merges;
-        let re_ranked = rank(&frags, again.complete, best_k, params, &quiet)?;
-        if beats(&re_ranked, &ranked) {
-            ranked = re_ranked;
-        }
-        found.partial = again.partial;
-        next = 0;
-    }
-    // Stage 3b' (beyond the paper): the other fragments turned together about the
-    // reference's fracture line. A shaft's line is nearly round, and where the lines match on
-    // short stretches only (2-3 open lines per fragment) every solution the search returned
-    // had the proximal group turned 113-173 degrees about it, the right pose not among them,
-    // so no warning could compare the two. The turned poses are refined and ranked with the
-    // others: a better one wins, one within the noise of the best is the ambiguity the
-    // warnings report.
-    if params.refine && !ranked.is_empty() {
-        let turned = turned_about_reference(&frags, &ranked[0], reference);
-        ranked.extend(rank_poses(
-            &frags, turned, full, reference, params, &quiet, cancel,
-        )?);
-        ranked.sort_by(by_rank);
-    }
-    // Stage 3c (beyond the paper): the bone lost along the lines, stated or estimated on the
-    // best solution; when some is, every solution is refined again with it.
-    let loss = match params.bone_loss_mm {
-        Some(mm) => Estimate::given(mm, BoneLossSource::Stated),
-        None if params.refine && !ranked.is_empty() => {
-            let e = bone_loss::estimate(&mut frags, &ranked[0].poses, full, reference, params);
-            if e.reported.mm_per_side > 0.0 {
-                let again = ranked.into_iter().map(|r| (r.poses, r.tree)).collect();
-                ranked = rank_poses(&frags, again, full, reference, params, &quiet, cancel)?;
-            }
-            e
-        }
-        None => Estimate::given(0.0, BoneLossSource::None),
-    };
-    let distinct = distinct_solutions(&frags, ranked, full, reference);
-    if distinct.is_empty() {
-        return Err(EngineError::NoMatch(
-            "no pairwise reduction matched: the fracture lines share no matching interval. Check \
-             that every fragment's line follows its fracture, in millimetres, and that each \
-             fragment's mesh is the fragment the line was drawn on"
-                .into(),
-        ));
+        let after_search = tracker.done();
+        let complete = std::mem::take(&mut found.complete);
+        let ranked = self.rank(frags, complete, final_candidates(params), params, tracker)?;
+        tracker.finish_to(after_search + refine_units, Stage::Refine);
+        let ranked = self.swap_other_sides(
+            frags,
+            other_sides,
+            &mut found.partial,
+            ranked,
+            params,
+            &mut work,
+        )?;
+        let ranked = self.turn_about_reference(frags, ranked, params)?;
+        let (loss, ranked) = self.bone_loss(frags, ranked, params)?;
+        Ok((ranked, loss, work))
     }
 
-    // Stage 4: what the best solutions leave open, how firmly each fragment is pinned, and the
-    // warnings that follow.
-    let mut warnings = selection.warnings.clone();
-    if params.sphere_warning {
-        if let Some(w) = sphere_warning(&frags) {
+    /// The first `k` of `complete` refined over all contacts and ranked.
+    fn rank(
+        &self,
+        frags: &[PreparedFragment],
+        complete: Vec<Assembly>,
+        k: usize,
+        params: &Params,
+        tracker: &Tracker,
+    ) -> Result<Vec<Ranked>, EngineError> {
+        let finals = complete.into_iter().take(k).collect();
+        rank_finals(
+            frags,
+            finals,
+            self.full,
+            self.reference,
+            params,
+            tracker,
+            self.cancel,
+        )
+    }
+
+    /// Stage 3b (beyond the paper): a closed fragment whose other wall could be its outer
+    /// cortex (a piece from a concave stretch, where the inner cortex bulges) is placed again
+    /// with that wall outside, onto the best assemblies of all the others; the side whose best
+    /// solution has more oriented contact is kept (in `frags`; the other stays in
+    /// `other_sides`).
+    fn swap_other_sides(
+        &self,
+        frags: &mut [PreparedFragment],
+        other_sides: &mut [Option<PreparedFragment>],
+        partial: &mut std::collections::HashMap<Members, Vec<Assembly>>,
+        mut ranked: Vec<Ranked>,
+        params: &Params,
+        work: &mut Work,
+    ) -> Result<Vec<Ranked>, EngineError> {
+        let quiet = Tracker::new(&crate::progress::NoProgress, 0);
+        let best_k = final_candidates(params);
+        // A narrow screen first (most fragments keep their side), then the full stage.
+        let screen = Params {
+            subset_beam: OTHER_SIDE_SCREEN_BEAM,
+            ..params.clone()
+        };
+        // A swap found on assemblies built with another fragment's wrong side can fail to
+        // beat (two fragments of a comminuted case turned over): after every accepted swap the
+        // search runs again with the new side, and the fragments not swapped yet are screened
+        // anew.
+        let mut pending: Vec<usize> = (0..frags.len())
+            .filter(|&f| other_sides[f].is_some())
+            .collect();
+        let mut next = 0;
+        while next < pending.len() {
+            let f = pending[next];
+            let other = other_sides[f]
+                .take()
+                .expect("pending fragments have another side");
+            let likely = std::mem::replace(&mut frags[f], other);
+            let screen_out = complete_with(frags, &screen, partial, f, self.cancel)?;
+            work.add(&screen_out);
+            let screened = self.rank(
+                frags,
+                screen_out.complete,
+                OTHER_SIDE_SCREEN_BEAM,
+                &screen,
+                &quiet,
+            )?;
+            let alt_ranked = if beats(&screened, &ranked) {
+                let full_out = complete_with(frags, params, partial, f, self.cancel)?;
+                work.add(&full_out);
+                self.rank(frags, full_out.complete, best_k, params, &quiet)?
+            } else {
+                Vec::new()
+            };
+            if !beats(&alt_ranked, &ranked) {
+                other_sides[f] = Some(std::mem::replace(&mut frags[f], likely));
+                next += 1;
+                continue;
+            }
+            ranked = alt_ranked;
+            pending.remove(next);
+            if pending.is_empty() {
+                break;
+            }
+            let again = search(frags, params, &quiet, self.cancel)?;
+            work.add(&again);
+            let re_ranked = self.rank(frags, again.complete, best_k, params, &quiet)?;
+            if beats(&re_ranked, &ranked) {
+                ranked = re_ranked;
+            }
+            *partial = again.partial;
+            next = 0;
+        }
+        Ok(ranked)
+    }
+
+    /// Stage 3b' (beyond the paper): the other fragments turned together about the
+    /// reference's fracture line. A shaft's line is nearly round, and where the lines match on
+    /// short stretches only (2-3 open lines per fragment) every solution the search returned
+    /// had the proximal group turned 113-173 degrees about it, the right pose not among them,
+    /// so no warning could compare the two. The turned poses are refined and ranked with the
+    /// others: a better one wins, one within the noise of the best is the ambiguity the
+    /// warnings report.
+    fn turn_about_reference(
+        &self,
+        frags: &[PreparedFragment],
+        mut ranked: Vec<Ranked>,
+        params: &Params,
+    ) -> Result<Vec<Ranked>, EngineError> {
+        if params.refine && !ranked.is_empty() {
+            let quiet = Tracker::new(&crate::progress::NoProgress, 0);
+            let turned = turned_about_reference(frags, &ranked[0], self.reference);
+            ranked.extend(rank_poses(
+                frags,
+                turned,
+                self.full,
+                self.reference,
+                params,
+                &quiet,
+                self.cancel,
+            )?);
+            ranked.sort_by(by_rank);
+        }
+        Ok(ranked)
+    }
+
+    /// Stage 3c (beyond the paper): the bone lost along the lines, stated or estimated on the
+    /// best solution; when some is, every solution is refined again with it.
+    fn bone_loss(
+        &self,
+        frags: &mut [PreparedFragment],
+        ranked: Vec<Ranked>,
+        params: &Params,
+    ) -> Result<(Estimate, Vec<Ranked>), EngineError> {
+        Ok(match params.bone_loss_mm {
+            Some(mm) => (Estimate::given(mm, BoneLossSource::Stated), ranked),
+            None if params.refine && !ranked.is_empty() => {
+                let e =
+                    bone_loss::estimate(frags, &ranked[0].poses, self.full, self.reference, params);
+                if e.reported.mm_per_side > 0.0 {
+                    let quiet = Tracker::new(&crate::progress::NoProgress, 0);
+                    let again = ranked.into_iter().map(|r| (r.poses, r.tree)).collect();
+                    let ranked = rank_poses(
+                        frags,
+                        again,
+                        self.full,
+                        self.reference,
+                        params,
+                        &quiet,
+                        self.cancel,
+                    )?;
+                    (e, ranked)
+                } else {
+                    (e, ranked)
+                }
+            }
+            None => (Estimate::given(0.0, BoneLossSource::None), ranked),
+        })
+    }
+
+    /// Stage 4: the solutions to report, each with its uncertainty bounds, and the warnings
+    /// about the case and the best solution added to `warnings`.
+    fn solutions(
+        &self,
+        frags: &[PreparedFragment],
+        distinct: &[Ranked],
+        loss: &Estimate,
+        params: &Params,
+        warnings: &mut Vec<Warning>,
+    ) -> Vec<Solution> {
+        let (full, reference) = (self.full, self.reference);
+        if params.sphere_warning {
+            if let Some(w) = sphere_warning(frags) {
+                warnings.push(w);
+            }
+        }
+        if let Some(w) = incomplete_warning(frags, &distinct[0], params) {
             warnings.push(w);
         }
+        // Where the best solution could as well be at another width of bone loss, when it is
+        // the solution the widths were tried on.
+        let tried_on_best = !loss.chosen.is_empty()
+            && members_of(full).all(|f| {
+                !apart(
+                    frags,
+                    reference,
+                    f,
+                    &loss.chosen,
+                    &distinct[0].poses,
+                    DISTINCT_MM,
+                    DISTINCT_DEG,
+                )
+            });
+        let uncertainties: Vec<Vec<Option<(f64, f64)>>> =
+            (0..distinct.len().min(params.max_solutions))
+                .map(|k| {
+                    let near: &[Vec<Rigid>] = if k == 0 && tried_on_best {
+                        &loss.near
+                    } else {
+                        &[]
+                    };
+                    uncertainty(frags, distinct, k, near, reference, full)
+                })
+                .collect();
+        warnings.extend(ambiguity_warning(frags, distinct, reference, full, params));
+        if let Some(w) = uncertain_pose_warning(frags, &uncertainties[0], params) {
+            warnings.push(w);
+        }
+        distinct
+            .iter()
+            .take(params.max_solutions)
+            .enumerate()
+            .map(|(k, _)| {
+                solution(
+                    frags,
+                    distinct,
+                    k,
+                    &uncertainties[k],
+                    reference,
+                    full,
+                    params,
+                )
+            })
+            .collect()
     }
-    if let Some(w) = incomplete_warning(&frags, &distinct[0], params) {
-        warnings.push(w);
-    }
-    // Where the best solution could as well be at another width of bone loss, when it is the
-    // solution the widths were tried on.
-    let tried_on_best = !loss.chosen.is_empty()
-        && members_of(full).all(|f| {
-            !apart(
-                &frags,
-                reference,
-                f,
-                &loss.chosen,
-                &distinct[0].poses,
-                DISTINCT_MM,
-                DISTINCT_DEG,
-            )
-        });
-    let uncertainties: Vec<Vec<Option<(f64, f64)>>> = (0..distinct.len().min(params.max_solutions))
-        .map(|k| {
-            let near: &[Vec<Rigid>] = if k == 0 && tried_on_best {
-                &loss.near
-            } else {
-                &[]
-            };
-            uncertainty(&frags, &distinct, k, near, reference, full)
-        })
-        .collect();
-    warnings.extend(ambiguity_warning(
-        &frags, &distinct, reference, full, params,
-    ));
-    if let Some(w) = uncertain_pose_warning(&frags, &uncertainties[0], params) {
-        warnings.push(w);
-    }
-
-    let solutions: Vec<Solution> = distinct
-        .iter()
-        .take(params.max_solutions)
-        .enumerate()
-        .map(|(k, _)| {
-            solution(
-                &frags,
-                &distinct,
-                k,
-                &uncertainties[k],
-                reference,
-                full,
-                params,
-            )
-        })
-        .collect();
-
-    let best_score = distinct[0].score;
-    Ok((
-        Reconstruction {
-            format: RESULT_FORMAT.to_string(),
-            case_id: case.id.clone(),
-            reference_fragment: frags[reference].id.clone(),
-            excluded_fragments: selection.excluded,
-            warnings,
-            solutions,
-            stats: Stats {
-                elapsed_ms: started.elapsed().as_millis() as u64,
-                pairwise_reductions: reductions,
-                merges,
-                fragments: n,
-                search: match params.search {
-                    crate::SearchMode::Subsets => "subsets".into(),
-                    crate::SearchMode::Exhaustive => "exhaustive".into(),
-                },
-            },
-            mesh_kinds: frags
-                .iter()
-                .map(|f| (f.id.clone(), f.surface.kind))
-                .collect(),
-            bone_loss: loss.reported,
-            found_lines: Vec::new(),
-            frame: None,
-        },
-        best_score,
-    ))
 }
 
 /// A complete assembly after the final refinement, with what ranks it.
@@ -831,6 +979,27 @@ fn uncertain_pose_warning(
     })
 }
 
+/// The bounds of the fragments that have one, by id, rounded to 0.1 mm and 0.1 degrees.
+fn rounded_bounds(
+    frags: &[PreparedFragment],
+    bounds: &[Option<(f64, f64)>],
+) -> BTreeMap<String, Uncertainty> {
+    bounds
+        .iter()
+        .enumerate()
+        .filter_map(|(f, b)| {
+            let (mm, deg) = (*b)?;
+            Some((
+                frags[f].id.clone(),
+                Uncertainty {
+                    mm: (mm * 10.0).round() / 10.0,
+                    deg: (deg * 10.0).round() / 10.0,
+                },
+            ))
+        })
+        .collect()
+}
+
 /// The result document's view of distinct solution `k`.
 fn solution(
     frags: &[PreparedFragment],
@@ -881,20 +1050,7 @@ fn solution(
             ),
         ));
     }
-    let uncertainty = bounds
-        .iter()
-        .enumerate()
-        .filter_map(|(f, b)| {
-            let (mm, deg) = (*b)?;
-            Some((
-                frags[f].id.clone(),
-                Uncertainty {
-                    mm: (mm * 10.0).round() / 10.0,
-                    deg: (deg * 10.0).round() / 10.0,
-                },
-            ))
-        })
-        .collect();
+    let uncertainty = rounded_bounds(frags, bounds);
     Solution {
         rank: k + 1,
         // No point with a partner at all: the paper's frem is all there is.

@@ -37,6 +37,9 @@ const PRODUCT_BEAM: usize = 4;
 const PRESCORE_STEP: usize = 3;
 /// Refinement iterations for partial assemblies.
 const PARTIAL_REFINE_ITERATIONS: usize = 6;
+/// Trimming distance the partial refinement starts from, mm: contacts farther apart than
+/// this are left out of its first iteration.
+const PARTIAL_REFINE_START_TRIM_MM: f64 = 4.0;
 /// Leaves of the exhaustive search whose exact frem is computed after the estimate.
 const EXACT_FREM_LEAVES: usize = 200;
 /// Two partial assemblies are duplicates when every fragment agrees within these.
@@ -322,21 +325,10 @@ fn build_subset(
     merges: &AtomicU64,
     only: Option<(Members, Members)>,
 ) -> Result<Vec<Assembly>, EngineError> {
-    let low = s & s.wrapping_neg();
-    // Splits s = A ∪ B with A holding the lowest member: each unordered split once.
-    let mut splits = Vec::new();
-    if let Some(split) = only {
-        splits.push(split);
-    } else {
-        let mut a_set = (s - 1) & s;
-        while a_set > 0 {
-            if a_set & low != 0 {
-                splits.push((a_set, s & !a_set));
-            }
-            a_set = (a_set - 1) & s;
-        }
-        splits.sort_unstable();
-    }
+    let splits = match only {
+        Some(split) => vec![split],
+        None => splits_of(s),
+    };
     // Splits, and below the refinement of the shortlist, run in parallel: the complete set
     // is one subset of its level, and it would otherwise hold one core while the other
     // idles. Results are collected in split order, so the candidates are the same.
@@ -346,47 +338,7 @@ fn build_subset(
             if cancel.is_cancelled() {
                 return Err(EngineError::Cancelled);
             }
-            let mut candidates: Vec<Candidate> = Vec::new();
-            let (Some(av), Some(bv)) = (best.get(&am), best.get(&bm)) else {
-                tracker.step(Stage::Search);
-                return Ok(candidates);
-            };
-            let product = am.count_ones() > 1 && bm.count_ones() > 1;
-            let (ka, kb) = if product {
-                (av.len().min(PRODUCT_BEAM), bv.len().min(PRODUCT_BEAM))
-            } else {
-                (av.len(), bv.len())
-            };
-            for (ia, a) in av.iter().enumerate().take(ka) {
-                for (ib, b) in bv.iter().enumerate().take(kb) {
-                    let mut count = 0u64;
-                    let cands = pairwise_reduction(&lines_of(a), &lines_of(b), params, &mut count);
-                    reductions.fetch_add(count, Ordering::Relaxed);
-                    for c in cands {
-                        let poses = combined_poses(a, b, &c.transform);
-                        let score = a.score
-                            + b.score
-                            + contact_score(
-                                frags,
-                                &poses,
-                                am,
-                                bm,
-                                CONTACT_TAU,
-                                params.r_fl,
-                                PRESCORE_STEP,
-                            );
-                        candidates.push(Candidate {
-                            poses,
-                            score,
-                            tree: format!("({},{})", a.tree, b.tree),
-                            a: ia,
-                            b: ib,
-                            split: (am, bm),
-                            interval: c,
-                        });
-                    }
-                }
-            }
+            let candidates = split_candidates(frags, params, best, (am, bm), reductions);
             tracker.step(Stage::Search);
             Ok(candidates)
         })
@@ -396,7 +348,99 @@ fn build_subset(
     // Deduplicate, then refine and prune the most promising ones.
     let keep = params.subset_beam * if complete { 3 } else { 2 };
     let shortlisted = distinct(frags, s, candidates, keep);
-    let anchor = low.trailing_zeros() as usize;
+    let mut refined = refine_shortlist(frags, params, s, shortlisted, cancel)?;
+    sort_candidates(&mut refined);
+    let limit = if complete {
+        params.subset_beam * 2
+    } else {
+        params.subset_beam
+    };
+    let kept = distinct(frags, s, refined, limit);
+    Ok(kept
+        .into_par_iter()
+        .map(|c| assembled(params, best, s, complete, c, merges))
+        .collect())
+}
+
+/// Every split of `s` into A ∪ B with A holding the lowest member, each unordered split once,
+/// in order.
+fn splits_of(s: Members) -> Vec<(Members, Members)> {
+    let low = s & s.wrapping_neg();
+    let mut splits = Vec::new();
+    let mut a_set = (s - 1) & s;
+    while a_set > 0 {
+        if a_set & low != 0 {
+            splits.push((a_set, s & !a_set));
+        }
+        a_set = (a_set - 1) & s;
+    }
+    splits.sort_unstable();
+    splits
+}
+
+/// The candidate merges of the best assemblies of A and of B (section 3.4's pairwise
+/// reduction of their lines), each prescored by its contact; the reductions made are added
+/// to `reductions`.
+fn split_candidates(
+    frags: &[PreparedFragment],
+    params: &Params,
+    best: &HashMap<Members, Vec<Assembly>>,
+    (am, bm): (Members, Members),
+    reductions: &AtomicU64,
+) -> Vec<Candidate> {
+    let mut candidates: Vec<Candidate> = Vec::new();
+    let (Some(av), Some(bv)) = (best.get(&am), best.get(&bm)) else {
+        return candidates;
+    };
+    let product = am.count_ones() > 1 && bm.count_ones() > 1;
+    let (ka, kb) = if product {
+        (av.len().min(PRODUCT_BEAM), bv.len().min(PRODUCT_BEAM))
+    } else {
+        (av.len(), bv.len())
+    };
+    for (ia, a) in av.iter().enumerate().take(ka) {
+        for (ib, b) in bv.iter().enumerate().take(kb) {
+            let mut count = 0u64;
+            let cands = pairwise_reduction(&lines_of(a), &lines_of(b), params, &mut count);
+            reductions.fetch_add(count, Ordering::Relaxed);
+            for c in cands {
+                let poses = combined_poses(a, b, &c.transform);
+                let score = a.score
+                    + b.score
+                    + contact_score(
+                        frags,
+                        &poses,
+                        am,
+                        bm,
+                        CONTACT_TAU,
+                        params.r_fl,
+                        PRESCORE_STEP,
+                    );
+                candidates.push(Candidate {
+                    poses,
+                    score,
+                    tree: format!("({},{})", a.tree, b.tree),
+                    a: ia,
+                    b: ib,
+                    split: (am, bm),
+                    interval: c,
+                });
+            }
+        }
+    }
+    candidates
+}
+
+/// The shortlisted candidates of subset `s` refined (with the lowest member fixed), those
+/// that interpenetrate beyond the tolerance dropped, and each rescored by its total contact.
+fn refine_shortlist(
+    frags: &[PreparedFragment],
+    params: &Params,
+    s: Members,
+    shortlisted: Vec<Candidate>,
+    cancel: &CancelToken,
+) -> Result<Vec<Candidate>, EngineError> {
+    let anchor = (s & s.wrapping_neg()).trailing_zeros() as usize;
     let refined: Vec<Option<Candidate>> = shortlisted
         .into_par_iter()
         .map(|mut c| {
@@ -410,7 +454,7 @@ fn build_subset(
                     s,
                     anchor,
                     PARTIAL_REFINE_ITERATIONS,
-                    4.0,
+                    PARTIAL_REFINE_START_TRIM_MM,
                 );
             }
             if params.interpenetration_pruning
@@ -423,43 +467,43 @@ fn build_subset(
             Ok(Some(c))
         })
         .collect::<Result<_, EngineError>>()?;
-    let mut refined: Vec<Candidate> = refined.into_iter().flatten().collect();
-    sort_candidates(&mut refined);
-    let limit = if complete {
-        params.subset_beam * 2
+    Ok(refined.into_iter().flatten().collect())
+}
+
+/// A kept candidate as an assembly of `s`: a partial one carries the merged lines of its two
+/// halves (section 3.5) and their scale spaces for the next level; a complete one needs none.
+fn assembled(
+    params: &Params,
+    best: &HashMap<Members, Vec<Assembly>>,
+    s: Members,
+    complete: bool,
+    c: Candidate,
+    merges: &AtomicU64,
+) -> Assembly {
+    let (am, bm) = c.split;
+    let (lines, spaces) = if complete {
+        (Vec::new(), Vec::new())
     } else {
-        params.subset_beam
+        let a = &best[&am][c.a];
+        let b = &best[&bm][c.b];
+        // b's frame to the assembly frame, after refinement.
+        let b_low = (bm & bm.wrapping_neg()).trailing_zeros() as usize;
+        let t = c.poses[b_low] * b.poses[b_low].inverse();
+        let mut interval = c.interval.clone();
+        interval.transform = t;
+        let lines = merge_lines(&a.lines, &b.lines, &interval, params);
+        merges.fetch_add(1, Ordering::Relaxed);
+        let spaces = lines.iter().map(|l| ScaleSpace::new(l, params)).collect();
+        (lines, spaces)
     };
-    let kept = distinct(frags, s, refined, limit);
-    Ok(kept
-        .into_par_iter()
-        .map(|c| {
-            let (am, bm) = c.split;
-            let (lines, spaces) = if complete {
-                (Vec::new(), Vec::new())
-            } else {
-                let a = &best[&am][c.a];
-                let b = &best[&bm][c.b];
-                // b's frame to the assembly frame, after refinement.
-                let b_low = (bm & bm.wrapping_neg()).trailing_zeros() as usize;
-                let t = c.poses[b_low] * b.poses[b_low].inverse();
-                let mut interval = c.interval.clone();
-                interval.transform = t;
-                let lines = merge_lines(&a.lines, &b.lines, &interval, params);
-                merges.fetch_add(1, Ordering::Relaxed);
-                let spaces = lines.iter().map(|l| ScaleSpace::new(l, params)).collect();
-                (lines, spaces)
-            };
-            Assembly {
-                members: s,
-                poses: c.poses,
-                lines,
-                spaces,
-                tree: c.tree,
-                score: c.score,
-            }
-        })
-        .collect())
+    Assembly {
+        members: s,
+        poses: c.poses,
+        lines,
+        spaces,
+        tree: c.tree,
+        score: c.score,
+    }
 }
 
 /// The first `limit` candidates (in their order) whose poses differ from every one kept.

@@ -346,6 +346,13 @@ fn outer_surface(
     }
 }
 
+/// A sample grid is dense (a flat array of cells, no hashing) while it has at most this many
+/// cells per point plus [`DENSE_MIN_CELLS`]: a fragment's points fill a thin shell of their
+/// bounding box, and a sparse grid beyond that would cost more memory than the hash map.
+const DENSE_CELLS_PER_POINT: u64 = 16;
+/// Cells any grid may have and still be dense (small fragments).
+const DENSE_MIN_CELLS: u64 = 4096;
+
 /// The accepted samples of the thinning by [`SAMPLE_CELL`] cells: a dense array of cells over
 /// the points' box when that stays small (always for a bone; a list per cell threaded
 /// through `next`), a hash map of cells otherwise. Which samples are accepted depends only on
@@ -384,7 +391,9 @@ impl SampleGrid {
         let dims = [0, 1, 2].map(|k| (hi[k].saturating_sub(lo[k])).saturating_add(3).max(0));
         let cells = dims.iter().try_fold(1i64, |a, &d| a.checked_mul(d));
         let dense = !points.is_empty()
-            && cells.is_some_and(|c| c as u64 <= 16 * points.len() as u64 + 4096);
+            && cells.is_some_and(|c| {
+                c as u64 <= DENSE_CELLS_PER_POINT * points.len() as u64 + DENSE_MIN_CELLS
+            });
         SampleGrid {
             lo: lo.map(|l| l.saturating_sub(1)),
             dims,
@@ -478,12 +487,60 @@ fn outer_cortex(
         });
         (away, comp)
     };
-    // A candidate piece: (score, radius index, component id, area-weighted normal); the
-    // score is the area for open patches.
-    type Piece = (f64, usize, usize, Vector3<f64>);
-    let mut candidates: Vec<Piece> = Vec::new();
     // Per radius, which faces lie away from the line and their components, kept for `grow`.
     let partitions: Vec<(Vec<bool>, Vec<usize>)> = radii.iter().map(|&r| pieces_at(r)).collect();
+    let candidates = candidate_pieces(&partitions, centroids, normals, areas, closed);
+    // The first best in candidate order, as before: ties keep the smaller radius.
+    let best_of = |keep: &dyn Fn(&Piece) -> bool| {
+        candidates
+            .iter()
+            .filter(|c| keep(c))
+            .fold(None::<&Piece>, |b, c| {
+                if b.is_none_or(|b| c.0 > b.0) {
+                    Some(c)
+                } else {
+                    b
+                }
+            })
+    };
+    let grow = |ri: usize, c: usize| {
+        grow_piece(
+            adjacency,
+            line_distance,
+            normals,
+            radii[ri],
+            &partitions[ri],
+            c,
+            ri > 0,
+        )
+    };
+    // Everything is near the line (a tiny fragment): use all faces.
+    let Some(&(_, ri, c, normal)) = best_of(&|_| true) else {
+        return ((0..nt).collect(), None);
+    };
+    let other = if closed {
+        best_of(&|x| x.3.dot(&normal) < 0.0).map(|&(_, ri, c, _)| grow(ri, c))
+    } else {
+        None
+    };
+    (grow(ri, c), other)
+}
+
+/// A candidate piece of the outer cortex: (score, radius index, component id, area-weighted
+/// normal); the score is the bulge for closed meshes, the area for open patches.
+type Piece = (f64, usize, usize, Vector3<f64>);
+
+/// The large pieces (at least [`OUTER_MIN_AREA_FRACTION`] of the largest) of every partition,
+/// scored, in partition then component order.
+fn candidate_pieces(
+    partitions: &[(Vec<bool>, Vec<usize>)],
+    centroids: &[Point3<f64>],
+    normals: &[Vector3<f64>],
+    areas: &[f64],
+    closed: bool,
+) -> Vec<Piece> {
+    let nt = centroids.len();
+    let mut candidates: Vec<Piece> = Vec::new();
     for (ri, (away, comp)) in partitions.iter().enumerate() {
         // Component ids are triangle indices: areas and normals by id, in id order.
         let mut comp_area: Vec<Option<(f64, Vector3<f64>)>> = vec![None; nt];
@@ -508,49 +565,39 @@ fn outer_cortex(
             candidates.push((score, ri, c, normal));
         }
     }
-    // The first best in candidate order, as before: ties keep the smaller radius.
-    let best_of = |keep: &dyn Fn(&Piece) -> bool| {
-        candidates
-            .iter()
-            .filter(|c| keep(c))
-            .fold(None::<&Piece>, |b, c| {
-                if b.is_none_or(|b| c.0 > b.0) {
-                    Some(c)
-                } else {
-                    b
-                }
-            })
-    };
-    let grow = |ri: usize, c: usize| -> Vec<usize> {
-        let radius = radii[ri];
-        let (away, comp) = &partitions[ri];
-        let mut member: Vec<bool> = (0..nt).map(|t| away[t] && comp[t] == c).collect();
-        if ri > 0 {
-            let mut stack: Vec<usize> = (0..nt).filter(|&t| member[t]).collect();
-            while let Some(t) = stack.pop() {
-                for (u, _) in adjacency[t].iter() {
-                    if !member[u]
-                        && (RIM_RADIUS..radius).contains(&line_distance[u])
-                        && normals[t].dot(&normals[u]) > cos_sharp
-                    {
-                        member[u] = true;
-                        stack.push(u);
-                    }
+    candidates
+}
+
+/// The faces of component `c` of a partition cut at `radius`; a piece of a wider cut
+/// (`regrow`) grows back, across smooth edges, into the ring between [`RIM_RADIUS`] and
+/// `radius`.
+fn grow_piece(
+    adjacency: &[Neighbours],
+    line_distance: &[f64],
+    normals: &[Vector3<f64>],
+    radius: f64,
+    (away, comp): &(Vec<bool>, Vec<usize>),
+    c: usize,
+    regrow: bool,
+) -> Vec<usize> {
+    let nt = normals.len();
+    let cos_sharp = libm::cos(SHARP_EDGE_DEG.to_radians());
+    let mut member: Vec<bool> = (0..nt).map(|t| away[t] && comp[t] == c).collect();
+    if regrow {
+        let mut stack: Vec<usize> = (0..nt).filter(|&t| member[t]).collect();
+        while let Some(t) = stack.pop() {
+            for (u, _) in adjacency[t].iter() {
+                if !member[u]
+                    && (RIM_RADIUS..radius).contains(&line_distance[u])
+                    && normals[t].dot(&normals[u]) > cos_sharp
+                {
+                    member[u] = true;
+                    stack.push(u);
                 }
             }
         }
-        (0..nt).filter(|&t| member[t]).collect()
-    };
-    // Everything is near the line (a tiny fragment): use all faces.
-    let Some(&(_, ri, c, normal)) = best_of(&|_| true) else {
-        return ((0..nt).collect(), None);
-    };
-    let other = if closed {
-        best_of(&|x| x.3.dot(&normal) < 0.0).map(|&(_, ri, c, _)| grow(ri, c))
-    } else {
-        None
-    };
-    (grow(ri, c), other)
+    }
+    (0..nt).filter(|&t| member[t]).collect()
 }
 
 /// Fitted spheres or circles wider than this are taken as flat: no bulge, mm.
@@ -635,14 +682,15 @@ const INWARD_MERGED_FRACTION: f64 = 0.2;
 
 /// Fraction of a closed mesh's area that has an opposite wall (a face facing the other way)
 /// straight behind it within [`SHELL_WALL_MM`]: most of it for a cortical shell, little for a
-/// solid fragment. Every face is looked at up to about 4000 (the estimate needs no more).
+/// solid fragment. About [`PAIRED_SAMPLE_FACES`] faces are looked at (every n-th of a larger
+/// mesh; the estimate needs no more).
 pub(crate) fn paired_fraction(
     index: &PointIndex,
     centroids: &[Point3<f64>],
     normals: &[Vector3<f64>],
     areas: &[f64],
 ) -> f64 {
-    let step = (centroids.len() / 4000).max(1);
+    let step = (centroids.len() / PAIRED_SAMPLE_FACES).max(1);
     let (mut paired, mut total) = (0.0, 0.0);
     for t in (0..centroids.len()).step_by(step) {
         total += areas[t];
@@ -668,15 +716,25 @@ pub(crate) fn has_wall_behind(
     let (p, n) = (centroids[t], normals[t]);
     // Look around the point half a wall behind, so the query stays small.
     let probe = p - n * (SHELL_WALL_MM / 2.0);
-    index.any_within(&probe, SHELL_WALL_MM / 2.0 + 0.5, |q| {
+    index.any_within(&probe, SHELL_WALL_MM / 2.0 + WALL_PROBE_SLACK_MM, |q| {
         let off = p - centroids[q];
         let depth = off.dot(&n);
-        normals[q].dot(&n) < -0.7
+        normals[q].dot(&n) < WALL_MAX_COS
             && depth > PAIRED_MIN_DEPTH
             && depth <= SHELL_WALL_MM
-            && (off - n * depth).norm() < 2.0
+            && (off - n * depth).norm() < WALL_MAX_ASIDE_MM
     })
 }
+
+/// Faces [`paired_fraction`] looks at, about.
+const PAIRED_SAMPLE_FACES: usize = 4000;
+/// A face behind is the other wall when its normal is turned more than about 134 degrees
+/// from this face's (cosine below this): the walls of a shell face away from each other.
+const WALL_MAX_COS: f64 = -0.7;
+/// ...and it lies at most this far aside of the line straight behind, mm.
+const WALL_MAX_ASIDE_MM: f64 = 2.0;
+/// The probe's radius beyond half a wall, mm, so a face on the far wall's edge is in it.
+const WALL_PROBE_SLACK_MM: f64 = 0.5;
 
 /// A triangle's neighbours across manifold edges (at most one per edge, so three), with
 /// whether the shared edge runs the same way in both (an orientation flip).
