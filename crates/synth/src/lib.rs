@@ -519,6 +519,63 @@ fn round_line(p: &Point3<f64>) -> Point3<f64> {
 
 /// Generates one fractured humerus with its ground truth.
 pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
+    validate(spec)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+    // The conditions' own stream: the same seed gives the same fracture and poses with or
+    // without them, so conditions are compared on paired cases.
+    let mut cond_rng = ChaCha8Rng::seed_from_u64(spec.seed ^ 0x9e37_79b9_7f4a_7c15);
+    let (bone, source_name) = source_bone(&spec.source, &mut rng)?;
+    let case_id = format!("{:012x}", rng.random::<u64>() & 0xffff_ffff_ffff);
+    let thickness = rng.random_range(1.5..3.0);
+    let fr = fracture::fracture(&mut rng, &bone, spec.fragments, spec.bone_loss)?;
+    let dropped = if spec.drop_fragment {
+        Some(rng.random_range(1..spec.fragments))
+    } else {
+        None
+    };
+    let gapped = gapped_fragments(spec, dropped, &mut cond_rng);
+    let (ct, grid) = ct_meshes(spec, &fr, thickness)?;
+    let maker = FragmentMaker {
+        spec,
+        thickness,
+        ct: &ct,
+        gapped: &gapped,
+        dropped,
+        mesh_normal: Normal::new(0.0, spec.mesh_noise).expect("finite sigma"),
+    };
+    let mut fragments = Vec::new();
+    let mut case_fragments = Vec::new();
+    let mut truth_frags = BTreeMap::new();
+    for (i, piece) in fr.pieces.iter().enumerate() {
+        let (truth, given, fragment) = maker.make(i, piece, &mut rng, &mut cond_rng);
+        truth_frags.insert(piece.id.to_string(), truth);
+        case_fragments.extend(given);
+        fragments.push(fragment);
+    }
+    let truth = Truth {
+        case_id: case_id.clone(),
+        case_dir: "case".into(),
+        original: "original.ply".into(),
+        reference: "shaft".into(),
+        fragments: truth_frags,
+        source_attribution: spec.attribution.clone(),
+        synth: Some(generation_info(spec, source_name, thickness, &fr, dropped)),
+    };
+    Ok(SynthCase {
+        case: Case {
+            id: case_id,
+            fragments: case_fragments,
+        },
+        truth,
+        original: fr.original,
+        fragments,
+        grid,
+    })
+}
+
+/// Refuses a spec out of range before anything is drawn, so a bad request costs nothing and
+/// says which setting is wrong.
+fn validate(spec: &SynthSpec) -> Result<(), SynthError> {
     if !(2..=fracture::MAX_FRAGMENTS).contains(&spec.fragments) {
         return Err(SynthError::InvalidSpec(format!(
             "fragments must be 2 to {}, not {}",
@@ -547,13 +604,15 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
             )));
         }
     }
-    let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
-    // The conditions' own stream: the same seed gives the same fracture and poses with or
-    // without them, so conditions are compared on paired cases.
-    let mut cond_rng = ChaCha8Rng::seed_from_u64(spec.seed ^ 0x9e37_79b9_7f4a_7c15);
-    let (bone, source_name) = match &spec.source {
+    Ok(())
+}
+
+/// The bone to break in its frame, and the source's name for the truth: a phantom draws its
+/// proportions first from the main stream, so it must be made before anything else is drawn.
+fn source_bone(source: &Source, rng: &mut ChaCha8Rng) -> Result<(Bone, &'static str), SynthError> {
+    Ok(match source {
         Source::Phantom => {
-            let p = phantom::phantom(&PhantomParams::random(&mut rng));
+            let p = phantom::phantom(&PhantomParams::random(rng));
             (
                 Bone {
                     mesh: p.mesh,
@@ -565,16 +624,16 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
         }
         Source::Mesh(m) => (prepare_mesh(m, 1.5)?, "mesh"),
         Source::Bone(b) => ((**b).clone(), "mesh"),
-    };
-    let case_id = format!("{:012x}", rng.random::<u64>() & 0xffff_ffff_ffff);
-    let thickness = rng.random_range(1.5..3.0);
-    let fr = fracture::fracture(&mut rng, &bone, spec.fragments, spec.bone_loss)?;
-    let dropped = if spec.drop_fragment {
-        Some(rng.random_range(1..spec.fragments))
-    } else {
-        None
-    };
-    // The fragments with an unannotated stretch, among those in the case.
+    })
+}
+
+/// Which fragments get an unannotated stretch (per fragment index), chosen among those in the
+/// case from the conditions' stream so the fracture and poses stay those of the seed.
+fn gapped_fragments(
+    spec: &SynthSpec,
+    dropped: Option<usize>,
+    cond_rng: &mut ChaCha8Rng,
+) -> Vec<bool> {
     let present: Vec<usize> = (0..spec.fragments)
         .filter(|&i| dropped != Some(i))
         .collect();
@@ -590,7 +649,17 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
             gapped[i] = true;
         }
     }
-    let (ct, grid) = if spec.kind.is_ct() {
+    gapped
+}
+
+/// The CT-like kinds' voxel-made fragment meshes and the labelled grid they came from (which
+/// a volume case is made of); nothing for the other kinds.
+fn ct_meshes(
+    spec: &SynthSpec,
+    fr: &fracture::Fractured,
+    thickness: f64,
+) -> Result<(Vec<ct::CtFragment>, Option<ct::Grid>), SynthError> {
+    if spec.kind.is_ct() {
         let o = ct::CtOptions {
             voxel: spec.voxel_size_mm,
             point_spread: spec.point_spread_mm,
@@ -598,45 +667,40 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
             thickness,
             bone_loss: spec.bone_loss,
         };
-        let (ct, grid) = ct::ct_fragments(&fr, &o).map_err(SynthError::BadMesh)?;
-        (ct, Some(grid))
+        let (ct, grid) = ct::ct_fragments(fr, &o).map_err(SynthError::BadMesh)?;
+        Ok((ct, Some(grid)))
     } else {
-        (Vec::new(), None)
-    };
-    let exts = ["stl", "ply", "obj"];
-    let ext_offset = (spec.seed % 3) as usize;
-    let mesh_normal = Normal::new(0.0, spec.mesh_noise).expect("finite sigma");
-    let mut fragments = Vec::new();
-    let mut case_fragments = Vec::new();
-    let mut truth_frags = BTreeMap::new();
-    for (i, piece) in fr.pieces.iter().enumerate() {
-        let (mesh0, clean_line) = match spec.kind {
-            MeshKind::Shell => fracture::shell(piece, thickness),
-            MeshKind::Open => fracture::open_patch(piece),
-            MeshKind::Solid | MeshKind::CtShell => {
-                // The exact fracture edge on the outer surface (solid) or the middle of the
-                // cortex (shell), moved onto the voxel-made mesh as a user clicks on it.
-                let depth = if spec.kind == MeshKind::Solid {
-                    0.0
-                } else {
-                    0.5 * thickness
-                };
-                let index = meshops::SurfaceIndex::new(&ct[i].mesh);
-                let line = piece
-                    .boundary
-                    .iter()
-                    .map(|&b| {
-                        let p =
-                            piece.outer.vertices[b as usize] - piece.normals[b as usize] * depth;
-                        index.closest(&p).0
-                    })
-                    .collect();
-                (ct[i].mesh.clone(), line)
-            }
-        };
-        // Vertices in order of first use, as an STL reader rebuilds them, so a case read back
-        // from its files equals this one. The outer vertices stay first.
-        let (mesh0, _) = meshops::submesh(&mesh0.vertices, &mesh0.triangles);
+        Ok((Vec::new(), None))
+    }
+}
+
+/// What every fragment of a case is made with: the spec and the case-wide draws.
+struct FragmentMaker<'a> {
+    spec: &'a SynthSpec,
+    /// Cortical thickness of the shells, mm.
+    thickness: f64,
+    /// The CT-like meshes, per piece (empty for the other kinds).
+    ct: &'a [ct::CtFragment],
+    /// Per piece: its loop gets an unannotated stretch.
+    gapped: &'a [bool],
+    /// The piece left out of the case.
+    dropped: Option<usize>,
+    /// The mesh noise per coordinate.
+    mesh_normal: Normal<f64>,
+}
+
+impl FragmentMaker<'_> {
+    /// Piece `i` as the truth records it, as the engine gets it (none when dropped), and as
+    /// scoring and tests see it. Draws its pose, mesh noise and clicks, in that order.
+    fn make(
+        &self,
+        i: usize,
+        piece: &fracture::Piece,
+        rng: &mut ChaCha8Rng,
+        cond_rng: &mut ChaCha8Rng,
+    ) -> (FragmentTruth, Option<Fragment>, SynthFragment) {
+        let spec = self.spec;
+        let (mesh0, clean_line) = fragment_mesh(spec, piece, self.thickness, self.ct, i);
         // The scorer's points: the exact outer surface (a CT-like mesh's own vertices are
         // the voxel grid's, off it by up to half a voxel).
         let outer_points = if spec.kind.is_ct() {
@@ -644,57 +708,11 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
         } else {
             mesh0.vertices[..piece.outer.vertices.len()].to_vec()
         };
-        let n = mesh0.vertices.len() as f64;
-        let centre = Point3::from(
-            mesh0
-                .vertices
-                .iter()
-                .fold(Vector3::zeros(), |s, p| s + p.coords)
-                / n,
-        );
-        let rot = random_rotation(&mut rng);
-        let shift = random_in_ball(&mut rng, 150.0);
-        let iso = Isometry3::from_parts(
-            Translation3::from(centre.coords + shift - rot * centre.coords),
-            rot,
-        );
+        let iso = random_pose(rng, &mesh0);
         let d = iso.to_homogeneous();
-        let mut mesh = mesh0.clone();
-        for p in &mut mesh.vertices {
-            if spec.mesh_noise > 0.0 {
-                *p += Vector3::new(
-                    mesh_normal.sample(&mut rng),
-                    mesh_normal.sample(&mut rng),
-                    mesh_normal.sample(&mut rng),
-                );
-            }
-            *p = round_f32(&(iso * *p));
-        }
-        // The default annotation always draws from the main stream (the cases it always gave);
-        // any other draws from the conditions' stream, after the same main-stream draws.
-        let default_line = annotation::annotate_closed(&clean_line, spec.line_noise, &mut rng);
-        let (lines, annotation_truth) = if spec.annotation.is_default() {
-            let n = default_line.len();
-            let lp = annotation::AnnotationTruth {
-                loop_mm: polyline_length(&clean_line, true),
-                lines: vec![annotation::LineTruth {
-                    start_mm: 0.0,
-                    length_mm: polyline_length(&clean_line, true),
-                    closed: true,
-                    points: n,
-                }],
-                gap_mm: 0.0,
-            };
-            (vec![(default_line, true)], lp)
-        } else {
-            annotation::annotate(
-                &clean_line,
-                spec.line_noise,
-                &spec.annotation,
-                gapped[i],
-                &mut cond_rng,
-            )
-        };
+        let mesh = displaced_mesh(&mesh0, &iso, spec.mesh_noise, &self.mesh_normal, rng);
+        let (lines, annotation_truth) =
+            annotate_fragment(&clean_line, spec, self.gapped[i], rng, cond_rng);
         let fracture_lines: Vec<FractureLineInput> = lines
             .into_iter()
             .map(|(pts, closed)| FractureLineInput {
@@ -702,72 +720,177 @@ pub fn generate(spec: &SynthSpec) -> Result<SynthCase, SynthError> {
                 closed,
             })
             .collect();
-        let missing = dropped == Some(i);
+        let missing = self.dropped == Some(i);
+        let exts = ["stl", "ply", "obj"];
+        let ext_offset = (spec.seed % 3) as usize;
         let mesh_file = format!("{}.{}", piece.id, exts[(i + ext_offset) % 3]);
-        truth_frags.insert(
-            piece.id.to_string(),
-            FragmentTruth {
-                d,
-                role: piece.role,
-                area_obb_mm2: meshops::obb_area(&mesh0.vertices),
-                missing,
-                original_faces: Some(piece.original_faces),
-                annotation: Some(annotation_truth),
-            },
-        );
-        if !missing {
-            case_fragments.push(Fragment {
-                id: piece.id.to_string(),
-                role: Some(piece.role),
-                mesh,
-                fracture_lines,
-            });
-        }
-        fragments.push(SynthFragment {
+        let truth = FragmentTruth {
+            d,
+            role: piece.role,
+            area_obb_mm2: meshops::obb_area(&mesh0.vertices),
+            missing,
+            original_faces: Some(piece.original_faces),
+            annotation: Some(annotation_truth),
+        };
+        let given = (!missing).then(|| Fragment {
+            id: piece.id.to_string(),
+            role: Some(piece.role),
+            mesh,
+            fracture_lines,
+        });
+        let fragment = SynthFragment {
             id: piece.id.to_string(),
             role: piece.role,
             d,
             missing,
             outer_points,
             clean_line,
-            voxels: ct.get(i).map_or(0, |c| c.voxels),
+            voxels: self.ct.get(i).map_or(0, |c| c.voxels),
             mesh_original: mesh0,
             mesh_file,
-        });
+        };
+        (truth, given, fragment)
     }
-    let truth = Truth {
-        case_id: case_id.clone(),
-        case_dir: "case".into(),
-        original: "original.ply".into(),
-        reference: "shaft".into(),
-        fragments: truth_frags,
-        source_attribution: spec.attribution.clone(),
-        synth: Some(GenerationInfo {
-            seed: spec.seed,
-            source: source_name.into(),
-            kind: spec.kind,
-            fragments: spec.fragments,
-            line_noise: spec.line_noise,
-            mesh_noise: spec.mesh_noise,
-            bone_loss: spec.bone_loss,
-            cortical_thickness_mm: thickness,
-            attempts: fr.attempts,
-            voxel_size_mm: spec.kind.is_ct().then_some(spec.voxel_size_mm),
-            point_spread_mm: spec.kind.is_ct().then_some(spec.point_spread_mm),
-            dropped: dropped.map(|i| fr.pieces[i].id.to_string()),
-            annotation: spec.annotation.clone(),
-        }),
+}
+
+/// A fragment's mesh of the spec's kind, in the original frame and before noise, with its
+/// clean fracture line (`ct`: the CT-like meshes, piece `i`'s among them).
+fn fragment_mesh(
+    spec: &SynthSpec,
+    piece: &fracture::Piece,
+    thickness: f64,
+    ct: &[ct::CtFragment],
+    i: usize,
+) -> (Mesh, Vec<Point3<f64>>) {
+    let (mesh0, clean_line) = match spec.kind {
+        MeshKind::Shell => fracture::shell(piece, thickness),
+        MeshKind::Open => fracture::open_patch(piece),
+        MeshKind::Solid | MeshKind::CtShell => {
+            // The exact fracture edge on the outer surface (solid) or the middle of the
+            // cortex (shell), moved onto the voxel-made mesh as a user clicks on it.
+            let depth = if spec.kind == MeshKind::Solid {
+                0.0
+            } else {
+                0.5 * thickness
+            };
+            let index = meshops::SurfaceIndex::new(&ct[i].mesh);
+            let line = piece
+                .boundary
+                .iter()
+                .map(|&b| {
+                    let p = piece.outer.vertices[b as usize] - piece.normals[b as usize] * depth;
+                    index.closest(&p).0
+                })
+                .collect();
+            (ct[i].mesh.clone(), line)
+        }
     };
-    Ok(SynthCase {
-        case: Case {
-            id: case_id,
-            fragments: case_fragments,
-        },
-        truth,
-        original: fr.original,
-        fragments,
-        grid,
-    })
+    // Vertices in order of first use, as an STL reader rebuilds them, so a case read back
+    // from its files equals this one. The outer vertices stay first.
+    let (mesh0, _) = meshops::submesh(&mesh0.vertices, &mesh0.triangles);
+    (mesh0, clean_line)
+}
+
+/// The truth's displacement of a fragment: a uniformly random rotation about its vertex
+/// centroid, then a shift of the centroid within a 150 mm ball.
+fn random_pose(rng: &mut ChaCha8Rng, mesh0: &Mesh) -> Isometry3<f64> {
+    let n = mesh0.vertices.len() as f64;
+    let centre = Point3::from(
+        mesh0
+            .vertices
+            .iter()
+            .fold(Vector3::zeros(), |s, p| s + p.coords)
+            / n,
+    );
+    let rot = random_rotation(rng);
+    let shift = random_in_ball(rng, 150.0);
+    Isometry3::from_parts(
+        Translation3::from(centre.coords + shift - rot * centre.coords),
+        rot,
+    )
+}
+
+/// The mesh the engine gets: the vertices jittered by the mesh noise, moved by `iso` and
+/// rounded to `f32` as a mesh file stores them.
+fn displaced_mesh(
+    mesh0: &Mesh,
+    iso: &Isometry3<f64>,
+    mesh_noise: f64,
+    mesh_normal: &Normal<f64>,
+    rng: &mut ChaCha8Rng,
+) -> Mesh {
+    let mut mesh = mesh0.clone();
+    for p in &mut mesh.vertices {
+        if mesh_noise > 0.0 {
+            *p += Vector3::new(
+                mesh_normal.sample(rng),
+                mesh_normal.sample(rng),
+                mesh_normal.sample(rng),
+            );
+        }
+        *p = round_f32(&(*iso * *p));
+    }
+    mesh
+}
+
+/// A fragment's clicked lines (original frame) and what was clicked. The default annotation
+/// always draws from the main stream (the cases it always gave); any other draws from the
+/// conditions' stream, after the same main-stream draws.
+fn annotate_fragment(
+    clean_line: &[Point3<f64>],
+    spec: &SynthSpec,
+    gapped: bool,
+    rng: &mut ChaCha8Rng,
+    cond_rng: &mut ChaCha8Rng,
+) -> (annotation::Lines, AnnotationTruth) {
+    let default_line = annotation::annotate_closed(clean_line, spec.line_noise, rng);
+    if spec.annotation.is_default() {
+        let n = default_line.len();
+        let lp = annotation::AnnotationTruth {
+            loop_mm: polyline_length(clean_line, true),
+            lines: vec![annotation::LineTruth {
+                start_mm: 0.0,
+                length_mm: polyline_length(clean_line, true),
+                closed: true,
+                points: n,
+            }],
+            gap_mm: 0.0,
+        };
+        (vec![(default_line, true)], lp)
+    } else {
+        annotation::annotate(
+            clean_line,
+            spec.line_noise,
+            &spec.annotation,
+            gapped,
+            cond_rng,
+        )
+    }
+}
+
+/// The `synth` record of the truth: how the case was made.
+fn generation_info(
+    spec: &SynthSpec,
+    source_name: &str,
+    thickness: f64,
+    fr: &fracture::Fractured,
+    dropped: Option<usize>,
+) -> GenerationInfo {
+    GenerationInfo {
+        seed: spec.seed,
+        source: source_name.into(),
+        kind: spec.kind,
+        fragments: spec.fragments,
+        line_noise: spec.line_noise,
+        mesh_noise: spec.mesh_noise,
+        bone_loss: spec.bone_loss,
+        cortical_thickness_mm: thickness,
+        attempts: fr.attempts,
+        voxel_size_mm: spec.kind.is_ct().then_some(spec.voxel_size_mm),
+        point_spread_mm: spec.kind.is_ct().then_some(spec.point_spread_mm),
+        dropped: dropped.map(|i| fr.pieces[i].id.to_string()),
+        annotation: spec.annotation.clone(),
+    }
 }
 
 impl SynthCase {

@@ -76,7 +76,95 @@ impl SynthCase {
         }
         let mut rng = ChaCha8Rng::seed_from_u64(disp.seed ^ 0x51_7cc1_b727_220a);
         let pieces = self.fragments.len();
-        // Per piece: voxel count, centroid and index bounds in the unbroken grid.
+        let stats = PieceVoxels::of(g, pieces);
+        let present: Vec<bool> = self.fragments.iter().map(|f| !f.missing).collect();
+        for (l, f) in self.fragments.iter().enumerate() {
+            if stats.count[l] == 0 {
+                return Err(SynthError::BadMesh(format!("fragment {}: no voxels", f.id)));
+            }
+        }
+        let resampler = Resampler::new(g, &stats, disp);
+        let reference = self
+            .fragments
+            .iter()
+            .position(|f| f.id == self.truth.reference);
+        let (mut out, iso) = resampler.place(&stats, reference, &present, disp, &mut rng);
+        let mut truth = self.truth.clone();
+        for (l, f) in self.fragments.iter().enumerate() {
+            if let Some(t) = truth.fragments.get_mut(&f.id) {
+                t.d = iso[l].to_homogeneous();
+            }
+        }
+        let (overlap_voxels, voxels) = self.settle_overlaps(&mut out);
+        let n = resampler.n;
+        let nifti_gz = nifti1_u8_gz(&out, n, resampler.lo, resampler.h)
+            .map_err(|e| SynthError::Write(e.to_string()))?;
+        let manifest = self.volume_manifest(&present);
+        truth.case_id = format!("{}-vol", self.case.id);
+        Ok(VolumeCase {
+            manifest,
+            nifti_gz,
+            truth,
+            original: self.original.clone(),
+            voxels,
+            overlap_voxels,
+            dims: n,
+        })
+    }
+
+    /// Leaves background every voxel two displaced fragments both claimed (so no two share
+    /// one) and counts them, and the voxels left to each fragment id.
+    fn settle_overlaps(&self, out: &mut [u8]) -> (usize, BTreeMap<String, usize>) {
+        let mut overlap_voxels = 0;
+        let mut voxels = BTreeMap::new();
+        for o in out.iter_mut() {
+            if *o == u8::MAX {
+                *o = 0;
+                overlap_voxels += 1;
+            } else if *o > 0 {
+                *voxels
+                    .entry(self.fragments[*o as usize - 1].id.clone())
+                    .or_insert(0usize) += 1;
+            }
+        }
+        (overlap_voxels, voxels)
+    }
+
+    /// case.json of the volume case: the label map, and per fragment in the case its label
+    /// (piece index + 1), id and role, no meshes and no lines.
+    fn volume_manifest(&self, present: &[bool]) -> Manifest {
+        let frags = self
+            .fragments
+            .iter()
+            .enumerate()
+            .filter(|(l, _)| present[*l])
+            .map(|(l, f)| FragmentSpec {
+                id: f.id.clone(),
+                mesh: None,
+                label: Some(l as u16 + 1),
+                role: Some(f.role),
+                fracture_lines: Vec::new(),
+            })
+            .collect();
+        let mut manifest = Manifest::new(frags);
+        manifest.case_id = Some(format!("{}-vol", self.case.id));
+        manifest.volume = Some(VOLUME_FILE.into());
+        manifest
+    }
+}
+
+/// Per piece of the unbroken grid: voxel count, centroid and index bounds, which the
+/// displacements turn about and the resampling visits.
+struct PieceVoxels {
+    count: Vec<usize>,
+    centres: Vec<Point3<f64>>,
+    bmin: Vec<[usize; 3]>,
+    bmax: Vec<[usize; 3]>,
+}
+
+impl PieceVoxels {
+    /// The figures of the `pieces` pieces labelled in `g`.
+    fn of(g: &Grid, pieces: usize) -> PieceVoxels {
         let mut count = vec![0usize; pieces];
         let mut sum = vec![Vector3::zeros(); pieces];
         let mut bmin = vec![[usize::MAX; 3]; pieces];
@@ -96,29 +184,69 @@ impl SynthCase {
                 bmax[l][a] = bmax[l][a].max(c);
             }
         }
-        let h = g.h;
-        let present: Vec<bool> = self.fragments.iter().map(|f| !f.missing).collect();
         let centres: Vec<Point3<f64>> = (0..pieces)
             .map(|l| Point3::from(sum[l] / count[l].max(1) as f64))
             .collect();
-        for (l, f) in self.fragments.iter().enumerate() {
-            if count[l] == 0 {
-                return Err(SynthError::BadMesh(format!("fragment {}: no voxels", f.id)));
-            }
+        PieceVoxels {
+            count,
+            centres,
+            bmin,
+            bmax,
         }
-        // The output grid: the unbroken grid on the same lattice, grown by the farthest any
-        // voxel can move (the shift plus the rotation's arc at the farthest box corner).
+    }
+
+    /// Corner `c` (bit `a` set: the high end along axis `a`) of piece `l`'s index box grown
+    /// by a voxel on every side, so the box moved holds every voxel the trilinear resampling
+    /// can reach.
+    fn padded_corner(&self, l: usize, c: usize) -> [f64; 3] {
+        [0, 1, 2].map(|a| {
+            if c >> a & 1 == 0 {
+                self.bmin[l][a] as f64 - 1.0
+            } else {
+                self.bmax[l][a] as f64 + 1.0
+            }
+        })
+    }
+
+    /// The centroid of the whole bone, each piece weighted by its voxels.
+    fn bone_centre(&self) -> Point3<f64> {
+        let total: usize = self.count.iter().sum();
+        Point3::from(
+            (0..self.count.len()).fold(Vector3::zeros(), |s, l| {
+                s + self.centres[l].coords * self.count[l] as f64
+            }) / total as f64,
+        )
+    }
+}
+
+/// The output grid (the unbroken grid's lattice grown by the farthest any voxel can move) and
+/// the resampling of the unbroken grid's pieces onto it.
+struct Resampler<'a> {
+    g: &'a Grid,
+    /// Size of the output grid.
+    n: [usize; 3],
+    /// Its first voxel centre.
+    lo: Point3<f64>,
+    /// Its voxel edge (the unbroken grid's), mm.
+    h: f64,
+}
+
+impl<'a> Resampler<'a> {
+    /// The unbroken grid on the same lattice, grown by the farthest any voxel can move (the
+    /// shift plus the rotation's arc at the farthest box corner).
+    fn new(g: &'a Grid, stats: &PieceVoxels, disp: &VolumeDisplacement) -> Resampler<'a> {
+        let h = g.h;
         let mut reach = 0.0f64;
-        for l in 0..pieces {
+        for l in 0..stats.count.len() {
             for c in 0..8 {
                 let ijk = [0, 1, 2].map(|a| {
                     if c >> a & 1 == 0 {
-                        bmin[l][a]
+                        stats.bmin[l][a]
                     } else {
-                        bmax[l][a]
+                        stats.bmax[l][a]
                     }
                 });
-                reach = reach.max((g.pos(ijk[0], ijk[1], ijk[2]) - centres[l]).norm());
+                reach = reach.max((g.pos(ijk[0], ijk[1], ijk[2]) - stats.centres[l]).norm());
             }
         }
         let margin = ((disp.max_shift_mm + reach * disp.max_rotation_deg.to_radians()) / h).ceil()
@@ -126,69 +254,68 @@ impl SynthCase {
             + 2;
         let n = [0, 1, 2].map(|a| g.n[a] + 2 * margin);
         let lo = g.lo - Vector3::repeat(margin as f64 * h);
-        let index = |i: usize, j: usize, k: usize| i + n[0] * (j + n[1] * k);
-        // Voxels of the output grid piece `l` covers when moved by `d` (its indicator resampled
-        // from the unbroken grid, visiting the output voxels of its moved box).
-        let covered = |l: usize, d: &Isometry3<f64>, visit: &mut dyn FnMut(usize)| {
-            let inv = d.inverse();
-            let (mut blo, mut bhi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-            for c in 0..8 {
-                let ijk = [0, 1, 2].map(|a| {
-                    if c >> a & 1 == 0 {
-                        bmin[l][a] as f64 - 1.0
-                    } else {
-                        bmax[l][a] as f64 + 1.0
+        Resampler { g, n, lo, h }
+    }
+
+    fn index(&self, i: usize, j: usize, k: usize) -> usize {
+        i + self.n[0] * (j + self.n[1] * k)
+    }
+
+    /// Visits the voxels of the output grid piece `l` covers when moved by `d` (its indicator
+    /// resampled from the unbroken grid, over the output voxels of its moved box).
+    fn covered(
+        &self,
+        stats: &PieceVoxels,
+        l: usize,
+        d: &Isometry3<f64>,
+        visit: &mut dyn FnMut(usize),
+    ) {
+        let (g, n, lo, h) = (self.g, self.n, self.lo, self.h);
+        let inv = d.inverse();
+        let (mut blo, mut bhi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for c in 0..8 {
+            let ijk = stats.padded_corner(l, c);
+            let p = d * (g.lo + Vector3::new(ijk[0], ijk[1], ijk[2]) * h);
+            for a in 0..3 {
+                let x = (p[a] - lo[a]) / h;
+                blo[a] = blo[a].min(x.floor());
+                bhi[a] = bhi[a].max(x.ceil());
+            }
+        }
+        let range = |a: usize| {
+            let from = blo[a].max(0.0) as usize;
+            let to = (bhi[a].max(0.0) as usize).min(n[a] - 1);
+            from..=to
+        };
+        for k in range(2) {
+            for j in range(1) {
+                for i in range(0) {
+                    let p = lo + Vector3::new(i as f64, j as f64, k as f64) * h;
+                    let q = (inv * p - g.lo) / h;
+                    if inside_fraction(g, l, [q.x, q.y, q.z]) > 0.5 {
+                        visit(self.index(i, j, k));
                     }
-                });
-                let p = d * (g.lo + Vector3::new(ijk[0], ijk[1], ijk[2]) * h);
-                for a in 0..3 {
-                    let x = (p[a] - lo[a]) / h;
-                    blo[a] = blo[a].min(x.floor());
-                    bhi[a] = bhi[a].max(x.ceil());
                 }
             }
-            let range = |a: usize| {
-                let from = blo[a].max(0.0) as usize;
-                let to = (bhi[a].max(0.0) as usize).min(n[a] - 1);
-                from..=to
-            };
-            for k in range(2) {
-                for j in range(1) {
-                    for i in range(0) {
-                        let p = lo + Vector3::new(i as f64, j as f64, k as f64) * h;
-                        let q = (inv * p - g.lo) / h;
-                        if inside_fraction(g, l, [q.x, q.y, q.z]) > 0.5 {
-                            visit(index(i, j, k));
-                        }
-                    }
-                }
-            }
-        };
-        // Fragments placed one by one, the reference first and kept where it is; each other
-        // one gets the displacement, of CANDIDATES drawn, that overlaps the fragments placed
-        // before it least (displaced fragments in a CT lie apart or impacted, rarely through
-        // each other; the shift leans away from the bone's centre). 0: nobody, l + 1: piece l, u8::MAX: claimed twice.
-        const CANDIDATES: usize = 48;
-        let total: usize = count.iter().sum();
-        let bone_centre = Point3::from(
-            (0..pieces).fold(Vector3::zeros(), |s, l| {
-                s + centres[l].coords * count[l] as f64
-            }) / total as f64,
-        );
-        let outward = |l: usize| {
-            let v = centres[l] - bone_centre;
-            if v.norm() > 1e-9 {
-                v.normalize()
-            } else {
-                Vector3::zeros()
-            }
-        };
-        let mut out = vec![0u8; n[0] * n[1] * n[2]];
+        }
+    }
+
+    /// Places the fragments one by one, the reference first and kept where it is, each other
+    /// one by [`Resampler::least_overlapping`]: the output labels (0: nobody, l + 1: piece l,
+    /// `u8::MAX`: claimed twice; only present pieces are drawn) and every piece's
+    /// displacement.
+    fn place(
+        &self,
+        stats: &PieceVoxels,
+        reference: Option<usize>,
+        present: &[bool],
+        disp: &VolumeDisplacement,
+        rng: &mut ChaCha8Rng,
+    ) -> (Vec<u8>, Vec<Isometry3<f64>>) {
+        let pieces = stats.count.len();
+        let bone_centre = stats.bone_centre();
+        let mut out = vec![0u8; self.n[0] * self.n[1] * self.n[2]];
         let mut iso = vec![Isometry3::identity(); pieces];
-        let reference = self
-            .fragments
-            .iter()
-            .position(|f| f.id == self.truth.reference);
         let order: Vec<usize> = reference
             .into_iter()
             .chain((0..pieces).filter(|&l| Some(l) != reference))
@@ -197,88 +324,65 @@ impl SynthCase {
             let d = if Some(l) == reference {
                 Isometry3::identity()
             } else {
-                let mut best: Option<(usize, Isometry3<f64>)> = None;
-                for _ in 0..CANDIDATES {
-                    let axis = Unit::new_normalize(random_unit(&mut rng));
-                    let angle = rng.random_range(0.3..=1.0) * disp.max_rotation_deg.to_radians();
-                    let rot = UnitQuaternion::from_axis_angle(&axis, angle);
-                    // Away from the rest of the bone, give or take a random direction.
-                    let dir = random_unit(&mut rng) + outward(l);
-                    let dir = if dir.norm() > 1e-6 {
-                        dir.normalize()
-                    } else {
-                        outward(l)
-                    };
-                    let shift = dir * rng.random_range(0.3..=1.0) * disp.max_shift_mm;
-                    let c = centres[l];
-                    let d = Isometry3::from_parts(
-                        Translation3::from(c.coords + shift - rot * c.coords),
-                        rot,
-                    );
-                    let mut overlap = 0usize;
-                    covered(l, &d, &mut |v| overlap += usize::from(out[v] != 0));
-                    if best.as_ref().is_none_or(|b| overlap < b.0) {
-                        best = Some((overlap, d));
-                    }
-                    if overlap == 0 {
-                        break;
-                    }
-                }
-                best.expect("CANDIDATES > 0").1
+                self.least_overlapping(stats, l, &bone_centre, &out, disp, rng)
             };
             iso[l] = d;
             if present[l] {
-                covered(l, &d, &mut |v| {
+                self.covered(stats, l, &d, &mut |v| {
                     out[v] = if out[v] == 0 { l as u8 + 1 } else { u8::MAX };
                 });
             }
         }
-        let mut truth = self.truth.clone();
-        for (l, f) in self.fragments.iter().enumerate() {
-            if let Some(t) = truth.fragments.get_mut(&f.id) {
-                t.d = iso[l].to_homogeneous();
+        (out, iso)
+    }
+
+    /// Piece `l`'s displacement: of CANDIDATES drawn, the one that overlaps the fragments
+    /// placed before it (`out`) least. Displaced fragments in a CT lie apart or impacted,
+    /// rarely through each other, and the shift leans away from the bone's centre.
+    fn least_overlapping(
+        &self,
+        stats: &PieceVoxels,
+        l: usize,
+        bone_centre: &Point3<f64>,
+        out: &[u8],
+        disp: &VolumeDisplacement,
+        rng: &mut ChaCha8Rng,
+    ) -> Isometry3<f64> {
+        const CANDIDATES: usize = 48;
+        let outward = |l: usize| {
+            let v = stats.centres[l] - bone_centre;
+            if v.norm() > 1e-9 {
+                v.normalize()
+            } else {
+                Vector3::zeros()
+            }
+        };
+        let mut best: Option<(usize, Isometry3<f64>)> = None;
+        for _ in 0..CANDIDATES {
+            let axis = Unit::new_normalize(random_unit(rng));
+            let angle = rng.random_range(0.3..=1.0) * disp.max_rotation_deg.to_radians();
+            let rot = UnitQuaternion::from_axis_angle(&axis, angle);
+            // Away from the rest of the bone, give or take a random direction.
+            let dir = random_unit(rng) + outward(l);
+            let dir = if dir.norm() > 1e-6 {
+                dir.normalize()
+            } else {
+                outward(l)
+            };
+            let shift = dir * rng.random_range(0.3..=1.0) * disp.max_shift_mm;
+            let c = stats.centres[l];
+            let d =
+                Isometry3::from_parts(Translation3::from(c.coords + shift - rot * c.coords), rot);
+            let mut overlap = 0usize;
+            self.covered(stats, l, &d, &mut |v| overlap += usize::from(out[v] != 0));
+            if best.as_ref().is_none_or(|b| overlap < b.0) {
+                best = Some((overlap, d));
+            }
+            if overlap == 0 {
+                break;
             }
         }
-        let mut overlap_voxels = 0;
-        let mut voxels = BTreeMap::new();
-        for o in &mut out {
-            if *o == u8::MAX {
-                *o = 0;
-                overlap_voxels += 1;
-            } else if *o > 0 {
-                *voxels
-                    .entry(self.fragments[*o as usize - 1].id.clone())
-                    .or_insert(0usize) += 1;
-            }
-        }
-        let nifti_gz =
-            nifti1_u8_gz(&out, n, lo, h).map_err(|e| SynthError::Write(e.to_string()))?;
-        let frags = self
-            .fragments
-            .iter()
-            .enumerate()
-            .filter(|(l, _)| present[*l])
-            .map(|(l, f)| FragmentSpec {
-                id: f.id.clone(),
-                mesh: None,
-                label: Some(l as u16 + 1),
-                role: Some(f.role),
-                fracture_lines: Vec::new(),
-            })
-            .collect();
-        let mut manifest = Manifest::new(frags);
-        manifest.case_id = Some(format!("{}-vol", self.case.id));
-        manifest.volume = Some(VOLUME_FILE.into());
-        truth.case_id = format!("{}-vol", self.case.id);
-        Ok(VolumeCase {
-            manifest,
-            nifti_gz,
-            truth,
-            original: self.original.clone(),
-            voxels,
-            overlap_voxels,
-            dims: n,
-        })
+        best.expect("CANDIDATES > 0").1
     }
 }
 
