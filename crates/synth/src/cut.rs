@@ -89,9 +89,22 @@ impl CutMesh {
             .iter()
             .map(|&l| domain & (1 << l) != 0)
             .collect();
+        let mut phi = self.level_values(&in_dom, f, snap);
+        let mids = self.split_edges(&in_dom, f, &mut phi);
+        self.split_triangles(&in_dom, f, &phi, &mids, pos_label);
+    }
+
+    /// f at every vertex of a triangle in the domain (NaN elsewhere), the vertices within
+    /// `snap` of the level moved onto it first (and locked there, at 0).
+    fn level_values(
+        &mut self,
+        in_dom: &[bool],
+        f: &dyn Fn(&Point3<f64>) -> f64,
+        snap: f64,
+    ) -> Vec<f64> {
         let nv = self.verts.len();
         let mut vdom = vec![false; nv];
-        for (t, &d) in self.tris.iter().zip(&in_dom) {
+        for (t, &d) in self.tris.iter().zip(in_dom) {
             if d {
                 for &i in t {
                     vdom[i as usize] = true;
@@ -109,33 +122,60 @@ impl CutMesh {
                 if fv.abs() < 1e-9 {
                     fv = 0.0;
                 }
-            } else if fv.abs() < snap {
-                let n = self.normals[v];
-                let mut q = p;
-                let mut fq = fv;
-                for _ in 0..4 {
-                    let g = gradient(f, &q);
-                    let gt = g - n * g.dot(&n);
-                    let g2 = gt.norm_squared();
-                    if g2 < 1e-4 {
-                        break;
-                    }
-                    q -= gt * (fq / g2);
-                    fq = f(&q);
-                    if fq.abs() < 1e-10 {
-                        break;
-                    }
-                }
-                if fq.abs() < 1e-7 && (q - p).norm() < 3.0 * snap {
-                    self.verts[v] = q;
-                    self.locked[v] = true;
-                    fv = 0.0;
-                }
+            } else if fv.abs() < snap && self.snap_onto_level(v, f, fv, snap) {
+                fv = 0.0;
             }
             phi[v] = fv;
         }
+        phi
+    }
+
+    /// Moves vertex `v` (f = `fv` there) onto f = 0 by Newton steps along the surface (the
+    /// gradient with its normal component removed) and locks it; false, and the vertex left
+    /// where it was, when that does not land within `3 snap`.
+    fn snap_onto_level(
+        &mut self,
+        v: usize,
+        f: &dyn Fn(&Point3<f64>) -> f64,
+        fv: f64,
+        snap: f64,
+    ) -> bool {
+        let p = self.verts[v];
+        let n = self.normals[v];
+        let mut q = p;
+        let mut fq = fv;
+        for _ in 0..4 {
+            let g = gradient(f, &q);
+            let gt = g - n * g.dot(&n);
+            let g2 = gt.norm_squared();
+            if g2 < 1e-4 {
+                break;
+            }
+            q -= gt * (fq / g2);
+            fq = f(&q);
+            if fq.abs() < 1e-10 {
+                break;
+            }
+        }
+        if fq.abs() < 1e-7 && (q - p).norm() < 3.0 * snap {
+            self.verts[v] = q;
+            self.locked[v] = true;
+            true
+        } else {
+            false
+        }
+    }
+
+    /// A new vertex at the root of f on every edge of a domain triangle whose ends f puts on
+    /// opposite sides, shared by both triangles of the edge: (lower, higher end) -> vertex.
+    fn split_edges(
+        &mut self,
+        in_dom: &[bool],
+        f: &dyn Fn(&Point3<f64>) -> f64,
+        phi: &mut Vec<f64>,
+    ) -> HashMap<(u32, u32), u32> {
         let mut mids: HashMap<(u32, u32), u32> = HashMap::new();
-        for (t, &d) in self.tris.iter().zip(&in_dom) {
+        for (t, &d) in self.tris.iter().zip(in_dom) {
             if !d {
                 continue;
             }
@@ -155,6 +195,20 @@ impl CutMesh {
                 }
             }
         }
+        mids
+    }
+
+    /// Replaces every triangle by its parts at the new edge vertices `mids`, the parts of a
+    /// domain triangle on the positive side labelled `pos_label` (by the sign of f's sum at
+    /// their corners, or at their centroid when that sum is 0).
+    fn split_triangles(
+        &mut self,
+        in_dom: &[bool],
+        f: &dyn Fn(&Point3<f64>) -> f64,
+        phi: &[f64],
+        mids: &HashMap<(u32, u32), u32>,
+        pos_label: u8,
+    ) {
         let mut tris = Vec::with_capacity(self.tris.len() + 2 * mids.len());
         let mut labels = Vec::with_capacity(tris.capacity());
         let mut sub = Vec::with_capacity(3);

@@ -5,7 +5,7 @@
 use crate::cut::CutMesh;
 use crate::frame::Bone;
 use crate::meshops;
-use crate::SynthError;
+use crate::{Anatomy, SynthError};
 use boneset_engine::{Mesh, Role};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Point3, Rotation3, Unit, Vector3};
@@ -197,10 +197,35 @@ pub(crate) fn label_at(plan: &[Step], p: &Point3<f64>) -> u8 {
 
 /// One random fracture plan: the cuts in the order they are applied.
 fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
+    let (head_cut, shaft_cut) = neck_cuts(rng, bone);
+    let mut steps = Vec::new();
+    steps.push(Step {
+        domain: 1 << HEAD,
+        surface: shaft_cut,
+        label: SHAFT,
+    });
+    if n == 2 {
+        return steps;
+    }
+    steps.push(Step {
+        domain: 1 << HEAD,
+        surface: head_cut,
+        label: REST,
+    });
+    let a = &bone.anatomy;
+    let t = tuberosity_cuts(rng, a, n, &mut steps);
+    if n >= 5 {
+        split_cuts(rng, a, n, &t, &mut steps);
+    }
+    steps
+}
+
+/// The head cut (near the anatomical neck, positive toward the metaphysis) and the shaft cut
+/// (the surgical neck), drawn in that order whatever the plan's size so a seed's first cuts
+/// are the same.
+fn neck_cuts<R: Rng>(rng: &mut R, bone: &Bone) -> (CutSurface, CutSurface) {
     let a = &bone.anatomy;
     let r = a.head_radius;
-    let mut steps = Vec::new();
-    // Head cut near the anatomical neck; positive toward the metaphysis.
     let nh = tilt(rng, &a.head_axis, 10.0);
     // Through the articular surface just above its margin: below the margin the neck's
     // concave surface lies nearly in the cut plane and would leave islands.
@@ -232,19 +257,30 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
         },
         waves: random_waves(rng, WaveDir::Tangent(ns)),
     };
-    steps.push(Step {
-        domain: 1 << HEAD,
-        surface: shaft_cut,
-        label: SHAFT,
-    });
-    if n == 2 {
-        return steps;
-    }
-    steps.push(Step {
-        domain: 1 << HEAD,
-        surface: head_cut,
-        label: REST,
-    });
+    (head_cut, shaft_cut)
+}
+
+/// Where a plan's tuberosity wedges lie about the shaft axis, which the cuts splitting them
+/// again are placed within.
+struct Tuberosities {
+    /// Angle of the bicipital groove as drawn, radians.
+    g: f64,
+    /// The greater tuberosity's side of the groove (+1 or -1).
+    dir: f64,
+    /// Angular span of the greater tuberosity's wedge, radians.
+    span_gt: f64,
+    /// That of the lesser tuberosity's (0 without one).
+    span_lt: f64,
+}
+
+/// The greater tuberosity's wedge from the groove, and for 4 fragments or more the lesser
+/// tuberosity's on the other side.
+fn tuberosity_cuts<R: Rng>(
+    rng: &mut R,
+    a: &Anatomy,
+    n: usize,
+    steps: &mut Vec<Step>,
+) -> Tuberosities {
     let dir = a.gt_direction;
     let g = a.groove_angle + rng.random_range(-8.0f64..8.0).to_radians();
     let span_gt = if n == 3 {
@@ -282,74 +318,89 @@ fn draw_plan<R: Rng>(rng: &mut R, bone: &Bone, n: usize) -> Vec<Step> {
             label: LT,
         });
     }
-    if n >= 5 {
-        let split = if n < 8 {
-            g + dir * span_gt * rng.random_range(0.4..0.6)
-        } else {
-            g + dir * span_gt * rng.random_range(0.62..0.72)
-        };
+    Tuberosities {
+        g,
+        dir,
+        span_gt,
+        span_lt,
+    }
+}
+
+/// The splits of 5 fragments and more: the greater tuberosity in two (`gtp`), then for the
+/// comminuted plans the head (`head2`), the lesser tuberosity (`lt2`) and the greater
+/// tuberosity once more (`gt3`).
+fn split_cuts<R: Rng>(rng: &mut R, a: &Anatomy, n: usize, t: &Tuberosities, steps: &mut Vec<Step>) {
+    let (g, dir, span_gt, span_lt) = (t.g, t.dir, t.span_gt, t.span_lt);
+    let split = if n < 8 {
+        g + dir * span_gt * rng.random_range(0.4..0.6)
+    } else {
+        g + dir * span_gt * rng.random_range(0.62..0.72)
+    };
+    steps.push(Step {
+        domain: 1 << GT,
+        surface: wedge(
+            split,
+            g + dir * (span_gt + 10f64.to_radians()),
+            random_waves(rng, WaveDir::Axial),
+        ),
+        label: GTP,
+    });
+    if n >= 6 {
+        steps.push(head_split(rng, a));
+    }
+    if n >= 7 {
+        let lt_mid = g - dir * span_lt * rng.random_range(0.45..0.55);
+        steps.push(Step {
+            domain: 1 << LT,
+            surface: wedge(
+                lt_mid,
+                g - dir * (span_lt + 10f64.to_radians()),
+                random_waves(rng, WaveDir::Axial),
+            ),
+            label: LT2,
+        });
+    }
+    if n >= 8 {
+        // The greater tuberosity left between the groove and `split` cut in two again.
+        let mid = g + dir * (split - g).abs() * rng.random_range(0.45..0.55);
         steps.push(Step {
             domain: 1 << GT,
             surface: wedge(
-                split,
-                g + dir * (span_gt + 10f64.to_radians()),
+                mid,
+                split + dir * 10f64.to_radians(),
                 random_waves(rng, WaveDir::Axial),
             ),
-            label: GTP,
+            label: GT3,
         });
-        if n >= 6 {
-            // Head split: a cut through the articular cap along the head axis, off centre so
-            // that the smaller part (`head2`) is a third to a half of the cap.
-            let u = {
-                let v = unit_vector(rng);
-                let t = v - a.head_axis * v.dot(&a.head_axis);
-                t.try_normalize(1e-6).unwrap_or_else(|| {
-                    a.head_axis
-                        .cross(&Vector3::z())
-                        .try_normalize(1e-6)
-                        .unwrap_or_else(Vector3::x)
-                })
-            };
-            let nu = tilt(rng, &u, 10.0);
-            steps.push(Step {
-                domain: 1 << HEAD,
-                surface: CutSurface {
-                    base: Base::Plane {
-                        p: a.head_centre + nu * (r * rng.random_range(0.1..0.35)),
-                        n: nu,
-                    },
-                    waves: random_waves(rng, WaveDir::Tangent(nu)),
-                },
-                label: HEAD2,
-            });
-        }
-        if n >= 7 {
-            let lt_mid = g - dir * span_lt * rng.random_range(0.45..0.55);
-            steps.push(Step {
-                domain: 1 << LT,
-                surface: wedge(
-                    lt_mid,
-                    g - dir * (span_lt + 10f64.to_radians()),
-                    random_waves(rng, WaveDir::Axial),
-                ),
-                label: LT2,
-            });
-        }
-        if n >= 8 {
-            // The greater tuberosity left between the groove and `split` cut in two again.
-            let mid = g + dir * (split - g).abs() * rng.random_range(0.45..0.55);
-            steps.push(Step {
-                domain: 1 << GT,
-                surface: wedge(
-                    mid,
-                    split + dir * 10f64.to_radians(),
-                    random_waves(rng, WaveDir::Axial),
-                ),
-                label: GT3,
-            });
-        }
     }
-    steps
+}
+
+/// Head split: a cut through the articular cap along the head axis, off centre so that the
+/// smaller part (`head2`) is a third to a half of the cap.
+fn head_split<R: Rng>(rng: &mut R, a: &Anatomy) -> Step {
+    let r = a.head_radius;
+    let u = {
+        let v = unit_vector(rng);
+        let t = v - a.head_axis * v.dot(&a.head_axis);
+        t.try_normalize(1e-6).unwrap_or_else(|| {
+            a.head_axis
+                .cross(&Vector3::z())
+                .try_normalize(1e-6)
+                .unwrap_or_else(Vector3::x)
+        })
+    };
+    let nu = tilt(rng, &u, 10.0);
+    Step {
+        domain: 1 << HEAD,
+        surface: CutSurface {
+            base: Base::Plane {
+                p: a.head_centre + nu * (r * rng.random_range(0.1..0.35)),
+                n: nu,
+            },
+            waves: random_waves(rng, WaveDir::Tangent(nu)),
+        },
+        label: HEAD2,
+    }
 }
 
 /// A fragment's outer surface piece, in the bone frame, before noise and displacement.
@@ -548,59 +599,17 @@ pub(crate) fn fracture<R: Rng>(
             eprintln!("attempt {}: {last}", attempt - 1);
         }
         let plan = draw_plan(rng, bone, n);
-        let mut cm = base.clone();
-        for s in &plan {
-            cm.cut(s.domain, &|p| s.surface.eval(p), s.label, SNAP);
-        }
-        cm.relabel(REST, HEAD);
-        absorb_islands(&mut cm, n);
+        let cm = cut_by_plan(&base, &plan, n);
         let mut pieces = Vec::new();
         let mut ordered: Vec<[u32; 3]> = Vec::with_capacity(cm.tris.len());
         for &(id, role, label) in FRAGMENTS.iter().take(n) {
-            let tris = cm.triangles_of(label);
-            let lp = match check_piece(&tris, &cm.verts) {
-                Ok(lp) => lp,
+            match cut_piece(&cm, id, role, label, bone_loss, &mut ordered) {
+                Ok(piece) => pieces.push(piece),
                 Err(e) => {
-                    last = format!("fragment {id}: {e}");
+                    last = e;
                     continue 'attempt;
                 }
-            };
-            let (outer, parent) = meshops::submesh(&cm.verts, &tris);
-            let mut local = std::collections::HashMap::new();
-            for (i, &p) in parent.iter().enumerate() {
-                local.insert(p, i as u32);
             }
-            let mut boundary: Vec<u32> = lp.iter().map(|g| local[g]).collect();
-            let mut nrm: Vec<Vector3<f64>> =
-                parent.iter().map(|&i| cm.normals[i as usize]).collect();
-            let mut outer = outer;
-            if bone_loss > 0.0 {
-                match remove_band(&outer, &nrm, &boundary, bone_loss) {
-                    Ok((o, nn, b)) => {
-                        if let Err(e) = check_piece(&o.triangles, &o.vertices) {
-                            last = format!("fragment {id} after bone loss: {e}");
-                            continue 'attempt;
-                        }
-                        outer = o;
-                        nrm = nn;
-                        boundary = b;
-                    }
-                    Err(e) => {
-                        last = format!("fragment {id}: {e}");
-                        continue 'attempt;
-                    }
-                }
-            }
-            let start = ordered.len();
-            ordered.extend_from_slice(&tris);
-            pieces.push(Piece {
-                id,
-                role,
-                outer,
-                normals: nrm,
-                boundary,
-                original_faces: [start, ordered.len()],
-            });
         }
         let stray = cm.labels.iter().filter(|&&l| l as usize >= n).count();
         if stray > 0 {
@@ -620,6 +629,64 @@ pub(crate) fn fracture<R: Rng>(
     Err(SynthError::NoValidFracture {
         attempts: MAX_ATTEMPTS,
         reason: last,
+    })
+}
+
+/// The unbroken surface labelled by a plan's cuts: the rest of the metaphysis joined to the
+/// head and the islands the waves cut off given to a neighbour, as a real fracture leaves them.
+fn cut_by_plan(base: &CutMesh, plan: &[Step], n: usize) -> CutMesh {
+    let mut cm = base.clone();
+    for s in plan {
+        cm.cut(s.domain, &|p| s.surface.eval(p), s.label, SNAP);
+    }
+    cm.relabel(REST, HEAD);
+    absorb_islands(&mut cm, n);
+    cm
+}
+
+/// The piece labelled `label` as a fragment's outer surface (after bone loss), its faces
+/// appended to `ordered` (the unbroken surface grouped by fragment); or why it is no valid
+/// fragment, which makes the plan be drawn again.
+fn cut_piece(
+    cm: &CutMesh,
+    id: &'static str,
+    role: Role,
+    label: u8,
+    bone_loss: f64,
+    ordered: &mut Vec<[u32; 3]>,
+) -> Result<Piece, String> {
+    let tris = cm.triangles_of(label);
+    let lp = check_piece(&tris, &cm.verts).map_err(|e| format!("fragment {id}: {e}"))?;
+    let (outer, parent) = meshops::submesh(&cm.verts, &tris);
+    let mut local = std::collections::HashMap::new();
+    for (i, &p) in parent.iter().enumerate() {
+        local.insert(p, i as u32);
+    }
+    let mut boundary: Vec<u32> = lp.iter().map(|g| local[g]).collect();
+    let mut nrm: Vec<Vector3<f64>> = parent.iter().map(|&i| cm.normals[i as usize]).collect();
+    let mut outer = outer;
+    if bone_loss > 0.0 {
+        match remove_band(&outer, &nrm, &boundary, bone_loss) {
+            Ok((o, nn, b)) => {
+                if let Err(e) = check_piece(&o.triangles, &o.vertices) {
+                    return Err(format!("fragment {id} after bone loss: {e}"));
+                }
+                outer = o;
+                nrm = nn;
+                boundary = b;
+            }
+            Err(e) => return Err(format!("fragment {id}: {e}")),
+        }
+    }
+    let start = ordered.len();
+    ordered.extend_from_slice(&tris);
+    Ok(Piece {
+        id,
+        role,
+        outer,
+        normals: nrm,
+        boundary,
+        original_faces: [start, ordered.len()],
     })
 }
 
