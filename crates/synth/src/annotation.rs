@@ -232,13 +232,39 @@ pub(crate) fn annotate<R: Rng>(
     } else {
         0.0
     };
+    let clicking = Clicking {
+        lp: &lp,
+        spec,
+        normal: &normal,
+        noise,
+        start,
+    };
     if n_lines == 1 && gap_mm == 0.0 && !spec.unclosed {
-        // One closed loop, clicked from `start` round to just before it.
-        let [lo, hi] = spec.click_spacing_mm;
+        return clicking.closed_loop(rng);
+    }
+    clicking.open_lines(n_lines, gap_mm, rng)
+}
+
+/// One fragment's loop as it is clicked: from where, how far apart and how noisy the clicks.
+struct Clicking<'a, 'l> {
+    lp: &'a Loop<'l>,
+    spec: &'a AnnotationSpec,
+    normal: &'a Normal<f64>,
+    noise: f64,
+    /// Arc length of the first click, mm.
+    start: f64,
+}
+
+impl Clicking<'_, '_> {
+    /// One closed loop, clicked from the start round to just before it.
+    fn closed_loop<R: Rng>(&self, rng: &mut R) -> (Lines, AnnotationTruth) {
+        let (lp, start) = (self.lp, self.start);
+        let total = lp.total();
+        let [lo, hi] = self.spec.click_spacing_mm;
         let mut pts = Vec::new();
         let mut s = start;
         while s < start + total - 0.5 * lo {
-            pts.push(jitter(lp.at(s), &normal, noise, rng));
+            pts.push(jitter(lp.at(s), self.normal, self.noise, rng));
             s += if hi > lo {
                 libm::exp(rng.random_range(libm::log(lo)..libm::log(hi)))
             } else {
@@ -255,60 +281,75 @@ pub(crate) fn annotate<R: Rng>(
             }],
             gap_mm: 0.0,
         };
-        return (vec![(pts, true)], truth);
+        (vec![(pts, true)], truth)
     }
-    // The annotated stretch: the loop minus the gap, or minus a small end gap when the loop
-    // is merely left open or cut into several lines.
-    let end_gap = if gap_mm > 0.0 {
-        gap_mm
-    } else {
-        rng.random_range(0.5..3.0)
-    };
-    let span = total - end_gap;
-    // Cut points between lines, each cut leaving 0.5-3 mm unannotated: near the equal
-    // division (within a quarter of a piece), so that no piece is left tiny.
-    let piece = span / n_lines as f64;
-    let cuts: Vec<f64> = (1..n_lines)
-        .map(|k| piece * (k as f64 + rng.random_range(-0.25..0.25)))
-        .collect();
-    let mut lines = Vec::new();
-    let mut truth_lines = Vec::new();
-    let mut a = 0.0;
-    for cut in cuts.iter().copied().map(Some).chain(std::iter::once(None)) {
-        let b = cut.unwrap_or(span);
-        let pause = if cut.is_some() {
-            rng.random_range(0.5..3.0)
+
+    /// `n_lines` open lines over the loop minus the gap of `gap_mm` (or, without one, minus
+    /// a small end gap: the loop merely left open or cut into several lines).
+    fn open_lines<R: Rng>(
+        &self,
+        n_lines: usize,
+        gap_mm: f64,
+        rng: &mut R,
+    ) -> (Lines, AnnotationTruth) {
+        let start = self.start;
+        let total = self.lp.total();
+        let end_gap = if gap_mm > 0.0 {
+            gap_mm
         } else {
-            0.0
+            rng.random_range(0.5..3.0)
         };
-        let len = b - a;
-        if len >= 5.0 {
-            let pts = click_interval(&lp, start + a, len, spec, &normal, noise, rng);
+        let span = total - end_gap;
+        // Cut points between lines, each cut leaving 0.5-3 mm unannotated: near the equal
+        // division (within a quarter of a piece), so that no piece is left tiny.
+        let piece = span / n_lines as f64;
+        let cuts: Vec<f64> = (1..n_lines)
+            .map(|k| piece * (k as f64 + rng.random_range(-0.25..0.25)))
+            .collect();
+        let mut lines = Vec::new();
+        let mut truth_lines = Vec::new();
+        let mut a = 0.0;
+        for cut in cuts.iter().copied().map(Some).chain(std::iter::once(None)) {
+            let b = cut.unwrap_or(span);
+            let pause = if cut.is_some() {
+                rng.random_range(0.5..3.0)
+            } else {
+                0.0
+            };
+            let len = b - a;
+            if len >= 5.0 {
+                let pts = self.interval(start + a, len, rng);
+                truth_lines.push(LineTruth {
+                    start_mm: (start + a).rem_euclid(total),
+                    length_mm: len,
+                    closed: false,
+                    points: pts.len(),
+                });
+                lines.push((pts, false));
+            }
+            a = b + pause;
+        }
+        if lines.is_empty() {
+            // Every piece came out shorter than 5 mm (a tiny loop): one open line instead.
+            let pts = self.interval(start, span, rng);
             truth_lines.push(LineTruth {
-                start_mm: (start + a).rem_euclid(total),
-                length_mm: len,
+                start_mm: start,
+                length_mm: span,
                 closed: false,
                 points: pts.len(),
             });
             lines.push((pts, false));
         }
-        a = b + pause;
+        let truth = AnnotationTruth {
+            loop_mm: total,
+            lines: truth_lines,
+            gap_mm,
+        };
+        (lines, truth)
     }
-    if lines.is_empty() {
-        // Every piece came out shorter than 5 mm (a tiny loop): one open line instead.
-        let pts = click_interval(&lp, start, span, spec, &normal, noise, rng);
-        truth_lines.push(LineTruth {
-            start_mm: start,
-            length_mm: span,
-            closed: false,
-            points: pts.len(),
-        });
-        lines.push((pts, false));
+
+    /// [`click_interval`] on this loop.
+    fn interval<R: Rng>(&self, from: f64, len: f64, rng: &mut R) -> Vec<Point3<f64>> {
+        click_interval(self.lp, from, len, self.spec, self.normal, self.noise, rng)
     }
-    let truth = AnnotationTruth {
-        loop_mm: total,
-        lines: truth_lines,
-        gap_mm,
-    };
-    (lines, truth)
 }

@@ -115,62 +115,106 @@ fn hough_sphere(
         return None;
     }
     let cell = 1.0;
-    let lo = pts
-        .iter()
-        .fold(Vector3::repeat(f64::INFINITY), |a, p| a.inf(&p.0.coords))
-        - Vector3::repeat(rmax);
-    let hi = pts.iter().fold(Vector3::repeat(f64::NEG_INFINITY), |a, p| {
-        a.sup(&p.0.coords)
-    }) + Vector3::repeat(rmax);
-    let dims = (hi - lo).map(|x| (x / cell).ceil() as usize + 1);
-    let mut acc = vec![0.0f32; dims.x * dims.y * dims.z];
-    let index = |q: &Point3<f64>| {
-        let g = (q.coords - lo) / cell;
-        let (i, j, k) = (g.x as usize, g.y as usize, g.z as usize);
-        (i < dims.x && j < dims.y && k < dims.z).then(|| i + dims.x * (j + dims.y * k))
-    };
-    for ((p, w), n) in pts.iter().zip(normals) {
-        let mut t = rmin;
-        while t <= rmax {
-            if let Some(i) = index(&(p - n * t)) {
-                acc[i] += *w as f32;
-            }
-            t += 0.5 * cell;
-        }
-    }
-    // Peak of the 3x3x3-smoothed accumulator.
-    let mut best = (0.0f32, 0usize, 0usize, 0usize);
-    for k in 1..dims.z - 1 {
-        for j in 1..dims.y - 1 {
-            for i in 1..dims.x - 1 {
-                if acc[i + dims.x * (j + dims.y * k)] * 27.0 < best.0 {
-                    continue;
-                }
-                let mut s = 0.0;
-                for dk in 0..3 {
-                    for dj in 0..3 {
-                        for di in 0..3 {
-                            s +=
-                                acc[(i + di - 1) + dims.x * ((j + dj - 1) + dims.y * (k + dk - 1))];
-                        }
-                    }
-                }
-                if s > best.0 {
-                    best = (s, i, j, k);
-                }
-            }
-        }
-    }
+    let votes = Votes::cast(pts, normals, rmin, rmax, cell);
+    let best = votes.peak();
     if best.0 <= 0.0 {
         return None;
     }
     let c = Point3::from(
-        lo + Vector3::new(
-            best.1 as f64 + 0.5,
-            best.2 as f64 + 0.5,
-            best.3 as f64 + 0.5,
-        ) * cell,
+        votes.lo
+            + Vector3::new(
+                best.1 as f64 + 0.5,
+                best.2 as f64 + 0.5,
+                best.3 as f64 + 0.5,
+            ) * cell,
     );
+    let r = median_radius(pts, normals, &c, rmin, rmax)?;
+    Some((c, r))
+}
+
+/// The Hough accumulator: area-weighted votes for the sphere centre on a grid of cubic cells.
+struct Votes {
+    acc: Vec<f32>,
+    /// Corner of the first cell.
+    lo: Vector3<f64>,
+    /// Cells along each axis.
+    dims: Vector3<usize>,
+}
+
+impl Votes {
+    /// Every sample's votes along its inward normal, from `rmin` to `rmax` every half cell,
+    /// on a grid covering the samples grown by `rmax`.
+    fn cast(
+        pts: &[(Point3<f64>, f64)],
+        normals: &[Vector3<f64>],
+        rmin: f64,
+        rmax: f64,
+        cell: f64,
+    ) -> Votes {
+        let lo = pts
+            .iter()
+            .fold(Vector3::repeat(f64::INFINITY), |a, p| a.inf(&p.0.coords))
+            - Vector3::repeat(rmax);
+        let hi = pts.iter().fold(Vector3::repeat(f64::NEG_INFINITY), |a, p| {
+            a.sup(&p.0.coords)
+        }) + Vector3::repeat(rmax);
+        let dims = (hi - lo).map(|x| (x / cell).ceil() as usize + 1);
+        let mut acc = vec![0.0f32; dims.x * dims.y * dims.z];
+        let index = |q: &Point3<f64>| {
+            let g = (q.coords - lo) / cell;
+            let (i, j, k) = (g.x as usize, g.y as usize, g.z as usize);
+            (i < dims.x && j < dims.y && k < dims.z).then(|| i + dims.x * (j + dims.y * k))
+        };
+        for ((p, w), n) in pts.iter().zip(normals) {
+            let mut t = rmin;
+            while t <= rmax {
+                if let Some(i) = index(&(p - n * t)) {
+                    acc[i] += *w as f32;
+                }
+                t += 0.5 * cell;
+            }
+        }
+        Votes { acc, lo, dims }
+    }
+
+    /// Peak of the 3x3x3-smoothed accumulator: (smoothed votes, cell i, j, k).
+    fn peak(&self) -> (f32, usize, usize, usize) {
+        let (acc, dims) = (&self.acc, self.dims);
+        let mut best = (0.0f32, 0usize, 0usize, 0usize);
+        for k in 1..dims.z - 1 {
+            for j in 1..dims.y - 1 {
+                for i in 1..dims.x - 1 {
+                    if acc[i + dims.x * (j + dims.y * k)] * 27.0 < best.0 {
+                        continue;
+                    }
+                    let mut s = 0.0;
+                    for dk in 0..3 {
+                        for dj in 0..3 {
+                            for di in 0..3 {
+                                s += acc[(i + di - 1)
+                                    + dims.x * ((j + dj - 1) + dims.y * (k + dk - 1))];
+                            }
+                        }
+                    }
+                    if s > best.0 {
+                        best = (s, i, j, k);
+                    }
+                }
+            }
+        }
+        best
+    }
+}
+
+/// The area-weighted median distance from `c` of the samples whose normal line passes within
+/// 2 mm of it at a depth in `[rmin, rmax]`: the head's radius once its centre is found.
+fn median_radius(
+    pts: &[(Point3<f64>, f64)],
+    normals: &[Vector3<f64>],
+    c: &Point3<f64>,
+    rmin: f64,
+    rmax: f64,
+) -> Option<f64> {
     let mut d: Vec<(f64, f64)> = pts
         .iter()
         .zip(normals)
@@ -190,7 +234,7 @@ fn hough_sphere(
     for (r, w) in &d {
         acc_w += w;
         if acc_w >= 0.5 * total {
-            return Some((c, *r));
+            return Some(*r);
         }
     }
     None
@@ -253,8 +297,38 @@ pub fn prepare_mesh(mesh: &Mesh, max_edge: f64) -> Result<Bone, SynthError> {
             tmax - tmin
         )));
     }
-    let normals: Vec<Vector3<f64>> = m
-        .triangles
+    let ends = BoneEnds {
+        mesh: &m,
+        samples: &samples,
+        normals: face_normals(&m),
+        proj: &proj,
+        tmin,
+        tmax,
+    };
+    let (fit_top, fit_bottom) = (ends.head_fit(true), ends.head_fit(false));
+    let score = |f: &Option<SphereFit>| f.map_or(0.0, |f| f.coverage);
+    let (head, z0) = if score(&fit_top) >= score(&fit_bottom) {
+        (fit_top, axis0)
+    } else {
+        (fit_bottom, -axis0)
+    };
+    let head = head.ok_or_else(|| {
+        SynthError::FrameNotFound("no end of the mesh fits a head sphere of radius 15-35 mm".into())
+    })?;
+    if head.coverage < 0.15 {
+        return Err(SynthError::FrameNotFound(format!(
+            "the best head sphere (radius {:.1} mm) covers only {:.0} % of its area",
+            head.radius,
+            100.0 * head.coverage
+        )));
+    }
+    let input_to_frame = frame_of(&samples, &head, z0, centroid)?;
+    bone_in_frame(&m, &head, input_to_frame, max_edge)
+}
+
+/// Unit normals of a mesh's triangles (zero for a degenerate one).
+fn face_normals(m: &Mesh) -> Vec<Vector3<f64>> {
+    m.triangles
         .iter()
         .map(|t| {
             let [a, b, c] = t.map(|i| m.vertices[i as usize]);
@@ -263,24 +337,61 @@ pub fn prepare_mesh(mesh: &Mesh, max_edge: f64) -> Result<Bone, SynthError> {
                 .try_normalize(1e-12)
                 .unwrap_or_else(Vector3::zeros)
         })
-        .collect();
-    let end_fit = |top: bool| {
+        .collect()
+}
+
+/// The mesh's triangles by where they lie along its long axis, to look for the head at
+/// either end.
+struct BoneEnds<'a> {
+    mesh: &'a Mesh,
+    /// Per triangle: centroid and area.
+    samples: &'a [(Point3<f64>, f64)],
+    /// Per triangle: unit normal.
+    normals: Vec<Vector3<f64>>,
+    /// Per triangle: position along the long axis, mm.
+    proj: &'a [f64],
+    tmin: f64,
+    tmax: f64,
+}
+
+impl BoneEnds<'_> {
+    /// The head sphere and its articular cap at the top (`top`) or bottom 80 mm of the long
+    /// axis, if a sphere of radius 15-35 mm fits there.
+    fn head_fit(&self, top: bool) -> Option<SphereFit> {
         let near_end = |t: f64, depth: f64| {
             if top {
-                t > tmax - depth
+                t > self.tmax - depth
             } else {
-                t < tmin + depth
+                t < self.tmin + depth
             }
         };
-        let idx: Vec<usize> = (0..samples.len())
-            .filter(|&i| near_end(proj[i], 80.0))
+        let idx: Vec<usize> = (0..self.samples.len())
+            .filter(|&i| near_end(self.proj[i], 80.0))
             .collect();
-        let region: Vec<(Point3<f64>, f64)> = idx.iter().map(|&i| samples[i]).collect();
-        let nrm: Vec<Vector3<f64>> = idx.iter().map(|&i| normals[i]).collect();
+        let region: Vec<(Point3<f64>, f64)> = idx.iter().map(|&i| self.samples[i]).collect();
+        let nrm: Vec<Vector3<f64>> = idx.iter().map(|&i| self.normals[i]).collect();
         let (c, r) = hough_sphere(&region, &nrm, 15.0, 35.0)?;
-        // Refine on the largest connected patch lying on the sphere and facing away from its
-        // centre: the articular surface. Other surface near the sphere (a greater tuberosity
-        // continuing the head's contour) is cut off from it by the anatomical neck.
+        let (c, r, cap) = self.refine_on_cap(&idx, &region, &nrm, c, r)?;
+        if !(15.0..=35.0).contains(&r) {
+            return None;
+        }
+        let pts: Vec<(Point3<f64>, f64)> = cap.iter().map(|&k| region[k]).collect();
+        let cn: Vec<Vector3<f64>> = cap.iter().map(|&k| nrm[k]).collect();
+        cap_of(&pts, &cn, c, r)
+    }
+
+    /// Refits the sphere (centre `c`, radius `r`) on the largest connected patch lying on it
+    /// and facing away from its centre: the articular surface. Other surface near the sphere
+    /// (a greater tuberosity continuing the head's contour) is cut off from it by the
+    /// anatomical neck. Returns the sphere and the patch (indices into `region`).
+    fn refine_on_cap(
+        &self,
+        idx: &[usize],
+        region: &[(Point3<f64>, f64)],
+        nrm: &[Vector3<f64>],
+        c: Point3<f64>,
+        r: f64,
+    ) -> Option<(Point3<f64>, f64, Vec<usize>)> {
         let (mut c, mut r) = (c, r);
         let mut cap: Vec<usize> = Vec::new();
         for _ in 0..4 {
@@ -289,7 +400,7 @@ pub fn prepare_mesh(mesh: &Mesh, max_edge: f64) -> Result<Bone, SynthError> {
                 (d.norm() - r).abs() < tol && nrm[k].dot(&d) > align * d.norm()
             };
             let sel: Vec<usize> = (0..idx.len()).filter(|&k| on_sphere(k, 1.0, 0.9)).collect();
-            let tris: Vec<[u32; 3]> = sel.iter().map(|&k| m.triangles[idx[k]]).collect();
+            let tris: Vec<[u32; 3]> = sel.iter().map(|&k| self.mesh.triangles[idx[k]]).collect();
             let (ncomp, comp) = meshops::edge_components(&tris);
             let mut area = vec![0.0; ncomp];
             for (j, &k) in sel.iter().enumerate() {
@@ -307,34 +418,21 @@ pub fn prepare_mesh(mesh: &Mesh, max_edge: f64) -> Result<Bone, SynthError> {
             c = c2;
             r = r2;
         }
-        if !(15.0..=35.0).contains(&r) {
-            return None;
-        }
-        let pts: Vec<(Point3<f64>, f64)> = cap.iter().map(|&k| region[k]).collect();
-        let cn: Vec<Vector3<f64>> = cap.iter().map(|&k| nrm[k]).collect();
-        cap_of(&pts, &cn, c, r)
-    };
-    let (fit_top, fit_bottom) = (end_fit(true), end_fit(false));
-    let score = |f: &Option<SphereFit>| f.map_or(0.0, |f| f.coverage);
-    let (head, z0) = if score(&fit_top) >= score(&fit_bottom) {
-        (fit_top, axis0)
-    } else {
-        (fit_bottom, -axis0)
-    };
-    let head = head.ok_or_else(|| {
-        SynthError::FrameNotFound("no end of the mesh fits a head sphere of radius 15-35 mm".into())
-    })?;
-    if head.coverage < 0.15 {
-        return Err(SynthError::FrameNotFound(format!(
-            "the best head sphere (radius {:.1} mm) covers only {:.0} % of its area",
-            head.radius,
-            100.0 * head.coverage
-        )));
+        Some((c, r, cap))
     }
-    let z = refine_shaft_axis(&samples, &head.centre, head.radius, z0);
-    // Origin: the shaft axis point level with the head centre; the axis passes through the
-    // shaft's slice centroids.
-    let axis_point = shaft_axis_point(&samples, &head.centre, head.radius, &z).unwrap_or(centroid);
+}
+
+/// The rigid map from the mesh's coordinates to the bone frame: `z` along the shaft (through
+/// its slice centroids, toward the head), `x` lateral (away from the head axis), origin on
+/// the shaft axis level with the head centre.
+fn frame_of(
+    samples: &[(Point3<f64>, f64)],
+    head: &SphereFit,
+    z0: Vector3<f64>,
+    centroid: Point3<f64>,
+) -> Result<Isometry3<f64>, SynthError> {
+    let z = refine_shaft_axis(samples, &head.centre, head.radius, z0);
+    let axis_point = shaft_axis_point(samples, &head.centre, head.radius, &z).unwrap_or(centroid);
     let origin = axis_point + z * (head.centre - axis_point).dot(&z);
     let head_axis = head.axis;
     let medial = head_axis - z * head_axis.dot(&z);
@@ -351,7 +449,20 @@ pub fn prepare_mesh(mesh: &Mesh, max_edge: f64) -> Result<Bone, SynthError> {
         z.transpose(),
     ]));
     let q = UnitQuaternion::from_rotation_matrix(&rot);
-    let input_to_frame = Isometry3::from_parts(Translation3::from(-(q * origin.coords)), q);
+    Ok(Isometry3::from_parts(
+        Translation3::from(-(q * origin.coords)),
+        q,
+    ))
+}
+
+/// The mesh moved into the bone frame, a whole humerus cropped to its proximal part, edges
+/// subdivided to `max_edge`, with its anatomy (the groove found on it when it can be).
+fn bone_in_frame(
+    m: &Mesh,
+    head: &SphereFit,
+    input_to_frame: Isometry3<f64>,
+    max_edge: f64,
+) -> Result<Bone, SynthError> {
     let mut fm = Mesh {
         vertices: m.vertices.iter().map(|p| input_to_frame * p).collect(),
         triangles: m.triangles.clone(),
@@ -369,7 +480,7 @@ pub fn prepare_mesh(mesh: &Mesh, max_edge: f64) -> Result<Bone, SynthError> {
     let mut anatomy = Anatomy {
         head_centre,
         head_radius: head.radius,
-        head_axis: input_to_frame.rotation * head_axis,
+        head_axis: input_to_frame.rotation * head.axis,
         rim_offset: head.rim_offset,
         groove_angle: 40f64.to_radians(),
         gt_direction: -1.0,
