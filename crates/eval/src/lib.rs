@@ -194,175 +194,185 @@ impl CaseResult {
 
 /// The suite for `args`.
 pub fn plan(args: &EvalArgs, source_names: &[String], base: &serde_json::Value) -> Vec<CaseSpec> {
-    let mut out = Vec::new();
-    let n_sources = source_names.len() + 1;
-    let mut next_seed = args.seed;
-    let mut add = |group: &str,
-                   fragments: usize,
-                   k: usize,
-                   noise: f64,
-                   loss: f64,
-                   drop: bool,
-                   params: &serde_json::Value,
-                   seed: u64| {
+    let mut p = Planner {
+        out: Vec::new(),
+        source_names,
+        next_seed: args.seed,
+    };
+    let main = Group {
+        name: "main".into(),
+        noise: args.noise,
+        loss: 0.0,
+        drop: false,
+        params: base,
+    };
+    for &n in &args.counts {
+        for k in 0..args.per_count {
+            let seed = p.fresh();
+            p.add(&main, n, k, seed);
+        }
+    }
+    let small = (args.per_count / 2).max(2);
+    if args.sweep {
+        plan_sweeps(&mut p, args, base, small);
+    }
+    if args.ablation {
+        plan_ablation(&mut p, args, base, small);
+    }
+    p.out
+}
+
+/// The main suite's cases as they are planned: the sources and the two surface kinds taken
+/// in turn, seeds handed out in sequence.
+struct Planner<'a> {
+    out: Vec<CaseSpec>,
+    source_names: &'a [String],
+    next_seed: u64,
+}
+
+/// What the cases of one table row share.
+struct Group<'a> {
+    name: String,
+    /// Line noise, mm.
+    noise: f64,
+    /// Bone loss, mm.
+    loss: f64,
+    /// One fragment left out.
+    drop: bool,
+    /// Engine parameter overrides.
+    params: &'a serde_json::Value,
+}
+
+impl Planner<'_> {
+    /// The next seed of the sequence.
+    fn fresh(&mut self) -> u64 {
+        self.next_seed += 1;
+        self.next_seed - 1
+    }
+
+    /// Case `k` of `group` with `fragments` fragments: its source is the `k`-th in turn (the
+    /// phantom first), its kind shells or open patches by round of sources.
+    fn add(&mut self, group: &Group, fragments: usize, k: usize, seed: u64) {
+        let n_sources = self.source_names.len() + 1;
         let pick = k % n_sources;
         let kind = if (k / n_sources).is_multiple_of(2) {
             MeshKind::Shell
         } else {
             MeshKind::Open
         };
-        out.push(CaseSpec {
-            group: group.to_string(),
+        self.out.push(CaseSpec {
+            group: group.name.clone(),
             fragments,
             source: if pick == 0 {
                 "phantom".into()
             } else {
-                source_names[pick - 1].clone()
+                self.source_names[pick - 1].clone()
             },
             kind,
-            line_noise: noise,
-            bone_loss: loss,
-            drop_fragment: drop,
+            line_noise: group.noise,
+            bone_loss: group.loss,
+            drop_fragment: group.drop,
             mesh_noise: 0.1,
             annotation: AnnotationSpec::default(),
             voxel_size_mm: 0.6,
             point_spread_mm: 0.0,
             seed,
-            params: params.clone(),
+            params: group.params.clone(),
             found_lines: false,
             source_index: (pick > 0).then(|| pick - 1),
         });
+    }
+
+    /// `count` cases of `group`, their fragment counts cycling from `first` through `cycle`
+    /// values, each with the next seed.
+    fn add_row(&mut self, group: &Group, count: usize, first: usize, cycle: usize) {
+        for k in 0..count {
+            let seed = self.fresh();
+            self.add(group, first + k % cycle, k, seed);
+        }
+    }
+}
+
+/// `--sweep`: line noise, bone loss, a missing fragment, and the paper's sphere-area warning
+/// alone with and without a missing fragment.
+fn plan_sweeps(p: &mut Planner, args: &EvalArgs, base: &serde_json::Value, small: usize) {
+    let row = |name: String, noise: f64, loss: f64, drop: bool, params| Group {
+        name,
+        noise,
+        loss,
+        drop,
+        params,
     };
-    let mut fresh = || {
-        next_seed += 1;
-        next_seed - 1
-    };
-    for &n in &args.counts {
-        for k in 0..args.per_count {
-            add("main", n, k, args.noise, 0.0, false, base, fresh());
-        }
+    for noise in [0.0, 0.25, 0.5, 1.0] {
+        let g = row(format!("noise {noise:.2} mm"), noise, 0.0, false, base);
+        p.add_row(&g, small, 3, 2);
     }
-    let small = (args.per_count / 2).max(2);
-    if args.sweep {
-        for noise in [0.0, 0.25, 0.5, 1.0] {
-            for k in 0..small {
-                add(
-                    &format!("noise {noise:.2} mm"),
-                    3 + k % 2,
-                    k,
-                    noise,
-                    0.0,
-                    false,
-                    base,
-                    fresh(),
-                );
+    let g = row("bone loss 1 mm".into(), args.noise, 1.0, false, base);
+    p.add_row(&g, small, 3, 2);
+    let g = row("one fragment missing".into(), args.noise, 0.0, true, base);
+    p.add_row(&g, small * 2, 3, 3);
+    // The paper's sphere-area warning alone (the unmatched-line test switched off).
+    let mut sphere = base.clone();
+    if let Some(o) = sphere.as_object_mut() {
+        o.insert("sphere_warning".into(), serde_json::json!(true));
+        o.insert("incomplete_warning_mm".into(), serde_json::json!(1e9));
+    }
+    let name = "paper's sphere warning only, complete";
+    let g = row(name.into(), args.noise, 0.0, false, &sphere);
+    p.add_row(&g, small * 2, 2, 4);
+    let name = "paper's sphere warning only, one fragment missing";
+    let g = row(name.into(), args.noise, 0.0, true, &sphere);
+    p.add_row(&g, small * 2, 3, 3);
+}
+
+/// `--ablation`: each of the engine's departures from the paper switched back, every variant
+/// on the same cases.
+fn plan_ablation(p: &mut Planner, args: &EvalArgs, base: &serde_json::Value, small: usize) {
+    let variants: [(&str, serde_json::Value); 8] = [
+        ("boneset (default)", serde_json::json!({})),
+        (
+            "paper: no line smoothing",
+            serde_json::json!({"line_smoothing": 0.0}),
+        ),
+        (
+            "paper: surface-normal sign",
+            serde_json::json!({"sign_vector": "surface_normal"}),
+        ),
+        ("paper: λ >= 10", serde_json::json!({"min_interval": 10})),
+        (
+            "paper: true maximum for peaks",
+            serde_json::json!({"peak_reference_percentile": 1.0}),
+        ),
+        (
+            "paper: both directions",
+            serde_json::json!({"orientation": "both_directions"}),
+        ),
+        ("no final refinement", serde_json::json!({"refine": false})),
+        (
+            "no interpenetration pruning",
+            serde_json::json!({"interpenetration_pruning": false}),
+        ),
+    ];
+    // The same cases for every variant.
+    let ablation_seed = p.fresh() + 10_000;
+    for (name, v) in variants {
+        let mut params = base.clone();
+        if let (Some(params), Some(v)) = (params.as_object_mut(), v.as_object()) {
+            for (k, x) in v {
+                params.insert(k.clone(), x.clone());
             }
         }
-        for k in 0..small {
-            add(
-                "bone loss 1 mm",
-                3 + k % 2,
-                k,
-                args.noise,
-                1.0,
-                false,
-                base,
-                fresh(),
-            );
-        }
+        let g = Group {
+            name: format!("ablation: {name}"),
+            noise: args.noise,
+            loss: 0.0,
+            drop: false,
+            params: &params,
+        };
         for k in 0..small * 2 {
-            add(
-                "one fragment missing",
-                3 + k % 3,
-                k,
-                args.noise,
-                0.0,
-                true,
-                base,
-                fresh(),
-            );
-        }
-        // The paper's sphere-area warning alone (the unmatched-line test switched off).
-        let mut sphere = base.clone();
-        if let Some(o) = sphere.as_object_mut() {
-            o.insert("sphere_warning".into(), serde_json::json!(true));
-            o.insert("incomplete_warning_mm".into(), serde_json::json!(1e9));
-        }
-        for k in 0..small * 2 {
-            add(
-                "paper's sphere warning only, complete",
-                2 + k % 4,
-                k,
-                args.noise,
-                0.0,
-                false,
-                &sphere,
-                fresh(),
-            );
-        }
-        for k in 0..small * 2 {
-            add(
-                "paper's sphere warning only, one fragment missing",
-                3 + k % 3,
-                k,
-                args.noise,
-                0.0,
-                true,
-                &sphere,
-                fresh(),
-            );
+            p.add(&g, 3 + k % 2, k, ablation_seed + k as u64);
         }
     }
-    if args.ablation {
-        let variants: [(&str, serde_json::Value); 8] = [
-            ("boneset (default)", serde_json::json!({})),
-            (
-                "paper: no line smoothing",
-                serde_json::json!({"line_smoothing": 0.0}),
-            ),
-            (
-                "paper: surface-normal sign",
-                serde_json::json!({"sign_vector": "surface_normal"}),
-            ),
-            ("paper: λ >= 10", serde_json::json!({"min_interval": 10})),
-            (
-                "paper: true maximum for peaks",
-                serde_json::json!({"peak_reference_percentile": 1.0}),
-            ),
-            (
-                "paper: both directions",
-                serde_json::json!({"orientation": "both_directions"}),
-            ),
-            ("no final refinement", serde_json::json!({"refine": false})),
-            (
-                "no interpenetration pruning",
-                serde_json::json!({"interpenetration_pruning": false}),
-            ),
-        ];
-        // The same cases for every variant.
-        let ablation_seed = fresh() + 10_000;
-        for (name, v) in variants {
-            let mut p = base.clone();
-            if let (Some(p), Some(v)) = (p.as_object_mut(), v.as_object()) {
-                for (k, x) in v {
-                    p.insert(k.clone(), x.clone());
-                }
-            }
-            for k in 0..small * 2 {
-                add(
-                    &format!("ablation: {name}"),
-                    3 + k % 2,
-                    k,
-                    args.noise,
-                    0.0,
-                    false,
-                    &p,
-                    ablation_seed + k as u64,
-                );
-            }
-        }
-    }
-    out
 }
 
 /// Generate the case of a planned spec (`bones`: the prepared `--source` meshes, see
@@ -509,45 +519,8 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
     } else {
         plan(&args, &names, &base)
     };
-    let bar = if args.quiet {
-        indicatif::ProgressBar::hidden()
-    } else {
-        indicatif::ProgressBar::new(specs.len() as u64)
-    };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} {msg}")
-            .map_err(|e| e.to_string())?
-            .progress_chars("=> "),
-    );
-    let started = Instant::now();
-    let mut results = Vec::with_capacity(specs.len());
-    for s in &specs {
-        bar.set_message(format!(
-            "{} · {} fragments · {}",
-            s.group, s.fragments, s.source
-        ));
-        results.push(run_case(s, &bones));
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
-    let total = started.elapsed().as_secs_f64();
-    let mut floor_check = None;
-    let (md, summary) = if args.conditions {
-        let s = conditions::summarise(&results, total, &machine());
-        let mut md = conditions::markdown(&s, &args_line(&args));
-        if let Some(f) = &floors {
-            let c = floors::check(f, &args, &inputs, &s);
-            md.push_str(&c.markdown());
-            floor_check = Some(c);
-        }
-        (md, serde_json::to_value(&s).map_err(|e| e.to_string())?)
-    } else {
-        let s = report::summarise(&results, total, &machine());
-        (
-            markdown(&s, &args_line(&args)),
-            serde_json::to_value(&s).map_err(|e| e.to_string())?,
-        )
-    };
+    let (results, total) = run_all(&specs, &bones, args.quiet)?;
+    let (md, summary, floor_check) = tables(&args, &results, total, floors.as_ref(), &inputs)?;
     let md = with_inputs(&md, &inputs);
     println!("{md}");
     if let Some(p) = &args.markdown {
@@ -567,20 +540,85 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         .map_err(|e| format!("{}: {e}", p.display()))?;
     }
     match floor_check {
-        Some(c) if !c.passed() => Err(format!(
-            "the conditions table fails its floors ({}): {}",
-            args.floors
-                .as_ref()
-                .map_or(String::new(), |p| p.display().to_string()),
-            c.refused
-                .iter()
-                .map(|r| format!("not comparable: {r}"))
-                .chain(c.violations.iter().cloned())
-                .collect::<Vec<_>>()
-                .join("; ")
-        )),
+        Some(c) if !c.passed() => Err(floors_failed(&args, &c)),
         _ => Ok(()),
     }
+}
+
+/// Runs every planned case in turn, behind a progress bar unless `quiet`: the results and
+/// the wall time of them all, seconds.
+fn run_all(
+    specs: &[CaseSpec],
+    bones: &[Bone],
+    quiet: bool,
+) -> Result<(Vec<CaseResult>, f64), String> {
+    let bar = if quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(specs.len() as u64)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} {msg}")
+            .map_err(|e| e.to_string())?
+            .progress_chars("=> "),
+    );
+    let started = Instant::now();
+    let mut results = Vec::with_capacity(specs.len());
+    for s in specs {
+        bar.set_message(format!(
+            "{} · {} fragments · {}",
+            s.group, s.fragments, s.source
+        ));
+        results.push(run_case(s, bones));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok((results, started.elapsed().as_secs_f64()))
+}
+
+/// The run's report (markdown, then the summary as JSON) and, for a conditions run with
+/// `--floors`, the floor check, whose section ends the markdown.
+fn tables(
+    args: &EvalArgs,
+    results: &[CaseResult],
+    total: f64,
+    floors: Option<&floors::Floors>,
+    inputs: &inputs::Inputs,
+) -> Result<(String, serde_json::Value, Option<floors::Check>), String> {
+    let mut floor_check = None;
+    let (md, summary) = if args.conditions {
+        let s = conditions::summarise(results, total, &machine());
+        let mut md = conditions::markdown(&s, &args_line(args));
+        if let Some(f) = floors {
+            let c = floors::check(f, args, inputs, &s);
+            md.push_str(&c.markdown());
+            floor_check = Some(c);
+        }
+        (md, serde_json::to_value(&s).map_err(|e| e.to_string())?)
+    } else {
+        let s = report::summarise(results, total, &machine());
+        (
+            markdown(&s, &args_line(args)),
+            serde_json::to_value(&s).map_err(|e| e.to_string())?,
+        )
+    };
+    Ok((md, summary, floor_check))
+}
+
+/// The error of a run whose conditions table fails its floors: what was refused or below.
+fn floors_failed(args: &EvalArgs, c: &floors::Check) -> String {
+    format!(
+        "the conditions table fails its floors ({}): {}",
+        args.floors
+            .as_ref()
+            .map_or(String::new(), |p| p.display().to_string()),
+        c.refused
+            .iter()
+            .map(|r| format!("not comparable: {r}"))
+            .chain(c.violations.iter().cloned())
+            .collect::<Vec<_>>()
+            .join("; ")
+    )
 }
 
 /// The report with the run's inputs (commit, meshes and their checksums) under its first
