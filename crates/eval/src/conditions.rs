@@ -679,6 +679,17 @@ pub fn markdown(s: &Summary, command: &str) -> String {
         .iter()
         .chain(s.kinds.iter().filter(|g| g.key != "clean"))
         .collect();
+    warnings_by_code(&mut o, &all);
+    errors_section(&mut o, s);
+    if !s.by_size.is_empty() {
+        size_section(&mut o, s);
+    }
+    o
+}
+
+/// Each warning code as a classifier, per condition (`all`: every row once, the kinds'
+/// clean baseline left out) and over all of them; nothing when no code fired.
+fn warnings_by_code(o: &mut String, all: &[&ConditionSummary]) {
     let mut codes: Vec<WarningCode> = all
         .iter()
         .flat_map(|g| g.per_code.keys().copied())
@@ -686,58 +697,64 @@ pub fn markdown(s: &Summary, command: &str) -> String {
     // Columns in the codes' alphabetical order, as they are written.
     codes.sort_by_key(|c| c.as_str());
     codes.dedup();
-    if !codes.is_empty() {
-        o.push_str("\n### Warnings by code (true alarms / false alarms / misses per condition)\n\n| condition |");
-        for c in &codes {
-            o.push_str(&format!(" `{c}` |"));
-        }
-        o.push_str("\n|---|");
-        for _ in &codes {
-            o.push_str("---|");
-        }
-        o.push('\n');
-        let mut totals: Vec<Alarms> = vec![Alarms::default(); codes.len()];
-        for g in &all {
-            o.push_str(&format!("| {} |", g.name));
-            for (i, c) in codes.iter().enumerate() {
-                match g.per_code.get(c) {
-                    Some(a) => {
-                        o.push_str(&format!(
-                            " {} / {} / {} |",
-                            a.true_alarms, a.false_alarms, a.misses
-                        ));
-                        totals[i].true_alarms += a.true_alarms;
-                        totals[i].false_alarms += a.false_alarms;
-                        totals[i].misses += a.misses;
-                        totals[i].quiet_right += a.quiet_right;
-                    }
-                    None => {
-                        // Never fired in this condition: every wrong result is a miss.
-                        let wrong = g.any_warning.true_alarms + g.any_warning.misses;
-                        let right = g.any_warning.false_alarms + g.any_warning.quiet_right;
-                        o.push_str(&format!(" 0 / 0 / {wrong} |"));
-                        totals[i].misses += wrong;
-                        totals[i].quiet_right += right;
-                    }
+    if codes.is_empty() {
+        return;
+    }
+    o.push_str("\n### Warnings by code (true alarms / false alarms / misses per condition)\n\n| condition |");
+    for c in &codes {
+        o.push_str(&format!(" `{c}` |"));
+    }
+    o.push_str("\n|---|");
+    for _ in &codes {
+        o.push_str("---|");
+    }
+    o.push('\n');
+    let mut totals: Vec<Alarms> = vec![Alarms::default(); codes.len()];
+    for g in all {
+        o.push_str(&format!("| {} |", g.name));
+        for (i, c) in codes.iter().enumerate() {
+            match g.per_code.get(c) {
+                Some(a) => {
+                    o.push_str(&format!(
+                        " {} / {} / {} |",
+                        a.true_alarms, a.false_alarms, a.misses
+                    ));
+                    totals[i].true_alarms += a.true_alarms;
+                    totals[i].false_alarms += a.false_alarms;
+                    totals[i].misses += a.misses;
+                    totals[i].quiet_right += a.quiet_right;
+                }
+                None => {
+                    // Never fired in this condition: every wrong result is a miss.
+                    let wrong = g.any_warning.true_alarms + g.any_warning.misses;
+                    let right = g.any_warning.false_alarms + g.any_warning.quiet_right;
+                    o.push_str(&format!(" 0 / 0 / {wrong} |"));
+                    totals[i].misses += wrong;
+                    totals[i].quiet_right += right;
                 }
             }
-            o.push('\n');
-        }
-        o.push_str("| **all** |");
-        for t in &totals {
-            let wrong = t.true_alarms + t.misses;
-            let right = t.false_alarms + t.quiet_right;
-            o.push_str(&format!(
-                " {} / {} / {} (fires on {} of wrong, {} of right) |",
-                t.true_alarms,
-                t.false_alarms,
-                t.misses,
-                frac(t.true_alarms, wrong),
-                frac(t.false_alarms, right)
-            ));
         }
         o.push('\n');
     }
+    o.push_str("| **all** |");
+    for t in &totals {
+        let wrong = t.true_alarms + t.misses;
+        let right = t.false_alarms + t.quiet_right;
+        o.push_str(&format!(
+            " {} / {} / {} (fires on {} of wrong, {} of right) |",
+            t.true_alarms,
+            t.false_alarms,
+            t.misses,
+            frac(t.true_alarms, wrong),
+            frac(t.false_alarms, right)
+        ));
+    }
+    o.push('\n');
+}
+
+/// The distinct error messages per condition with their counts (the kinds' clean baseline
+/// left out, its errors being the imperfection table's); nothing when there were none.
+fn errors_section(o: &mut String, s: &Summary) {
     let errors: Vec<(&str, &String, &usize)> = s
         .imperfections
         .iter()
@@ -750,30 +767,31 @@ pub fn markdown(s: &Summary, command: &str) -> String {
             o.push_str(&format!("| {name} | {n} | {} |\n", e.replace('|', "/")));
         }
     }
-    if !s.by_size.is_empty() {
-        o.push_str(&format!(
-            "\n### Time and memory by fragment count (every case above)\n\nPeak memory: the process's resident high-water mark during the engine run (`VmHWM`{}), the generator's bone and case included.\n\n| fragments given | cases | triangles median / max | time median / max (s) | peak memory median / max (MiB) |\n|---|---|---|---|---|\n",
-            if s.memory_per_run {
-                ", reset before each run"
-            } else {
-                "; could not be reset, so cumulative"
-            }
-        ));
-        for z in &s.by_size {
-            o.push_str(&format!(
-                "| {} | {} | {} / {} | {} / {} | {} / {} |\n",
-                z.fragments,
-                z.cases,
-                num(z.triangles.0, 0),
-                num(z.triangles.1, 0),
-                num(z.time_s.0, 2),
-                num(z.time_s.1, 2),
-                num(z.peak_rss_mib.0, 0),
-                num(z.peak_rss_mib.1, 0)
-            ));
+}
+
+/// Time and peak memory by fragments given, over every case run.
+fn size_section(o: &mut String, s: &Summary) {
+    o.push_str(&format!(
+        "\n### Time and memory by fragment count (every case above)\n\nPeak memory: the process's resident high-water mark during the engine run (`VmHWM`{}), the generator's bone and case included.\n\n| fragments given | cases | triangles median / max | time median / max (s) | peak memory median / max (MiB) |\n|---|---|---|---|---|\n",
+        if s.memory_per_run {
+            ", reset before each run"
+        } else {
+            "; could not be reset, so cumulative"
         }
+    ));
+    for z in &s.by_size {
+        o.push_str(&format!(
+            "| {} | {} | {} / {} | {} / {} | {} / {} |\n",
+            z.fragments,
+            z.cases,
+            num(z.triangles.0, 0),
+            num(z.triangles.1, 0),
+            num(z.time_s.0, 2),
+            num(z.time_s.1, 2),
+            num(z.peak_rss_mib.0, 0),
+            num(z.peak_rss_mib.1, 0)
+        ));
     }
-    o
 }
 
 #[cfg(test)]

@@ -99,29 +99,41 @@ impl Check {
 
 /// Compare a conditions run (its arguments, inputs and summary) with the floors.
 pub fn check(floors: &Floors, args: &EvalArgs, inputs: &Inputs, summary: &Summary) -> Check {
-    let mut c = Check::default();
+    let mut c = Check {
+        refused: refusals(floors, args, inputs),
+        ..Check::default()
+    };
+    if !c.refused.is_empty() {
+        return c;
+    }
+    compare_rows(floors, summary, &mut c);
+    c
+}
+
+/// Why the run's inputs (arguments, phantom, source meshes) are not the ones the floors were
+/// measured on: a table of other inputs is not compared at all.
+fn refusals(floors: &Floors, args: &EvalArgs, inputs: &Inputs) -> Vec<String> {
+    let mut refused = Vec::new();
     if args.per_condition != floors.per_condition {
-        c.refused.push(format!(
+        refused.push(format!(
             "--per-condition {} (the floors are for {})",
             args.per_condition, floors.per_condition
         ));
     }
     if args.seed != floors.seed {
-        c.refused.push(format!(
+        refused.push(format!(
             "--seed {} (the floors are for {})",
             args.seed, floors.seed
         ));
     }
     if args.params.is_some() {
-        c.refused
-            .push("--params given (the floors are for the default parameters)".into());
+        refused.push("--params given (the floors are for the default parameters)".into());
     }
     if !args.only.is_empty() {
-        c.refused
-            .push("--only given (the floors are for the whole suite)".into());
+        refused.push("--only given (the floors are for the whole suite)".into());
     }
     if inputs.phantom != floors.phantom {
-        c.refused.push(format!(
+        refused.push(format!(
             "the phantom is {}broken (the floors are for a run that {}breaks it)",
             if inputs.phantom { "" } else { "not " },
             if floors.phantom { "" } else { "never " }
@@ -148,15 +160,18 @@ pub fn check(floors: &Floors, args: &EvalArgs, inputs: &Inputs, summary: &Summar
                     .join(", ")
             }
         };
-        c.refused.push(format!(
+        refused.push(format!(
             "source meshes {} (the floors are for {})",
             show(&run),
             show(&want)
         ));
     }
-    if !c.refused.is_empty() {
-        return c;
-    }
+    refused
+}
+
+/// Every floored row against its floor, and every row run against the floors file: a row
+/// below its floor, a floor whose row was not run and a row run without a floor all fail.
+fn compare_rows(floors: &Floors, summary: &Summary, c: &mut Check) {
     // The clean baseline is in both tables: one row.
     let mut rows: BTreeMap<&str, &ConditionSummary> = BTreeMap::new();
     for g in summary.imperfections.iter().chain(&summary.kinds) {
@@ -189,7 +204,6 @@ pub fn check(floors: &Floors, args: &EvalArgs, inputs: &Inputs, summary: &Summar
             ));
         }
     }
-    c
 }
 
 #[cfg(test)]

@@ -247,6 +247,40 @@ pub fn markdown(s: &Summary, command: &str) -> String {
         "Command: `{command}`  \nMachine: {}; whole run {:.0} s. Errors are of each non-reference fragment relative to the reference fragment (shaft), over the best-ranked solution.\n\n",
         s.machine, s.total_seconds
     ));
+    by_count_section(&mut o, s);
+    distance_section(&mut o, s);
+    o.push_str("### By mesh kind and source\n\n");
+    o.push_str(ACCURACY_HEAD);
+    o.push('\n');
+    for g in &s.by_kind {
+        o.push_str(&accuracy_row(g));
+        o.push('\n');
+    }
+    if !s.conditions.is_empty() {
+        conditions_section(&mut o, s);
+    }
+    if let Some(m) = &s.main {
+        o.push_str(&format!(
+            "\nWarnings on the main suite (all fragments present): incompleteness fired in {} of {} cases (right in {}), ambiguity fired in {} (right in {}).\n",
+            m.incomplete_warned, m.cases, m.incomplete_right, m.ambiguity_warned, m.ambiguity_right
+        ));
+    }
+    if !s.ablation.is_empty() {
+        o.push_str(
+            "\n### Ablation: each departure from the paper switched back (3-4 fragments)\n\n",
+        );
+        o.push_str(ACCURACY_HEAD);
+        o.push('\n');
+        for g in &s.ablation {
+            o.push_str(&accuracy_row(g));
+            o.push('\n');
+        }
+    }
+    o
+}
+
+/// The main table by fragment count, with the paper's run times beside boneset's.
+fn by_count_section(o: &mut String, s: &Summary) {
     o.push_str("### Accuracy and time by fragment count\n\n");
     o.push_str(ACCURACY_HEAD);
     o.push('\n');
@@ -280,6 +314,10 @@ pub fn markdown(s: &Summary, command: &str) -> String {
             .collect::<Vec<_>>()
             .join("; "),
     );
+}
+
+/// The paper's distance measure of this run beside the paper's own figures.
+fn distance_section(o: &mut String, s: &Summary) {
     o.push_str(".\n\n### The paper's distance measure (section 3.4)\n\nMean (SD) distance from the reduced fragments' outer cortex to the closest point of the original bone, mm.\n\n| | head | intermediate |\n|---|---|---|\n");
     if let Some(m) = &s.main {
         o.push_str(&format!(
@@ -291,48 +329,25 @@ pub fn markdown(s: &Summary, command: &str) -> String {
         ));
     }
     o.push_str("| paper, cadavers (Table 3) | 1.41 (0.78) | 0.90 (0.56) |\n| reference method, cadavers (Table 3) | 1.23 (0.85) | 0.97 (0.56) |\n\n");
-    o.push_str("### By mesh kind and source\n\n");
-    o.push_str(ACCURACY_HEAD);
-    o.push('\n');
-    for g in &s.by_kind {
-        o.push_str(&accuracy_row(g));
-        o.push('\n');
-    }
-    if !s.conditions.is_empty() {
-        o.push_str("\n### Conditions\n\n| condition | cases | within 5 mm and 10° | rotation median / max (°) | displacement median / max (mm) | incompleteness warning fired / right | ambiguity warning fired / right |\n|---|---|---|---|---|---|---|\n");
-        for g in &s.conditions {
-            o.push_str(&format!(
-                "| {} | {} | {} | {:.2} / {:.2} | {:.2} / {:.2} | {} / {} | {} / {} |\n",
-                g.name,
-                g.cases - g.failed,
-                pct(g.acceptable, g.cases),
-                g.rotation_median_deg,
-                g.rotation_max_deg,
-                g.displacement_median_mm,
-                g.displacement_max_mm,
-                g.incomplete_warned,
-                g.incomplete_right,
-                g.ambiguity_warned,
-                g.ambiguity_right
-            ));
-        }
-    }
-    if let Some(m) = &s.main {
+}
+
+/// The sweeps' table, with how often each warning fired and was right.
+fn conditions_section(o: &mut String, s: &Summary) {
+    o.push_str("\n### Conditions\n\n| condition | cases | within 5 mm and 10° | rotation median / max (°) | displacement median / max (mm) | incompleteness warning fired / right | ambiguity warning fired / right |\n|---|---|---|---|---|---|---|\n");
+    for g in &s.conditions {
         o.push_str(&format!(
-            "\nWarnings on the main suite (all fragments present): incompleteness fired in {} of {} cases (right in {}), ambiguity fired in {} (right in {}).\n",
-            m.incomplete_warned, m.cases, m.incomplete_right, m.ambiguity_warned, m.ambiguity_right
+            "| {} | {} | {} | {:.2} / {:.2} | {:.2} / {:.2} | {} / {} | {} / {} |\n",
+            g.name,
+            g.cases - g.failed,
+            pct(g.acceptable, g.cases),
+            g.rotation_median_deg,
+            g.rotation_max_deg,
+            g.displacement_median_mm,
+            g.displacement_max_mm,
+            g.incomplete_warned,
+            g.incomplete_right,
+            g.ambiguity_warned,
+            g.ambiguity_right
         ));
     }
-    if !s.ablation.is_empty() {
-        o.push_str(
-            "\n### Ablation: each departure from the paper switched back (3-4 fragments)\n\n",
-        );
-        o.push_str(ACCURACY_HEAD);
-        o.push('\n');
-        for g in &s.ablation {
-            o.push_str(&accuracy_row(g));
-            o.push('\n');
-        }
-    }
-    o
 }
