@@ -335,6 +335,57 @@ pub(crate) fn surface_nets_grid(
     h: f64,
     project: Option<&ValueGradient<'_>>,
 ) -> Mesh {
+    resolve_ambiguous_faces(val, n);
+    let val: &[f64] = val;
+    let (cell_vertex, vertices) = cell_vertices(val, n, lo, h, project);
+    let triangles = dual_quads(val, n, &cell_vertex, &vertices);
+    let mesh = Mesh {
+        vertices,
+        triangles,
+    };
+    // Drop vertices no quad used (cells touching the surface only at a corner).
+    let (m, _) = meshops::submesh(&mesh.vertices, &mesh.triangles);
+    m
+}
+
+/// The corners of a grid cell, offsets from its lowest one.
+const CELL_CORNERS: [[usize; 3]; 8] = [
+    [0, 0, 0],
+    [1, 0, 0],
+    [0, 1, 0],
+    [1, 1, 0],
+    [0, 0, 1],
+    [1, 0, 1],
+    [0, 1, 1],
+    [1, 1, 1],
+];
+
+/// The edges of a grid cell, as pairs of [`CELL_CORNERS`].
+const CELL_EDGES: [[usize; 2]; 12] = [
+    [0, 1],
+    [2, 3],
+    [4, 5],
+    [6, 7],
+    [0, 2],
+    [1, 3],
+    [4, 6],
+    [5, 7],
+    [0, 4],
+    [1, 5],
+    [2, 6],
+    [3, 7],
+];
+
+/// One vertex per cell whose corners change sign, the mean of its edge crossings (moved onto
+/// the level with `project`): per grid point the vertex of the cell it is the lowest corner
+/// of (`u32::MAX`: none), and the vertices.
+fn cell_vertices(
+    val: &[f64],
+    n: [usize; 3],
+    lo: Point3<f64>,
+    h: f64,
+    project: Option<&ValueGradient<'_>>,
+) -> (Vec<u32>, Vec<Point3<f64>>) {
     let idx = |i: usize, j: usize, k: usize| i + n[0] * (j + n[1] * k);
     let pos = |i: usize, j: usize, k: usize| {
         Point3::new(
@@ -343,84 +394,73 @@ pub(crate) fn surface_nets_grid(
             lo.z + k as f64 * h,
         )
     };
-    resolve_ambiguous_faces(val, n);
-    let val: &[f64] = val;
     let inside = |v: f64| v < 0.0;
     let mut cell_vertex = vec![u32::MAX; n[0] * n[1] * n[2]];
     let mut vertices = Vec::new();
-    const CORNERS: [[usize; 3]; 8] = [
-        [0, 0, 0],
-        [1, 0, 0],
-        [0, 1, 0],
-        [1, 1, 0],
-        [0, 0, 1],
-        [1, 0, 1],
-        [0, 1, 1],
-        [1, 1, 1],
-    ];
-    const EDGES: [[usize; 2]; 12] = [
-        [0, 1],
-        [2, 3],
-        [4, 5],
-        [6, 7],
-        [0, 2],
-        [1, 3],
-        [4, 6],
-        [5, 7],
-        [0, 4],
-        [1, 5],
-        [2, 6],
-        [3, 7],
-    ];
     for k in 0..n[2] - 1 {
         for j in 0..n[1] - 1 {
             for i in 0..n[0] - 1 {
-                let c = CORNERS.map(|o| val[idx(i + o[0], j + o[1], k + o[2])]);
+                let c = CELL_CORNERS.map(|o| val[idx(i + o[0], j + o[1], k + o[2])]);
                 let ins = c.iter().filter(|&&v| inside(v)).count();
                 if ins == 0 || ins == 8 {
                     continue;
                 }
                 let mut sum = Vector3::zeros();
                 let mut cnt = 0.0;
-                for e in EDGES {
+                for e in CELL_EDGES {
                     let (a, b) = (c[e[0]], c[e[1]]);
                     if inside(a) != inside(b) {
                         let t = a / (a - b);
-                        let pa = pos(
-                            i + CORNERS[e[0]][0],
-                            j + CORNERS[e[0]][1],
-                            k + CORNERS[e[0]][2],
-                        );
-                        let pb = pos(
-                            i + CORNERS[e[1]][0],
-                            j + CORNERS[e[1]][1],
-                            k + CORNERS[e[1]][2],
-                        );
+                        let corner = |q: usize| {
+                            let o = CELL_CORNERS[q];
+                            pos(i + o[0], j + o[1], k + o[2])
+                        };
+                        let (pa, pb) = (corner(e[0]), corner(e[1]));
                         sum += pa.coords + (pb - pa) * t;
                         cnt += 1.0;
                     }
                 }
                 let mut p = Point3::from(sum / cnt);
                 if let Some(grad) = project {
-                    for _ in 0..2 {
-                        let (fp, g) = grad(&p);
-                        let g2 = g.norm_squared();
-                        if g2 < 1e-12 {
-                            break;
-                        }
-                        let mut step = g * (fp / g2);
-                        let l = step.norm();
-                        if l > 0.5 * h {
-                            step *= 0.5 * h / l;
-                        }
-                        p -= step;
-                    }
+                    p = onto_level(p, grad, h);
                 }
                 cell_vertex[idx(i, j, k)] = vertices.len() as u32;
                 vertices.push(p);
             }
         }
     }
+    (cell_vertex, vertices)
+}
+
+/// `p` moved toward the zero level of `grad`'s value by two Newton steps of at most h/2, so a
+/// vertex stays within its cell's reach.
+fn onto_level(mut p: Point3<f64>, grad: &ValueGradient<'_>, h: f64) -> Point3<f64> {
+    for _ in 0..2 {
+        let (fp, g) = grad(&p);
+        let g2 = g.norm_squared();
+        if g2 < 1e-12 {
+            break;
+        }
+        let mut step = g * (fp / g2);
+        let l = step.norm();
+        if l > 0.5 * h {
+            step *= 0.5 * h / l;
+        }
+        p -= step;
+    }
+    p
+}
+
+/// Two triangles per sign-changing grid edge between interior points: the quad of the four
+/// cells around it, counter-clockwise seen from outside, split along its shorter diagonal.
+fn dual_quads(
+    val: &[f64],
+    n: [usize; 3],
+    cell_vertex: &[u32],
+    vertices: &[Point3<f64>],
+) -> Vec<[u32; 3]> {
+    let idx = |i: usize, j: usize, k: usize| i + n[0] * (j + n[1] * k);
+    let inside = |v: f64| v < 0.0;
     let mut triangles = Vec::new();
     for k in 1..n[2] - 1 {
         for j in 1..n[1] - 1 {
@@ -460,13 +500,7 @@ pub(crate) fn surface_nets_grid(
             }
         }
     }
-    let mesh = Mesh {
-        vertices,
-        triangles,
-    };
-    // Drop vertices no quad used (cells touching the surface only at a corner).
-    let (m, _) = meshops::submesh(&mesh.vertices, &mesh.triangles);
-    m
+    triangles
 }
 
 /// A grid face whose corners alternate in sign would give its dual edge four quads (a
