@@ -1,7 +1,7 @@
 //! Development aid: engine measures under the TRUE poses of a synthetic case.
 //! `cargo run --release -p boneset-engine --example diagnose -- SEED FRAGMENTS KIND(shell|open) SOURCE(0 phantom,1 U35,2 O35)`
 use boneset_engine::assembly::{frem, interpenetration, total_contact, unmatched_length};
-use boneset_engine::fragments::{prepare, select};
+use boneset_engine::fragments::{prepare, select, PreparedFragment};
 use boneset_engine::geometry::{from_rows, Rigid};
 use boneset_engine::Params;
 use boneset_synth::{generate, MeshKind, Source, SynthSpec};
@@ -15,25 +15,7 @@ fn main() {
     } else {
         MeshKind::Open
     };
-    let shared =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/humerus");
-    let source = match a[4].as_str() {
-        "0" => Source::Phantom,
-        "1" => Source::Mesh(
-            boneset_io::read_mesh_file(
-                &shared.join("U35_F_proximal_humerus.stl"),
-                &Default::default(),
-            )
-            .unwrap(),
-        ),
-        _ => Source::Mesh(
-            boneset_io::read_mesh_file(
-                &shared.join("O35_M_humerus_right.stl"),
-                &Default::default(),
-            )
-            .unwrap(),
-        ),
-    };
+    let source = source(&a[4]);
     let sc = generate(&SynthSpec {
         source,
         fragments: frags,
@@ -74,7 +56,28 @@ fn main() {
         frem(&prepared, &poses, full),
         total_contact(&prepared, &poses, full, 2.0, 1.0)
     );
-    for f in &prepared {
+    report(&prepared, &poses, full);
+}
+
+/// The bone the case is broken from: `0` the phantom, `1` the shared U35 humerus, else O35.
+fn source(which: &str) -> Source {
+    let shared =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/humerus");
+    let read = |name: &str| {
+        Source::Mesh(boneset_io::read_mesh_file(&shared.join(name), &Default::default()).unwrap())
+    };
+    match which {
+        "0" => Source::Phantom,
+        "1" => read("U35_F_proximal_humerus.stl"),
+        _ => read("O35_M_humerus_right.stl"),
+    }
+}
+
+/// Per fragment at the true poses: its line and surface, what penetrates what, and how much
+/// of each line is left unmatched.
+fn report(prepared: &[PreparedFragment], poses: &[Rigid], full: u32) {
+    let n = prepared.len();
+    for f in prepared {
         let outer_area: f64 = f.surface.outer_areas.iter().sum();
         println!(
             "{}: line {} pts, outer area {:.0} of faces {}, samples {} (interior {})",
@@ -89,7 +92,7 @@ fn main() {
     for i in 0..n {
         for j in 0..n {
             if i != j {
-                let p = interpenetration(&prepared, &poses, 1 << i, 1 << j);
+                let p = interpenetration(prepared, poses, 1 << i, 1 << j);
                 if p > 0.0 {
                     println!(
                         "penetration {} vs {}: {:.3}",
@@ -99,7 +102,7 @@ fn main() {
             }
         }
     }
-    for (f, len) in unmatched_length(&prepared, &poses, full, 2.5, 1.0) {
+    for (f, len) in unmatched_length(prepared, poses, full, 2.5, 1.0) {
         println!(
             "unmatched {}: {:.0} mm of {:.0}",
             prepared[f].id,
