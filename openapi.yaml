@@ -1437,7 +1437,9 @@ components:
             Stable code: `incomplete_reconstruction` (a piece is missing; `stretches` says where),
             `ambiguous_solution`, `low_margin`, `uncertain_pose`, `role_inferred`,
             `found_lines_unsure` (a fragment's lines were found on its mesh with low confidence:
-            check them with `getCaseFractureLines`). Clients should
+            check them with `getCaseFractureLines`), `implausible_reduction` (the fragments lie
+            in place, as in a segmentation, and the best solution turns one by more than 90
+            degrees from there: likely matched upside down). Clients should
             tolerate codes added later.
         message: { type: string }
         stretches:

@@ -229,6 +229,19 @@ async fn run_case(
     Some(row)
 }
 
+/// The length of a line of `[x, y, z]` points, mm.
+fn polyline_mm(points: &Value, closed: bool) -> f64 {
+    let p: Vec<[f64; 3]> = serde_json::from_value(points.clone()).unwrap_or_default();
+    let d = |a: &[f64; 3], b: &[f64; 3]| {
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+    };
+    let open: f64 = p.windows(2).map(|w| d(&w[0], &w[1])).sum();
+    match (closed, p.first(), p.last()) {
+        (true, Some(a), Some(b)) => open + d(b, a),
+        _ => open,
+    }
+}
+
 /// Checks the result's frame and found lines, and scores its best solution into `row`.
 fn score(g: &Generated, result: &Value, row: &mut Row) {
     let label = &row.label;
@@ -289,9 +302,25 @@ fn score(g: &Generated, result: &Value, row: &mut Row) {
         .fold(0.0, f64::max);
     row.acceptable = score.clinically_acceptable;
     for f in &score.fragments {
+        // What the result says about the fragment beside its true error: how much line it
+        // has, how much of it is unmatched, and its uncertainty bound.
+        let line_mm: f64 = result["found_lines"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter(|x| x["id"] == f.id.as_str())
+            .flat_map(|x| x["lines"].as_array().cloned().unwrap_or_default())
+            .map(|l| polyline_mm(&l["points"], l["closed"] == true))
+            .sum();
+        let bound = &best["uncertainty"][&f.id];
         eprintln!(
-            "{label}:   {:<6} {:6.2} mm {:6.2} deg",
-            f.id, f.displacement_mm, f.rotation_deg
+            "{label}:   {:<6} {:6.2} mm {:6.2} deg; line {line_mm:.0} mm, unmatched {} mm, bound {} mm {} deg",
+            f.id,
+            f.displacement_mm,
+            f.rotation_deg,
+            best["unmatched_line_mm"][&f.id],
+            bound["mm"],
+            bound["deg"]
         );
     }
     eprintln!(
@@ -312,16 +341,25 @@ fn score(g: &Generated, result: &Value, row: &mut Row) {
 /// generated, and the same label map rewritten as a Slicer .seg.nrrd by pynrrd and as a DICOM
 /// SEG by highdicom; both in LPS, scored through the half turn to the generator's RAS).
 /// Measured with 40 extra cases (NIfTI): 42 of 43 at the default displacement (4 mm, 8
-/// degrees); at 20 degrees (`BONESET_VOLUME_ROTATION_DEG=20`) 37 of 43 with 2 wrong poses
-/// without a pose warning, which this test then reports as a failure.
+/// degrees); at 20 degrees (`BONESET_VOLUME_ROTATION_DEG=20`) 37 of 43 with one wrong pose
+/// (6.7 mm / 18.6 degrees) without a pose warning, which this test then reports as a
+/// failure; at 30 degrees 34 of 43 (3 refused), every wrong pose warned.
 #[tokio::test(flavor = "multi_thread")]
 async fn a_labelled_volume_is_reconstructed_within_tolerance_or_warned() {
     let s = Server::start(&[], &[]);
     let c = client();
     let formats = Format::chosen();
     let mut cases = vec![
-        ("phantom-3".to_string(), generate(Source::Phantom, 3, 11), true),
-        ("phantom-4".to_string(), generate(Source::Phantom, 4, 12), true),
+        (
+            "phantom-3".to_string(),
+            generate(Source::Phantom, 3, 11),
+            true,
+        ),
+        (
+            "phantom-4".to_string(),
+            generate(Source::Phantom, 4, 12),
+            true,
+        ),
     ];
     if let Some(dir) = boneset_testkit::shared_path("data/humerus") {
         let mesh = boneset_io::read_mesh_file(
@@ -330,7 +368,11 @@ async fn a_labelled_volume_is_reconstructed_within_tolerance_or_warned() {
         )
         .expect("the shared humerus reads");
         let bone = boneset_synth::prepare_mesh(&mesh, 2.0).expect("its frame");
-        cases.push(("U35-4".into(), generate(Source::Bone(Box::new(bone)), 4, 13), true));
+        cases.push((
+            "U35-4".into(),
+            generate(Source::Bone(Box::new(bone)), 4, 13),
+            true,
+        ));
     }
     let extra: usize = std::env::var("BONESET_VOLUME_CASES")
         .ok()

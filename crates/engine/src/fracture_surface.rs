@@ -239,6 +239,9 @@ pub struct LineFinding {
     /// A solid's outer cortex as found, per face of the mesh: the side of its lines the
     /// engine takes for the outside (the lines are its rim).
     pub cortex: Option<Vec<bool>>,
+    /// The fragment was looked at among its case's fragments and they lie in place (as a
+    /// segmentation leaves them, see [`Neighbours::in_place`]).
+    pub in_place: bool,
 }
 
 /// Find the fracture lines of a fragment on its mesh. Fails with a message saying what to do
@@ -318,6 +321,7 @@ pub fn find_lines_among(
         lines,
         crop_ends,
         cortex,
+        in_place: neighbours.is_some_and(|(n, _)| n.in_place),
     })
 }
 

@@ -118,8 +118,47 @@ pub(crate) fn run(
             stretches: Vec::new(),
         });
     }
+    if findings.values().any(|f| f.in_place) {
+        best.warnings.extend(implausible_reduction(&best));
+    }
     best.stats.elapsed_ms = started.elapsed().as_millis() as u64;
     Ok(best)
+}
+
+/// Fragments of a fracture in place (a segmentation's) are displaced by tens of degrees, the
+/// head of a valgus-impacted or varus fracture by up to about 60-90: a best solution that
+/// turns a fragment further than this from where it lies has most likely matched its lines
+/// the wrong way round (a small fragment set upside down on its contact), degrees.
+const IMPLAUSIBLE_REDUCTION_DEG: f64 = 90.0;
+
+/// The warning for a best solution of a case in place that turns some fragment by more than
+/// [`IMPLAUSIBLE_REDUCTION_DEG`].
+fn implausible_reduction(best: &Reconstruction) -> Option<Warning> {
+    let solution = best.solutions.first()?;
+    let turned: Vec<String> = solution
+        .transforms
+        .iter()
+        .filter_map(|(id, rows)| {
+            let deg = crate::geometry::from_rows(rows)
+                .rotation
+                .angle()
+                .to_degrees();
+            (deg > IMPLAUSIBLE_REDUCTION_DEG).then(|| format!("`{id}` by {deg:.0} degrees"))
+        })
+        .collect();
+    if turned.is_empty() {
+        return None;
+    }
+    Some(Warning::new(
+        WarningCode::ImplausibleReduction,
+        format!(
+            "the fragments lie in place, as a segmentation leaves them, and the best solution \
+             turns {} from there: further than a fracture in place is displaced. The lines were \
+             likely matched the wrong way round; check this fragment's pose and the other \
+             solutions",
+            turned.join(", ")
+        ),
+    ))
 }
 
 /// Matching intervals (points) of the second search after an unexplained stretch: three

@@ -186,6 +186,9 @@ pub enum WarningCode {
     /// A fragment was uploaded without fracture lines and the lines found on its mesh are
     /// unsure (a band or crease seen on one side only): check them (`found_lines`).
     FoundLinesUnsure,
+    /// The fragments lie in place (as a segmentation leaves them) and the solution turns some
+    /// fragment by more than a fracture in place is displaced: likely matched upside down.
+    ImplausibleReduction,
 }
 
 impl WarningCode {
@@ -198,6 +201,7 @@ impl WarningCode {
             WarningCode::UncertainPose => "uncertain_pose",
             WarningCode::RoleInferred => "role_inferred",
             WarningCode::FoundLinesUnsure => "found_lines_unsure",
+            WarningCode::ImplausibleReduction => "implausible_reduction",
         }
     }
 }
