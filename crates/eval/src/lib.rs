@@ -11,6 +11,8 @@
 //! truth and prints tables by fragment count, noise and condition, beside the paper's figures.
 //! The same suite for the same seed, so a run can be repeated and compared.
 
+#![warn(missing_docs)]
+
 pub mod conditions;
 pub mod floors;
 pub mod inputs;

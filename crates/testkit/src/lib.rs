@@ -20,6 +20,8 @@
 //! # let _ = dir;
 //! ```
 
+#![warn(missing_docs)]
+
 use std::fmt::Display;
 use std::io::Write;
 use std::path::PathBuf;
