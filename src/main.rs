@@ -69,7 +69,7 @@ impl ProgressSink for StderrProgress {
         eprintln!("reconstructing: {total} steps");
     }
     fn advance(&self, done: u64, total: u64, stage: Stage) {
-        let mut last = self.last.lock().unwrap();
+        let mut last = boneset::util::lock(&self.last);
         if done < total && last.is_some_and(|t| t.elapsed() < Duration::from_millis(250)) {
             return;
         }
