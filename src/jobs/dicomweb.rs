@@ -238,7 +238,7 @@ async fn stow(
     ep: &Endpoint,
     content_type: String,
     body: Vec<u8>,
-) -> Result<(reqwest::StatusCode, axum::body::Bytes), Failure> {
+) -> Result<(reqwest::StatusCode, Vec<u8>), Failure> {
     let url = reqwest::Url::parse(&ep.url).map_err(|e| Failure::Permanent(e.to_string()))?;
     let addr = resolve(&url, cfg.allow_private, "BONESET_DICOMWEB_ALLOW_PRIVATE").await?;
     let client = reqwest::Client::builder()
@@ -272,7 +272,7 @@ async fn stow(
         .bytes()
         .await
         .map_err(|e| Failure::Retry(format!("reading the answer: {e}")))?;
-    Ok((status, answer))
+    Ok((status, answer.to_vec()))
 }
 
 /// Whether the archive stored every instance sent: only then is the delivery done; a partial
