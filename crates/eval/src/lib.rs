@@ -632,11 +632,19 @@ fn with_inputs(md: &str, inputs: &inputs::Inputs) -> String {
     }
 }
 
+/// The main table's fragment counts when `--counts` is not given (as its `default_value`).
+const DEFAULT_COUNTS: [usize; 4] = [2, 3, 4, 5];
+
+/// The command that makes the run again, as the report's first line.
 fn args_line(a: &EvalArgs) -> String {
     let mut s = format!(
         "boneset eval --per-count {} --noise {} --seed {}",
         a.per_count, a.noise, a.seed
     );
+    if a.counts != DEFAULT_COUNTS {
+        let counts: Vec<String> = a.counts.iter().map(usize::to_string).collect();
+        s.push_str(&format!(" --counts {}", counts.join(",")));
+    }
     for p in &a.sources {
         s.push_str(&format!(" --source {}", p.display()));
     }
