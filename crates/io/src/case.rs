@@ -2,7 +2,7 @@
 //! (the HTTP upload) or from a case directory (the command line), and writing case directories.
 
 use crate::bounded::{read_bounded, ReadError};
-use crate::error::{limit_detail, CaseError, LIMIT_ADVICE_CASE};
+use crate::error::{limit_detail, CaseError};
 use crate::limits::{LimitName, Limits};
 use crate::manifest::{parse_manifest, write_manifest, Manifest, MANIFEST_FILE};
 use crate::mesh::read_mesh;
@@ -150,19 +150,7 @@ fn read_manifest_file(dir: &Path, limits: &Limits) -> Result<Vec<u8>, CaseError>
             }
         }
         ReadError::Io(e) => io_error(&manifest_path, &e),
-        ReadError::TooLarge(len) => CaseError::LimitExceeded {
-            limit: LimitName::MaxManifestBytes,
-            max: limits.max_manifest_bytes,
-            detail: limit_detail(
-                format!("a manifest of {len} bytes"),
-                LimitName::MaxManifestBytes,
-                limits.max_manifest_bytes,
-                LIMIT_ADVICE_CASE,
-            ),
-            fragment: None,
-            part: None,
-            place: String::new(),
-        },
+        ReadError::TooLarge(len) => crate::manifest::manifest_too_large(len, limits),
     })
 }
 

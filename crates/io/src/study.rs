@@ -6,6 +6,7 @@
 //! These values identify a patient: they are never written to logs, metrics or error
 //! messages (a rejected value is described by its length and fault, not repeated).
 
+use crate::manifest::json_kind;
 use serde::Serialize;
 use serde_json::Value;
 
@@ -196,7 +197,7 @@ pub(crate) fn parse_study(v: Value) -> Result<StudyContext, StudyFault> {
         return Err(bad(
             "study".into(),
             "an object of DICOM identifiers".into(),
-            kind(&v).into(),
+            json_kind(&v).into(),
         ));
     };
     if let Some(key) = map.keys().find(|k| !STUDY_KEYS.contains(&k.as_str())) {
@@ -206,7 +207,7 @@ pub(crate) fn parse_study(v: Value) -> Result<StudyContext, StudyFault> {
     for (key, value) in map {
         let path = format!("study.{key}");
         let Value::String(s) = value else {
-            return Err(bad(path, "a string".into(), kind(&value).into()));
+            return Err(bad(path, "a string".into(), json_kind(&value).into()));
         };
         // The value itself is never repeated in the message: it may identify the patient.
         let (check, slot, what): (Result<(), String>, &mut Option<String>, &str) =
@@ -245,17 +246,6 @@ pub(crate) fn parse_study(v: Value) -> Result<StudyContext, StudyFault> {
         *slot = Some(s);
     }
     Ok(out)
-}
-
-fn kind(v: &Value) -> &'static str {
-    match v {
-        Value::Null => "`null`",
-        Value::Bool(_) => "a boolean",
-        Value::Number(_) => "a number",
-        Value::String(_) => "a string",
-        Value::Array(_) => "an array",
-        Value::Object(_) => "an object",
-    }
 }
 
 #[cfg(test)]

@@ -8,6 +8,7 @@
 
 mod validate;
 mod visitors;
+pub(crate) use validate::json_kind;
 
 use crate::error::{limit_detail, CaseError, LIMIT_ADVICE_CASE};
 use crate::limits::{LimitName, Limits};
@@ -247,19 +248,7 @@ fn check_plain_name(name: &str, example: &str) -> Result<(), String> {
 pub fn parse_manifest(bytes: &[u8], limits: &Limits) -> Result<Manifest, CaseError> {
     limits.validate()?;
     if bytes.len() as u64 > limits.max_manifest_bytes {
-        return Err(CaseError::LimitExceeded {
-            limit: LimitName::MaxManifestBytes,
-            max: limits.max_manifest_bytes,
-            detail: limit_detail(
-                format!("a manifest of {} bytes", bytes.len()),
-                LimitName::MaxManifestBytes,
-                limits.max_manifest_bytes,
-                LIMIT_ADVICE_CASE,
-            ),
-            fragment: None,
-            part: None,
-            place: String::new(),
-        });
+        return Err(manifest_too_large(bytes.len() as u64, limits));
     }
     // Editors on Windows like to prepend a BOM; it is not JSON but harmless.
     let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes);
@@ -279,6 +268,23 @@ pub fn parse_manifest(bytes: &[u8], limits: &Limits) -> Result<Manifest, CaseErr
             .failure
             .take()
             .unwrap_or_else(|| json_error(bytes, ctx.at.take().unwrap_or_default(), &e))),
+    }
+}
+
+/// A manifest of `len` bytes over the manifest size limit (uploaded or read from a folder).
+pub(crate) fn manifest_too_large(len: u64, limits: &Limits) -> CaseError {
+    CaseError::LimitExceeded {
+        limit: LimitName::MaxManifestBytes,
+        max: limits.max_manifest_bytes,
+        detail: limit_detail(
+            format!("a manifest of {len} bytes"),
+            LimitName::MaxManifestBytes,
+            limits.max_manifest_bytes,
+            LIMIT_ADVICE_CASE,
+        ),
+        fragment: None,
+        part: None,
+        place: String::new(),
     }
 }
 

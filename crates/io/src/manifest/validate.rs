@@ -233,7 +233,7 @@ fn parameters(parameters: Option<Value>) -> Result<Option<Map<String, Value>>, C
 }
 
 /// What kind of JSON value was found, for messages.
-fn json_kind(v: &Value) -> &'static str {
+pub(crate) fn json_kind(v: &Value) -> &'static str {
     match v {
         Value::Null => "`null`",
         Value::Bool(_) => "a boolean",

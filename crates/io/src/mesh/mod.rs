@@ -196,6 +196,34 @@ fn skip_bom_and_space(bytes: &[u8]) -> &[u8] {
     &b[start..]
 }
 
+/// A polygon (an OBJ face, a PLY face list) as a fan of triangles around its first vertex
+/// into `triangles`, while they stay within the triangle limit; `place` is where the
+/// polygon was read, for the error.
+fn push_fan(
+    file: &str,
+    place: Place,
+    poly: &[u32],
+    triangles: &mut Vec<[u32; 3]>,
+    limits: &Limits,
+) -> Result<(), MeshError> {
+    for k in 1..poly.len() - 1 {
+        if triangles.len() >= limits.max_triangles_per_mesh {
+            return Err(limit_error(
+                file,
+                place,
+                format!(
+                    "more than {} triangles after splitting polygons",
+                    limits.max_triangles_per_mesh
+                ),
+                LimitName::MaxTrianglesPerMesh,
+                limits.max_triangles_per_mesh as u64,
+            ));
+        }
+        triangles.push([poly[0], poly[k], poly[k + 1]]);
+    }
+    Ok(())
+}
+
 pub(crate) fn limit_error(
     file: &str,
     place: Place,

@@ -1,7 +1,7 @@
 //! Wavefront OBJ, geometry only: `v` and `f` (with `i`, `i/j`, `i/j/k`, `i//k`, negative
 //! relative indices). Texture, normal, grouping and material statements are ignored.
 
-use super::{check_coord, limit_error, line_text, parse_number, shorten, Lines};
+use super::{check_coord, limit_error, line_text, parse_number, push_fan, shorten, Lines};
 use crate::error::{MeshError, MeshErrorKind, Place};
 use crate::limits::{LimitName, Limits};
 use boneset_engine::Mesh;
@@ -58,7 +58,7 @@ pub(super) fn read(file: &str, bytes: &[u8], limits: &Limits) -> Result<Mesh, Me
             }
             "f" => {
                 face(file, ln, toks, vertices.len() as i64, &mut poly)?;
-                push_fan(file, ln, &poly, &mut triangles, limits)?;
+                push_fan(file, Place::Line(ln), &poly, &mut triangles, limits)?;
             }
             // vt vn vp g o s usemtl mtllib l p and the free-form statements: not geometry we use.
             _ if kw.starts_with(|c: char| c.is_ascii_alphabetic())
@@ -176,31 +176,4 @@ fn face_vertex(file: &str, ln: usize, tok: &str, n: i64) -> Result<u32, MeshErro
         ));
     }
     Ok(idx as u32)
-}
-
-/// A polygon split into a fan of triangles around its first vertex, within the triangle
-/// limit.
-fn push_fan(
-    file: &str,
-    ln: usize,
-    poly: &[u32],
-    triangles: &mut Vec<[u32; 3]>,
-    limits: &Limits,
-) -> Result<(), MeshError> {
-    for k in 1..poly.len() - 1 {
-        if triangles.len() >= limits.max_triangles_per_mesh {
-            return Err(limit_error(
-                file,
-                Place::Line(ln),
-                format!(
-                    "more than {} triangles after splitting polygons",
-                    limits.max_triangles_per_mesh
-                ),
-                LimitName::MaxTrianglesPerMesh,
-                limits.max_triangles_per_mesh as u64,
-            ));
-        }
-        triangles.push([poly[0], poly[k], poly[k + 1]]);
-    }
-    Ok(())
 }

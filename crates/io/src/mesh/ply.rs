@@ -1,7 +1,7 @@
 //! PLY, ASCII and binary (both byte orders). Reads `vertex` x/y/z and the `face` index list;
 //! every other property and element is skipped by its declared type.
 
-use super::{check_coord, limit_error, line_text, shorten, Lines, MeshFormat};
+use super::{check_coord, limit_error, line_text, push_fan, shorten, Lines, MeshFormat};
 use crate::error::{MeshError, MeshErrorKind, Place};
 use crate::limits::{LimitName, Limits};
 use boneset_engine::Mesh;
@@ -768,32 +768,6 @@ fn read_polygon(
             ));
         }
         poly.push(idx as u32);
-    }
-    Ok(())
-}
-
-/// Face `poly` as a fan of triangles into `triangles`, while they stay within `limits`.
-fn push_fan(
-    file: &str,
-    place: Place,
-    poly: &[u32],
-    triangles: &mut Vec<[u32; 3]>,
-    limits: &Limits,
-) -> Result<(), MeshError> {
-    for k in 1..poly.len() - 1 {
-        if triangles.len() >= limits.max_triangles_per_mesh {
-            return Err(limit_error(
-                file,
-                place,
-                format!(
-                    "more than {} triangles after splitting polygons",
-                    limits.max_triangles_per_mesh
-                ),
-                LimitName::MaxTrianglesPerMesh,
-                limits.max_triangles_per_mesh as u64,
-            ));
-        }
-        triangles.push([poly[0], poly[k], poly[k + 1]]);
     }
     Ok(())
 }
