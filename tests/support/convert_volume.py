@@ -60,63 +60,24 @@ def write_nrrd(manifest, labels, affine, out):
 
 
 def ct_series(labels, affine):
-    """One CT slice per k: column index i, row index j, their directions and spacings
-    taken from the label map's voxel-to-LPS transform."""
-    import pydicom
-    from pydicom.dataset import Dataset, FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+    """One CT slice per k (make_segs.py's slices): column index i, row index j, their
+    directions and spacings taken from the label map's voxel-to-LPS transform."""
+    from make_segs import ct_slice
+    from pydicom.uid import generate_uid
 
     nx, ny, nz = labels.shape
     col_step, row_step = affine[:3, 0], affine[:3, 1]  # along i (a row), along j (a column)
     col_spacing, row_spacing = np.linalg.norm(col_step), np.linalg.norm(row_step)
     row_dir, col_dir = col_step / col_spacing, row_step / row_spacing
-    slice_step = np.linalg.norm(affine[:3, 2])
+    slice_step = float(np.linalg.norm(affine[:3, 2]))
     series_uid = generate_uid(entropy_srcs=["boneset-convert-ct"])
-    study_uid = generate_uid(entropy_srcs=["boneset-convert-study"])
-    frame_uid = generate_uid(entropy_srcs=["boneset-convert-frame"])
-    out = []
-    for k in range(nz):
-        ds = Dataset()
-        meta = FileMetaDataset()
-        meta.MediaStorageSOPClassUID = pydicom.uid.CTImageStorage
-        meta.MediaStorageSOPInstanceUID = generate_uid(entropy_srcs=[series_uid, str(k)])
-        meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds.file_meta = meta
-        ds.SOPClassUID = meta.MediaStorageSOPClassUID
-        ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
-        ds.PatientName = "Convert^Volume"
-        ds.PatientID = "BONESET-CONVERT"
-        ds.PatientBirthDate = "19600101"
-        ds.PatientSex = "F"
-        ds.StudyInstanceUID = study_uid
-        ds.StudyID = "1"
-        ds.AccessionNumber = "CONVERT1"
-        ds.StudyDate = "20261224"
-        ds.StudyTime = "120000"
-        ds.ReferringPhysicianName = ""
-        ds.SeriesInstanceUID = series_uid
-        ds.SeriesNumber = 2
-        ds.Modality = "CT"
-        ds.PatientPosition = "HFS"
-        ds.Manufacturer = "boneset-test"
-        ds.FrameOfReferenceUID = frame_uid
-        ds.PositionReferenceIndicator = ""
-        ds.InstanceNumber = k + 1
-        ds.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL"]
-        ds.ImageOrientationPatient = [float(x) for x in list(row_dir) + list(col_dir)]
-        ds.ImagePositionPatient = [float(x) for x in (affine @ [0.0, 0.0, k, 1.0])[:3]]
-        ds.PixelSpacing = [float(row_spacing), float(col_spacing)]
-        ds.SliceThickness = float(slice_step)
-        ds.SpacingBetweenSlices = float(slice_step)
-        ds.Rows, ds.Columns = ny, nx
-        ds.SamplesPerPixel = 1
-        ds.PhotometricInterpretation = "MONOCHROME2"
-        ds.BitsAllocated, ds.BitsStored, ds.HighBit = 16, 16, 15
-        ds.PixelRepresentation = 1
-        ds.RescaleIntercept, ds.RescaleSlope = -1024, 1
-        ds.PixelData = np.zeros((ny, nx), dtype=np.int16).tobytes()
-        out.append(ds)
-    return out
+    study = {"study_uid": generate_uid(entropy_srcs=["boneset-convert-study"]),
+             "frame_uid": generate_uid(entropy_srcs=["boneset-convert-frame"]),
+             "patient_id": "BONESET-CONVERT", "patient_name": "Convert^Volume",
+             "accession": "CONVERT1", "study_date": "20261224"}
+    return [ct_slice(series_uid, k, row_dir, col_dir, (affine @ [0.0, 0.0, k, 1.0])[:3],
+                     [row_spacing, col_spacing], slice_step, (ny, nx), study=study)
+            for k in range(nz)]
 
 
 def write_seg(manifest, labels, affine, out):

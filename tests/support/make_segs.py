@@ -74,57 +74,70 @@ def world(i, j, k):
             + np.multiply.outer(j * ROW_SPACING, col_dir) + np.multiply.outer(k * STEP, normal))
 
 
+def ct_slice(series_uid, k, row_dir, col_dir, position, pixel_spacing, step, shape,
+             spacing_between=True, study=None):
+    """One slice of a synthetic CT series (zero pixels): slice k of `series_uid` at patient
+    `position`, rows along `col_dir`, columns along `row_dir`, `pixel_spacing` [row, column]
+    mm, `shape` (rows, columns). `study` overrides the patient and study attributes (keys as
+    in STUDY below). Also the source images of convert_volume.py's SEG."""
+    ident = dict(STUDY, **(study or {}))
+    ds = Dataset()
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = pydicom.uid.CTImageStorage
+    meta.MediaStorageSOPInstanceUID = generate_uid(entropy_srcs=[series_uid, str(k)])
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds.file_meta = meta
+    ds.SOPClassUID = meta.MediaStorageSOPClassUID
+    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+    ds.PatientName = ident["patient_name"]
+    ds.PatientID = ident["patient_id"]
+    ds.PatientBirthDate = "19600101"
+    ds.PatientSex = "F"
+    ds.StudyInstanceUID = ident["study_uid"]
+    ds.StudyID = "1"
+    ds.AccessionNumber = ident["accession"]
+    ds.StudyDate = ident["study_date"]
+    ds.StudyTime = "101500"
+    ds.ReferringPhysicianName = ""
+    ds.SeriesInstanceUID = series_uid
+    ds.SeriesNumber = 2
+    ds.Modality = "CT"
+    ds.Laterality = "R"
+    ds.PatientPosition = "HFS"
+    ds.BodyPartExamined = "SHOULDER"
+    ds.Manufacturer = "boneset-test"
+    ds.FrameOfReferenceUID = ident["frame_uid"]
+    ds.PositionReferenceIndicator = ""
+    ds.InstanceNumber = k + 1
+    ds.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL"]
+    ds.ImageOrientationPatient = [float(x) for x in list(row_dir) + list(col_dir)]
+    ds.ImagePositionPatient = [round(float(x), 6) for x in position]
+    ds.PixelSpacing = [float(x) for x in pixel_spacing]
+    ds.SliceThickness = step
+    if spacing_between:
+        ds.SpacingBetweenSlices = step
+    ds.Rows, ds.Columns = shape
+    ds.SamplesPerPixel = 1
+    ds.PhotometricInterpretation = "MONOCHROME2"
+    ds.BitsAllocated, ds.BitsStored, ds.HighBit = 16, 16, 15
+    ds.PixelRepresentation = 1
+    ds.RescaleIntercept, ds.RescaleSlope = -1024, 1
+    ds.KVP = 120
+    ds.AcquisitionNumber = 1
+    ds.PixelData = np.zeros(shape, dtype=np.int16).tobytes()
+    return ds
+
+
+STUDY = {"study_uid": STUDY_UID, "frame_uid": FRAME_UID, "patient_id": PATIENT_ID,
+         "patient_name": PATIENT_NAME, "accession": ACCESSION, "study_date": STUDY_DATE}
+
+
 def ct_series(spacing_between=True):
     row_dir, col_dir, normal, origin = geometry()
     series_uid = generate_uid(entropy_srcs=["boneset-ct", str(spacing_between)])
-    out = []
-    for k in range(SLICES):
-        ds = Dataset()
-        meta = FileMetaDataset()
-        meta.MediaStorageSOPClassUID = pydicom.uid.CTImageStorage
-        meta.MediaStorageSOPInstanceUID = generate_uid(entropy_srcs=[series_uid, str(k)])
-        meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds.file_meta = meta
-        ds.SOPClassUID = meta.MediaStorageSOPClassUID
-        ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
-        ds.PatientName = PATIENT_NAME
-        ds.PatientID = PATIENT_ID
-        ds.PatientBirthDate = "19600101"
-        ds.PatientSex = "F"
-        ds.StudyInstanceUID = STUDY_UID
-        ds.StudyID = "1"
-        ds.AccessionNumber = ACCESSION
-        ds.StudyDate = STUDY_DATE
-        ds.StudyTime = "101500"
-        ds.ReferringPhysicianName = ""
-        ds.SeriesInstanceUID = series_uid
-        ds.SeriesNumber = 2
-        ds.Modality = "CT"
-        ds.Laterality = "R"
-        ds.PatientPosition = "HFS"
-        ds.BodyPartExamined = "SHOULDER"
-        ds.Manufacturer = "boneset-test"
-        ds.FrameOfReferenceUID = FRAME_UID
-        ds.PositionReferenceIndicator = ""
-        ds.InstanceNumber = k + 1
-        ds.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL"]
-        ds.ImageOrientationPatient = [float(x) for x in list(row_dir) + list(col_dir)]
-        ds.ImagePositionPatient = [round(float(x), 6) for x in origin + k * STEP * normal]
-        ds.PixelSpacing = [ROW_SPACING, COL_SPACING]
-        ds.SliceThickness = STEP
-        if spacing_between:
-            ds.SpacingBetweenSlices = STEP
-        ds.Rows, ds.Columns = ROWS, COLS
-        ds.SamplesPerPixel = 1
-        ds.PhotometricInterpretation = "MONOCHROME2"
-        ds.BitsAllocated, ds.BitsStored, ds.HighBit = 16, 16, 15
-        ds.PixelRepresentation = 1
-        ds.RescaleIntercept, ds.RescaleSlope = -1024, 1
-        ds.KVP = 120
-        ds.AcquisitionNumber = 1
-        ds.PixelData = np.zeros((ROWS, COLS), dtype=np.int16).tobytes()
-        out.append(ds)
-    return out
+    return [ct_slice(series_uid, k, row_dir, col_dir, origin + k * STEP * normal,
+                     [ROW_SPACING, COL_SPACING], STEP, (ROWS, COLS), spacing_between)
+            for k in range(SLICES)]
 
 
 def masks():
