@@ -26,6 +26,7 @@
 mod bounded;
 mod case;
 mod error;
+mod json;
 mod limits;
 mod manifest;
 mod mesh;

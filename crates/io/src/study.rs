@@ -6,7 +6,7 @@
 //! These values identify a patient: they are never written to logs, metrics or error
 //! messages (a rejected value is described by its length and fault, not repeated).
 
-use crate::manifest::json_kind;
+use crate::json::json_kind;
 use serde::Serialize;
 use serde_json::Value;
 

@@ -8,7 +8,6 @@
 
 mod validate;
 mod visitors;
-pub(crate) use validate::json_kind;
 
 use crate::error::{limit_detail, CaseError, LIMIT_ADVICE_CASE};
 use crate::limits::{LimitName, Limits};

@@ -11,6 +11,7 @@ use super::{
     CASE_FORMAT, CASE_UNITS, MAX_NAME_CHARS,
 };
 use crate::error::CaseError;
+use crate::json::json_kind;
 use crate::limits::{MAX_COORDINATE_MM, MIN_LINE_POINTS};
 use boneset_engine::{Params, Role};
 use serde_json::{Map, Value};
@@ -229,18 +230,6 @@ fn parameters(parameters: Option<Value>) -> Result<Option<Map<String, Value>>, C
                 json_kind(&other)
             ),
         }),
-    }
-}
-
-/// What kind of JSON value was found, for messages.
-pub(crate) fn json_kind(v: &Value) -> &'static str {
-    match v {
-        Value::Null => "`null`",
-        Value::Bool(_) => "a boolean",
-        Value::Number(_) => "a number",
-        Value::String(_) => "a string",
-        Value::Array(_) => "an array",
-        Value::Object(_) => "an object",
     }
 }
 
