@@ -1090,6 +1090,7 @@ components:
         incomplete_warning_mm: { type: number, minimum: 0 }
         ranking: { type: string, enum: [contact, frem] }
         sphere_warning: { type: boolean }
+        prefer_plausible_reduction: { type: boolean }
     CreateJob:
       type: object
       required: [case_id]

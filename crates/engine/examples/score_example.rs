@@ -20,10 +20,18 @@ fn main() {
     let res = reconstruct(&loaded.case, &params, &NoProgress, &CancelToken::new()).unwrap();
     println!("elapsed {:?} stats {:?}", t0.elapsed(), res.stats);
     println!("warnings {:?}", res.warnings);
+    if let Some(best) = res.solutions.first() {
+        println!("best warnings {:?}", best.warnings);
+    }
     // The generator's scorer (the one `boneset eval` uses) reads truth.json and the
     // original surface it names.
     let scorer = Scorer::from_dir(Path::new(&dir)).unwrap();
-    for s in res.solutions.iter().take(3) {
+    // SOLUTIONS=n prints the first n ranked solutions (3 by default).
+    let shown = std::env::var("SOLUTIONS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3);
+    for s in res.solutions.iter().take(shown) {
         print!(
             "rank {} frem {:.3} conf {:.2} tree {} |",
             s.rank, s.frem, s.confidence, s.merge_tree

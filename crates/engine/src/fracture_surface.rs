@@ -967,8 +967,12 @@ fn solid_cortex(
             _ => Some(k),
         })?;
     let outer = ids[best];
-    // The crop end: the flattest other smooth piece that is one.
-    let others: Vec<usize> = ids.iter().copied().filter(|&c| c != outer).collect();
+    // The crop end: the flattest other smooth piece that is one. Nothing lies beyond the
+    // CT's field of view, so a piece that faces a neighbour is a break, however flat.
+    let others: Vec<usize> = (0..ids.len())
+        .filter(|&k| ids[k] != outer && faced[k] <= MAX_CORTEX_FACING)
+        .map(|k| ids[k])
+        .collect();
     let outlines: Vec<Vec<Point3<f64>>> = others
         .iter()
         .map(|&c| face_vertices(mesh, pieces.members(c)))

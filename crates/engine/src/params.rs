@@ -110,6 +110,11 @@ pub struct Params {
     /// fragment missing, where the unmatched-line test fired on 10 of 10 and on no complete
     /// case.
     pub sphere_warning: bool,
+    /// Where the fragments lie in place (lines found among neighbours that face each other,
+    /// as a segmentation leaves them), rank solutions that turn no fragment further than a
+    /// fracture in place is displaced (90 degrees) before those that do: a line loop matches
+    /// nearly as well turned half round, and the CT's own poses tell the two apart.
+    pub prefer_plausible_reduction: bool,
 }
 
 impl Default for Params {
@@ -139,6 +144,7 @@ impl Default for Params {
             incomplete_warning_mm: 15.0,
             ranking: Ranking::Contact,
             sphere_warning: false,
+            prefer_plausible_reduction: true,
         }
     }
 }
@@ -158,6 +164,7 @@ impl Params {
             interpenetration_pruning: false,
             sphere_warning: true,
             ranking: Ranking::Frem,
+            prefer_plausible_reduction: false,
             ..Params::default()
         }
     }

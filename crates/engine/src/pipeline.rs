@@ -201,6 +201,7 @@ fn run_once(
         full: (1 << n) - 1,
         reference,
         cancel,
+        in_place: params.prefer_plausible_reduction && findings.values().any(|f| f.in_place),
     };
     let (ranked, loss, work) =
         ctx.search_and_rank(&mut frags, &mut other_sides, params, &tracker, refine_units)?;
@@ -327,6 +328,9 @@ struct RankContext<'a> {
     full: Members,
     reference: usize,
     cancel: &'a CancelToken,
+    /// The fragments lie in place and plausible reductions rank first (see
+    /// [`prefer_plausible`]).
+    in_place: bool,
 }
 
 /// Whether the best of `alt` ranks above the best of `best`.
@@ -368,8 +372,10 @@ impl RankContext<'_> {
             params,
             &mut work,
         )?;
-        let ranked = self.turn_about_reference(frags, ranked, params)?;
-        let (loss, ranked) = self.bone_loss(frags, ranked, params)?;
+        let mut ranked = self.turn_about_reference(frags, ranked, params)?;
+        self.prefer_plausible(&mut ranked);
+        let (loss, mut ranked) = self.bone_loss(frags, ranked, params)?;
+        self.prefer_plausible(&mut ranked);
         Ok((ranked, loss, work))
     }
 
@@ -495,6 +501,22 @@ impl RankContext<'_> {
             ranked.sort_by(by_rank);
         }
         Ok(ranked)
+    }
+
+    /// Beyond the paper, for fragments in place: the solutions that turn no fragment further
+    /// than [`IMPLAUSIBLE_REDUCTION_DEG`] from where it lies first, each part in its order.
+    /// A proximal block's line loop on the shaft matches nearly as well turned half round
+    /// (on CT solids displaced by 20 degrees, 3 of 43 best solutions were such turns, with
+    /// the right pose among the turns tried); where the CT shows the fragments, their
+    /// poses there tell the two apart. Where no solution is plausible the order stays, and
+    /// `implausible_reduction` says so.
+    fn prefer_plausible(&self, ranked: &mut [Ranked]) {
+        if self.in_place {
+            // A stable sort: plausible first, by rank within each part.
+            ranked.sort_by_key(|r| {
+                max_reduction_deg(&r.poses, self.reference) > IMPLAUSIBLE_REDUCTION_DEG
+            });
+        }
     }
 
     /// Stage 3c (beyond the paper): the bone lost along the lines, stated or estimated on the
@@ -859,7 +881,8 @@ fn incomplete_warning(
 }
 
 /// Per fragment, the bound on how far its pose in solution `k` may be off (mm, degrees):
-/// the spread among the solutions whose score lies within the noise of this one and over
+/// the spread among the solutions whose score lies within the noise of this one (for the
+/// best, or above it: see [`rivals`]) and over
 /// `near` (its poses at other widths of bone loss that fit as well), the covariance of its
 /// contacts and the gaps across them, over a floor for what the data cannot resolve.
 fn uncertainty(
@@ -888,9 +911,17 @@ fn uncertainty(
         let slack = gap + (rms - UNCERTAINTY_RMS_NOISE).max(0.0);
         let mut mm = UNCERTAINTY_FLOOR_MM + slack + 3.0 * s_mm;
         let mut deg = libm::atan((UNCERTAINTY_FLOOR_MM + slack) / lever).to_degrees() + 3.0 * s_deg;
+        // The best also counts every solution that explains the lines better (ranked below
+        // it as implausible, see `prefer_plausible`): their poses are as likely as its own.
         let others = distinct
             .iter()
-            .filter(|d| within_noise(d, me))
+            .filter(|d| {
+                if k == 0 {
+                    rivals(d, me)
+                } else {
+                    within_noise(d, me)
+                }
+            })
             .map(|d| &d.poses)
             .chain(near);
         for other in others {
@@ -916,6 +947,13 @@ fn within_noise(other: &Ranked, me: &Ranked) -> bool {
     hi > 0.0 && (other.score - me.score).abs() <= NOISE_FRACTION * hi
 }
 
+/// Whether `other` explains the lines within the noise of `me`, or better: a solution the
+/// ranking put below the best for turning a fragment implausibly far may still explain the
+/// lines better, and then the best is no surer than the noise says.
+fn rivals(other: &Ranked, me: &Ranked) -> bool {
+    other.score >= me.score || within_noise(other, me)
+}
+
 /// RMS distance of a fragment's line points from their centroid, mm (the lever arm that
 /// turns a displacement at the contact into a rotation).
 fn fragment_radius(f: &PreparedFragment) -> f64 {
@@ -936,7 +974,7 @@ fn fragment_radius(f: &PreparedFragment) -> f64 {
 }
 
 /// Another solution that differs by more than the clinical cut-off on some fragment and
-/// scores within the noise of the best.
+/// scores within the noise of the best, or above it ([`rivals`]).
 fn ambiguity_warning(
     frags: &[PreparedFragment],
     distinct: &[Ranked],
@@ -948,7 +986,7 @@ fn ambiguity_warning(
     let mut ids: Vec<String> = distinct
         .iter()
         .skip(1)
-        .filter(|d| within_noise(d, best))
+        .filter(|d| rivals(d, best))
         .flat_map(|d| {
             members_of(full)
                 .filter(|&f| {
@@ -975,8 +1013,8 @@ fn ambiguity_warning(
         WarningCode::AmbiguousSolution,
         format!(
             "another solution explains the fracture lines nearly as well (contact within {:.0} \
-             %) and places {} more than {} mm or {} degrees elsewhere: compare the ranked \
-             solutions before planning",
+             %) or better and places {} more than {} mm or {} degrees elsewhere: compare the \
+             ranked solutions before planning",
             NOISE_FRACTION * 100.0,
             ids.iter()
                 .map(|i| format!("`{i}`"))
@@ -1127,6 +1165,14 @@ fn apart(
     d > mm || r > deg
 }
 
+/// The largest turn of any fragment from where it was uploaded to where `poses` put it
+/// relative to the reference, degrees.
+fn max_reduction_deg(poses: &[Rigid], reference: usize) -> f64 {
+    (0..poses.len())
+        .map(|f| rel(poses, reference, f).rotation.angle().to_degrees())
+        .fold(0.0, f64::max)
+}
+
 /// Pose of fragment `f` relative to the reference.
 fn rel(poses: &[Rigid], reference: usize, f: usize) -> Rigid {
     poses[reference].inverse() * poses[f]
@@ -1171,6 +1217,60 @@ mod tests {
                 c + tilt * Vector3::new(r * t.cos(), r * t.sin(), 0.0)
             })
             .collect()
+    }
+
+    /// A ranked solution with fragment 1 turned `deg` about z relative to fragment 0 (the
+    /// reference, itself placed anywhere), scoring `score`.
+    fn turned(deg: f64, score: f64) -> Ranked {
+        let at = Rigid::from_parts(
+            nalgebra::Translation3::new(5.0, -3.0, 2.0),
+            UnitQuaternion::from_euler_angles(0.3, 0.1, -0.4),
+        );
+        let turn = Rigid::from_parts(
+            nalgebra::Translation3::identity(),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), deg.to_radians()),
+        );
+        Ranked {
+            poses: vec![at, at * turn],
+            tree: format!("{deg}"),
+            score,
+            frem_all: 0.0,
+            contacts: ContactSummary {
+                frem_matched: 0.0,
+                contact_mm: 0.0,
+                unmatched_mm: Vec::new(),
+                stretches: Vec::new(),
+                contacts: Vec::new(),
+            },
+        }
+    }
+
+    #[test]
+    fn in_place_the_plausible_reductions_rank_first_each_part_in_its_order() {
+        let cancel = CancelToken::new();
+        let ctx = |in_place| RankContext {
+            full: 0b11,
+            reference: 0,
+            cancel: &cancel,
+            in_place,
+        };
+        let order = |v: &[Ranked]| v.iter().map(|r| r.tree.clone()).collect::<Vec<_>>();
+        let ranked = || {
+            vec![
+                turned(170.0, 9.0),
+                turned(20.0, 8.0),
+                turned(120.0, 7.0),
+                turned(60.0, 6.0),
+            ]
+        };
+        let mut r = ranked();
+        assert!((max_reduction_deg(&r[0].poses, 0) - 170.0).abs() < 1e-9);
+        ctx(true).prefer_plausible(&mut r);
+        assert_eq!(order(&r), ["20", "60", "170", "120"]);
+        // Not in place (or switched off): the contact alone ranks.
+        let mut r = ranked();
+        ctx(false).prefer_plausible(&mut r);
+        assert_eq!(order(&r), ["170", "20", "120", "60"]);
     }
 
     #[test]
