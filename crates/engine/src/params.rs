@@ -113,7 +113,8 @@ pub struct Params {
     /// Where the fragments lie in place (lines found among neighbours that face each other,
     /// as a segmentation leaves them), rank solutions that turn no fragment further than a
     /// fracture in place is displaced (90 degrees) before those that do: a line loop matches
-    /// nearly as well turned half round, and the CT's own poses tell the two apart.
+    /// nearly as well turned half round, and the CT's own poses tell the two apart. The poses
+    /// where the fragments lie are then also tried as start poses.
     pub prefer_plausible_reduction: bool,
 }
 

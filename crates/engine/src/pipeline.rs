@@ -479,7 +479,8 @@ impl RankContext<'_> {
     /// had the proximal group turned 113-173 degrees about it, the right pose not among them,
     /// so no warning could compare the two. The turned poses are refined and ranked with the
     /// others: a better one wins, one within the noise of the best is the ambiguity the
-    /// warnings report.
+    /// warnings report. In place, the poses where the fragments lie join them (see
+    /// [`Self::implausible_as_they_lie`]).
     fn turn_about_reference(
         &self,
         frags: &[PreparedFragment],
@@ -488,7 +489,14 @@ impl RankContext<'_> {
     ) -> Result<Vec<Ranked>, EngineError> {
         if params.refine && !ranked.is_empty() {
             let quiet = Tracker::new(&crate::progress::NoProgress, 0);
-            let turned = turned_about_reference(frags, &ranked[0], self.reference);
+            let mut turned = turned_about_reference(frags, &ranked[0], self.reference);
+            if self.in_place {
+                // Where the fragments lie is itself a start, a few tens of degrees from the
+                // reduction: the contacts' refinement may settle it where the search's
+                // pairings turned a loop half round.
+                turned.push((vec![Rigid::identity(); frags.len()], AS_THEY_LIE.into()));
+                turned.extend(self.implausible_as_they_lie(frags, &ranked));
+            }
             ranked.extend(rank_poses(
                 frags,
                 turned,
@@ -512,11 +520,51 @@ impl RankContext<'_> {
     /// `implausible_reduction` says so.
     fn prefer_plausible(&self, ranked: &mut [Ranked]) {
         if self.in_place {
-            // A stable sort: plausible first, by rank within each part.
+            // A stable sort: plausible first, by rank within each part. A tie-breaker by the
+            // least turn among solutions within the noise was tried: it drew good solutions
+            // a few degrees towards where the fragments lie (median rotation error on CT
+            // solids 1.5 -> 3.6 degrees) and tripled the false alarms.
             ranked.sort_by_key(|r| {
                 max_reduction_deg(&r.poses, self.reference) > IMPLAUSIBLE_REDUCTION_DEG
             });
         }
+    }
+
+    /// Start poses (in place): each of the first [`PLAUSIBLE_STARTS`] solutions with the
+    /// fragments it turns implausibly far put back where they lie beside the others (a small
+    /// fragment matched the wrong way round on a loop is set upside down by the search; where
+    /// it lies it is a few tens of degrees from its contact).
+    fn implausible_as_they_lie(
+        &self,
+        frags: &[PreparedFragment],
+        ranked: &[Ranked],
+    ) -> Vec<(Vec<Rigid>, String)> {
+        let reference = self.reference;
+        ranked
+            .iter()
+            .take(PLAUSIBLE_STARTS)
+            .filter_map(|r| {
+                let turned: Vec<usize> = (0..frags.len())
+                    .filter(|&f| {
+                        rel(&r.poses, reference, f).rotation.angle().to_degrees()
+                            > IMPLAUSIBLE_REDUCTION_DEG
+                    })
+                    .collect();
+                // All of them turned is the start from where they all lie.
+                if turned.is_empty() || turned.len() + 1 >= frags.len() {
+                    return None;
+                }
+                let mut poses = r.poses.clone();
+                for &f in &turned {
+                    poses[f] = r.poses[reference];
+                }
+                let ids: Vec<&str> = turned.iter().map(|&f| frags[f].id.as_str()).collect();
+                Some((
+                    poses,
+                    format!("{} with {} as they lie, refined", r.tree, ids.join(", ")),
+                ))
+            })
+            .collect()
     }
 
     /// Stage 3c (beyond the paper): the bone lost along the lines, stated or estimated on the
@@ -708,6 +756,11 @@ fn by_rank(x: &Ranked, y: &Ranked) -> std::cmp::Ordering {
         .total_cmp(&x.score)
         .then_with(|| x.tree.cmp(&y.tree))
 }
+
+/// Solutions whose implausibly turned fragments are tried where they lie (in place).
+const PLAUSIBLE_STARTS: usize = 3;
+/// The merge tree of the solution refined from where the fragments lie (in place).
+const AS_THEY_LIE: &str = "as the fragments lie, refined";
 
 /// Steps of the turns of [`turned_about_reference`], degrees: a refinement from a start
 /// within half a step (10 degrees, about 3 mm at a shaft's radius) settles on the contact.
@@ -1267,6 +1320,15 @@ mod tests {
         assert!((max_reduction_deg(&r[0].poses, 0) - 170.0).abs() < 1e-9);
         ctx(true).prefer_plausible(&mut r);
         assert_eq!(order(&r), ["20", "60", "170", "120"]);
+        // Within the noise of the first (3 %) the contact still ranks: no tie-break by turn.
+        let mut r = vec![
+            turned(170.0, 9.0),
+            turned(60.0, 8.0),
+            turned(40.0, 7.9),
+            turned(20.0, 7.0),
+        ];
+        ctx(true).prefer_plausible(&mut r);
+        assert_eq!(order(&r), ["60", "40", "20", "170"]);
         // Not in place (or switched off): the contact alone ranks.
         let mut r = ranked();
         ctx(false).prefer_plausible(&mut r);

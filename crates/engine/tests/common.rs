@@ -29,8 +29,16 @@ pub fn errors(
     res: &Reconstruction,
     d: &std::collections::BTreeMap<String, Rigid>,
 ) -> Vec<(String, f64, f64)> {
-    let s = &res.solutions[0];
-    let r = &res.reference_fragment;
+    solution_errors(case, &res.solutions[0], &res.reference_fragment, d)
+}
+
+/// [`errors`] of any ranked solution `s`, with `r` the reference fragment.
+pub fn solution_errors(
+    case: &Case,
+    s: &boneset_engine::Solution,
+    r: &str,
+    d: &std::collections::BTreeMap<String, Rigid>,
+) -> Vec<(String, f64, f64)> {
     let ts = from_rows(&s.transforms[r]) * d[r];
     s.transforms
         .iter()
