@@ -340,10 +340,11 @@ fn score(g: &Generated, result: &Value, row: &mut Row) {
 /// warning. Every case is uploaded in each format of `BONESET_VOLUME_FORMATS` (NIfTI as
 /// generated, and the same label map rewritten as a Slicer .seg.nrrd by pynrrd and as a DICOM
 /// SEG by highdicom; both in LPS, scored through the half turn to the generator's RAS).
-/// Measured with 40 extra cases (NIfTI): 42 of 43 at the default displacement (4 mm, 8
-/// degrees); at 20 degrees (`BONESET_VOLUME_ROTATION_DEG=20`) 37 of 43 with one wrong pose
-/// (6.7 mm / 18.6 degrees) without a pose warning, which this test then reports as a
-/// failure; at 30 degrees 34 of 43 (3 refused), every wrong pose warned.
+/// Measured with 40 extra cases (NIfTI): 43 of 43 at the default displacement (4 mm, 8
+/// degrees); at 20 degrees (`BONESET_VOLUME_ROTATION_DEG=20`) 40 of 43, every wrong pose
+/// warned, 2 of the 40 good ones with a pose warning; at 30 degrees 36 of 43 (3 refused: a
+/// small fragment's lines not found), every wrong pose warned, which this test then reports
+/// as below 90 %.
 #[tokio::test(flavor = "multi_thread")]
 async fn a_labelled_volume_is_reconstructed_within_tolerance_or_warned() {
     let s = Server::start(&[], &[]);
