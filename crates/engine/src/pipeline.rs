@@ -524,7 +524,7 @@ impl RankContext<'_> {
             // least turn among solutions within the noise was tried: it drew good solutions
             // a few degrees towards where the fragments lie (median rotation error on CT
             // solids 1.5 -> 3.6 degrees) and tripled the false alarms.
-            ranked.sort_by_key(|r| {
+            ranked.sort_by_cached_key(|r| {
                 max_reduction_deg(&r.poses, self.reference) > IMPLAUSIBLE_REDUCTION_DEG
             });
         }
@@ -545,10 +545,7 @@ impl RankContext<'_> {
             .take(PLAUSIBLE_STARTS)
             .filter_map(|r| {
                 let turned: Vec<usize> = (0..frags.len())
-                    .filter(|&f| {
-                        rel(&r.poses, reference, f).rotation.angle().to_degrees()
-                            > IMPLAUSIBLE_REDUCTION_DEG
-                    })
+                    .filter(|&f| reduction_deg(&r.poses, reference, f) > IMPLAUSIBLE_REDUCTION_DEG)
                     .collect();
                 // All of them turned is the start from where they all lie.
                 if turned.is_empty() || turned.len() + 1 >= frags.len() {
@@ -1218,11 +1215,16 @@ fn apart(
     d > mm || r > deg
 }
 
-/// The largest turn of any fragment from where it was uploaded to where `poses` put it
-/// relative to the reference, degrees.
+/// The turn of fragment `f` from where it was uploaded to where `poses` put it relative to
+/// the reference, degrees.
+fn reduction_deg(poses: &[Rigid], reference: usize, f: usize) -> f64 {
+    rel(poses, reference, f).rotation.angle().to_degrees()
+}
+
+/// The largest [`reduction_deg`] of any fragment, degrees.
 fn max_reduction_deg(poses: &[Rigid], reference: usize) -> f64 {
     (0..poses.len())
-        .map(|f| rel(poses, reference, f).rotation.angle().to_degrees())
+        .map(|f| reduction_deg(poses, reference, f))
         .fold(0.0, f64::max)
 }
 
