@@ -29,6 +29,12 @@ const RIGID_TOLERANCE: f64 = 1e-4;
 /// Translations beyond 10 m are no nudge (and would overflow squared distances).
 const MAX_TRANSLATION_MM: f64 = 1e4;
 
+/// The most fragments an adjustment takes (their set is a bit mask).
+const MAX_MEMBERS: usize = 31;
+/// Below this confidence an existing solution that places a fragment elsewhere is as good:
+/// the adjustment warns `low_margin`.
+const LOW_MARGIN_CONFIDENCE: f64 = 0.05;
+
 /// One contact between two fragments after the adjustment.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Contact {
@@ -314,9 +320,11 @@ fn checked_request<'r>(
     let members: Vec<usize> = (0..case.fragments.len())
         .filter(|&i| base.transforms.contains_key(&case.fragments[i].id))
         .collect();
-    if members.len() != base.transforms.len() || members.len() > 31 {
+    if members.len() != base.transforms.len() || members.len() > MAX_MEMBERS {
         return Err(EngineError::BadParameters(
-            "the case does not hold every fragment of the solution (or holds more than 31)".into(),
+            format!(
+                "the case does not hold every fragment of the solution (or holds more than {MAX_MEMBERS})"
+            ),
         ));
     }
     let names = || {
@@ -397,7 +405,7 @@ fn adjusted_solution(
         None => 1.0,
     };
     let mut warnings = Vec::new();
-    if confidence < 0.05 && different.is_some() {
+    if confidence < LOW_MARGIN_CONFIDENCE && different.is_some() {
         warnings.push(Warning::new(
             crate::result::WarningCode::LowMargin,
             "an existing solution that places some fragment elsewhere has almost the same frem \

@@ -39,6 +39,10 @@ const ELBOW_MIN_LENGTH_MM: f64 = 120.0;
 /// The distal tenth of a shaft that reaches the elbow is at least this much wider than its
 /// middle (epicondyles about 60 mm, diaphysis about 20-25 mm).
 const ELBOW_WIDTH_RATIO: f64 = 1.8;
+/// The shaft's distal end and its middle, as fractions of its length from the distal end:
+/// the widths the elbow test compares.
+const DISTAL_SLAB: (f64, f64) = (0.0, 0.1);
+const MIDDLE_SLAB: (f64, f64) = (0.4, 0.6);
 
 /// One measure: its value, or why it is not defined for this case.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -408,8 +412,10 @@ fn retroversion(shaft: &[(Point3<f64>, f64)], a: &Vector3<f64>, h: &Vector3<f64>
             });
         Some((h - l, dir))
     };
-    let (Some((distal_width, e)), Some((middle_width, _))) = (slab(0.0, 0.1), slab(0.4, 0.6))
-    else {
+    let (Some((distal_width, e)), Some((middle_width, _))) = (
+        slab(DISTAL_SLAB.0, DISTAL_SLAB.1),
+        slab(MIDDLE_SLAB.0, MIDDLE_SLAB.1),
+    ) else {
         return Measure::undefined("the shaft fragment's surface is too sparse to measure");
     };
     if distal_width < ELBOW_WIDTH_RATIO * middle_width {

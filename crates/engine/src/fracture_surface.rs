@@ -110,6 +110,11 @@ const CLOSED_LINE_SMOOTHING_MM: f64 = 1.0;
 pub const UNSURE_CONFIDENCE: f64 = 0.6;
 /// A line this long or longer is not doubted for its length, mm.
 const CONFIDENT_LENGTH_MM: f64 = 40.0;
+/// An open line (its ends where the fracture surface ends on no cortex, or a crop cut it) is
+/// less sure than a closed loop.
+const OPEN_LINE_CONFIDENCE: f64 = 0.8;
+/// Every few triangles are enough for a median edge length: about this many.
+const MEDIAN_EDGE_TRIANGLES: usize = 5000;
 
 /// A face of a solid faces a neighbour's face when one lies within this in front of it, mm:
 /// in a CT the fragments of a fracture lie where the break left them, a few mm apart.
@@ -342,8 +347,7 @@ fn line_length(points: &[Point3<f64>], closed: bool) -> f64 {
 }
 
 fn median_edge(mesh: &Mesh) -> f64 {
-    // Every few triangles are enough for a median.
-    let step = (mesh.triangles.len() / 5000).max(1);
+    let step = (mesh.triangles.len() / MEDIAN_EDGE_TRIANGLES).max(1);
     let mut e: Vec<f64> = mesh
         .triangles
         .iter()
@@ -562,7 +566,7 @@ fn open_patch(
         lines.push(FoundLine {
             points: dedup(&pts, closed),
             closed,
-            confidence: if closed { 1.0 } else { 0.8 },
+            confidence: if closed { 1.0 } else { OPEN_LINE_CONFIDENCE },
         });
     }
     (lines, crops)

@@ -369,7 +369,7 @@ pub fn triangle_normal(vertices: &[Point3<f64>], t: &[u32; 3]) -> (Vector3<f64>,
 pub struct PointIndex {
     points: Vec<[f64; 3]>,
     grid: Grid,
-    tree: std::sync::OnceLock<Option<ImmutableKdTree<f64, u32, 3, 32>>>,
+    tree: std::sync::OnceLock<Option<KdTree>>,
 }
 
 /// Cells the grid may have per indexed point: few enough that building it stays linear and
@@ -377,6 +377,12 @@ pub struct PointIndex {
 const GRID_CELLS_PER_POINT: usize = 2;
 /// A bounded query that would visit more cells than this goes to the k-d tree instead.
 const GRID_MAX_VISIT: usize = 125;
+
+/// The grid's cell grows by this factor until the cell budget holds.
+const GRID_CELL_GROWTH: f64 = 1.25;
+
+/// The k-d tree behind the grid (32 points a leaf, kiddo's default bucket).
+type KdTree = ImmutableKdTree<f64, u32, 3, 32>;
 
 /// Points bucketed by cube cells (counting sort: each cell's points are contiguous).
 struct Grid {
@@ -412,7 +418,7 @@ impl Grid {
         let mut cell = libm::cbrt(vol / budget as f64).max(1e-6);
         let mut dims = count(cell);
         while dims.iter().product::<usize>() > budget {
-            cell *= 1.25;
+            cell *= GRID_CELL_GROWTH;
             dims = count(cell);
         }
         let inv_cell = 1.0 / cell;
@@ -600,7 +606,7 @@ impl PointIndex {
         }
     }
 
-    fn tree(&self) -> Option<&ImmutableKdTree<f64, u32, 3, 32>> {
+    fn tree(&self) -> Option<&KdTree> {
         self.tree
             .get_or_init(|| {
                 (!self.points.is_empty()).then(|| ImmutableKdTree::new_from_slice(&self.points))

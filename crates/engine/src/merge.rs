@@ -11,6 +11,13 @@ use nalgebra::{Point3, Vector3};
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
+/// The merge graph (steps 6-7) links each point to every following point within this many
+/// r_fl: far enough to step over a resampled point, too short to jump across the line.
+const GRAPH_RADIUS_FACTOR: f64 = 1.5;
+
+/// A merged line of fewer resampled points carries no curvature worth matching.
+const MIN_MERGED_POINTS: usize = 10;
+
 /// A point of the sequence to be merged, with the attributes it carries.
 #[derive(Clone, Copy)]
 struct Node {
@@ -104,11 +111,11 @@ fn merge_pair(
     seq.extend_from_slice(&bridge2);
     seq.extend_from_slice(&a_res[..start]);
     // Steps 6-7: directed graph to every following point within r_graph, shortest path.
-    let r_graph = 1.5 * params.r_fl;
+    let r_graph = GRAPH_RADIUS_FACTOR * params.r_fl;
     let path = shortest_path(&seq, r_graph);
     let merged: Vec<Node> = path.into_iter().map(|i| seq[i]).collect();
     let line = resample_nodes(&merged, params);
-    if line.len() < 10 {
+    if line.len() < MIN_MERGED_POINTS {
         return Vec::new();
     }
     vec![line]

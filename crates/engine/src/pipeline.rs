@@ -47,6 +47,9 @@ const UNPINNED_MM: f64 = 1000.0;
 /// RMS contact residual (mm) that annotation noise and 1 mm spacing alone produce; only the
 /// excess widens the bound.
 const UNCERTAINTY_RMS_NOISE: f64 = 1.0;
+/// Correspondences within this distance (mm) enter the pose covariance behind a solution's
+/// uncertainty bound; farther ones are not in contact.
+const BOUND_TRIM_MM: f64 = 1.5;
 /// The other side is screened with this beam (complete assemblies kept and refined); only
 /// when the screen beats the best solution is the stage run with the full beam.
 const OTHER_SIDE_SCREEN_BEAM: usize = 3;
@@ -807,6 +810,10 @@ fn turned_about_reference(
         .collect()
 }
 
+/// A circle fit whose RMS misfit exceeds this fraction of its radius fits no circle (a line
+/// far from round): the turns then go about the centroid.
+const CIRCLE_MISFIT_FRACTION: f64 = 0.25;
+
 /// The point the turns of [`turned_about_reference`] go about: the centre of the circle that
 /// fits the line points best in their plane (an algebraic least-squares fit), not their
 /// centroid. A shaft's line is nearly round and the group turns about its middle; where a
@@ -860,7 +867,7 @@ fn turn_centre(
         .sum::<f64>()
         / uv.len() as f64)
         .sqrt();
-    if misfit > 0.25 * r {
+    if misfit > CIRCLE_MISFIT_FRACTION * r {
         return centroid;
     }
     centroid + axes[0] * cx + axes[1] * cy
@@ -944,7 +951,7 @@ fn uncertainty(
     full: Members,
 ) -> Vec<Option<(f64, f64)>> {
     let me = &distinct[k];
-    let sigma = pose_sigma(frags, &me.poses, full, reference, 1.5);
+    let sigma = pose_sigma(frags, &me.poses, full, reference, BOUND_TRIM_MM);
     let rms = me.contacts.rms();
     let mut out = vec![None; frags.len()];
     for f in members_of(full).filter(|&f| f != reference) {
@@ -1004,6 +1011,10 @@ fn rivals(other: &Ranked, me: &Ranked) -> bool {
     other.score >= me.score || within_noise(other, me)
 }
 
+/// The shortest lever arm a fragment's rotation bound assumes, mm: a few line points close
+/// together would otherwise turn a small displacement into a large rotation.
+const MIN_LEVER_ARM_MM: f64 = 5.0;
+
 /// RMS distance of a fragment's line points from their centroid, mm (the lever arm that
 /// turns a displacement at the contact into a rotation).
 fn fragment_radius(f: &PreparedFragment) -> f64 {
@@ -1020,7 +1031,7 @@ fn fragment_radius(f: &PreparedFragment) -> f64 {
         .sum::<f64>()
         / n)
         .sqrt()
-        .max(5.0)
+        .max(MIN_LEVER_ARM_MM)
 }
 
 /// Another solution that differs by more than the clinical cut-off on some fragment and

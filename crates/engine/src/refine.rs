@@ -28,6 +28,9 @@ const ROTATION_LEVER_MM: f64 = 50.0;
 /// A step smaller than this (mm, rotations by the lever arm) for every fragment: converged.
 const CONVERGED_MM: f64 = 1e-4;
 
+/// About this many of a fragment's line points measure how far its sigma moves them.
+const SIGMA_LINE_SAMPLES: usize = 24;
+
 /// Correspondences farther apart than this (mm) are ignored, by iteration: wide at first to
 /// pull in the whole contact, tight at the end to drop the neighbours that do not touch.
 fn trim_distance(iteration: usize, start: f64) -> f64 {
@@ -226,7 +229,7 @@ pub fn pose_sigma(
             .max(0.0)
             .sqrt();
         let pts = &frags[f].line_points;
-        let step = (pts.len() / 24).max(1);
+        let step = (pts.len() / SIGMA_LINE_SAMPLES).max(1);
         let mut var = 0.0;
         let mut n = 0usize;
         for p in pts.iter().step_by(step) {

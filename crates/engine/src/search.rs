@@ -28,6 +28,11 @@ use rayon::prelude::*;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 
+/// The frem estimate that ranks the leaves first reads every this many line point...
+const ESTIMATE_STRIDE: usize = 4;
+/// ...and caps each distance at this many mm (a far point says only "not in contact").
+const ESTIMATE_CAP_MM: f64 = 10.0;
+
 /// Contact tolerance of the assembly score, mm.
 const CONTACT_TAU: f64 = 2.0;
 /// In splits where both sides hold several fragments, only this many of each side's best
@@ -617,7 +622,11 @@ fn search_exhaustive(
     let estimates: Vec<(f64, usize)> = complete
         .par_iter()
         .enumerate()
-        .map(|(i, a)| (frem_estimate(frags, &a.poses, a.members, 4, 10.0), i))
+        .map(|(i, a)| {
+            let estimate =
+                frem_estimate(frags, &a.poses, a.members, ESTIMATE_STRIDE, ESTIMATE_CAP_MM);
+            (estimate, i)
+        })
         .collect();
     let mut order = estimates;
     order.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));

@@ -43,6 +43,12 @@ pub(crate) const SHELL_PAIRED_FRACTION: f64 = 0.8;
 /// its fracture face).
 const OUTER_MIN_AREA_FRACTION: f64 = 0.1;
 
+/// The outer cortex within this many mm beyond the nearest outer point gives the direction
+/// away from a fragment.
+const AWAY_NEIGHBOURHOOD_MM: f64 = 6.0;
+/// A few thousand faces pin a sphere; dense CT meshes would only cost time.
+const SPHERE_FIT_FACES: usize = 3000;
+
 /// The kind of mesh a fragment came as, detected from its geometry (the client need not say).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -203,7 +209,7 @@ impl Surface {
         };
         let mut c = Vector3::zeros();
         let mut w = 0.0;
-        for k in self.outer_index.within(p, d0 + 6.0) {
+        for k in self.outer_index.within(p, d0 + AWAY_NEIGHBOURHOOD_MM) {
             c += self.outer_points[k].coords * self.outer_areas[k];
             w += self.outer_areas[k];
         }
@@ -620,8 +626,7 @@ pub(crate) fn bulge(
     areas: &[f64],
 ) -> f64 {
     let faces: Vec<usize> = faces.collect();
-    // A few thousand faces pin a sphere; dense CT meshes would only cost time.
-    let step = (faces.len() / 3000).max(1);
+    let step = (faces.len() / SPHERE_FIT_FACES).max(1);
     let faces: Vec<usize> = faces.into_iter().step_by(step).collect();
     let w: f64 = faces.iter().map(|&t| areas[t]).sum();
     if faces.len() < 8 || w <= 0.0 {
@@ -657,7 +662,7 @@ fn without_inward_faces(
     normals: &[Vector3<f64>],
     areas: &[f64],
 ) -> Vec<usize> {
-    let step = (faces.len() / 3000).max(1);
+    let step = (faces.len() / SPHERE_FIT_FACES).max(1);
     let pts: Vec<Point3<f64>> = faces.iter().step_by(step).map(|&t| centroids[t]).collect();
     let Some(sphere) = fit_sphere(&pts) else {
         return faces;
