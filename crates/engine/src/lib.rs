@@ -36,7 +36,8 @@
 //! - 3.2 fragment filtering and the reference fragment: `fragments.rs`
 //! - beyond the paper, for fragments uploaded without lines, the lines found on the mesh:
 //!   [`fracture_surface`]
-//! - the order of the stages: `pipeline.rs`
+//! - the order of the stages: `pipeline/mod.rs`; the ranking of the refined assemblies:
+//!   `pipeline/ranking.rs`; the solutions with their bounds and warnings: `pipeline/solutions.rs`
 
 #![warn(missing_docs)]
 
