@@ -3,6 +3,8 @@
 # change behaviour: the documents must be byte-identical except `elapsed_ms`.
 #
 #   scripts/same-results.sh NEW_BINARY OLD_BINARY [WORK_DIR]
+#   SYNTH=BINARY scripts/same-results.sh ...   (the cases from another binary's synth, for
+#                                               two binaries older than its options)
 #
 # Generates cases with NEW_BINARY's `synth` (3-5 fragments, CT-like shells and solids, bone
 # loss, annotation gaps, a dropped fragment; without lines and as labelled volumes, so the
@@ -11,13 +13,14 @@
 set -euo pipefail
 NEW=$1
 OLD=$2
+SYNTH=${SYNTH:-$NEW}
 OUT=${3:-$(mktemp -d)}
 mkdir -p "$OUT"
 
 gen() { # name, synth options...
     local name=$1
     shift
-    "$NEW" synth --out "$OUT/cases-$name" "$@" >/dev/null 2>&1
+    "$SYNTH" synth --out "$OUT/cases-$name" "$@" >/dev/null 2>&1
 }
 gen f3 --count 3 --fragments 3 --seed 11
 gen f4 --count 3 --fragments 4 --seed 12

@@ -44,6 +44,28 @@ fn main() {
         }
         println!();
     }
+    // FRAG lines (best solution): per fragment its error, its line with no partner and its
+    // contacts (mm), and its bound: what a warning could be told from.
+    if let Some(best) = res.solutions.first() {
+        for f in scorer.score(&best.transforms).unwrap().fragments {
+            let contact: f64 = best
+                .contacts
+                .iter()
+                .filter(|c| c.fragments.contains(&f.id))
+                .map(|c| c.length_mm)
+                .sum();
+            let unmatched = best.unmatched_line_mm.get(&f.id).copied().unwrap_or(0.0);
+            let bound = best
+                .uncertainty
+                .get(&f.id)
+                .map(|u| format!("{:.1} {:.1}", u.mm, u.deg))
+                .unwrap_or_else(|| "- -".into());
+            println!(
+                "FRAG {} {:.2} {:.2} unmatched {unmatched:.1} contact {contact:.1} bound {bound}",
+                f.id, f.displacement_mm, f.rotation_deg
+            );
+        }
+    }
     if res.solutions.len() > 1 {
         for (id, m) in &res.solutions[0].transforms {
             let a = from_rows(m);
