@@ -56,6 +56,17 @@ fn a_wrong_best_solution_on_the_independent_examples_carries_a_pose_warning() {
                 s.rank,
                 if within { "" } else { " (outside the cut-off)" }
             );
+            if s.rank == 1 {
+                // Per fragment: its error, its line without a partner and its bound.
+                for (id, mm, deg) in &e {
+                    let b = s.uncertainty.get(id);
+                    eprintln!(
+                        "    {id}: {mm:.2} mm {deg:.2} deg, unpartnered {:.0} mm, bound {}",
+                        s.unmatched_line_mm.get(id).copied().unwrap_or(0.0),
+                        b.map_or("-".into(), |b| format!("{:.1} mm {:.1} deg", b.mm, b.deg))
+                    );
+                }
+            }
             if s.rank == 1 && !within && !warned.iter().any(|&c| about_the_pose(c)) {
                 silent.push(format!(
                     "{name}: {mm:.2} mm {deg:.2} deg, warnings {warned:?}"
