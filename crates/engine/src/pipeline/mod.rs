@@ -42,9 +42,6 @@ const UNCERTAINTY_FLOOR_MM: f64 = 2.0;
 /// `uncertain_pose` fires when a bound exceeds the clinical cut-off by this factor: a correct
 /// small fragment's honest bound can reach the cut-off itself.
 const UNCERTAIN_POSE_FACTOR: f64 = 1.5;
-/// ... and by this factor for a fragment beside a missing piece (an unexplained stretch of
-/// its line as long as the one `incomplete_reconstruction` reports).
-const BESIDE_LOSS_FACTOR: f64 = 1.2;
 /// Displacement bound reported for a fragment its contacts do not pin at all, mm.
 const UNPINNED_MM: f64 = 1000.0;
 /// RMS contact residual (mm) that annotation noise and 1 mm spacing alone produce; only the

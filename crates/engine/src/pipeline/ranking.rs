@@ -325,7 +325,7 @@ impl RankContext<'_> {
                 })
                 .collect();
         warnings.extend(ambiguity_warning(frags, distinct, reference, full, params));
-        if let Some(w) = uncertain_pose_warning(frags, &distinct[0], &uncertainties[0], params) {
+        if let Some(w) = uncertain_pose_warning(frags, &uncertainties[0], params) {
             warnings.push(w);
         }
         distinct

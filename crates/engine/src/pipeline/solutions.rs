@@ -226,53 +226,28 @@ pub(super) fn ambiguity_warning(
 /// Some fragment of the best solution is not pinned within the clinical cut-off.
 pub(super) fn uncertain_pose_warning(
     frags: &[PreparedFragment],
-    best: &Ranked,
     bounds: &[Option<(f64, f64)>],
     params: &Params,
 ) -> Option<Warning> {
-    let mut beside_loss = false;
     let loose: Vec<String> = bounds
         .iter()
         .enumerate()
         .filter_map(|(f, b)| {
             let (mm, deg) = (*b)?;
-            // Beside a missing piece the fragment leans on fewer contacts than its bound's
-            // covariance sees, and no neighbour holds it from that side.
-            let unexplained: f64 = best
-                .contacts
-                .stretches
-                .iter()
-                .filter(|s| s.0 == f)
-                .map(|s| s.4)
-                .sum();
-            let factor = if unexplained >= params.incomplete_warning_mm {
-                BESIDE_LOSS_FACTOR
-            } else {
-                UNCERTAIN_POSE_FACTOR
-            };
-            let loose = mm > factor * params.same_pose_mm || deg > factor * params.same_pose_deg;
-            beside_loss |= loose && factor == BESIDE_LOSS_FACTOR;
-            loose.then(|| format!("`{}` ({mm:.1} mm, {deg:.1} degrees)", frags[f].id))
+            (mm > UNCERTAIN_POSE_FACTOR * params.same_pose_mm
+                || deg > UNCERTAIN_POSE_FACTOR * params.same_pose_deg)
+                .then(|| format!("`{}` ({mm:.1} mm, {deg:.1} degrees)", frags[f].id))
         })
         .collect();
     (!loose.is_empty()).then(|| {
         Warning::new(
             WarningCode::UncertainPose,
             format!(
-                "the contacts do not pin {} within {} mm and {} degrees{}: check these fragments \
+                "the contacts do not pin {} within {} mm and {} degrees: check these fragments \
                  in the viewer",
                 loose.join(", "),
                 UNCERTAIN_POSE_FACTOR * params.same_pose_mm,
-                UNCERTAIN_POSE_FACTOR * params.same_pose_deg,
-                if beside_loss {
-                    format!(
-                        " ({} mm and {} degrees beside a missing piece)",
-                        BESIDE_LOSS_FACTOR * params.same_pose_mm,
-                        BESIDE_LOSS_FACTOR * params.same_pose_deg
-                    )
-                } else {
-                    String::new()
-                }
+                UNCERTAIN_POSE_FACTOR * params.same_pose_deg
             ),
         )
     })
