@@ -386,7 +386,7 @@ fn retroversion(shaft: &[(Point3<f64>, f64)], a: &Vector3<f64>, h: &Vector3<f64>
         ));
     }
     // Width of a slab: the largest spread (PCA, 2D) of its surface across the shaft.
-    let slab = |from: f64, to: f64| -> Option<(f64, Vector2<f64>)> {
+    let slab = |(from, to): (f64, f64)| -> Option<(f64, Vector2<f64>)> {
         let pts: Vec<(Vector2<f64>, f64)> = shaft
             .iter()
             .zip(&along)
@@ -412,10 +412,8 @@ fn retroversion(shaft: &[(Point3<f64>, f64)], a: &Vector3<f64>, h: &Vector3<f64>
             });
         Some((h - l, dir))
     };
-    let (Some((distal_width, e)), Some((middle_width, _))) = (
-        slab(DISTAL_SLAB.0, DISTAL_SLAB.1),
-        slab(MIDDLE_SLAB.0, MIDDLE_SLAB.1),
-    ) else {
+    let (Some((distal_width, e)), Some((middle_width, _))) = (slab(DISTAL_SLAB), slab(MIDDLE_SLAB))
+    else {
         return Measure::undefined("the shaft fragment's surface is too sparse to measure");
     };
     if distal_width < ELBOW_WIDTH_RATIO * middle_width {

@@ -12,7 +12,8 @@ use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
 /// The merge graph (steps 6-7) links each point to every following point within this many
-/// r_fl: far enough to step over a resampled point, too short to jump across the line.
+/// r_fl: the next point of either line (about r_fl away) with room to spare, where the two
+/// lines' points interleave unevenly.
 const GRAPH_RADIUS_FACTOR: f64 = 1.5;
 
 /// A merged line of fewer resampled points carries no curvature worth matching.

@@ -62,7 +62,7 @@ impl RankContext<'_> {
     }
 
     /// The first `k` of `complete` refined over all contacts and ranked.
-    pub(super) fn rank(
+    fn rank(
         &self,
         frags: &[PreparedFragment],
         complete: Vec<Assembly>,
@@ -87,7 +87,7 @@ impl RankContext<'_> {
     /// with that wall outside, onto the best assemblies of all the others; the side whose best
     /// solution has more oriented contact is kept (in `frags`; the other stays in
     /// `other_sides`).
-    pub(super) fn swap_other_sides(
+    fn swap_other_sides(
         &self,
         frags: &mut [PreparedFragment],
         other_sides: &mut [Option<PreparedFragment>],
@@ -163,7 +163,7 @@ impl RankContext<'_> {
     /// others: a better one wins, one within the noise of the best is the ambiguity the
     /// warnings report. In place, the poses where the fragments lie join them (see
     /// [`Self::implausible_as_they_lie`]).
-    pub(super) fn turn_about_reference(
+    fn turn_about_reference(
         &self,
         frags: &[PreparedFragment],
         mut ranked: Vec<Ranked>,
@@ -216,7 +216,7 @@ impl RankContext<'_> {
     /// fragments it turns implausibly far put back where they lie beside the others (a small
     /// fragment matched the wrong way round on a loop is set upside down by the search; where
     /// it lies it is a few tens of degrees from its contact).
-    pub(super) fn implausible_as_they_lie(
+    fn implausible_as_they_lie(
         &self,
         frags: &[PreparedFragment],
         ranked: &[Ranked],
@@ -248,7 +248,7 @@ impl RankContext<'_> {
 
     /// Stage 3c (beyond the paper): the bone lost along the lines, stated or estimated on the
     /// best solution; when some is, every solution is refined again with it.
-    pub(super) fn bone_loss(
+    fn bone_loss(
         &self,
         frags: &mut [PreparedFragment],
         ranked: Vec<Ranked>,
@@ -363,7 +363,7 @@ pub(super) struct Ranked {
 }
 
 /// Refine every final candidate over all its contacts and rank them, best first.
-pub(super) fn rank_finals(
+fn rank_finals(
     frags: &[PreparedFragment],
     mut finals: Vec<Assembly>,
     full: Members,
@@ -380,7 +380,7 @@ pub(super) fn rank_finals(
 }
 
 /// [`rank_finals`] on poses and their merge trees.
-pub(super) fn rank_poses(
+fn rank_poses(
     frags: &[PreparedFragment],
     finals: Vec<(Vec<Rigid>, String)>,
     full: Members,
@@ -430,25 +430,25 @@ pub(super) fn rank_poses(
 }
 
 /// Best first: the higher score, then the merge tree (a total order, whatever the input order).
-pub(super) fn by_rank(x: &Ranked, y: &Ranked) -> std::cmp::Ordering {
+fn by_rank(x: &Ranked, y: &Ranked) -> std::cmp::Ordering {
     y.score
         .total_cmp(&x.score)
         .then_with(|| x.tree.cmp(&y.tree))
 }
 
 /// Solutions whose implausibly turned fragments are tried where they lie (in place).
-pub(super) const PLAUSIBLE_STARTS: usize = 3;
+const PLAUSIBLE_STARTS: usize = 3;
 /// The merge tree of the solution refined from where the fragments lie (in place).
-pub(super) const AS_THEY_LIE: &str = "as the fragments lie, refined";
+const AS_THEY_LIE: &str = "as the fragments lie, refined";
 
 /// Steps of the turns of [`turned_about_reference`], degrees: a refinement from a start
 /// within half a step (10 degrees, about 3 mm at a shaft's radius) settles on the contact.
-pub(super) const TURN_STEP_DEG: f64 = 20.0;
+const TURN_STEP_DEG: f64 = 20.0;
 
 /// Start poses for stage 3b': every fragment but the reference, as one rigid group, turned about
 /// the axis of the reference's fracture line (the normal of the plane its line points fit
 /// best, through the centre of [`turn_centre`]) by every multiple of [`TURN_STEP_DEG`].
-pub(super) fn turned_about_reference(
+fn turned_about_reference(
     frags: &[PreparedFragment],
     best: &Ranked,
     reference: usize,
@@ -491,7 +491,7 @@ pub(super) fn turned_about_reference(
 
 /// A circle fit whose RMS misfit exceeds this fraction of its radius fits no circle (a line
 /// far from round): the turns then go about the centroid.
-pub(super) const CIRCLE_MISFIT_FRACTION: f64 = 0.25;
+const CIRCLE_MISFIT_FRACTION: f64 = 0.25;
 
 /// The point the turns of [`turned_about_reference`] go about: the centre of the circle that
 /// fits the line points best in their plane (an algebraic least-squares fit), not their

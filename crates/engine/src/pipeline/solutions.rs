@@ -135,7 +135,7 @@ pub(super) fn uncertainty(
 
 /// Whether `other` scores within the noise of `me`: its score is at least
 /// (1 - NOISE_FRACTION) of the better one's.
-pub(super) fn within_noise(other: &Ranked, me: &Ranked) -> bool {
+fn within_noise(other: &Ranked, me: &Ranked) -> bool {
     let hi = other.score.max(me.score);
     hi > 0.0 && (other.score - me.score).abs() <= NOISE_FRACTION * hi
 }
@@ -143,17 +143,17 @@ pub(super) fn within_noise(other: &Ranked, me: &Ranked) -> bool {
 /// Whether `other` explains the lines within the noise of `me`, or better: a solution the
 /// ranking put below the best for turning a fragment implausibly far may still explain the
 /// lines better, and then the best is no surer than the noise says.
-pub(super) fn rivals(other: &Ranked, me: &Ranked) -> bool {
+fn rivals(other: &Ranked, me: &Ranked) -> bool {
     other.score >= me.score || within_noise(other, me)
 }
 
 /// The shortest lever arm a fragment's rotation bound assumes, mm: a few line points close
 /// together would otherwise turn a small displacement into a large rotation.
-pub(super) const MIN_LEVER_ARM_MM: f64 = 5.0;
+const MIN_LEVER_ARM_MM: f64 = 5.0;
 
 /// RMS distance of a fragment's line points from their centroid, mm (the lever arm that
 /// turns a displacement at the contact into a rotation).
-pub(super) fn fragment_radius(f: &PreparedFragment) -> f64 {
+fn fragment_radius(f: &PreparedFragment) -> f64 {
     let n = f.line_points.len().max(1) as f64;
     let c = f
         .line_points
@@ -254,7 +254,7 @@ pub(super) fn uncertain_pose_warning(
 }
 
 /// The bounds of the fragments that have one, by id, rounded to 0.1 mm and 0.1 degrees.
-pub(super) fn rounded_bounds(
+fn rounded_bounds(
     frags: &[PreparedFragment],
     bounds: &[Option<(f64, f64)>],
 ) -> BTreeMap<String, Uncertainty> {
@@ -376,7 +376,7 @@ pub(super) fn max_reduction_deg(poses: &[Rigid], reference: usize) -> f64 {
 }
 
 /// Pose of fragment `f` relative to the reference.
-pub(super) fn rel(poses: &[Rigid], reference: usize, f: usize) -> Rigid {
+fn rel(poses: &[Rigid], reference: usize, f: usize) -> Rigid {
     poses[reference].inverse() * poses[f]
 }
 
